@@ -97,3 +97,106 @@ def skin_points(points: np.ndarray, weights: np.ndarray, skinning: np.ndarray) -
     ``skinning`` transforms (J, 4, 4) of a ``BodyOutput``."""
     m = np.einsum("nj,jab->nab", weights, skinning)
     return np.einsum("nab,nb->na", m[:, :3, :3], points) + m[:, :3, 3]
+
+
+def regions_from_weights(skin_weights: np.ndarray, bone_regions: np.ndarray) -> np.ndarray:
+    """Body-region label per vertex: sum the (V, J) skinning weights over the bones of each region
+    (``bone_regions`` (J,) gives each bone's index into ``REGIONS``) and take the argmax."""
+    w = np.asarray(skin_weights, dtype=np.float64)
+    per_region = np.zeros((w.shape[0], len(REGIONS)))
+    for r in range(len(REGIONS)):
+        per_region[:, r] = w[:, np.asarray(bone_regions) == r].sum(axis=1)
+    return np.argmax(per_region, axis=1).astype(np.int64)
+
+
+# --- shared kinematics (torch; used by the adapters' forward_torch) -------------------------------
+
+
+def rotvec_to_rotmat_torch(rotvec):
+    """(..., 3) axis-angle → (..., 3, 3) rotation matrices (Rodrigues), smooth at zero."""
+    import torch
+
+    theta2 = (rotvec * rotvec).sum(-1, keepdim=True)[..., None]  # (..., 1, 1)
+    small = theta2 < 1e-12
+    theta2_safe = torch.where(small, torch.ones_like(theta2), theta2)
+    theta = torch.sqrt(theta2_safe)
+    # sin(t)/t and (1 - cos t)/t^2 with their Taylor series near zero.
+    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta2_safe)
+    x, y, z = rotvec[..., 0], rotvec[..., 1], rotvec[..., 2]
+    zero = torch.zeros_like(x)
+    k = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(rotvec.shape[:-1] + (3, 3))
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device).expand_as(k)
+    return eye + a * k + b * (k @ k)
+
+
+def rotmat_to_rotvec(rotmats: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices → (..., 3) axis-angle (numpy, via scipy)."""
+    from scipy.spatial.transform import Rotation
+
+    r = np.asarray(rotmats, dtype=np.float64)
+    return Rotation.from_matrix(r.reshape(-1, 3, 3)).as_rotvec().reshape(r.shape[:-2] + (3,))
+
+
+class KinematicTree:
+    """Bones grouped by depth so that forward kinematics is one batched product per depth level."""
+
+    def __init__(self, parents: np.ndarray):
+        parents = np.asarray(parents, dtype=np.int64)
+        roots = np.flatnonzero(parents < 0)
+        if len(roots) != 1 or roots[0] != 0:
+            raise ValueError("expected a single root bone at index 0")
+        depth = np.zeros(len(parents), dtype=np.int64)
+        for j in range(1, len(parents)):
+            if parents[j] >= j:
+                raise ValueError("bone parents must come before their children")
+            depth[j] = depth[parents[j]] + 1
+        self.parents = parents
+        self.levels = [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
+        order = np.concatenate(self.levels)
+        self.inverse_order = np.argsort(order)
+        # Position of each bone's parent inside the previous level's block.
+        self.parent_local = []
+        for d in range(1, len(self.levels)):
+            prev = {int(b): i for i, b in enumerate(self.levels[d - 1])}
+            self.parent_local.append(np.array([prev[int(parents[b])] for b in self.levels[d]]))
+
+    def chain(self, local_rot, offsets, root_position):
+        """World rotations and heads from local rotations.
+
+        ``local_rot`` (..., J, 3, 3): R_c with G_c = G_p R_c (G_0 = R_0); ``offsets`` (..., J, 3):
+        head offsets from the parent's head in the parent's unrotated frame (h_c = h_p + G_p o_c);
+        ``root_position`` (..., 3). Returns G (..., J, 3, 3) and heads (..., J, 3)."""
+        import torch
+
+        g_levels = [local_rot[..., self.levels[0], :, :]]
+        h_levels = [root_position[..., None, :]]
+        for d in range(1, len(self.levels)):
+            idx = self.levels[d]
+            pl = self.parent_local[d - 1]
+            g_p = g_levels[-1][..., pl, :, :]
+            h_p = h_levels[-1][..., pl, :]
+            g_levels.append(g_p @ local_rot[..., idx, :, :])
+            h_levels.append(h_p + (g_p @ offsets[..., idx, :, None])[..., 0])
+        g = torch.cat(g_levels, dim=-3)[..., self.inverse_order, :, :]
+        h = torch.cat(h_levels, dim=-2)[..., self.inverse_order, :]
+        return g, h
+
+
+def lbs_torch(points, weights, rotations, translations):
+    """Linear-blend skinning, batched: ``points`` (B, V, 3) or (V, 3), ``weights`` (V, J) dense or a
+    torch sparse COO matrix, ``rotations`` (B, J, 3, 3), ``translations`` (B, J, 3) → (B, V, 3).
+    One matrix product for the whole batch (the blended 3×4 matrices are formed per vertex)."""
+    import torch
+
+    b, j = rotations.shape[:2]
+    m = torch.cat([rotations, translations[..., None]], dim=-1).reshape(b, j, 12)
+    m = m.permute(1, 0, 2).reshape(j, b * 12)
+    if weights.is_sparse:
+        blended = torch.sparse.mm(weights, m)
+    else:
+        blended = weights @ m
+    blended = blended.reshape(-1, b, 3, 4).permute(1, 0, 2, 3)  # (B, V, 3, 4)
+    if points.dim() == 2:
+        points = points.expand(b, -1, -1)
+    return (blended[..., :3] @ points[..., None])[..., 0] + blended[..., 3]

@@ -1,0 +1,104 @@
+"""Body models: the ``BodyModel`` protocol, the Anny adapter (default) and SMPL / SMPL-X from user files.
+
+``load_body(cfg)`` is the one entry point; ``BodyConfig`` is the ``body:`` config section.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+from deepcloth.body.base import (
+    REGIONS,
+    BodyModel,
+    BodyOutput,
+    KinematicTree,
+    lbs_torch,
+    regions_from_weights,
+    rotmat_to_rotvec,
+    rotvec_to_rotmat_torch,
+    skin_points,
+    vertex_normals,
+)
+from deepcloth.errors import ConfigError, MissingInputError, ModelError
+
+MODELS = ("anny", "smpl", "smplx")
+"""Body model names ``BodyConfig.model`` accepts."""
+
+GENDERS = ("neutral", "female", "male")
+
+
+@dataclass(frozen=True)
+class BodyConfig:
+    model: str = "anny"
+    """Body model: "anny" (default, ships with deepcloth), "smpl" or "smplx" (needs model_path)."""
+    model_path: str = ""
+    """SMPL / SMPL-X model file (.npz, converted once with `deepcloth body convert` from a .pkl)."""
+    gender: str = "neutral"
+    """"neutral", "female" or "male": Anny's default gender phenotype (0.5, 1.0, 0.0); for SMPL the
+    gender of the supplied file (informational, the file decides)."""
+    rig: str = "default"
+    """Anny skeleton: "default" (Anny's own rig) or "cmu_mb" (CMU-like bone names, for BVH motions)."""
+    uv_path: str = ""
+    """SMPL / SMPL-X only: UV atlas file (.npz with `vt`, `ft`, or an .obj with vt/f) for the body UV layout."""
+    tpose: bool = True
+    """Zero pose = T-pose (arms horizontal along ±X); false keeps the model's own rest pose (Anny's A-pose)."""
+    num_betas: int = 10
+    """SMPL / SMPL-X only: how many shape coefficients (betas) to use."""
+
+
+def _check(cfg: BodyConfig) -> None:
+    if cfg.model not in MODELS:
+        raise ModelError(f"Unknown body model {cfg.model!r}; choose one of {', '.join(MODELS)}.")
+    if cfg.gender not in GENDERS:
+        raise ConfigError(f"Unknown body gender {cfg.gender!r}; choose one of {', '.join(GENDERS)}.")
+
+
+@lru_cache(maxsize=8)
+def _load(cfg: BodyConfig) -> BodyModel:
+    if cfg.model == "anny":
+        from deepcloth.body.anny import AnnyBody
+
+        gender = {"neutral": 0.5, "female": 1.0, "male": 0.0}[cfg.gender]
+        return AnnyBody(rig=cfg.rig, tpose=cfg.tpose, gender=gender)
+    if not cfg.model_path:
+        raise MissingInputError(
+            f"The {cfg.model} body model needs its model file: pass --body-model PATH (body.model_path)."
+        )
+    path = Path(cfg.model_path).expanduser()
+    if not path.is_file():
+        raise MissingInputError(f"The {cfg.model} model file {str(path)!r} does not exist.")
+    uv = Path(cfg.uv_path).expanduser() if cfg.uv_path else None
+    if uv is not None and not uv.is_file():
+        raise MissingInputError(f"The body UV file {str(uv)!r} does not exist.")
+    from deepcloth.body.smpl import SMPLBody
+
+    return SMPLBody(path, kind=cfg.model, uv_path=uv, num_betas=cfg.num_betas, gender=cfg.gender)
+
+
+def load_body(cfg: BodyConfig | str = "anny") -> BodyModel:
+    """The body model of a config section (or a model name with default settings); loaded once per
+    process and config. Raises ModelError / MissingInputError / InputError with one sentence."""
+    if isinstance(cfg, str):
+        cfg = BodyConfig(model=cfg)
+    if not isinstance(cfg, BodyConfig):
+        raise ConfigError(f"load_body needs a BodyConfig or a model name, got {type(cfg).__name__}.")
+    _check(cfg)
+    return _load(cfg)
+
+
+__all__ = [
+    "REGIONS",
+    "MODELS",
+    "BodyConfig",
+    "BodyModel",
+    "BodyOutput",
+    "KinematicTree",
+    "lbs_torch",
+    "load_body",
+    "regions_from_weights",
+    "rotmat_to_rotvec",
+    "rotvec_to_rotmat_torch",
+    "skin_points",
+    "vertex_normals",
+]
