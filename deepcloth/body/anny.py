@@ -431,10 +431,10 @@ class AnnyBody:
 
     def anny_pose_parameters(self, pose, shape=None, translation=None):
         """Anny "local-ref" delta transforms (T, J, 4, 4) torch that make ``anny.Anny()`` pose its
-        bones exactly as ``forward(pose, shape, translation)`` does."""
+        bones exactly as ``forward(pose, shape, translation)`` does (pass them with
+        ``pose_parameterization="local-ref"``, Anny's default)."""
         import torch
 
-        m = self._model
         with torch.no_grad():
             out = self.forward_torch(pose, translation=translation, model=self._model_for(shape))
             w = out["bone_transforms"]
@@ -447,7 +447,6 @@ class AnnyBody:
             delta[..., :3, :3] = d
             delta[..., 3, 3] = 1.0
             delta[:, 0, :3, 3] = (u[:, 0] @ head[:, 0, :, None])[..., 0]
-        assert m.pose_parameterization == "local-ref"
         return delta
 
     def _reference_orientations(self, shape):
@@ -466,7 +465,7 @@ class AnnyBody:
         with torch.no_grad():
             deltas = torch.as_tensor(pose_parameters, dtype=self._dtype)
             rest_poses = _homogeneous(model["rest_bone_rotations"], model["rest_bone_heads"])
-            _, world = m.get_bone_transforms(deltas, rest_poses)
+            _, world = m.get_bone_transforms(deltas, rest_poses, pose_parameterization="local-ref")
             rot = world[..., :3, :3]
             g = rot @ model["rest_bone_rotations"].transpose(-1, -2) @ model["tpose_rotations"].transpose(-1, -2)
             par = np.maximum(self.bone_parents, 0)

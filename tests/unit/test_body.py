@@ -212,3 +212,177 @@ def test_load_body_errors():
         load_body("smpl")
     with pytest.raises(MissingInputError):
         load_body(BodyConfig(model="smpl", model_path="/no/such/file.npz"))
+
+
+# --- SMPL adapter on a tiny synthetic model file in SMPL's array layout -------------------------------
+
+_SMPL_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
+# Stick-figure joints in SMPL's frame (Y up, facing +Z, left at +X), T-pose.
+_SMPL_JOINTS = np.array([
+    [0, 0, 0], [0.1, -0.08, 0], [-0.1, -0.08, 0], [0, 0.1, 0], [0.11, -0.45, 0], [-0.11, -0.45, 0],
+    [0, 0.22, 0], [0.12, -0.85, 0], [-0.12, -0.85, 0], [0, 0.3, 0], [0.12, -0.9, 0.1], [-0.12, -0.9, 0.1],
+    [0, 0.5, 0], [0.08, 0.42, 0], [-0.08, 0.42, 0], [0, 0.6, 0], [0.18, 0.45, 0], [-0.18, 0.45, 0],
+    [0.45, 0.45, 0], [-0.45, 0.45, 0], [0.7, 0.45, 0], [-0.7, 0.45, 0], [0.8, 0.45, 0], [-0.8, 0.45, 0],
+])
+
+
+def _tiny_smpl(rng) -> dict[str, np.ndarray]:
+    n_j = 24
+    offsets = np.array([[0.02, 0.01, 0.02], [-0.02, -0.01, -0.02]])
+    v = (_SMPL_JOINTS[:, None] + offsets[None]).reshape(-1, 3)  # 48 vertices, two per joint
+    n_v = len(v)
+    owner = np.repeat(np.arange(n_j), 2)
+    w = np.zeros((n_v, n_j))
+    w[np.arange(n_v), owner] = 0.7
+    parent = np.array(_SMPL_PARENTS)[owner]
+    w[np.arange(n_v), np.where(parent < 0, owner, parent)] += 0.3
+    jr = np.zeros((n_j, n_v))
+    jr[owner, np.arange(n_v)] = 0.5
+    faces = np.array([[i, (i + 1) % n_v, (i + 2) % n_v] for i in range(0, n_v, 2)], dtype=np.int64)
+    return dict(
+        v_template=v, f=faces.astype(np.uint32), shapedirs=rng.normal(scale=0.01, size=(n_v, 3, 10)),
+        posedirs=rng.normal(scale=0.005, size=(n_v, 3, 9 * (n_j - 1))), J_regressor=jr, weights=w,
+        kintree_table=np.stack([np.array([2**32 - 1] + _SMPL_PARENTS[1:], dtype=np.int64), np.arange(n_j)]),
+    )
+
+
+@pytest.fixture()
+def smpl_file(tmp_path):
+    arrays = _tiny_smpl(np.random.default_rng(5))
+    path = tmp_path / "SMPL_TINY.npz"
+    np.savez(path, **arrays)
+    return path, arrays
+
+
+def test_smpl_adapter_matches_smplx_lbs(smpl_file):
+    from smplx.lbs import lbs
+
+    from deepcloth.body.smpl import SMPL_TO_DEEPCLOTH as C
+    from deepcloth.body.smpl import SMPLBody
+
+    path, a = smpl_file
+    body = load_body(BodyConfig(model="smpl", model_path=str(path)))
+    assert len(body.bone_names) == 24 and body.bone_parents[0] == -1
+    rng = np.random.default_rng(6)
+    betas = rng.normal(size=10)
+    pose = rng.normal(scale=0.4, size=(3, 24, 3))
+    trans = rng.normal(size=(3, 3))
+    out = body.forward(pose, betas, trans)
+    assert out.vertices.shape == (3, 48, 3)
+    # The same pose in SMPL's own frame through smplx's lbs.
+    t = lambda x: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64))  # noqa: E731
+    pose_smpl = pose @ C  # rotvec_smpl = C^T rotvec
+    v_shaped = a["v_template"] + a["shapedirs"] @ betas
+    j0 = (a["J_regressor"] @ v_shaped)[0]
+    transl_smpl = trans @ C - j0
+    ref, ref_j = lbs(
+        t(np.tile(betas, (3, 1))), t(pose_smpl.reshape(3, -1)), t(a["v_template"]), t(a["shapedirs"]),
+        t(a["posedirs"].reshape(-1, 207).T), t(a["J_regressor"]), torch.tensor(_SMPL_PARENTS), t(a["weights"]),
+    )
+    ref = ref.numpy() + transl_smpl[:, None]
+    np.testing.assert_allclose(out.vertices, ref @ C.T, atol=1e-9)
+    np.testing.assert_allclose(out.joints, (ref_j.numpy() + transl_smpl[:, None]) @ C.T, atol=1e-9)
+    np.testing.assert_allclose(out.joints[:, 0], trans, atol=1e-12)  # translation = pelvis position
+    # Zero pose = T-pose, pelvis at the origin, Z up: the head joint above the pelvis.
+    tv = body.tpose_vertices(betas)
+    np.testing.assert_allclose(body.forward(shape=betas).vertices, tv, atol=1e-12)
+    np.testing.assert_allclose(tv, (v_shaped - j0) @ C.T, atol=1e-12)
+    tj = body.tpose_joints(betas)
+    assert tj[body.semantic_joints()["head"], 2] > 0.5 and abs(tj[body.semantic_joints()["head"], 1]) < 0.05
+    # Without pose correctives, BodyOutput.skinning reproduces the posed vertices exactly.
+    lbs_only = SMPLBody(path, pose_correctives=False)
+    o = lbs_only.forward(pose[0], betas, trans[0])
+    np.testing.assert_allclose(skin_points(tv, lbs_only.skin_weights, o.skinning), o.vertices, atol=1e-9)
+    batch = lbs_only.forward(pose, betas, trans)
+    np.testing.assert_allclose(batch.vertices[0], o.vertices, atol=1e-12)
+    counts = np.bincount(body.regions, minlength=len(REGIONS))
+    assert (counts > 0).all()
+    with pytest.raises(ModelError):
+        body.face_uvs  # noqa: B018  (no UV file given)
+
+
+def test_smpl_uv_files(smpl_file, tmp_path):
+    from deepcloth.body.smpl import SMPLBody
+
+    path, a = smpl_file
+    n_f = len(a["f"])
+    vt = np.random.default_rng(7).uniform(size=(3 * n_f, 2))
+    ft = np.arange(3 * n_f).reshape(n_f, 3)
+    np.savez(tmp_path / "uv.npz", vt=vt, ft=ft)
+    body = SMPLBody(path, uv_path=tmp_path / "uv.npz")
+    assert isinstance(body, BodyModel)
+    np.testing.assert_allclose(body.face_uvs, vt[ft])
+    obj = ["v 0 0 0"] + [f"vt {u} {w}" for u, w in vt] + [
+        "f " + " ".join(f"{fv + 1}/{ftv + 1}" for fv, ftv in zip(fa, fb)) for fa, fb in zip(a["f"], ft)
+    ]
+    (tmp_path / "uv.obj").write_text("\n".join(obj))
+    np.testing.assert_allclose(SMPLBody(path, uv_path=tmp_path / "uv.obj").face_uvs, vt[ft])
+    np.savez(tmp_path / "bad_uv.npz", vt=vt, ft=ft[:-1])
+    with pytest.raises(InputError):
+        SMPLBody(path, uv_path=tmp_path / "bad_uv.npz")
+
+
+def test_smpl_npz_needing_pickle_is_refused(smpl_file, tmp_path):
+    _, a = smpl_file
+    bad = dict(a)
+    bad["J_regressor"] = np.array([a["J_regressor"]], dtype=object)  # what a careless conversion writes
+    np.savez(tmp_path / "pickled.npz", **bad)
+    with pytest.raises(InputError, match="deepcloth body convert"):
+        load_body(BodyConfig(model="smpl", model_path=str(tmp_path / "pickled.npz")))
+    (tmp_path / "model.pkl").write_bytes(b"\x80\x02}q\x00.")
+    with pytest.raises(InputError, match="deepcloth body convert"):
+        load_body(BodyConfig(model="smpl", model_path=str(tmp_path / "model.pkl")))
+    np.savez(tmp_path / "partial.npz", v_template=a["v_template"])
+    with pytest.raises(InputError):
+        load_body(BodyConfig(model="smpl", model_path=str(tmp_path / "partial.npz")))
+
+
+def test_convert_pkl_to_npz(smpl_file, tmp_path, monkeypatch):
+    import pickle
+    import sys
+    import types
+
+    import scipy.sparse
+
+    from deepcloth.body.smpl import convert_pkl_to_npz
+
+    _, a = smpl_file
+    # A pickle like the SMPL website's: chumpy arrays and a scipy.sparse J_regressor.
+    chumpy = types.ModuleType("chumpy")
+    chumpy_ch = types.ModuleType("chumpy.ch")
+
+    class Ch:
+        def __init__(self, x):
+            self.x = x
+
+    Ch.__module__, Ch.__qualname__ = "chumpy.ch", "Ch"
+    chumpy_ch.Ch = Ch
+    monkeypatch.setitem(sys.modules, "chumpy", chumpy)
+    monkeypatch.setitem(sys.modules, "chumpy.ch", chumpy_ch)
+    data = dict(a)
+    data["v_template"] = Ch(a["v_template"])
+    data["shapedirs"] = Ch(a["shapedirs"])
+    data["J_regressor"] = scipy.sparse.csc_matrix(a["J_regressor"])
+    data["bs_style"] = "lbs"
+    src = tmp_path / "basicModel_tiny.pkl"
+    src.write_bytes(pickle.dumps(data, protocol=2))
+    monkeypatch.delitem(sys.modules, "chumpy.ch")
+    monkeypatch.delitem(sys.modules, "chumpy")
+    dst = convert_pkl_to_npz(src, tmp_path / "converted.npz")
+    with np.load(dst, allow_pickle=False) as npz:
+        for k in ("v_template", "shapedirs", "J_regressor", "weights", "kintree_table"):
+            np.testing.assert_array_equal(npz[k], a[k])
+    body = load_body(BodyConfig(model="smpl", model_path=str(dst)))
+    assert body.forward().vertices.shape == (48, 3)
+
+    # A pickle that asks for anything else (here os.system) is refused before anything runs.
+    class Evil:
+        def __reduce__(self):
+            import os
+
+            return (os.system, ("echo pwned > " + str(tmp_path / "pwned"),))
+
+    (tmp_path / "evil.pkl").write_bytes(pickle.dumps({"v_template": Evil()}, protocol=2))
+    with pytest.raises(InputError):
+        convert_pkl_to_npz(tmp_path / "evil.pkl", tmp_path / "evil.npz")
+    assert not (tmp_path / "pwned").exists() and not (tmp_path / "evil.npz").exists()
