@@ -1,0 +1,350 @@
+"""Scan repair: a validated :class:`~deepcloth.scan.io.Scan` -> one clean triangle mesh in the
+pipeline frame (meters, Z up), plus a report of what every step removed and why.
+
+Meshes go through pymeshlab (merge close vertices, drop duplicate and zero-area faces, repair
+non-manifold edges and vertices, quadric edge-collapse decimation to a face budget) and a numpy
+connected-component filter (floating pieces below a fraction of the largest piece's area).
+Point clouds go through open3d (statistical outlier removal, normal estimation and consistent
+orientation, screened Poisson reconstruction with trimming of low-density vertices) and then the
+same mesh repair. Every input reaching these libraries has been validated by ``scan.io``.
+"""
+from __future__ import annotations
+
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from deepcloth.errors import InputError, StageError
+from deepcloth.scan.frame import Frame, detect_frame
+from deepcloth.scan.io import Scan
+
+MIN_POINTS = 100
+"""A point cloud with fewer points (after outlier removal) cannot be reconstructed."""
+
+
+@dataclass
+class Cleaned:
+    """A clean mesh in the pipeline frame with its frame and report."""
+
+    vertices: np.ndarray
+    """(V, 3) float64, meters, Z up."""
+    faces: np.ndarray
+    """(F, 3) int64."""
+    normals: np.ndarray
+    """(V, 3) float64 unit vertex normals, pointing outwards."""
+    colors: np.ndarray | None
+    """(V, 3) float64 in [0, 1] or None."""
+    frame: Frame
+    """User frame -> pipeline frame."""
+    report: dict = field(default_factory=dict)
+    """What was done: see :func:`clean` and docs/formats.md."""
+
+
+ProgressFactory = Callable[[str, int | None], Any]
+
+
+def _step(progress: ProgressFactory | None, name: str):
+    return progress(name, None) if progress is not None else nullcontext()
+
+
+def clean(scan: Scan, *, units: str = "auto", up: str = "auto", target_faces: int = 200_000,
+          merge_distance_mm: float = 0.1, min_component_fraction: float = 0.01,
+          outlier_nb_neighbors: int = 20, outlier_std_ratio: float = 2.0, normal_neighbors: int = 30,
+          poisson_depth: int = 9, poisson_density_quantile: float = 0.02, max_points: int = 300_000,
+          progress: ProgressFactory | None = None) -> Cleaned:
+    """Frame detection + repair (meshes) or reconstruction + repair (point clouds).
+
+    ``progress(description, total)`` is an optional context-manager factory (the stage passes
+    ``ctx.progress``). The report holds, per step, counts of what was removed and wall seconds,
+    plus input/output vertex and face counts, the bounding box, units and up axis.
+    """
+    check_options(target_faces, merge_distance_mm, min_component_fraction, outlier_nb_neighbors,
+                  outlier_std_ratio, normal_neighbors, poisson_depth, poisson_density_quantile, max_points)
+    t_all = time.perf_counter()
+    report: dict[str, Any] = {
+        "source": str(scan.source), "format": scan.format, "kind": scan.kind,
+        "input_vertices": scan.n_vertices, "input_faces": scan.n_faces, "read_notes": dict(scan.notes),
+        "steps": {},
+    }
+    steps = report["steps"]
+    t = time.perf_counter()
+    with _step(progress, "detecting units and up axis"):
+        frame = detect_frame(scan.vertices, scan.faces if scan.kind == "mesh" else None, units=units, up=up)
+    steps["frame"] = {"seconds": round(time.perf_counter() - t, 4)}
+    v = frame.apply(scan.vertices)
+    normals_in = frame.rotate_normals(scan.normals) if scan.normals is not None else None
+    colors = scan.colors
+    faces = scan.faces
+    if scan.kind == "points":
+        with _step(progress, "reconstructing a surface from points"):
+            v, faces, colors = reconstruct_points(
+                v, normals_in, colors, steps, outlier_nb_neighbors=outlier_nb_neighbors,
+                outlier_std_ratio=outlier_std_ratio, normal_neighbors=normal_neighbors,
+                poisson_depth=poisson_depth, poisson_density_quantile=poisson_density_quantile,
+                max_points=max_points)
+    with _step(progress, "repairing the mesh"):
+        v, faces, normals, colors = repair_mesh(
+            v, faces, colors, steps, merge_distance=merge_distance_mm * 1e-3,
+            min_component_fraction=min_component_fraction, target_faces=target_faces)
+    anchored = frame.anchored(v)
+    v = v + (np.asarray(anchored.translation) - np.asarray(frame.translation))
+    frame = anchored
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    report.update({
+        "output_vertices": int(len(v)), "output_faces": int(len(faces)),
+        "bbox_min": [round(float(x), 6) for x in lo], "bbox_max": [round(float(x), 6) for x in hi],
+        "height_m": round(float(hi[2] - lo[2]), 6),
+        "units": frame.units, "units_confidence": round(frame.units_confidence, 4), "units_source": frame.units_source,
+        "up": frame.up, "up_confidence": round(frame.up_confidence, 4), "up_source": frame.up_source,
+        "seconds": round(time.perf_counter() - t_all, 4),
+    })
+    return Cleaned(v, faces, normals, colors, frame, report)
+
+
+def check_options(target_faces, merge_distance_mm, min_component_fraction, outlier_nb_neighbors,
+                  outlier_std_ratio, normal_neighbors, poisson_depth, poisson_density_quantile, max_points) -> None:
+    """Raise ConfigError naming the ``cleanup`` key of the first out-of-range option."""
+    from deepcloth.errors import ConfigError
+
+    if target_faces < 0 or (0 < target_faces < 100):
+        raise ConfigError(f"cleanup.target_faces must be 0 (keep all) or at least 100; got {target_faces}.")
+    if not 0 <= merge_distance_mm <= 100:
+        raise ConfigError(f"cleanup.merge_distance_mm must be in [0, 100]; got {merge_distance_mm}.")
+    if not 0 <= min_component_fraction < 1:
+        raise ConfigError(f"cleanup.min_component_fraction must be in [0, 1); got {min_component_fraction}.")
+    if outlier_nb_neighbors < 0 or outlier_std_ratio <= 0:
+        raise ConfigError("cleanup.outlier_nb_neighbors must be >= 0 and cleanup.outlier_std_ratio > 0.")
+    if normal_neighbors < 3:
+        raise ConfigError(f"cleanup.normal_neighbors must be at least 3; got {normal_neighbors}.")
+    if not 5 <= poisson_depth <= 12:
+        raise ConfigError(f"cleanup.poisson_depth must be in [5, 12]; got {poisson_depth}.")
+    if not 0 <= poisson_density_quantile < 0.5:
+        raise ConfigError(f"cleanup.poisson_density_quantile must be in [0, 0.5); got {poisson_density_quantile}.")
+    if max_points < 1000:
+        raise ConfigError(f"cleanup.max_points must be at least 1000; got {max_points}.")
+
+
+# ----------------------------------------------------------------------------------------------
+# meshes
+
+
+def _ms_from(v: np.ndarray, f: np.ndarray, colors: np.ndarray | None):
+    import pymeshlab
+
+    kw = {}
+    if colors is not None:
+        kw["v_color_matrix"] = np.concatenate([colors, np.ones((len(colors), 1))], axis=1).astype(np.float64)
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(v, np.float64),
+                               face_matrix=np.ascontiguousarray(f, np.int32), **kw))
+    return ms
+
+
+def _counts(ms) -> tuple[int, int]:
+    m = ms.current_mesh()
+    return int(m.vertex_number()), int(m.face_number())
+
+
+def _run(ms, steps: dict, name: str, filt: str, **kwargs) -> None:
+    """Apply a pymeshlab filter and record the vertex/face count change and wall time."""
+    import pymeshlab
+
+    v0, f0 = _counts(ms)
+    t = time.perf_counter()
+    try:
+        getattr(ms, filt)(**kwargs)
+    except pymeshlab.PyMeshLabException as err:
+        raise StageError(f"pymeshlab step '{name}' failed: {str(err)[:120]}.") from None
+    v1, f1 = _counts(ms)
+    rec = steps.setdefault(name, {"vertices_removed": 0, "faces_removed": 0, "seconds": 0.0})
+    rec["vertices_removed"] += v0 - v1
+    rec["faces_removed"] += f0 - f1
+    rec["seconds"] = round(rec["seconds"] + time.perf_counter() - t, 4)
+
+
+def _extract(ms, with_colors: bool):
+    m = ms.current_mesh()
+    v = np.asarray(m.vertex_matrix(), dtype=np.float64)
+    f = np.asarray(m.face_matrix(), dtype=np.int64)
+    c = np.asarray(m.vertex_color_matrix(), dtype=np.float64)[:, :3] if with_colors else None
+    return v, f, c
+
+
+def small_components(v: np.ndarray, f: np.ndarray, min_fraction: float) -> tuple[np.ndarray, int]:
+    """Boolean face mask of components (connected through shared vertices) whose area is below
+    ``min_fraction`` of the largest component's area; and the number of such components."""
+    if len(f) == 0:
+        return np.zeros(0, bool), 0
+    nf = len(f)
+    rows = np.repeat(np.arange(nf), 3)
+    graph = coo_matrix((np.ones(3 * nf, np.int8), (rows, f.reshape(-1))), shape=(nf, len(v))).tocsr()
+    # faces and vertices as one bipartite graph: components of faces via shared vertices
+    from scipy.sparse import bmat
+
+    big = bmat([[None, graph], [graph.T, None]], format="csr")
+    _, labels = connected_components(big, directed=False)
+    flabels = labels[:nf]
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    uniq, inv = np.unique(flabels, return_inverse=True)
+    comp_area = np.bincount(inv, weights=area)
+    small = comp_area < min_fraction * comp_area.max()
+    return small[inv], int(small.sum())
+
+
+def repair_mesh(v: np.ndarray, f: np.ndarray, colors: np.ndarray | None, steps: dict | None = None, *,
+                merge_distance: float = 1e-4, min_component_fraction: float = 0.01,
+                target_faces: int = 200_000) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Repair a triangle mesh (meters). Returns (vertices, faces, vertex normals, colours) and
+    fills ``steps`` with per-step counts and seconds."""
+    import pymeshlab
+
+    steps = {} if steps is None else steps
+    if len(f) == 0:
+        raise InputError("The scan has no faces left to repair.")
+    with_colors = colors is not None
+    ms = _ms_from(v, f, colors)
+    _run(ms, steps, "merge_close_vertices", "meshing_remove_duplicate_vertices")
+    if merge_distance > 0:
+        _run(ms, steps, "merge_close_vertices", "meshing_merge_close_vertices",
+             threshold=pymeshlab.PureValue(float(merge_distance)))
+    _run(ms, steps, "duplicate_faces", "meshing_remove_duplicate_faces")
+    _run(ms, steps, "degenerate_faces", "meshing_remove_null_faces")
+    _run(ms, steps, "degenerate_faces", "meshing_remove_unreferenced_vertices")
+    # floating pieces
+    t = time.perf_counter()
+    vv, ff, cc = _extract(ms, with_colors)
+    drop, n_small = small_components(vv, ff, min_component_fraction)
+    steps["small_components"] = {"components_removed": n_small, "faces_removed": int(drop.sum()),
+                                 "seconds": 0.0}
+    if drop.any():
+        ms = _ms_from(vv, ff[~drop], cc)
+        before = len(vv)
+        ms.meshing_remove_unreferenced_vertices()
+        steps["small_components"]["vertices_removed"] = before - _counts(ms)[0]
+    else:
+        steps["small_components"]["vertices_removed"] = 0
+    steps["small_components"]["seconds"] = round(time.perf_counter() - t, 4)
+    _run(ms, steps, "non_manifold", "meshing_repair_non_manifold_edges", method="Remove Faces")
+    _run(ms, steps, "non_manifold", "meshing_repair_non_manifold_vertices", vertdispratio=0.0)
+    _run(ms, steps, "non_manifold", "meshing_remove_unreferenced_vertices")
+    nf = _counts(ms)[1]
+    if nf == 0:
+        raise InputError("The scan has no usable faces left after repair (all were degenerate or non-manifold).")
+    if target_faces and nf > target_faces:
+        _run(ms, steps, "decimate", "meshing_decimation_quadric_edge_collapse", targetfacenum=int(target_faces),
+             preservenormal=True, optimalplacement=True, autoclean=True, qualitythr=0.3)
+        _run(ms, steps, "decimate", "meshing_repair_non_manifold_edges", method="Remove Faces")
+        _run(ms, steps, "decimate", "meshing_remove_unreferenced_vertices")
+    else:
+        steps["decimate"] = {"vertices_removed": 0, "faces_removed": 0, "seconds": 0.0, "skipped": True}
+    t = time.perf_counter()
+    flipped = 0
+    try:
+        ms.meshing_re_orient_faces_coherently()
+    except pymeshlab.PyMeshLabException:
+        pass  # non-orientable pieces keep their orientation
+    vv, ff, cc = _extract(ms, with_colors)
+    if _signed_volume(vv, ff) < 0:
+        ff = ff[:, ::-1].copy()
+        flipped = 1
+    normals = vertex_normals(vv, ff)
+    steps["normals"] = {"orientation_flipped": flipped, "seconds": round(time.perf_counter() - t, 4)}
+    return vv, ff, normals, cc
+
+
+def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
+    c = v.mean(axis=0)
+    a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
+    return float(np.einsum("ij,ij->i", a, np.cross(b, d)).sum() / 6.0)
+
+
+def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (zero-length normals become +Z)."""
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    fn = np.cross(b - a, c - a)
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    ln = np.linalg.norm(n, axis=1)
+    bad = ln < 1e-20
+    n[bad] = (0.0, 0.0, 1.0)
+    ln[bad] = 1.0
+    return n / ln[:, None]
+
+
+# ----------------------------------------------------------------------------------------------
+# point clouds
+
+
+def reconstruct_points(points: np.ndarray, normals: np.ndarray | None, colors: np.ndarray | None,
+                       steps: dict | None = None, *, outlier_nb_neighbors: int = 20, outlier_std_ratio: float = 2.0,
+                       normal_neighbors: int = 30, poisson_depth: int = 9, poisson_density_quantile: float = 0.02,
+                       max_points: int = 300_000) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Point cloud (meters, Z up) -> triangle mesh (vertices, faces, colours) with open3d."""
+    import open3d as o3d
+
+    steps = {} if steps is None else steps
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, np.float64)))
+    if normals is not None:
+        pcd.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, np.float64))
+    if colors is not None:
+        pcd.colors = o3d.utility.Vector3dVector(np.ascontiguousarray(colors, np.float64))
+    n0 = len(pcd.points)
+    t = time.perf_counter()
+    if n0 > max_points:
+        pcd = pcd.uniform_down_sample(int(np.ceil(n0 / max_points)))
+    steps["downsample"] = {"points_removed": n0 - len(pcd.points), "seconds": round(time.perf_counter() - t, 4)}
+    t = time.perf_counter()
+    n1 = len(pcd.points)
+    if outlier_nb_neighbors > 0 and n1 > outlier_nb_neighbors + 1:
+        pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=int(outlier_nb_neighbors), std_ratio=float(outlier_std_ratio))
+    steps["outliers"] = {"points_removed": n1 - len(pcd.points), "seconds": round(time.perf_counter() - t, 4)}
+    if len(pcd.points) < MIN_POINTS:
+        raise InputError(f"The point cloud has only {len(pcd.points)} usable points; at least {MIN_POINTS} are needed.")
+    t = time.perf_counter()
+    pts = np.asarray(pcd.points)
+    estimated = not pcd.has_normals() or not np.isfinite(np.asarray(pcd.normals)).all() or (
+        np.linalg.norm(np.asarray(pcd.normals), axis=1) < 1e-6).any()
+    if estimated:
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=int(normal_neighbors)))
+        try:
+            pcd.orient_normals_consistent_tangent_plane(min(int(normal_neighbors), 15))
+        except RuntimeError:
+            pass  # falls back to the radial orientation below
+        nrm = np.asarray(pcd.normals)
+        # global sign: a person's surface normals point away from the body's vertical axis
+        axis_xy = np.median(pts[:, :2], axis=0)
+        radial = np.concatenate([pts[:, :2] - axis_xy, np.zeros((len(pts), 1))], axis=1)
+        if np.einsum("ij,ij->i", nrm, radial).sum() < 0:
+            pcd.normals = o3d.utility.Vector3dVector(-nrm)
+    else:
+        pcd.normalize_normals()
+    steps["normals_estimate"] = {"estimated": bool(estimated), "seconds": round(time.perf_counter() - t, 4)}
+    t = time.perf_counter()
+    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=int(poisson_depth))
+    dens = np.asarray(dens)
+    nv = len(mesh.vertices)
+    if nv == 0:
+        raise InputError("Poisson reconstruction of the point cloud produced no surface.")
+    if poisson_density_quantile > 0:
+        cut = np.quantile(dens, poisson_density_quantile)
+        mesh.remove_vertices_by_mask(dens < cut)
+    # Poisson closes the surface with a balloon beyond the data: keep what lies near the points
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.01 * np.linalg.norm(hi - lo)
+    mesh = mesh.crop(o3d.geometry.AxisAlignedBoundingBox(lo - pad, hi + pad))
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.triangles, dtype=np.int64)
+    c = np.clip(np.asarray(mesh.vertex_colors, dtype=np.float64), 0, 1) if mesh.has_vertex_colors() else None
+    steps["poisson"] = {"vertices": int(len(v)), "faces": int(len(f)), "vertices_trimmed": int(nv - len(v)),
+                        "depth": int(poisson_depth), "seconds": round(time.perf_counter() - t, 4)}
+    if len(f) == 0:
+        raise InputError("Poisson reconstruction of the point cloud left no faces after density trimming.")
+    return v, f, c
