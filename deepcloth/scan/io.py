@@ -661,7 +661,7 @@ def _read_obj(data: bytes, path: Path) -> Scan:
     text = data.decode("latin-1")
     vlines: list[list[str]] = []
     polys: list[list[int]] = []
-    vt_count = 0
+    poly_lines: list[int] = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line or line[0] not in "vf":
             continue
@@ -695,8 +695,7 @@ def _read_obj(data: bytes, path: Path) -> Scan:
                     )
                 idx.append(i)
             polys.append(idx)
-        elif key == "vt":
-            vt_count += 1
+            poly_lines.append(lineno)
     if not vlines:
         raise InputError(f"Scan {path} holds no vertices ('v' lines).")
     widths = {len(t) for t in vlines}
@@ -709,6 +708,12 @@ def _read_obj(data: bytes, path: Path) -> Scan:
             colors = colors / 255.0
     else:
         v = _floats([x for t in vlines for x in t[:3]], path, "vertex data").reshape(-1, 3)
+    nv = len(vlines)
+    for p, lineno in zip(polys, poly_lines):
+        if max(p) >= nv:
+            raise InputError(
+                f"Scan {path} has a face on line {lineno} referring to vertex {max(p) + 1} but only {nv:,} vertices exist."
+            )
     if polys:
         lens = {len(p) for p in polys}
         if len(lens) == 1:

@@ -144,10 +144,10 @@ def write_absurd_count(path: Path) -> Path:
 
 
 def write_bad_list_count(path: Path) -> Path:
-    """A binary PLY whose second face claims 200 corners."""
+    """A binary PLY whose second face claims 2 corners (a face needs at least 3)."""
     p = Path(path) / "bad_list.ply"
     verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], "<f4").tobytes()
-    faces = struct.pack("<Biii", 3, 0, 1, 2) + struct.pack("<Biii", 200, 0, 1, 3)
+    faces = struct.pack("<Biii", 3, 0, 1, 2) + struct.pack("<Biii", 2, 0, 1, 3)
     p.write_bytes(_ply_header("binary_little_endian", 4, 2) + verts + faces)
     return p
 

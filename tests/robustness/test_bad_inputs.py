@@ -1,0 +1,209 @@
+"""Library-level robustness: every bad scan ends in the right typed error with one sentence, and no
+other exception type ever escapes ``read_scan`` (the CLI-level test reuses ``corpus.CASES``)."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import struct
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deepcloth.errors import DeepclothError, InputError, MissingInputError
+from deepcloth.scan.io import read_scan
+from deepcloth.scan.repair import clean
+
+_spec = importlib.util.spec_from_file_location("deepcloth_test_corpus", Path(__file__).with_name("corpus.py"))
+corpus = importlib.util.module_from_spec(_spec)
+sys.modules.setdefault("deepcloth_test_corpus", corpus)
+_spec.loader.exec_module(corpus)
+
+BAD = {name: case for name, case in corpus.CASES.items() if case[1] != 0}
+
+
+def _one_sentence(msg: str) -> None:
+    assert "\n" not in msg
+    assert msg.endswith("."), msg
+    body = msg[:-1]
+    # no second sentence (a full stop followed by a space and a capital letter)
+    assert not any(body[i] == "." and body[i + 1] == " " and body[i + 2].isupper() for i in range(len(body) - 2)), msg
+
+
+@pytest.mark.parametrize("name", sorted(BAD))
+def test_bad_case_raises_typed_error(tmp_path, name):
+    writer, code = BAD[name]
+    path = writer(tmp_path)
+    with pytest.raises(DeepclothError) as info:
+        read_scan(path)
+    err = info.value
+    assert err.exit_code == code
+    assert isinstance(err, MissingInputError if code == 66 else InputError)
+    assert path.name in str(err)
+    _one_sentence(str(err))
+
+
+def test_expected_messages(tmp_path):
+    cases = {
+        "empty": "empty",
+        "header_only": "header-only",
+        "nan_coordinates": "NaN",
+        "face_out_of_range": "vertex 99",
+        "truncated_binary": "truncated",
+        "absurd_count": "2,000,000,000",
+        "bad_list_count": "list length 2 ",
+        "obj_bad_index": "line 5 referring to vertex 7",
+        "unknown_extension": "unknown extension",
+    }
+    for name, needle in cases.items():
+        with pytest.raises(InputError) as info:
+            read_scan(corpus.CASES[name][0](tmp_path))
+        assert needle in str(info.value), (name, str(info.value))
+
+
+def test_points_only_ply_takes_point_route_and_yields_mesh(tmp_path):
+    scan = read_scan(corpus.write_points_only_ply(tmp_path))
+    assert scan.kind == "points" and scan.n_faces == 0 and scan.normals is not None
+    out = clean(scan, poisson_depth=7)
+    assert len(out.faces) > 1000
+    assert out.report["steps"]["poisson"]["faces"] > 0
+    assert abs(out.report["height_m"] - 1.75) < 0.05
+
+
+def test_mm_scan_detected_and_converted(tmp_path):
+    scan = read_scan(corpus.write_mm_scan(tmp_path))
+    assert scan.vertices[:, 2].max() > 1000          # the file really is in millimetres
+    out = clean(scan)
+    assert out.frame.units == "mm" and out.frame.up == "+z"
+    assert abs(out.vertices[:, 2].max() - 1.75) < 1e-3 and abs(out.vertices[:, 2].min()) < 1e-9
+
+
+def test_y_up_scan_detected(tmp_path):
+    out = clean(read_scan(corpus.write_y_up_scan(tmp_path)))
+    assert out.frame.up == "+y" and out.frame.units == "m"
+    ext = out.vertices.max(axis=0) - out.vertices.min(axis=0)
+    assert np.argmax(ext) == 2 and abs(ext[2] - 1.75) < 1e-3
+
+
+# ----------------------------------------------------------------------------------------------
+# fuzzing: only InputError may come out
+
+
+def _only_input_errors(path: Path) -> None:
+    try:
+        read_scan(path)
+    except InputError as err:
+        _one_sentence(str(err))
+
+
+def test_every_truncation_of_binary_ply(tmp_path):
+    good = corpus.person_mesh().export(file_type="ply", encoding="binary")
+    p = tmp_path / "cut.ply"
+    for cut in np.linspace(1, len(good) - 1, 60).astype(int):
+        p.write_bytes(good[:cut])
+        with pytest.raises(InputError):
+            read_scan(p)
+
+
+def test_byte_flips_in_ply_header_and_body(tmp_path):
+    good = bytearray(corpus.person_mesh().export(file_type="ply", encoding="binary"))
+    rng = np.random.default_rng(1)
+    p = tmp_path / "flip.ply"
+    header_len = good.find(b"end_header") + 11
+    for i in range(120):
+        bad = bytearray(good)
+        lo, hi = (0, header_len) if i % 2 else (header_len, len(good))
+        for pos in rng.integers(lo, hi, 4):
+            bad[pos] = int(rng.integers(0, 256))
+        p.write_bytes(bytes(bad))
+        _only_input_errors(p)
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".stl", ".off", ".glb", ".pcd", ".xyz"])
+def test_random_bytes_every_format(tmp_path, suffix):
+    rng = np.random.default_rng(abs(hash(suffix)) % 1000)
+    p = tmp_path / f"junk{suffix}"
+    for n in (1, 7, 84, 300, 5000):
+        p.write_bytes(rng.integers(0, 256, n, dtype=np.uint8).tobytes())
+        with pytest.raises(InputError):
+            read_scan(p)
+
+
+def test_text_junk_every_format(tmp_path):
+    for suffix in (".ply", ".obj", ".off", ".pcd", ".xyz", ".stl"):
+        p = tmp_path / f"words{suffix}"
+        p.write_text("solid hello\nv a b c\nf 1 2 3\nOFF\n1 2 3\n")
+        with pytest.raises(InputError):
+            read_scan(p)
+
+
+def _glb(doc: dict, binary: bytes) -> bytes:
+    j = json.dumps(doc).encode()
+    j += b" " * (-len(j) % 4)
+    binary += b"\x00" * (-len(binary) % 4)
+    body = struct.pack("<II", len(j), 0x4E4F534A) + j + struct.pack("<II", len(binary), 0x004E4942) + binary
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+
+def _triangle_doc(count=3, uri=None, view_len=36):
+    buf = {"byteLength": 36}
+    if uri:
+        buf["uri"] = uri
+    return {
+        "asset": {"version": "2.0"},
+        "buffers": [buf],
+        "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": view_len}],
+        "accessors": [{"bufferView": 0, "componentType": 5126, "count": count, "type": "VEC3"}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+        "nodes": [{"mesh": 0}],
+        "scenes": [{"nodes": [0]}],
+        "scene": 0,
+    }
+
+
+def test_crafted_glb_files(tmp_path):
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], "<f4").tobytes()
+    p = tmp_path / "crafted.glb"
+    crafted = {
+        "accessor past its view": _glb(_triangle_doc(count=1000), tri),
+        "view past its buffer": _glb(_triangle_doc(view_len=4000), tri),
+        "external uri": _glb(_triangle_doc(uri="../../etc/passwd"), tri),
+        "bad json": b"glTF" + struct.pack("<II", 2, 28) + struct.pack("<II", 8, 0x4E4F534A) + b"{not js}",
+        "wrong length": _glb(_triangle_doc(), tri)[:-4],
+    }
+    for name, blob in crafted.items():
+        p.write_bytes(blob)
+        with pytest.raises(InputError) as info:
+            read_scan(p)
+        _one_sentence(str(info.value))
+    cyc = _triangle_doc()
+    cyc["nodes"] = [{"mesh": 0, "children": [1]}, {"children": [0]}]
+    p.write_bytes(_glb(cyc, tri))
+    with pytest.raises(InputError, match="cycle|parent"):
+        read_scan(p)
+
+
+def test_crafted_colmap_models(tmp_path):
+    """Sparse models whose records point at missing images or lie about their sizes are refused
+    before pycolmap reads them."""
+    model = tmp_path / "sparse" / "0"
+    model.mkdir(parents=True)
+    cams = struct.pack("<Q", 1) + struct.pack("<IiQQ", 1, 0, 640, 480) + struct.pack("<3d", 500, 320, 240)
+    imgs = struct.pack("<Q", 0)
+    pt = struct.pack("<Q3d3BdQ", 1, 0.0, 0.0, 0.0, 1, 2, 3, 0.5, 1) + struct.pack("<II", 7, 0)
+    (model / "cameras.bin").write_bytes(cams)
+    (model / "images.bin").write_bytes(imgs)
+    (model / "points3D.bin").write_bytes(struct.pack("<Q", 1) + pt)
+    with pytest.raises(InputError, match="missing image"):
+        read_scan(tmp_path)
+    (model / "points3D.bin").write_bytes(struct.pack("<Q", 10**12) + pt)
+    with pytest.raises(InputError, match="too short"):
+        read_scan(tmp_path)
+    (model / "cameras.bin").write_bytes(struct.pack("<Q", 1) + struct.pack("<IiQQ", 1, 99, 640, 480))
+    with pytest.raises(InputError, match="unknown model"):
+        read_scan(model)
+    empty = tmp_path / "nothing"
+    empty.mkdir()
+    with pytest.raises(InputError, match="COLMAP"):
+        read_scan(empty)
