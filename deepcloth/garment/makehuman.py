@@ -1,0 +1,419 @@
+"""Real garments: MakeHuman clothes (``.obj`` + ``.mhclo``) on any Anny body shape and pose.
+
+A ``.mhclo`` binds every garment vertex to three vertices of the hm08 base mesh (mostly its helper
+"tights" vertices) with weights and an offset scaled per axis by the ``x/y/z_scale`` reference
+distances. Evaluated on ``base_hm08.obj`` it puts the garment on MakeHuman's default body, which is
+exactly Anny's template (``anny = 0.1 * (x, -z, y)`` of hm08, vertex ``i`` of Anny being hm08 vertex
+``base_mesh_vertex_indices[i]``), in MakeHuman's A-pose.
+
+To follow any Anny shape and pose, :func:`bind_to_surface` re-binds each garment vertex to Anny's own
+surface: the closest point (body triangle + barycentrics) and the offset expressed in the local
+frame there (smooth normal, tangent along the triangle's first edge). :func:`SurfaceBinding.apply`
+evaluates it on any vertices of the same body topology (rest, T-posed, posed, reshaped): on the
+default A-pose body it reproduces the MakeHuman placement exactly.
+
+Shipped garments (``deepcloth/data/makehuman/``, CC0): the original ``.obj`` and ``.mhclo`` files
+and the helper-vertex subset of ``base_hm08.obj`` their bindings use.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from deepcloth.body.base import vertex_normals
+from deepcloth.errors import InputError, MissingInputError
+
+DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "makehuman"
+"""Garments committed with the package (CC0, see LICENSE.ASSETS_CC0.md there)."""
+
+HM08_VERTEX_COUNT = 19158
+
+
+def hm08_to_anny(points: np.ndarray) -> np.ndarray:
+    """hm08 coordinates (decimetres, Y up) -> Anny's frame (metres, Z up, facing -Y)."""
+    p = np.asarray(points, dtype=np.float64)
+    return 0.1 * np.stack([p[..., 0], -p[..., 2], p[..., 1]], axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# File parsing (validated, no native parser sees these files first)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ObjMesh:
+    """An OBJ read in file order (vertex ``i`` is the ``i``-th ``v`` line)."""
+
+    vertices: np.ndarray
+    """(N, 3) float64."""
+    faces: np.ndarray
+    """(F, 3) int64 triangles (polygons fanned)."""
+    face_uvs: np.ndarray | None
+    """(F, 3, 2) per-corner UVs, or None when the file has none."""
+    groups: np.ndarray
+    """(F,) index of the ``g``/``o`` group of each triangle."""
+
+
+def read_obj(path: str | Path) -> ObjMesh:
+    """Read a Wavefront OBJ keeping the vertex order (MakeHuman bindings refer to it)."""
+    p = Path(path)
+    if not p.is_file():
+        raise MissingInputError(f"OBJ file {p} does not exist.")
+    verts, uvs, faces, fuv, groups = [], [], [], [], []
+    group = 0
+    try:
+        text = p.read_text(encoding="utf-8", errors="replace")
+    except OSError as err:
+        raise InputError(f"Cannot read OBJ file {p}: {err.strerror or err}.") from err
+    try:
+        for line in text.splitlines():
+            if line.startswith("v "):
+                verts.append([float(x) for x in line.split()[1:4]])
+            elif line.startswith("vt "):
+                uvs.append([float(x) for x in line.split()[1:3]])
+            elif line.startswith(("g ", "o ")):
+                group += 1
+            elif line.startswith("f "):
+                corners = [c.split("/") for c in line.split()[1:]]
+                vi = [int(c[0]) for c in corners]
+                ti = [int(c[1]) if len(c) > 1 and c[1] else 0 for c in corners]
+                for k in range(1, len(vi) - 1):
+                    faces.append([vi[0], vi[k], vi[k + 1]])
+                    fuv.append([ti[0], ti[k], ti[k + 1]])
+                    groups.append(group)
+    except (ValueError, IndexError) as err:
+        raise InputError(f"OBJ file {p} has a malformed line ({err}).") from err
+    v = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(v) == 0 or len(f) == 0:
+        raise InputError(f"OBJ file {p} has no vertices or no faces.")
+    f = np.where(f < 0, f + len(v) + 1, f) - 1
+    if f.min() < 0 or f.max() >= len(v) or not np.isfinite(v).all():
+        raise InputError(f"OBJ file {p} has out-of-range face indices or non-finite coordinates.")
+    t = np.asarray(fuv, dtype=np.int64)
+    face_uvs = None
+    if uvs and (t > 0).all():
+        uv = np.asarray(uvs, dtype=np.float64)
+        t = t - 1
+        if t.max() < len(uv):
+            face_uvs = uv[t]
+    return ObjMesh(v, f, face_uvs, np.asarray(groups, dtype=np.int64))
+
+
+@dataclass
+class Mhclo:
+    """A parsed MakeHuman ``.mhclo`` binding."""
+
+    name: str
+    obj_file: str
+    ref: np.ndarray
+    """(N, 3) int64 hm08 vertex indices per garment vertex."""
+    weights: np.ndarray
+    """(N, 3) float64 weights."""
+    offsets: np.ndarray
+    """(N, 3) float64 offsets (hm08 axes, before scaling)."""
+    scales: dict
+    """axis ('x', 'y', 'z') -> (vertex a, vertex b, reference distance)."""
+    delete_verts: np.ndarray
+    """(K,) hm08 body vertices the garment hides."""
+
+
+def parse_mhclo(path: str | Path) -> Mhclo:
+    """Parse a ``.mhclo`` file (single-vertex lines become weight-1 bindings)."""
+    p = Path(path)
+    if not p.is_file():
+        raise MissingInputError(f"MakeHuman clothes file {p} does not exist.")
+    name, obj_file, scales = p.stem, p.stem + ".obj", {}
+    ref, w, off, dele = [], [], [], []
+    mode = None
+    try:
+        for raw in p.read_text(encoding="utf-8", errors="replace").splitlines():
+            line = raw.split("#", 1)[0].strip()
+            if not line:
+                continue
+            tok = line.split()
+            head = tok[0]
+            if head[0].isdigit() or head[0] == "-":
+                if mode == "verts":
+                    if len(tok) >= 9:
+                        ref.append([int(x) for x in tok[:3]])
+                        w.append([float(x) for x in tok[3:6]])
+                        off.append([float(x) for x in tok[6:9]])
+                    elif len(tok) == 1:
+                        ref.append([int(tok[0])] * 3)
+                        w.append([1.0, 0.0, 0.0])
+                        off.append([0.0, 0.0, 0.0])
+                    else:
+                        raise ValueError(f"binding line with {len(tok)} values")
+                elif mode == "delete_verts":
+                    k = 0
+                    while k < len(tok):
+                        if k + 2 < len(tok) and tok[k + 1] == "-":
+                            dele.extend(range(int(tok[k]), int(tok[k + 2]) + 1))
+                            k += 3
+                        else:
+                            dele.append(int(tok[k]))
+                            k += 1
+                continue
+            mode = None
+            if head == "name" and len(tok) > 1:
+                name = tok[1]
+            elif head == "obj_file" and len(tok) > 1:
+                obj_file = tok[1]
+            elif head in ("x_scale", "y_scale", "z_scale") and len(tok) >= 4:
+                scales[head[0]] = (int(tok[1]), int(tok[2]), float(tok[3]))
+            elif head == "verts":
+                mode = "verts"
+            elif head == "delete_verts":
+                mode = "delete_verts"
+    except ValueError as err:
+        raise InputError(f"MakeHuman clothes file {p} has a malformed line ({err}).") from err
+    if not ref:
+        raise InputError(f"MakeHuman clothes file {p} binds no vertex.")
+    if re.search(r"[/\\]", obj_file) or obj_file.startswith("."):
+        raise InputError(f"MakeHuman clothes file {p} names an OBJ outside its folder.")
+    return Mhclo(name, obj_file, np.asarray(ref, dtype=np.int64), np.asarray(w), np.asarray(off), scales, np.asarray(dele, dtype=np.int64))
+
+
+def evaluate_mhclo(clo: Mhclo, base_vertices: np.ndarray) -> np.ndarray:
+    """Garment vertices (hm08 coordinates) of a binding on hm08 vertices ``base_vertices``
+    (``(19158, 3)``, or a mapping-like array indexed by hm08 vertex id)."""
+    b = np.asarray(base_vertices, dtype=np.float64)
+    if clo.ref.max() >= len(b) or clo.ref.min() < 0:
+        raise InputError(f"The binding of {clo.name} refers to hm08 vertices the base mesh does not have.")
+    s = np.ones(3)
+    for k, axis in enumerate("xyz"):
+        if axis in clo.scales:
+            a, c, ref = clo.scales[axis]
+            if ref > 0:
+                s[k] = abs(b[a, k] - b[c, k]) / ref
+    return np.einsum("nk,nkc->nc", clo.weights, b[clo.ref]) + clo.offsets * s
+
+
+# --------------------------------------------------------------------------------------------
+# Base mesh
+# --------------------------------------------------------------------------------------------
+
+
+def load_hm08_vertices(path: str | Path | None = None) -> np.ndarray:
+    """(19158, 3) hm08 vertices (decimetres, Y up): from a full ``base_hm08.obj`` or from the shipped
+    ``hm08_used_vertices.npz`` (only the vertices the shipped bindings and Anny use; others NaN)."""
+    if path is None:
+        path = DATA_DIR / "hm08_used_vertices.npz"
+    p = Path(path)
+    if p.suffix == ".npz":
+        if not p.is_file():
+            raise MissingInputError(f"hm08 vertex file {p} does not exist.")
+        with np.load(p, allow_pickle=False) as z:
+            idx, pos = z["index"].astype(np.int64), z["position"].astype(np.float64)
+        out = np.full((HM08_VERTEX_COUNT, 3), np.nan)
+        out[idx] = pos
+        return out
+    v = read_obj(p).vertices
+    if len(v) != HM08_VERTEX_COUNT:
+        raise InputError(f"{p} has {len(v)} vertices; the hm08 base mesh has {HM08_VERTEX_COUNT}.")
+    return v
+
+
+def anny_default_vertices(body, hm08: np.ndarray | None = None) -> np.ndarray:
+    """(V, 3) Anny's template (MakeHuman's default body, A-pose) in Anny's frame, from hm08."""
+    idx = getattr(body, "base_mesh_vertex_indices", None)
+    if idx is None:
+        raise InputError("MakeHuman garments need a body model built on hm08 (Anny).")
+    h = load_hm08_vertices() if hm08 is None else hm08
+    v = hm08_to_anny(h[np.asarray(idx, dtype=np.int64)])
+    if not np.isfinite(v).all():
+        raise InputError("The hm08 vertex table lacks vertices of the body model.")
+    return v
+
+
+# --------------------------------------------------------------------------------------------
+# Binding to Anny's surface
+# --------------------------------------------------------------------------------------------
+
+
+def _frames(vertices, faces, face_idx, bary):
+    v = np.asarray(vertices, dtype=np.float64)
+    corners = faces[face_idx]
+    pts = np.einsum("...nkc,nk->...nc", v[..., corners, :], bary)
+    vn = vertex_normals(v, faces)
+    n = np.einsum("...nkc,nk->...nc", vn[..., corners, :], bary)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    e = v[..., corners[:, 1], :] - v[..., corners[:, 0], :]
+    t = e - np.sum(e * n, -1, keepdims=True) * n
+    t /= np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-12)
+    b = np.cross(n, t)
+    return pts, np.stack([t, b, n], axis=-1)
+
+
+@dataclass
+class SurfaceBinding:
+    """Garment vertices bound to a body surface: triangle, barycentrics, offset in the local frame."""
+
+    face: np.ndarray
+    """(N,) body triangle."""
+    bary: np.ndarray
+    """(N, 3) barycentrics of the closest point."""
+    local: np.ndarray
+    """(N, 3) offset in the (tangent, bitangent, normal) frame at that point."""
+    body_faces: np.ndarray
+    """(F, 3) body triangles the binding refers to."""
+
+    def apply(self, body_vertices: np.ndarray) -> np.ndarray:
+        """Garment vertices (N, 3) or (T, N, 3) on body vertices (V, 3) or (T, V, 3)."""
+        pts, fr = _frames(body_vertices, self.body_faces, self.face, self.bary)
+        return pts + np.einsum("...nij,nj->...ni", fr, self.local)
+
+
+def bind_to_surface(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray) -> SurfaceBinding:
+    """Bind points to the closest point of the body surface (exact on that body)."""
+    import trimesh
+
+    f = np.asarray(body_faces, dtype=np.int64)
+    m = trimesh.Trimesh(np.asarray(body_vertices, dtype=np.float64), f, process=False)
+    cp, _, tri = trimesh.proximity.closest_point(m, np.asarray(points, dtype=np.float64))
+    bc = trimesh.triangles.points_to_barycentric(m.triangles[tri], cp)
+    bc = np.clip(bc, 0.0, 1.0)
+    bc /= np.maximum(bc.sum(1, keepdims=True), 1e-12)
+    pts, fr = _frames(m.vertices, f, tri, bc)
+    local = np.einsum("nij,ni->nj", fr, np.asarray(points) - pts)
+    return SurfaceBinding(tri.astype(np.int64), bc, local, f)
+
+
+# --------------------------------------------------------------------------------------------
+# Garments
+# --------------------------------------------------------------------------------------------
+
+OUTFITS = ("male_casualsuit01", "male_casualsuit02", "male_casualsuit03", "female_casualsuit01", "female_sportsuit01")
+
+
+@dataclass
+class MakeHumanGarment:
+    """One garment piece of a MakeHuman outfit, bound to a body model's surface."""
+
+    name: str
+    """'<outfit>/<piece>', piece one of 'upper', 'pants', 'shorts', 'jumpsuit'."""
+    kind: str
+    """Garment type name (see ``GarmentType``)."""
+    faces: np.ndarray
+    """(F, 3) garment triangles."""
+    rest_vertices: np.ndarray
+    """(N, 3) the garment on MakeHuman's default body, A-pose, Anny's frame (m)."""
+    binding: SurfaceBinding
+    face_uvs: np.ndarray | None = None
+
+    def on_body(self, body_vertices: np.ndarray):
+        """The garment (trimesh) dressed on body vertices (rest, T-posed or posed, any shape)."""
+        import trimesh
+
+        return trimesh.Trimesh(self.binding.apply(body_vertices), self.faces, process=False)
+
+
+def outfit_dir(outfit: str, root: str | Path | None = None) -> Path:
+    """Folder of an outfit: ``root/<outfit>`` or the shipped copy."""
+    base = DATA_DIR / "clothes" if root is None else Path(root)
+    d = base / outfit
+    if not d.is_dir():
+        raise MissingInputError(f"MakeHuman outfit {outfit!r} not found under {base}.")
+    return d
+
+
+def load_outfit_rest(outfit: str, body, root: str | Path | None = None, hm08: np.ndarray | None = None) -> tuple[ObjMesh, np.ndarray]:
+    """The outfit OBJ and its vertices on the default body (Anny frame, A-pose)."""
+    d = outfit_dir(outfit, root)
+    clo = parse_mhclo(d / f"{outfit}.mhclo")
+    obj = read_obj(d / clo.obj_file)
+    if len(obj.vertices) != len(clo.ref):
+        raise InputError(f"{outfit}: the OBJ has {len(obj.vertices)} vertices but the binding {len(clo.ref)}.")
+    h = load_hm08_vertices() if hm08 is None else hm08
+    rest = hm08_to_anny(evaluate_mhclo(clo, h))
+    if not np.isfinite(rest).all():
+        raise InputError(f"{outfit}: its binding needs hm08 vertices the vertex table lacks.")
+    return obj, rest
+
+
+def split_pieces(vertices: np.ndarray, faces: np.ndarray, root_z: float) -> list[tuple[str, np.ndarray]]:
+    """Split an outfit into garment pieces by connected components: each component goes to 'upper'
+    when most of it is above the root joint, else to the lower piece ('pants', or 'shorts' when it
+    ends above the knees); an outfit with a component running from the chest to below the knees
+    (a shirt sewn to its trousers) is one 'jumpsuit'. Returns (piece, face indices)."""
+    import trimesh
+
+    m = trimesh.Trimesh(vertices, faces, process=False)
+    comps = trimesh.graph.connected_components(m.face_adjacency, nodes=np.arange(len(faces)), min_len=1)
+    upper, lower, whole = [], [], []
+    for c in comps:
+        c = np.asarray(c, dtype=np.int64)
+        z = vertices[np.unique(faces[c])][:, 2]
+        if z.max() > root_z + 0.3 and z.min() < root_z - 0.4:
+            whole.append(c)  # one piece from the chest to below the knees
+        else:
+            (upper if np.median(z) > root_z else lower).append(c)
+    out = []
+    if whole:
+        out.append(("jumpsuit", np.sort(np.concatenate(whole + upper + lower))))
+        return out
+    if upper:
+        out.append(("upper", np.sort(np.concatenate(upper))))
+    if lower:
+        fl = np.sort(np.concatenate(lower))
+        zmin = vertices[np.unique(faces[fl])][:, 2].min()
+        out.append(("pants" if zmin < root_z - 0.55 else "shorts", fl))
+    return out
+
+
+def load_garments(body, outfits=OUTFITS, root: str | Path | None = None, hm08: np.ndarray | None = None) -> list[MakeHumanGarment]:
+    """All garment pieces of MakeHuman outfits, bound to ``body``'s surface (Anny)."""
+    base = anny_default_vertices(body, hm08)
+    faces = np.asarray(body.faces, dtype=np.int64)
+    try:
+        rest_root_z = float(np.asarray(body.rest_joints())[0, 2]) if hasattr(body, "rest_joints") else None
+    except (TypeError, ValueError):
+        rest_root_z = None
+    if rest_root_z is None:
+        # the pelvis: the top of the legs, about 52 % of the standing height above the soles
+        rest_root_z = float(base[:, 2].min() + 0.52 * np.ptp(base[:, 2]))
+    out = []
+    for outfit in outfits:
+        obj, rest = load_outfit_rest(outfit, body, root, hm08)
+        for piece, fidx in split_pieces(rest, obj.faces, rest_root_z):
+            used = np.unique(obj.faces[fidx])
+            remap = np.full(len(rest), -1, dtype=np.int64)
+            remap[used] = np.arange(len(used))
+            pf = remap[obj.faces[fidx]]
+            pv = rest[used]
+            binding = bind_to_surface(pv, base, faces)
+            fuv = obj.face_uvs[fidx] if obj.face_uvs is not None else None
+            out.append(MakeHumanGarment(f"{outfit}/{piece}", piece, pf, pv, binding, fuv))
+    return out
+
+
+def follow_quality(garment: MakeHumanGarment, body_vertices: np.ndarray, body_faces: np.ndarray, rest_body_vertices: np.ndarray) -> dict[str, float]:
+    """How well a bound garment follows a body: penetration (share of garment vertices inside the
+    body and their mean depth, mm) and stretch (edge length ratio to the rest garment: p99 and max
+    of |ratio - 1|) relative to how much the body's own edges stretch (``body_stretch_p99``)."""
+    import trimesh
+
+    gv = garment.binding.apply(body_vertices)
+    body = trimesh.Trimesh(body_vertices, body_faces, process=False)
+    sd = trimesh.proximity.signed_distance(body, gv)  # > 0 inside
+    inside = sd > 1e-4
+    e = np.concatenate([garment.faces[:, [0, 1]], garment.faces[:, [1, 2]], garment.faces[:, [2, 0]]])
+    l0 = np.linalg.norm(garment.rest_vertices[e[:, 0]] - garment.rest_vertices[e[:, 1]], axis=1)
+    l1 = np.linalg.norm(gv[e[:, 0]] - gv[e[:, 1]], axis=1)
+    ok = l0 > 1e-6
+    st = np.abs(l1[ok] / l0[ok] - 1.0)
+    be = np.concatenate([body_faces[:, [0, 1]], body_faces[:, [1, 2]]])
+    b0 = np.linalg.norm(rest_body_vertices[be[:, 0]] - rest_body_vertices[be[:, 1]], axis=1)
+    b1 = np.linalg.norm(body_vertices[be[:, 0]] - body_vertices[be[:, 1]], axis=1)
+    bok = b0 > 1e-6
+    return {
+        "penetrating_fraction": float(inside.mean()),
+        "penetration_mean_mm": float(1000 * sd[inside].mean()) if inside.any() else 0.0,
+        "stretch_p99": float(np.percentile(st, 99)),
+        "stretch_max": float(st.max()),
+        "body_stretch_p99": float(np.percentile(np.abs(b1[bok] / b0[bok] - 1.0), 99)),
+    }

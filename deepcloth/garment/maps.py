@@ -1,0 +1,373 @@
+"""Garment mesh -> UV maps (paper sections 4, 7 and 9).
+
+``encode_tpose`` turns a T-posed garment into a :class:`GarmentMaps`: the mask, the T-pose map
+(1-channel normal distance on the body atlas, 3-channel position on the cylinder), the bi-distance
+field of the mask, and the correspondence that stays fixed for every pose:
+
+- per texel, the garment point its ray hit (garment triangle + barycentrics), so that any posed copy
+  of the same garment mesh gives the texel's posed position (``encode_posed``);
+- per garment vertex, its body "sub-vertex" (body triangle + barycentrics) and UV coordinate.
+
+Garment vertices that no body ray reaches (a flared cuff beyond the wrist, a hem hanging below the
+last body point whose normal meets it) get the nearest body point as sub-vertex; they are flagged
+in ``vertex_reached`` and the round-trip bench reports their share and their error.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from deepcloth.errors import ConfigError, InputError, StorageError
+from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout
+from deepcloth.garment.masks import FieldVariant, bidistance
+from deepcloth.garment.types import GarmentType, garment_type
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class GarmentMaps:
+    """The T-pose representation of one garment (everything a later pose needs)."""
+
+    garment_type: str
+    layout: str
+    """'body_atlas' or 'cylinder'."""
+    resolution: int
+    mask: np.ndarray
+    """(R, R) bool: texels the garment covers."""
+    tpose: np.ndarray
+    """(R, R, C): body atlas C = 1, the normal distance (m) from the T-posed body along its normal;
+    cylinder C = 3, the garment position relative to the root joint (m). 0 outside the mask."""
+    field: np.ndarray
+    """(R, R) bi-distance field of ``mask`` (Eq. 1; variant in ``field_variant``)."""
+    shape: np.ndarray
+    """(S,) body shape the garment was encoded on."""
+    texel_face: np.ndarray
+    """(R, R) int64 garment triangle hit by the texel's ray (-1 outside the mask)."""
+    texel_bary: np.ndarray
+    """(R, R, 3) barycentrics of that hit in the garment triangle."""
+    vertex_uv: np.ndarray
+    """(N, 2) UV coordinate of each garment vertex (its sub-vertex), fixed for all poses."""
+    vertex_body_face: np.ndarray
+    """(N,) body triangle of the sub-vertex (-1 on the cylinder layout)."""
+    vertex_body_bary: np.ndarray
+    """(N, 3) barycentrics of the sub-vertex."""
+    vertex_reached: np.ndarray
+    """(N,) bool: the vertex lies on a ray of the layout (False: nearest-point fallback)."""
+    field_variant: str = "plain"
+    y0: float = 0.2
+    """Cylinder layout only: disk centre height above the root joint (m)."""
+    drop_max: float = 1.3
+    """Cylinder layout only: height range (m) mapped to the disk radius."""
+    max_distance: float = 0.1
+    """Largest normal distance searched (m)."""
+
+    @property
+    def distance(self) -> np.ndarray:
+        """(R, R) the 1-channel normal-distance map (body atlas layout)."""
+        if self.layout != "body_atlas":
+            raise ConfigError("Only body-atlas maps have a normal-distance channel; cylinder maps store positions.")
+        return self.tpose[..., 0]
+
+    def with_mask(self, mask: np.ndarray) -> "GarmentMaps":
+        """A copy with another mask (e.g. decoded from a predicted field), field recomputed."""
+        m = np.asarray(mask, dtype=bool)
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        kw.update(mask=m, field=bidistance(m, self.field_variant))
+        return GarmentMaps(**kw)
+
+
+def make_layout(kind: str, body=None, y0: float = 0.2, drop_max: float = 1.3):
+    """The layout object of a layout name ('body_atlas' needs the body model)."""
+    if kind == "body_atlas":
+        if body is None:
+            raise ConfigError("The body-atlas layout needs a body model.")
+        return BodyAtlasLayout(body)
+    if kind == "cylinder":
+        return CylinderLayout(y0=y0, drop_max=drop_max)
+    raise ConfigError(f"Unknown UV layout {kind!r}; choose body_atlas or cylinder.")
+
+
+def maps_layout(maps: GarmentMaps, body=None):
+    """The layout object a :class:`GarmentMaps` was made with."""
+    return make_layout(maps.layout, body, maps.y0, maps.drop_max)
+
+
+def _raycaster(vertices: np.ndarray, faces: np.ndarray):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+        o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
+    )
+    return scene
+
+
+def _cast_all(scene, origins: np.ndarray, dirs: np.ndarray, t_max: float):
+    """All hits of rays with t in [0, t_max]: (ray index, t, primitive, barycentric u, v) sorted by
+    ray then t (open3d ``list_intersections``; back faces count)."""
+    import open3d as o3d
+
+    rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
+    if len(rays) == 0:
+        z = np.zeros(0)
+        return z.astype(np.int64), z, z.astype(np.int64), z, z
+    res = scene.list_intersections(o3d.core.Tensor(rays))
+    split = res["ray_splits"].numpy().astype(np.int64)
+    t = res["t_hit"].numpy().astype(np.float64)
+    prim = res["primitive_ids"].numpy().astype(np.int64)
+    uv = res["primitive_uvs"].numpy().astype(np.float64)
+    ray = np.repeat(np.arange(len(rays)), np.diff(split))
+    keep = (t >= 0) & (t <= t_max)
+    ray, t, prim, uv = ray[keep], t[keep], prim[keep], uv[keep]
+    order = np.lexsort((t, ray))
+    return ray[order], t[order], prim[order], uv[order, 0], uv[order, 1]
+
+
+def _garment_arrays(garment) -> tuple[np.ndarray, np.ndarray]:
+    v = np.asarray(garment.vertices, dtype=np.float64)
+    f = np.asarray(garment.faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise InputError("A garment mesh needs vertices (N, 3) and triangles (F, 3).")
+    if not np.isfinite(v).all():
+        raise InputError("The garment mesh has non-finite vertex coordinates.")
+    if f.min() < 0 or f.max() >= len(v):
+        raise InputError("The garment mesh has faces that index missing vertices.")
+    return v, f
+
+
+def _closest_body_points(body_vertices, faces, points):
+    import trimesh
+
+    m = trimesh.Trimesh(body_vertices, faces, process=False)
+    cp, dist, tri = trimesh.proximity.closest_point(m, points)
+    bc = trimesh.triangles.points_to_barycentric(m.triangles[tri], cp)
+    bc = np.clip(bc, 0.0, 1.0)
+    bc /= np.maximum(bc.sum(1, keepdims=True), 1e-12)
+    return tri.astype(np.int64), bc, cp
+
+
+def encode_tpose(
+    garment,
+    body,
+    shape: np.ndarray | None = None,
+    *,
+    kind: GarmentType | str = GarmentType.UPPER,
+    resolution: int = 128,
+    layout: str | None = None,
+    max_distance: float | None = None,
+    back_offset: float = 0.01,
+    field_variant: FieldVariant | str = FieldVariant.PLAIN,
+    body_vertices: np.ndarray | None = None,
+) -> GarmentMaps:
+    """Encode a T-posed garment mesh (trimesh-like: ``vertices``, ``faces``) on ``body``.
+
+    ``kind`` picks the layout (its ``GarmentType.layout``) unless ``layout`` overrides it (e.g. a
+    skirt on the body atlas, the paper's SMPL-UV ablation). Body-atlas rays start ``back_offset``
+    behind the body surface (garments that sink slightly into the body are still found), run along
+    the normal up to ``max_distance`` and take the first hit, front or back face. Cylinder rays run
+    horizontally outward from the body axis and take the outermost hit. ``body_vertices`` overrides
+    the T-posed body of ``shape`` (tests use it for analytic bodies)."""
+    gt = garment_type(kind)
+    lay = layout or gt.layout
+    dmax = float(max_distance if max_distance is not None else gt.max_distance)
+    if not dmax > 0:
+        raise ConfigError(f"max_distance must be > 0, got {dmax}.")
+    shp = np.asarray(body.default_shape() if shape is None else shape, dtype=np.float64)
+    bv = np.asarray(body.tpose_vertices(shp) if body_vertices is None else body_vertices, dtype=np.float64)
+    gv, gf = _garment_arrays(garment)
+    r = int(resolution)
+    lo = make_layout(lay, body, y0=gt.y0)
+    ras = lo.rasterize(r)
+    scene = _raycaster(gv, gf)
+    mask = np.zeros((r, r), dtype=bool)
+    texel_face = np.full((r, r), -1, dtype=np.int64)
+    texel_bary = np.zeros((r, r, 3))
+    sel = np.nonzero(ras.valid.reshape(-1))[0]
+    if lay == "body_atlas":
+        tpose = np.zeros((r, r, 1))
+        pts, frames = lo.surface(bv, ras.face.reshape(-1)[sel], ras.bary.reshape(-1, 3)[sel])
+        n = frames[..., 2]
+        ray, t, prim, bu, bvv = _cast_all(scene, pts - back_offset * n, n, dmax + back_offset)
+        first = np.ones(len(ray), dtype=bool)
+        first[1:] = ray[1:] != ray[:-1]
+        ray, t, prim, bu, bvv = ray[first], t[first], prim[first], bu[first], bvv[first]
+        flat = sel[ray]
+        mask.reshape(-1)[flat] = True
+        tpose.reshape(-1)[flat] = t - back_offset
+        root = np.zeros(3)
+    else:
+        tpose = np.zeros((r, r, 3))
+        root = _root(body, shp)
+        org, d = lo.texel_rays(r, root)
+        o, dd = org.reshape(-1, 3)[sel], d.reshape(-1, 3)[sel]
+        ray, t, prim, bu, bvv = _cast_all(scene, o, dd, 2.0)
+        last = np.ones(len(ray), dtype=bool)
+        last[:-1] = ray[1:] != ray[:-1]
+        ray, t, prim, bu, bvv = ray[last], t[last], prim[last], bu[last], bvv[last]
+        flat = sel[ray]
+        mask.reshape(-1)[flat] = True
+        tpose.reshape(-1, 3)[flat] = o[ray] + t[:, None] * dd[ray] - root
+    texel_face.reshape(-1)[flat] = prim
+    texel_bary.reshape(-1, 3)[flat] = np.stack([1.0 - bu - bvv, bu, bvv], axis=1)
+    # per-vertex sub-vertex
+    if lay == "body_atlas":
+        vf, vb, cp = _closest_body_points(bv, lo.faces, gv)
+        _, fr = lo.surface(bv, vf, vb)
+        off = gv - cp
+        dist = np.linalg.norm(off, axis=1)
+        cosang = np.sum(off * fr[..., 2], axis=1) / np.maximum(dist, 1e-12)
+        # a ray reaches the vertex when the offset runs along the smooth normal (within 25 degrees)
+        # or the vertex sits on the body (offset below 1 mm); and it is within the ray range
+        reached = ((cosang > np.cos(np.radians(25.0))) | (dist < 1e-3)) & (dist <= dmax)
+        vuv = lo.point_uv(vf, vb)
+    else:
+        vuv, reached = lo.to_uv(gv, root)
+        vf = np.full(len(gv), -1, dtype=np.int64)
+        vb = np.zeros((len(gv), 3))
+    fv = FieldVariant(field_variant)
+    return GarmentMaps(
+        garment_type=gt.value,
+        layout=lay,
+        resolution=r,
+        mask=mask,
+        tpose=tpose,
+        field=bidistance(mask, fv),
+        shape=shp,
+        texel_face=texel_face,
+        texel_bary=texel_bary,
+        vertex_uv=vuv,
+        vertex_body_face=vf,
+        vertex_body_bary=vb,
+        vertex_reached=np.asarray(reached, dtype=bool),
+        field_variant=fv.value,
+        y0=gt.y0 if lay == "cylinder" else 0.2,
+        drop_max=getattr(lo, "drop_max", 1.3),
+        max_distance=dmax,
+    )
+
+
+def _root(body, shape) -> np.ndarray:
+    """Root joint position of the T-posed body (the model promises the origin; ask anyway)."""
+    try:
+        return np.asarray(body.forward(shape=shape).joints[0], dtype=np.float64)
+    except (AttributeError, TypeError, IndexError):
+        return np.zeros(3)
+
+
+def posed_body_frames(maps: GarmentMaps, body, body_vertices: np.ndarray):
+    """Per texel of the layout: posed body points (..., R, R, 3) and frames (..., R, R, 3, 3)."""
+    lo = maps_layout(maps, body)
+    ras = lo.rasterize(maps.resolution)
+    r = maps.resolution
+    sel = ras.valid.reshape(-1)
+    bv = np.asarray(body_vertices, dtype=np.float64)
+    batch = bv.shape[:-2]
+    pts = np.zeros(batch + (r * r, 3))
+    frames = np.broadcast_to(np.eye(3), batch + (r * r, 3, 3)).copy()
+    p, fr = lo.surface(bv, ras.face.reshape(-1)[sel], ras.bary.reshape(-1, 3)[sel])
+    pts[..., sel, :] = p
+    frames[..., sel, :, :] = fr
+    return pts.reshape(batch + (r, r, 3)), frames.reshape(batch + (r, r, 3, 3))
+
+
+def encode_posed(
+    maps: GarmentMaps,
+    garment_vertices: np.ndarray,
+    body,
+    pose: np.ndarray | None = None,
+    shape: np.ndarray | None = None,
+    translation: np.ndarray | None = None,
+    *,
+    garment_faces: np.ndarray | None = None,
+    body_output=None,
+) -> np.ndarray:
+    """The 3-channel shift map (R, R, 3) — or (T, R, R, 3) for (T, N, 3) garment vertices — of a
+    posed copy of the encoded garment (same vertex order), with the correspondence fixed at T-pose.
+
+    Body atlas: posed garment point of the texel minus the posed body point, expressed in the
+    posed body's local frame (tangent, bitangent, normal). Cylinder: the posed garment point
+    relative to the posed root joint (world axes). 0 outside the mask. ``garment_faces`` are the
+    garment triangles the maps were encoded with (needed to find the texels' garment points);
+    ``body_output`` reuses a ``body.forward`` result."""
+    if garment_faces is None:
+        raise ConfigError("encode_posed needs the garment triangles the maps were encoded with.")
+    gv = np.asarray(garment_vertices, dtype=np.float64)
+    gf = np.asarray(garment_faces, dtype=np.int64)
+    if gv.shape[-1] != 3 or not np.isfinite(gv).all():
+        raise InputError("Posed garment vertices must be a finite (N, 3) or (T, N, 3) array.")
+    if maps.texel_face.max() >= len(gf) or gf.max() >= gv.shape[-2]:
+        raise InputError("The posed garment does not have the topology the maps were encoded with.")
+    shp = maps.shape if shape is None else np.asarray(shape, dtype=np.float64)
+    out = body_output if body_output is not None else body.forward(pose, shp, translation)
+    r = maps.resolution
+    m = maps.mask.reshape(-1)
+    tf = maps.texel_face.reshape(-1)[m]
+    tb = maps.texel_bary.reshape(-1, 3)[m]
+    gpts = np.einsum("...nkc,nk->...nc", gv[..., gf[tf], :], tb)
+    batch = gv.shape[:-2]
+    shift = np.zeros(batch + (r * r, 3))
+    if maps.layout == "body_atlas":
+        pts, frames = posed_body_frames(maps, body, out.vertices)
+        pts = pts.reshape(pts.shape[:-3] + (r * r, 3))[..., m, :]
+        frames = frames.reshape(frames.shape[:-4] + (r * r, 3, 3))[..., m, :, :]
+        shift[..., m, :] = np.einsum("...nab,...na->...nb", frames, gpts - pts)
+    else:
+        root = np.asarray(out.joints, dtype=np.float64)[..., 0, :]
+        shift[..., m, :] = gpts - root[..., None, :]
+    return shift.reshape(batch + (r, r, 3))
+
+
+# --------------------------------------------------------------------------------------------
+# Storage (.npz, never pickled)
+# --------------------------------------------------------------------------------------------
+
+_ARRAYS = ("mask", "tpose", "field", "shape", "texel_face", "texel_bary", "vertex_uv", "vertex_body_face", "vertex_body_bary", "vertex_reached")
+_SCALARS = ("garment_type", "layout", "resolution", "field_variant", "y0", "drop_max", "max_distance")
+
+
+def save_maps(maps: GarmentMaps, path: str | Path) -> None:
+    """Write maps as an uncompressed-object-free .npz (loadable with allow_pickle=False)."""
+    p = Path(path)
+    arrays = {k: np.asarray(getattr(maps, k)) for k in _ARRAYS}
+    arrays["format_version"] = np.array(FORMAT_VERSION)
+    for k in _SCALARS:
+        arrays[k] = np.array(getattr(maps, k))
+    try:
+        with open(p, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+    except OSError as err:
+        raise StorageError(f"Cannot write garment maps to {p}: {err.strerror or err}.") from err
+
+
+def load_maps(path: str | Path) -> GarmentMaps:
+    """Read maps written by :func:`save_maps` (validated; no pickle)."""
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError as err:
+        from deepcloth.errors import MissingInputError
+
+        raise MissingInputError(f"Garment maps file {p} does not exist.") from err
+    except (OSError, ValueError) as err:
+        raise InputError(f"{p} is not a readable garment maps .npz file.") from err
+    missing = [k for k in _ARRAYS + _SCALARS if k not in data]
+    if missing:
+        raise InputError(f"{p} lacks the garment map entries {', '.join(missing)}.")
+    kw = {k: data[k] for k in _ARRAYS}
+    kw["mask"] = kw["mask"].astype(bool)
+    kw["vertex_reached"] = kw["vertex_reached"].astype(bool)
+    for k in ("garment_type", "layout", "field_variant"):
+        kw[k] = str(data[k])
+    kw["resolution"] = int(data["resolution"])
+    for k in ("y0", "drop_max", "max_distance"):
+        kw[k] = float(data[k])
+    r = kw["resolution"]
+    if kw["mask"].shape != (r, r) or kw["tpose"].shape[:2] != (r, r) or not np.isfinite(kw["tpose"]).all():
+        raise InputError(f"{p} holds garment maps of inconsistent shape or with non-finite values.")
+    garment_type(kw["garment_type"])
+    return GarmentMaps(**kw)

@@ -1,0 +1,470 @@
+"""UV maps -> garment mesh: triangulate the masked texel grid and stitch it across atlas seams.
+
+Vertices of the grid mesh are *entries*: each texel of the mask (on the body atlas: a body point of
+one UV island) and each gutter entry of the raster (a texel just outside an island, snapped to the
+closest point of the island border, i.e. a point on a body seam, with the value of its masked
+neighbours). Each island is triangulated on its own (2 triangles per full 2x2 block of entries,
+1 for a block of 3, diagonal the shorter one on the body), so its mesh reaches the island border.
+Across a seam the two sides then run along the same body curve with different samples; the
+stitcher merges entries that fall on the same body point and inserts every seam vertex of one side
+into the facing boundary edge of the other (T-junction removal), so the sides share their edges
+and the garment has no tear along a UV island border.
+
+The triangulation depends only on the mask and the layout (never on the map values or the pose):
+``MapMesh`` is built once and ``positions()`` evaluates it for any frame, so vertex ``i`` is the
+same garment point over a whole animation.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from deepcloth.errors import ConfigError, InputError
+from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout, texel_uv
+from deepcloth.garment.maps import GarmentMaps, maps_layout
+from deepcloth.garment.masks import mask_from_field
+
+_OFFSETS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+
+
+@dataclass
+class MapMesh:
+    """A fixed triangulation of a mask on a layout; evaluate it with :meth:`positions`."""
+
+    faces: np.ndarray
+    """(M, 3) int64 triangles over the output vertices."""
+    uv: np.ndarray
+    """(N, 2) UV coordinate of each output vertex."""
+    value_matrix: sp.csr_matrix
+    """(E, R*R) entry value = this @ flattened map (gutter entries average masked neighbours)."""
+    average: sp.csr_matrix
+    """(N, E) output vertex = mean of the entries merged into it."""
+    entry_face: np.ndarray
+    """(E,) body triangle of each entry (body atlas)."""
+    entry_bary: np.ndarray
+    """(E, 3) barycentrics of each entry."""
+    layout: str
+    resolution: int
+    seam_vertex: np.ndarray
+    """(N,) bool: the vertex lies on a body seam (a stitched gutter entry)."""
+
+    def positions(self, values: np.ndarray, layout, body_vertices: np.ndarray | None = None, *, mode: str = "tpose", root: np.ndarray | None = None) -> np.ndarray:
+        """Vertex positions (…, N, 3) from a map ``values`` (…, R, R, C).
+
+        Body atlas: ``mode='tpose'``: body point + distance * normal (C = 1); ``mode='shift'``:
+        body point + frame @ shift (C = 3). Cylinder: the stored position + ``root`` (C = 3)."""
+        r = self.resolution
+        vals = np.asarray(values, dtype=np.float64)
+        batch = vals.shape[:-3]
+        c = vals.shape[-1]
+        flat = vals.reshape((-1, r * r, c))
+        ev = np.stack([self.value_matrix @ f for f in flat])  # (B, E, C)
+        if self.layout == "cylinder":
+            rt = np.zeros(3) if root is None else np.asarray(root, dtype=np.float64)
+            rt = np.broadcast_to(rt, batch + (3,)).reshape(-1, 3)
+            ep = ev[..., :3] + rt[:, None, :]
+        else:
+            if body_vertices is None:
+                raise ConfigError("Decoding a body-atlas map needs the body vertices.")
+            bv = np.asarray(body_vertices, dtype=np.float64)
+            bv = np.broadcast_to(bv, batch + bv.shape[-2:]).reshape((-1,) + bv.shape[-2:])
+            pts, frames = layout.surface(bv, self.entry_face, self.entry_bary)
+            if mode == "tpose":
+                ep = pts + ev[..., :1] * frames[..., 2]
+            elif mode == "shift":
+                ep = pts + np.einsum("bnij,bnj->bni", frames, ev[..., :3])
+            else:
+                raise ConfigError(f"Unknown decode mode {mode!r}; use 'tpose' or 'shift'.")
+        out = np.stack([self.average @ e for e in ep])
+        return out.reshape(batch + out.shape[-2:])
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def _entries(mask, ras, layout):
+    """Entries of a mask: (flat texel, island, face, bary, value matrix rows)."""
+    r = ras.resolution
+    valid = ras.valid
+    m = np.asarray(mask, dtype=bool) & valid
+    cov = np.nonzero(m.reshape(-1))[0]
+    isl_flat = ras.island.reshape(-1)
+    rows_t, rows_i, rows_f, rows_b = [cov], [isl_flat[cov]], [ras.face.reshape(-1)[cov]], [ras.bary.reshape(-1, 3)[cov]]
+    vm_r, vm_c, vm_w = [np.arange(len(cov))], [cov], [np.ones(len(cov))]
+    n = len(cov)
+    if len(ras.gutter_texel):
+        gt, gi = ras.gutter_texel, ras.gutter_island
+        gr, gc = gt // r, gt % r
+        nb_cols, nb_ok = [], []
+        for di, dj in _OFFSETS:
+            rr, cc = gr + di, gc + dj
+            inb = (rr >= 0) & (rr < r) & (cc >= 0) & (cc < r)
+            fl = np.where(inb, np.clip(rr, 0, r - 1) * r + np.clip(cc, 0, r - 1), 0)
+            ok = inb & (isl_flat[fl] == gi) & m.reshape(-1)[fl]
+            nb_cols.append(fl)
+            nb_ok.append(ok)
+        nb_cols = np.stack(nb_cols, 1)
+        nb_ok = np.stack(nb_ok, 1)
+        cnt = nb_ok.sum(1)
+        keep = np.nonzero(cnt > 0)[0]
+        ids = n + np.arange(len(keep))
+        kk, jj = np.nonzero(nb_ok[keep])
+        vm_r.append(ids[kk])
+        vm_c.append(nb_cols[keep][kk, jj])
+        vm_w.append(1.0 / cnt[keep][kk])
+        rows_t.append(gt[keep])
+        rows_i.append(gi[keep])
+        rows_f.append(ras.gutter_face[keep])
+        rows_b.append(ras.gutter_bary[keep])
+        gutter = np.zeros(n + len(keep), dtype=bool)
+        gutter[n:] = True
+        n += len(keep)
+    else:
+        gutter = np.zeros(n, dtype=bool)
+    vm = sp.csr_matrix((np.concatenate(vm_w), (np.concatenate(vm_r), np.concatenate(vm_c))), shape=(n, r * r))
+    return (np.concatenate(rows_t), np.concatenate(rows_i), np.concatenate(rows_f), np.concatenate(rows_b, axis=0), vm, gutter)
+
+
+def _grid_triangles(tex, isl, ref, r):
+    """Triangles of each island's grid of entries (shorter diagonal on the reference points)."""
+    tris = []
+    for island in np.unique(isl):
+        sel = np.nonzero(isl == island)[0]
+        g = np.full(r * r, -1, dtype=np.int64)
+        g[tex[sel]] = sel
+        g = g.reshape(r, r)
+        a, b, c, d = g[:-1, :-1].ravel(), g[:-1, 1:].ravel(), g[1:, :-1].ravel(), g[1:, 1:].ravel()
+        pa, pb, pc, pd = a >= 0, b >= 0, c >= 0, d >= 0
+        full = pa & pb & pc & pd
+        if full.any():
+            A, B, C, D = a[full], b[full], c[full], d[full]
+            ad = np.linalg.norm(ref[A] - ref[D], axis=1)
+            bc = np.linalg.norm(ref[B] - ref[C], axis=1)
+            use_ad = ad <= bc
+            tris.append(np.where(use_ad[:, None], np.stack([A, C, D], 1), np.stack([A, C, B], 1)))
+            tris.append(np.where(use_ad[:, None], np.stack([A, D, B], 1), np.stack([B, C, D], 1)))
+        three = (pa.astype(int) + pb + pc + pd) == 3
+        for miss, tri in ((~pa, (b, c, d)), (~pb, (a, c, d)), (~pc, (a, d, b)), (~pd, (a, c, b))):
+            s = three & miss
+            if s.any():
+                tris.append(np.stack([t[s] for t in tri], 1))
+    if not tris:
+        return np.zeros((0, 3), dtype=np.int64)
+    return np.concatenate(tris).astype(np.int64)
+
+
+def _boundary_edges(faces):
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    es = np.sort(e, axis=1)
+    _, inv, cnt = np.unique(es, axis=0, return_inverse=True, return_counts=True)
+    return e[cnt[inv.reshape(-1)] == 1]
+
+
+def boundary_edge_count(faces: np.ndarray) -> int:
+    """Number of edges used by exactly one triangle."""
+    f = np.asarray(faces, dtype=np.int64)
+    return 0 if len(f) == 0 else int(len(_boundary_edges(f)))
+
+
+def _clean(faces):
+    f = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+    if len(f) == 0:
+        return f
+    _, keep = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    return f[np.sort(keep)]
+
+
+def _stitch(faces, ref, seam, h):
+    """Merge coincident seam entries and remove T-junctions along seams; returns (faces, rep)."""
+    n = len(ref)
+    rep = np.arange(n)
+    si = np.nonzero(seam)[0]
+    if len(si) < 2 or len(faces) == 0:
+        return faces, rep
+    tol = 0.3 * h
+    pairs = cKDTree(ref[si]).query_pairs(0.25 * h, output_type="ndarray")
+    if len(pairs):
+        g = sp.coo_matrix((np.ones(len(pairs)), (si[pairs[:, 0]], si[pairs[:, 1]])), shape=(n, n))
+        _, lab = connected_components(g, directed=False)
+        first = np.full(lab.max() + 1, n)
+        np.minimum.at(first, lab, np.arange(n))
+        rep = first[lab]
+    faces = _clean(rep[faces])
+    for _ in range(8):
+        be = _boundary_edges(faces)
+        if len(be) == 0:
+            break
+        on_seam = seam[be[:, 0]] & seam[be[:, 1]]
+        be = be[on_seam]
+        used = np.unique(faces)
+        bverts = used[seam[used]]
+        if len(be) == 0 or len(bverts) < 3:
+            break
+        tree = cKDTree(ref[bverts])
+        p, q = ref[be[:, 0]], ref[be[:, 1]]
+        mid, half = 0.5 * (p + q), 0.5 * np.linalg.norm(q - p, axis=1)
+        cands = tree.query_ball_point(mid, half + tol)
+        # edge -> triangle holding it (boundary edges have exactly one)
+        key = {}
+        for fi, (a, b, c) in enumerate(faces):
+            key[(a, b)] = (fi, c)
+            key[(b, c)] = (fi, a)
+            key[(c, a)] = (fi, b)
+        split: dict[int, tuple[int, int, int, list[int]]] = {}
+        for ei, cl in enumerate(cands):
+            if not cl:
+                continue
+            a, b = be[ei]
+            vs = bverts[np.asarray(cl)]
+            vs = vs[(vs != a) & (vs != b)]
+            if len(vs) == 0:
+                continue
+            ab = ref[b] - ref[a]
+            l2 = float(ab @ ab)
+            if l2 <= 0:
+                continue
+            t = (ref[vs] - ref[a]) @ ab / l2
+            dist = np.linalg.norm(ref[vs] - (ref[a] + t[:, None] * ab), axis=1)
+            ok = (t > 0.02) & (t < 0.98) & (dist < tol)
+            if not ok.any():
+                continue
+            fi, c = key[(a, b)]
+            if fi not in split:  # one edge per triangle and pass; the next pass takes the others
+                split[fi] = (a, b, c, list(vs[ok][np.argsort(t[ok])]))
+        if not split:
+            break
+        keep = np.ones(len(faces), dtype=bool)
+        new = []
+        for fi, (a, b, c, vs) in split.items():
+            keep[fi] = False
+            chain = [a] + vs + [b]
+            new.extend([(chain[k], chain[k + 1], c) for k in range(len(chain) - 1)])
+        faces = _clean(np.concatenate([faces[keep], np.asarray(new, dtype=np.int64)]))
+    return _fill_seam_holes(faces, ref, seam, h), rep
+
+
+def _boundary_loops(faces):
+    """Boundary loops as vertex lists, following the faces' edge direction (manifold parts only)."""
+    be = _boundary_edges(faces)
+    nxt: dict[int, int] = {}
+    bad = set()
+    for a, b in be:
+        if a in nxt:
+            bad.add(a)
+        nxt[a] = b
+    loops, seen = [], set()
+    for start in list(nxt):
+        if start in seen or start in bad:
+            continue
+        loop, v = [], start
+        while v not in seen and v in nxt and v not in bad:
+            seen.add(v)
+            loop.append(v)
+            v = nxt[v]
+        if v == start and len(loop) >= 3:
+            loops.append(loop)
+    return loops
+
+
+def _fill_seam_holes(faces, ref, seam, h):
+    """Close the small holes left where a seam turns a corner: boundary loops of at most 32 edges
+    and 16 texels of perimeter made mostly of seam vertices (a garment's own openings are made of
+    mask-border vertices and are left open)."""
+    if len(faces) == 0:
+        return faces
+    new = []
+    for loop in _boundary_loops(faces):
+        lp = np.asarray(loop)
+        per = np.linalg.norm(ref[lp] - ref[np.roll(lp, -1)], axis=1).sum()
+        if len(lp) <= 32 and per <= 16.0 * h and seam[lp].mean() >= 0.5:
+            new.extend([(lp[0], lp[i + 1], lp[i]) for i in range(1, len(lp) - 1)])
+    if not new:
+        return faces
+    return _clean(np.concatenate([faces, np.asarray(new, dtype=np.int64)]))
+
+
+def build_map_mesh(mask: np.ndarray, layout, resolution: int, body_vertices: np.ndarray | None = None) -> MapMesh:
+    """Triangulate ``mask`` on ``layout`` at ``resolution`` (stitched across atlas seams).
+
+    ``body_vertices`` are the T-posed body the geometric choices (diagonals, seam matching,
+    orientation) are made on; the body atlas needs them, the cylinder does not."""
+    r = int(resolution)
+    ras = layout.rasterize(r)
+    m = np.asarray(mask, dtype=bool)
+    if m.shape != (r, r):
+        raise InputError(f"A mask of shape {m.shape} does not match the resolution {r}.")
+    tex, isl, face, bary, vm, gutter = _entries(m, ras, layout)
+    if len(tex) == 0:
+        raise InputError("The garment mask is empty: there is no garment to reconstruct.")
+    atlas = isinstance(layout, BodyAtlasLayout)
+    if atlas:
+        if body_vertices is None:
+            raise ConfigError("Triangulating a body-atlas mask needs the T-posed body vertices.")
+        ref, frames = layout.surface(np.asarray(body_vertices, dtype=np.float64), face, bary)
+        nrm = frames[..., 2]
+        uv = layout.point_uv(face, bary)
+    else:
+        uv = texel_uv(r).reshape(-1, 2)[tex]
+        ref = np.concatenate([uv, np.zeros((len(uv), 1))], axis=1)
+        nrm = None
+    faces = _grid_triangles(tex, isl, ref, r)
+    if atlas and len(faces):
+        el = np.stack([np.linalg.norm(ref[faces[:, i]] - ref[faces[:, (i + 1) % 3]], axis=1) for i in range(3)], 1)
+        h = float(np.median(el[:, :2]))
+        faces = faces[el.max(1) <= 3.5 * h]
+        tri_n = np.cross(ref[faces[:, 1]] - ref[faces[:, 0]], ref[faces[:, 2]] - ref[faces[:, 0]])
+        flip = np.sum(tri_n * nrm[faces].sum(1), axis=1) < 0
+        faces[flip] = faces[flip][:, [0, 2, 1]]
+        faces, rep = _stitch(faces, ref, gutter, h)
+    else:
+        rep = np.arange(len(tex))
+    used = np.unique(faces) if len(faces) else np.unique(rep)
+    new_id = np.full(len(tex), -1, dtype=np.int64)
+    new_id[used] = np.arange(len(used))
+    # members of an output vertex: every entry whose representative is it
+    owner = new_id[rep]
+    ok = owner >= 0
+    cnt = np.bincount(owner[ok], minlength=len(used)).astype(np.float64)
+    avg = sp.csr_matrix((1.0 / cnt[owner[ok]], (owner[ok], np.nonzero(ok)[0])), shape=(len(used), len(tex)))
+    seam_v = np.zeros(len(used), dtype=bool)
+    seam_v[owner[ok & gutter]] = True
+    return MapMesh(
+        faces=new_id[faces] if len(faces) else np.zeros((0, 3), dtype=np.int64),
+        uv=uv[used],
+        value_matrix=vm,
+        average=avg,
+        entry_face=face,
+        entry_bary=bary,
+        layout=layout.name,
+        resolution=r,
+        seam_vertex=seam_v,
+    )
+
+
+_MESH_CACHE: "OrderedDict[tuple, MapMesh]" = OrderedDict()
+
+
+def map_mesh(maps: GarmentMaps, body, mask: np.ndarray | None = None, body_vertices: np.ndarray | None = None) -> MapMesh:
+    """The (cached) triangulation of ``mask`` (default: the maps' own) for these maps' layout."""
+    m = maps.mask if mask is None else np.asarray(mask, dtype=bool)
+    lo = maps_layout(maps, body)
+    bv = None
+    if maps.layout == "body_atlas":
+        bv = body.tpose_vertices(maps.shape) if body_vertices is None else body_vertices
+    key = (id(body), maps.layout, maps.resolution, maps.y0, maps.drop_max, np.packbits(m).tobytes(),
+           None if bv is None else hash(np.asarray(bv, dtype=np.float64).tobytes()))
+    if key not in _MESH_CACHE:
+        _MESH_CACHE[key] = build_map_mesh(m, lo, maps.resolution, bv)
+        while len(_MESH_CACHE) > 8:
+            _MESH_CACHE.popitem(last=False)
+    _MESH_CACHE.move_to_end(key)
+    return _MESH_CACHE[key]
+
+
+def smooth_positions(faces: np.ndarray, positions: np.ndarray, iterations: int = 0, lam: float = 0.5, mu: float = -0.53) -> np.ndarray:
+    """Taubin smoothing (no shrinking) of (…, N, 3) positions on a fixed triangulation."""
+    if iterations <= 0 or len(faces) == 0:
+        return positions
+    n = positions.shape[-2]
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.concatenate([e, e[:, ::-1]])
+    adj = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    adj.data[:] = 1.0
+    deg = np.asarray(adj.sum(1)).ravel()
+    w = sp.diags(1.0 / np.maximum(deg, 1)) @ adj
+    p = np.array(positions, dtype=np.float64)
+    flat = p.reshape(-1, n, 3)
+    for i in range(flat.shape[0]):
+        x = flat[i]
+        for _ in range(int(iterations)):
+            x = x + lam * (w @ x - x)
+            x = x + mu * (w @ x - x)
+        flat[i] = x
+    return flat.reshape(p.shape)
+
+
+def decode(
+    maps: GarmentMaps,
+    body,
+    shape: np.ndarray | None = None,
+    pose: np.ndarray | None = None,
+    translation: np.ndarray | None = None,
+    *,
+    shift: np.ndarray | None = None,
+    field: np.ndarray | None = None,
+    smooth: int = 0,
+    body_vertices: np.ndarray | None = None,
+):
+    """Garment mesh (trimesh, with UVs) of ``maps``: the T-pose one, or with ``shift`` (R, R, 3) the
+    posed one for ``pose``/``translation`` (``body.forward``). ``field`` replaces the mask by
+    ``field > 0`` (e.g. a predicted bi-distance field); ``smooth`` Taubin iterations;
+    ``body_vertices`` (the posed or T-posed body) skips the body model's forward pass."""
+    import trimesh
+
+    faces, verts, uv = decode_arrays(maps, body, shape, pose, translation, shift=shift, field=field, smooth=smooth, body_vertices=body_vertices)
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    mesh.visual = trimesh.visual.TextureVisuals(uv=uv)
+    mm = map_mesh(maps, body, _decode_mask(maps, body, field), _tpose_body(maps, body, shape, shift, body_vertices))
+    mesh.vertex_attributes["seam"] = mm.seam_vertex.astype(np.float64)
+    return mesh
+
+
+def _decode_mask(maps, body, field):
+    if field is None:
+        return maps.mask
+    valid = maps_layout(maps, body).rasterize(maps.resolution).valid
+    return mask_from_field(field) & valid
+
+
+def _tpose_body(maps, body, shape, shift, body_vertices):
+    if maps.layout != "body_atlas":
+        return None
+    shp = maps.shape if shape is None else np.asarray(shape, dtype=np.float64)
+    if body_vertices is None or shift is not None:
+        return body.tpose_vertices(shp)
+    return body_vertices
+
+
+def decode_arrays(maps, body, shape=None, pose=None, translation=None, *, shift=None, field=None, smooth=0, body_vertices=None):
+    """Like :func:`decode` but returns (faces, vertices, uv) arrays; ``shift`` (T, R, R, 3) with
+    ``pose`` (T, J, 3) gives vertices (T, N, 3) over one fixed triangulation (an animation)."""
+    shp = maps.shape if shape is None else np.asarray(shape, dtype=np.float64)
+    lo = maps_layout(maps, body)
+    tbv = _tpose_body(maps, body, shape, shift, body_vertices)
+    mm = map_mesh(maps, body, _decode_mask(maps, body, field), tbv)
+    if shift is None:
+        if pose is not None:
+            raise ConfigError("Decoding a posed garment needs its shift map.")
+        if maps.layout == "cylinder":
+            root = _tpose_root(body, shp)
+            verts = mm.positions(maps.tpose, lo, mode="tpose", root=root)
+        else:
+            verts = mm.positions(maps.tpose, lo, tbv, mode="tpose")
+    else:
+        s = np.asarray(shift, dtype=np.float64)
+        if s.shape[-3:] != (maps.resolution, maps.resolution, 3):
+            raise InputError(f"A shift map must be (R, R, 3) with R = {maps.resolution}, got {s.shape}.")
+        if body_vertices is not None and maps.layout == "body_atlas":
+            pv, root = np.asarray(body_vertices, dtype=np.float64), None
+        else:
+            out = body.forward(pose, shp, translation)
+            pv, root = out.vertices, np.asarray(out.joints)[..., 0, :]
+        if maps.layout == "cylinder":
+            if root is None:
+                root = np.zeros(3)
+            verts = mm.positions(s, lo, mode="shift", root=root)
+        else:
+            verts = mm.positions(s, lo, pv, mode="shift")
+    verts = smooth_positions(mm.faces, verts, smooth)
+    return mm.faces, verts, mm.uv
+
+
+def _tpose_root(body, shape):
+    from deepcloth.garment.maps import _root
+
+    return _root(body, shape)
