@@ -30,6 +30,7 @@ from deepcloth.body.base import (
     REGIONS,
     BodyOutput,
     KinematicTree,
+    lbs_premultiply,
     lbs_torch,
     regions_from_weights,
     rotmat_to_rotvec,
@@ -146,7 +147,6 @@ class AnnyBody:
         np.add.at(dense, (np.repeat(np.arange(n_v), idx.shape[1]), idx.ravel()), w.ravel())
         self.skin_weights = dense
         self._w_torch = torch.from_numpy(dense)
-        self._w_sparse = self._w_torch.to_sparse()
         self._tree = KinematicTree(self.bone_parents)
         self.bone_regions = np.array([bone_region(n) for n in self.bone_names], dtype=np.int64)
         """(J,) index into ``REGIONS`` of each bone."""
@@ -284,7 +284,7 @@ class AnnyBody:
         rot = torch.stack(local, 1)
         g, heads = self._tree.chain(rot, offsets, zero)
         trans = heads - (g @ h[..., None])[..., 0]
-        verts = lbs_torch(rest["rest_vertices"], self._w_sparse, g, trans)
+        verts = lbs_torch(rest["rest_vertices"], self._w_torch, g, trans)
         rest.update(tpose_rotations=g, tpose_heads=heads, tpose_vertices=verts)
         return rest
 
@@ -344,7 +344,7 @@ class AnnyBody:
         offsets = ht - ht[:, np.maximum(self.bone_parents, 0)]
         g, heads = self._tree.chain(rotvec_to_rotmat_torch(pose), offsets, translation)
         trans = heads - (g @ ht[..., None])[..., 0]
-        verts = lbs_torch(model["tpose_vertices"].expand(b, -1, -1), self._w_sparse, g, trans)
+        verts = lbs_torch(model["tpose_vertices"], self._w_torch, g, trans, model.get("premultiplied"))
         world_rot = g @ gt @ model["rest_bone_rotations"].expand(b, j, 3, 3)
         return dict(
             vertices=verts,
@@ -365,10 +365,12 @@ class AnnyBody:
             raise ModelError(f"An Anny shape vector has {self.shape_size} values, got shape {s.shape}.")
         key = s.tobytes()
         if key not in self._tpose_cache:
-            if len(self._tpose_cache) >= 16:
+            if len(self._tpose_cache) >= 4:  # each entry holds a (V, 4J) matrix (~45 MB)
                 self._tpose_cache.pop(next(iter(self._tpose_cache)))
             with torch.no_grad():
-                self._tpose_cache[key] = self.tpose_model_torch(s)
+                model = self.tpose_model_torch(s)
+                model["premultiplied"] = lbs_premultiply(model["tpose_vertices"][0], self._w_torch)
+                self._tpose_cache[key] = model
         return self._tpose_cache[key]
 
     def rest_vertices(self, shape: np.ndarray | None = None) -> np.ndarray:

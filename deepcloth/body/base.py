@@ -5,9 +5,12 @@ meters, Z up, the body faces -Y (Anny's frame), float64 numpy arrays on the libr
 tensors only inside fitting and networks, via ``forward_torch``).
 
 Shapes: V vertices, F triangles, J bones. ``pose`` is a (J, 3) array of axis-angle rotations, one
-per bone, *relative to the model's T-pose* (all zeros = T-pose), expressed in each bone's rest frame
-convention of the adapter. ``shape`` is the model's own shape vector (Anny: its 6 phenotype values
-in [0, 1]; SMPL: betas). ``translation`` (3,) moves the root.
+per bone, *relative to the model's T-pose* (all zeros = T-pose), in the SMPL convention for every
+adapter: with G_c the world rotation of bone c relative to the T-pose, G_c = G_parent @ R(pose[c]) and
+G_root = R(pose[0]), i.e. each axis-angle is in the world axes of the T-pose as carried by the parent
+bone; each bone rotates about its own head. ``shape`` is the model's own shape vector (Anny: its 6
+phenotype values in [0, 1]; SMPL: betas). ``translation`` (3,) is the world position of the root
+bone's head (at the origin in the zero pose). See docs/body.md.
 """
 from __future__ import annotations
 
@@ -80,15 +83,23 @@ class BodyModel(Protocol):
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals of a triangle mesh; (V, 3) or (T, V, 3) vertices."""
+    """Area-weighted unit vertex normals of a triangle mesh; (V, 3) or (T, V, 3) vertices (a batch
+    is one sparse product, no loop over frames)."""
+    import scipy.sparse
+
     v = np.asarray(vertices, dtype=np.float64)
-    if v.ndim == 3:
-        return np.stack([vertex_normals(frame, faces) for frame in v])
-    tri = v[faces]  # (F, 3, 3)
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
+    f = np.asarray(faces, dtype=np.int64)
+    tri = v[..., f, :]  # (..., F, 3, 3)
+    fn = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])  # (..., F, 3)
+    n_v, n_f = v.shape[-2], len(f)
+    incidence = scipy.sparse.csr_matrix(
+        (np.ones(3 * n_f), (f.ravel(), np.repeat(np.arange(n_f), 3))), shape=(n_v, n_f)
+    )
+    if v.ndim == 2:
+        n = incidence @ fn
+    else:
+        n = (incidence @ np.moveaxis(fn, 0, 1).reshape(n_f, -1)).reshape(n_v, v.shape[0], 3)
+        n = np.moveaxis(n, 1, 0)
     return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
 
 
@@ -183,20 +194,45 @@ class KinematicTree:
         return g, h
 
 
-def lbs_torch(points, weights, rotations, translations):
-    """Linear-blend skinning, batched: ``points`` (B, V, 3) or (V, 3), ``weights`` (V, J) dense or a
-    torch sparse COO matrix, ``rotations`` (B, J, 3, 3), ``translations`` (B, J, 3) → (B, V, 3).
-    One matrix product for the whole batch (the blended 3×4 matrices are formed per vertex)."""
+def lbs_premultiply(points, weights):
+    """[w_vj * (p_v, 1)_k] as a dense (V, 4J) matrix: reuse it in ``lbs_torch(..., premultiplied=)``
+    when the same points are skinned many times."""
+    import torch
+
+    p = points.reshape(-1, 3)
+    ph = torch.cat([p, torch.ones(p.shape[0], 1, dtype=p.dtype, device=p.device)], dim=1)
+    w = weights.to_dense() if weights.is_sparse else weights
+    return (w[:, :, None] * ph[:, None, :]).reshape(p.shape[0], -1)
+
+
+def lbs_torch(points, weights, rotations, translations, premultiplied=None):
+    """Linear-blend skinning, batched: ``points`` (V, 3) shared by the batch or (B, V, 3), ``weights``
+    (V, J) dense or a torch sparse COO matrix, ``rotations`` (B, J, 3, 3), ``translations``
+    (B, J, 3) → (B, V, 3). Shared points: one matrix product for the whole batch,
+    [w_vj p_vk] (V, 4J) @ [M_bjak] (4J, 3B), so no per-vertex matrices are formed;
+    ``premultiplied`` is that (V, 4J) matrix from ``lbs_premultiply`` when already known."""
     import torch
 
     b, j = rotations.shape[:2]
-    m = torch.cat([rotations, translations[..., None]], dim=-1).reshape(b, j, 12)
-    m = m.permute(1, 0, 2).reshape(j, b * 12)
-    if weights.is_sparse:
-        blended = torch.sparse.mm(weights, m)
-    else:
-        blended = weights @ m
+    m = torch.cat([rotations, translations[..., None]], dim=-1)  # (B, J, 3, 4)
+    if points.dim() == 2 or points.shape[0] == 1:
+        p = points.reshape(-1, 3)
+        n_v = p.shape[0]
+        ph = torch.cat([p, torch.ones(n_v, 1, dtype=p.dtype, device=p.device)], dim=1)  # (V, 4)
+        mt = m.permute(1, 3, 0, 2).reshape(j * 4, b * 3)
+        if premultiplied is not None:
+            out = premultiplied @ mt
+        elif weights.is_sparse:
+            w = weights.coalesce()
+            (rows, cols), vals = w.indices(), w.values()
+            k = torch.arange(4, device=p.device)
+            idx = torch.stack([rows[:, None].expand(-1, 4).reshape(-1), (cols[:, None] * 4 + k).reshape(-1)])
+            wp = torch.sparse_coo_tensor(idx, (vals[:, None] * ph[rows]).reshape(-1), (n_v, j * 4), check_invariants=False)
+            out = torch.sparse.mm(wp, mt)
+        else:
+            out = (weights[:, :, None] * ph[:, None, :]).reshape(n_v, j * 4) @ mt
+        return out.reshape(n_v, b, 3).permute(1, 0, 2)
+    m = m.reshape(b, j, 12).permute(1, 0, 2).reshape(j, b * 12)
+    blended = torch.sparse.mm(weights, m) if weights.is_sparse else weights @ m
     blended = blended.reshape(-1, b, 3, 4).permute(1, 0, 2, 3)  # (B, V, 3, 4)
-    if points.dim() == 2:
-        points = points.expand(b, -1, -1)
-    return (blended[..., :3] @ points[..., None])[..., 0] + blended[..., 3]
+    return (blended[..., :3] * points[..., None, :]).sum(-1) + blended[..., 3]
