@@ -289,3 +289,16 @@ def test_frame_json_malformed(tmp_path):
     p.write_text('{"units": "furlong", "up": "+z", "translation": [0, 0, 0]}')
     with pytest.raises(InputError):
         Frame.load(p)
+
+
+def test_up_axis_and_units_on_anny_body():
+    anny = pytest.importorskip("anny")
+    model = anny.Anny()
+    out = model()
+    body = trimesh.Trimesh(out["vertices"][0].detach().cpu().numpy().astype(np.float64),
+                           np.asarray(model.get_triangular_faces(), dtype=np.int64), process=False)
+    for up in UP_AXES:
+        for unit, scale in (("m", 1.0), ("cm", 100.0)):
+            user = corpus.to_user_frame(body, up, scale)
+            frame = detect_frame(user.vertices, user.faces)
+            assert (frame.up, frame.units) == (up, unit)
