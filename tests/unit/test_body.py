@@ -149,8 +149,38 @@ def test_anny_batch_equals_per_frame_and_skinning(anny_body):
     # skinning == posed bone world @ inverse T-pose bone world
     tpose_bones = b.forward(shape=shape).bone_transforms
     np.testing.assert_allclose(batch.skinning, batch.bone_transforms @ np.linalg.inv(tpose_bones), atol=1e-9)
-    normals = b.vertex_normals(batch.vertices[0])
-    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-9)
+    normals = b.vertex_normals(batch.vertices)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=-1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(normals[2], b.vertex_normals(batch.vertices[2]), atol=1e-12)
+    # Outward normals: the T-pose mesh normals point away from the body's vertical axis on the torso.
+    n0 = b.vertex_normals(tv)
+    torso = (b.regions == REGIONS.index("torso")) & (np.abs(tv[:, 2] - 0.25) < 0.1)
+    assert (np.einsum("ij,ij->i", n0[torso, :2], tv[torso, :2] - tv[torso, :2].mean(0)) > 0).mean() > 0.9
+
+
+def test_anny_pose_convention(anny_body):
+    """Axis-angles in T-pose world axes carried by the parent, each bone about its own head."""
+    b = anny_body
+    s = b.semantic_joints()
+    j0 = b.tpose_joints()
+    pose = np.zeros((len(b.bone_names), 3))
+    pose[s["l_knee"]] = [np.pi / 2, 0.0, 0.0]  # +90 degrees about +X: the left heel goes back (+Y)
+    j = b.forward(pose).joints
+    shin = j0[s["l_ankle"]] - j0[s["l_knee"]]
+    np.testing.assert_allclose(j[s["l_knee"]], j0[s["l_knee"]], atol=1e-12)
+    np.testing.assert_allclose(j[s["l_ankle"]] - j[s["l_knee"]], [shin[0], -shin[2], shin[1]], atol=1e-9)
+    np.testing.assert_allclose(j[s["r_ankle"]], j0[s["r_ankle"]], atol=1e-12)
+    # A rotated parent carries the child's axes: shoulder +90 degrees about Y turns the left arm down
+    # (-Z); another +90 degrees about Y at the elbow composes to 180 degrees, the forearm along -X.
+    pose = np.zeros((len(b.bone_names), 3))
+    pose[s["l_shoulder"]] = [0.0, np.pi / 2, 0.0]
+    pose[s["l_elbow"]] = [0.0, np.pi / 2, 0.0]
+    j = b.forward(pose, translation=[0.0, 0.0, 1.0]).joints
+    upper = np.linalg.norm(j0[s["l_elbow"]] - j0[s["l_shoulder"]])
+    np.testing.assert_allclose(j[s["l_elbow"]] - j[s["l_shoulder"]], [0.0, 0.0, -upper], atol=1e-9)
+    fore = np.linalg.norm(j0[s["l_wrist"]] - j0[s["l_elbow"]])
+    np.testing.assert_allclose(j[s["l_wrist"]] - j[s["l_elbow"]], [-fore, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(j[s["pelvis"]], [0.0, 0.0, 1.0], atol=1e-12)
 
 
 def test_anny_forward_torch_gradients(anny_body):
