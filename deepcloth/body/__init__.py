@@ -10,6 +10,7 @@ from pathlib import Path
 
 from deepcloth.body.base import (
     REGIONS,
+    ArticulatedBodyModel,
     BodyModel,
     BodyOutput,
     KinematicTree,
@@ -90,6 +91,7 @@ def load_body(cfg: BodyConfig | str = "anny") -> BodyModel:
 __all__ = [
     "REGIONS",
     "MODELS",
+    "ArticulatedBodyModel",
     "BodyConfig",
     "BodyModel",
     "BodyOutput",

@@ -82,6 +82,38 @@ class BodyModel(Protocol):
         """Pose the body. ``pose`` (J, 3) or (T, J, 3) axis-angle relative to the T-pose."""
 
 
+@runtime_checkable
+class ArticulatedBodyModel(BodyModel, Protocol):
+    """What the real adapters (Anny, SMPL / SMPL-X) offer beyond ``BodyModel``; fitting, retargeting
+    and synthesis may rely on it (simple test bodies need only ``BodyModel``)."""
+
+    bone_regions: np.ndarray
+    """(J,) index into ``REGIONS`` of each bone."""
+
+    def rest_vertices(self, shape: np.ndarray | None = None) -> np.ndarray:
+        """(V, 3) the model's own rest pose (Anny: its A-pose in Anny's frame; SMPL: the T-pose)."""
+
+    def tpose_joints(self, shape: np.ndarray | None = None) -> np.ndarray:
+        """(J, 3) bone heads in the zero pose (root at the origin)."""
+
+    def forward_torch(self, pose=None, shape=None, translation=None) -> dict:
+        """``forward`` on torch float64 tensors with autograd: a dict with vertices (B, V, 3), joints
+        (B, J, 3), bone_transforms and skinning (B, J, 4, 4), tpose_vertices."""
+
+    def semantic_joints(self) -> dict[str, int]:
+        """Bone index of pelvis, spine, neck, head, l/r_shoulder, l/r_elbow, l/r_wrist, l/r_hip,
+        l/r_knee, l/r_ankle (``l_`` = the person's left, +X)."""
+
+    def bone_index(self, name: str) -> int:
+        """Index of a bone by name (ModelError when absent)."""
+
+    def shape_from_dict(self, values: dict[str, float]) -> np.ndarray:
+        """Shape vector from named values (Anny: phenotypes; SMPL: beta0, beta1, ...)."""
+
+    def vertex_normals(self, vertices: np.ndarray) -> np.ndarray:
+        """(V, 3) or (T, V, 3) unit normals of posed vertices."""
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals of a triangle mesh; (V, 3) or (T, V, 3) vertices (a batch
     is one sparse product, no loop over frames)."""

@@ -295,7 +295,12 @@ class SMPLBody:
         parents[0] = -1
         if np.any(parents[1:] < 0) or np.any(parents[1:] >= np.arange(1, n_j)):
             raise InputError(f"{Path(path).name}: the kinematic tree must list parents before children.")
-        self.num_betas = min(int(num_betas), sd.shape[2])
+        n_shape = sd.shape[2]
+        if n_j == 55 and n_shape == 400:  # SMPL-X: 300 shape then 100 expression components
+            n_shape = 300
+        if int(num_betas) < 1:
+            raise ModelError(f"num_betas must be at least 1, got {num_betas}.")
+        self.num_betas = min(int(num_betas), n_shape)
         self.shape_size = self.num_betas
         self.bone_names = list(JOINT_NAMES[n_j])
         self.bone_parents = parents

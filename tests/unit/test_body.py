@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from deepcloth.body import REGIONS, BodyConfig, BodyModel, load_body, skin_points
+from deepcloth.body import REGIONS, ArticulatedBodyModel, BodyConfig, BodyModel, load_body, skin_points
 from deepcloth.errors import ConfigError, InputError, MissingInputError, ModelError
 
 
@@ -35,7 +35,7 @@ def _random_anny_deltas(rng, n_frames, n_bones, scale=0.3):
 
 def test_anny_is_a_body_model(anny_body):
     b = anny_body
-    assert isinstance(b, BodyModel)
+    assert isinstance(b, BodyModel) and isinstance(b, ArticulatedBodyModel)
     v = b.tpose_vertices()
     assert v.shape == (13718, 3) and v.dtype == np.float64
     assert b.faces.shape[1] == 3 and b.faces.dtype == np.int64 and b.faces.max() < len(v)
@@ -340,7 +340,7 @@ def test_smpl_uv_files(smpl_file, tmp_path):
     ft = np.arange(3 * n_f).reshape(n_f, 3)
     np.savez(tmp_path / "uv.npz", vt=vt, ft=ft)
     body = SMPLBody(path, uv_path=tmp_path / "uv.npz")
-    assert isinstance(body, BodyModel)
+    assert isinstance(body, BodyModel) and isinstance(body, ArticulatedBodyModel)
     np.testing.assert_allclose(body.face_uvs, vt[ft])
     obj = ["v 0 0 0"] + [f"vt {u} {w}" for u, w in vt] + [
         "f " + " ".join(f"{fv + 1}/{ftv + 1}" for fv, ftv in zip(fa, fb)) for fa, fb in zip(a["f"], ft)
@@ -416,3 +416,36 @@ def test_convert_pkl_to_npz(smpl_file, tmp_path, monkeypatch):
     with pytest.raises(InputError):
         convert_pkl_to_npz(tmp_path / "evil.pkl", tmp_path / "evil.npz")
     assert not (tmp_path / "pwned").exists() and not (tmp_path / "evil.npz").exists()
+
+
+def test_smplx_layout_55_joints(tmp_path):
+    """SMPL-X files: 55 joints (jaw, eyes, 30 finger joints), 300 shape + 100 expression components."""
+    parents = _SMPL_PARENTS[:22] + [15, 15, 15]
+    for wrist in (20, 21):
+        for _finger in range(5):
+            parents += [wrist, len(parents), len(parents) + 1]
+    joints = np.concatenate([_SMPL_JOINTS[:22], _SMPL_JOINTS[[15, 15, 15]] + [0, 0.02, 0.05]])
+    fingers = [_SMPL_JOINTS[w] + [np.sign(_SMPL_JOINTS[w, 0]) * 0.03 * (k + 1), 0, 0.01 * f]
+               for w in (20, 21) for f in range(5) for k in range(3)]
+    joints = np.concatenate([joints, np.array(fingers)])
+    n_j = 55
+    v = np.repeat(joints, 2, axis=0) + np.tile([[0.01, 0.0, 0.01], [-0.01, 0.0, -0.01]], (n_j, 1))
+    owner = np.repeat(np.arange(n_j), 2)
+    w = np.zeros((len(v), n_j))
+    w[np.arange(len(v)), owner] = 1.0
+    jr = np.zeros((n_j, len(v)))
+    jr[owner, np.arange(len(v))] = 0.5
+    rng = np.random.default_rng(8)
+    np.savez(
+        tmp_path / "SMPLX_TINY.npz", v_template=v, f=np.array([[0, 1, 2], [2, 3, 4]]),
+        shapedirs=rng.normal(scale=0.01, size=(len(v), 3, 400)), posedirs=np.zeros((len(v), 3, 9 * 54)),
+        J_regressor=jr, weights=w, kintree_table=np.stack([np.array([-1] + parents[1:]), np.arange(n_j)]),
+    )
+    body = load_body(BodyConfig(model="smplx", model_path=str(tmp_path / "SMPLX_TINY.npz"), num_betas=400))
+    assert body.name == "smplx" and len(body.bone_names) == 55 and body.shape_size == 300
+    assert body.bone_names[body.semantic_joints()["l_wrist"]] == "left_wrist"
+    hand = REGIONS.index("hand")
+    assert body.regions[body.bone_index("left_index1") * 2] == hand
+    assert body.regions[body.bone_index("jaw") * 2] == REGIONS.index("head_neck")
+    out = body.forward(np.random.default_rng(9).normal(scale=0.3, size=(2, 55, 3)), np.zeros(300))
+    assert out.vertices.shape == (2, 110, 3) and np.isfinite(out.vertices).all()
