@@ -247,7 +247,8 @@ def lbs_torch(points, weights, rotations, translations, premultiplied=None):
 
     b, j = rotations.shape[:2]
     m = torch.cat([rotations, translations[..., None]], dim=-1)  # (B, J, 3, 4)
-    if points.dim() == 2 or points.shape[0] == 1:
+    shared = points.dim() == 2 or points.shape[0] == 1
+    if shared and (premultiplied is not None or b > 4):  # small batches: per-vertex blend is cheaper
         p = points.reshape(-1, 3)
         n_v = p.shape[0]
         ph = torch.cat([p, torch.ones(n_v, 1, dtype=p.dtype, device=p.device)], dim=1)  # (V, 4)
@@ -264,6 +265,8 @@ def lbs_torch(points, weights, rotations, translations, premultiplied=None):
         else:
             out = (weights[:, :, None] * ph[:, None, :]).reshape(n_v, j * 4) @ mt
         return out.reshape(n_v, b, 3).permute(1, 0, 2)
+    if shared:
+        points = points.reshape(1, -1, 3)
     m = m.reshape(b, j, 12).permute(1, 0, 2).reshape(j, b * 12)
     blended = torch.sparse.mm(weights, m) if weights.is_sparse else weights @ m
     blended = blended.reshape(-1, b, 3, 4).permute(1, 0, 2, 3)  # (B, V, 3, 4)
