@@ -248,7 +248,8 @@ def _run_one(run_dir: Path, name: str, resolved: dict[str, Any], key: str,
     except BaseException:
         store.remove_tree(tmp)
         raise
-    log.info("%s: done in %.2f s %s", name, wall, entry.metrics)
+    log.info("%s: done in %.2f s", name, wall)
+    log.debug("%s metrics: %s", name, entry.metrics)
     return StageResult(name, "computed", wall, entry.metrics, key)
 
 

@@ -1,0 +1,347 @@
+"""The deepcloth command line.
+
+Every command raises deepcloth's typed errors; ``main`` turns them into one sentence on stderr and
+the documented exit code (see ``deepcloth.errors.EXIT_CODES``). ``--debug`` shows tracebacks.
+Heavy libraries (torch, open3d, warp) are imported only by the commands that need them.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+
+from deepcloth import __version__
+from deepcloth.errors import EXIT_CODES, DeepclothError
+
+console = Console(stderr=True)
+out_console = Console()
+log = logging.getLogger("deepcloth")
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    rich_markup_mode="rich",
+    help="deepcloth: a 3D scan of a clothed person → editable, animated garments.\n\n"
+    "Exit codes: " + "; ".join(f"{k} {v}" for k, v in EXIT_CODES.items()) + ".",
+)
+
+
+class _State:
+    debug = False
+    quiet = False
+
+
+STATE = _State()
+
+
+@app.callback()
+def _global(
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors."),
+    quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bars or info messages."),
+    version: bool = typer.Option(False, "--version", help="Print the version and exit."),
+) -> None:
+    STATE.debug = debug or bool(os.environ.get("DEEPCLOTH_DEBUG"))
+    STATE.quiet = quiet
+    if version:
+        out_console.print(f"deepcloth {__version__}")
+        raise typer.Exit(0)
+
+
+# --------------------------------------------------------------------------- logging, progress
+def setup_logging(run_dir: Path | None) -> Path | None:
+    from rich.logging import RichHandler
+
+    log.handlers.clear()
+    log.setLevel(logging.DEBUG)
+    log.propagate = False
+    h = RichHandler(console=console, show_path=False, show_time=False, markup=False)
+    h.setLevel(logging.WARNING if STATE.quiet else logging.INFO)
+    log.addHandler(h)
+    logfile = None
+    if run_dir is not None:
+        (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        logfile = run_dir / "logs" / f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
+        fh = logging.FileHandler(logfile)
+        fh.setLevel(logging.DEBUG)
+        fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+        log.addHandler(fh)
+    return logfile
+
+
+def progress_factory():
+    if STATE.quiet:
+        return None
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    @contextlib.contextmanager
+    def factory(description: str, total: int | None):
+        with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                      MofNCompleteColumn(), TimeElapsedColumn(), console=console,
+                      transient=True) as progress:
+            task = progress.add_task(description, total=total)
+            yield lambda n=1: progress.advance(task, n)
+
+    return factory
+
+
+def _body_sets(body: str | None, body_model: Path | None) -> list[str]:
+    sets = []
+    if body:
+        sets.append(f"body.model={body}")
+    if body_model:
+        sets.append(f"body.model_path={json.dumps(str(body_model.resolve()))}")
+    return sets
+
+
+def _print_results(results) -> None:
+    from rich.table import Table
+
+    if STATE.quiet:
+        return
+    t = Table(title="stages", show_lines=False)
+    for col in ("stage", "result", "wall s", "metrics"):
+        t.add_column(col)
+    for r in results:
+        metrics = ", ".join(f"{k}={_fmt(v)}" for k, v in list(r.metrics.items())[:6])
+        t.add_row(r.stage, r.outcome, f"{r.wall_s:.2f}", metrics)
+    console.print(t)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+# --------------------------------------------------------------------------- commands
+@app.command()
+def run(
+    scan: Path = typer.Argument(..., help="The scan: a mesh (.ply .obj .stl .off .glb), a point cloud (.ply .pcd .xyz) or a COLMAP workspace folder."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run folder (default results/<scan name>)."),
+    from_stage: Optional[str] = typer.Option(None, "--from", help="First stage to run (earlier ones must be done)."),
+    until: Optional[str] = typer.Option(None, "--until", help="Last stage to run."),
+    force: bool = typer.Option(False, "--force", help="Recompute the selected stages even if cached."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config file (any subset of the default config)."),
+    set_: List[str] = typer.Option([], "--set", help="Override one key: section.key=value (repeatable)."),
+    body: Optional[str] = typer.Option(None, "--body", help="Body model: anny (default), smpl or smplx."),
+    body_model: Optional[Path] = typer.Option(None, "--body-model", help="Model file for --body smpl/smplx (.npz)."),
+    lock_timeout: float = typer.Option(0.0, "--lock-timeout", help="Seconds to wait for a run folder another process is writing."),
+) -> None:
+    """Run the pipeline on a scan (every stage is cached in the run folder)."""
+    from deepcloth.pipeline import runner
+
+    run_dir = (out or Path("results") / _scan_name(scan)).resolve()
+    if not scan.exists():
+        from deepcloth.errors import MissingInputError
+
+        raise MissingInputError(f"scan {scan} does not exist.")
+    resolved = runner.resolve_config(None, config, [*set_, *_body_sets(body, body_model)], reuse_saved=False)
+    names = runner.select(from_stage, until)
+    info = runner.prepare_run_dir(run_dir, scan)
+    logfile = setup_logging(run_dir)
+    log.info("run folder %s (scan %s)", run_dir, info.scan)
+    results = runner.run_stages(run_dir, names, resolved, force=force,
+                                progress_factory=progress_factory(), lock_timeout=lock_timeout)
+    _print_results(results)
+    if not STATE.quiet:
+        console.print(f"results in {run_dir}  (log {logfile})")
+
+
+def _scan_name(scan: Path) -> str:
+    name = scan.name if scan.is_dir() else scan.stem
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name) or "scan"
+
+
+@app.command()
+def stage(
+    name: str = typer.Argument(..., help="Stage to run (cleanup, align, segment, ...)."),
+    run_dir: Path = typer.Option(..., "--run", help="Run folder."),
+    scan: Optional[Path] = typer.Option(None, "--scan", help="The scan (needed the first time, when the run folder is new)."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config file; default: the run folder's saved config."),
+    set_: List[str] = typer.Option([], "--set", help="Override one key: section.key=value (repeatable)."),
+    force: bool = typer.Option(False, "--force", help="Recompute even if cached."),
+    lock_timeout: float = typer.Option(600.0, "--lock-timeout", help="Seconds to wait for a run folder another process is writing."),
+) -> None:
+    """Run one stage in a run folder (for debugging, and what the Snakefile calls)."""
+    from deepcloth.pipeline import registry, runner
+
+    registry.get(name)
+    run_dir = run_dir.resolve()
+    resolved = runner.resolve_config(run_dir, config, set_, reuse_saved=True)
+    runner.prepare_run_dir(run_dir, scan)
+    setup_logging(run_dir)
+    results = runner.run_stages(run_dir, [name], resolved, force=force,
+                                progress_factory=progress_factory(), lock_timeout=lock_timeout)
+    _print_results(results)
+
+
+@app.command()
+def status(
+    run_dir: Path = typer.Argument(..., help="Run folder."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Compare against this config instead of the saved one."),
+    set_: List[str] = typer.Option([], "--set", help="Compare against the saved config with this override."),
+) -> None:
+    """Per stage: done / stale / missing, cache key, wall time, metrics."""
+    from deepcloth.pipeline import runner
+
+    run_dir = run_dir.resolve()
+    resolved = runner.resolve_config(run_dir, config, set_, reuse_saved=True)
+    rows = runner.status(run_dir, resolved)
+    if as_json:
+        out_console.print_json(json.dumps([r.__dict__ for r in rows]))
+        return
+    from rich.table import Table
+
+    t = Table(title=f"status of {run_dir}")
+    for col in ("stage", "state", "key", "wall s", "metrics"):
+        t.add_column(col)
+    colour = {"done": "green", "stale": "yellow", "missing": "red"}
+    for r in rows:
+        metrics = ", ".join(f"{k}={_fmt(v)}" for k, v in list(r.metrics.items())[:6])
+        t.add_row(r.stage, f"[{colour[r.state]}]{r.state}[/]", r.key[:12],
+                  "" if r.wall_s is None else f"{r.wall_s:.2f}", metrics)
+    out_console.print(t)
+
+
+@app.command()
+def show(
+    run_dir: Path = typer.Argument(..., help="Run folder."),
+    stage_name: str = typer.Option(..., "--stage", "-s", help="Stage whose artefacts to picture."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="PNG to write (default <run>/<stage>/show.png)."),
+) -> None:
+    """Write a PNG preview of a stage's artefacts."""
+    from deepcloth.pipeline import registry, store
+    from deepcloth.render.preview import preview_stage
+
+    mod = registry.get(stage_name)
+    run_dir = run_dir.resolve()
+    stage_dir = run_dir / stage_name
+    if store.read_entry(stage_dir, stage_name, mod.OUTPUTS) is None:
+        from deepcloth.errors import MissingInputError
+
+        raise MissingInputError(f"stage {stage_name} has no valid results in {run_dir}; run it first.")
+    path = preview_stage(mod, stage_dir, out or (run_dir / f"show-{stage_name}.png"))
+    out_console.print(str(path))
+
+
+@app.command()
+def config(
+    defaults: bool = typer.Option(True, "--defaults/--resolved", help="Print the documented defaults, or the resolved config."),
+    config_file: Optional[Path] = typer.Option(None, "--config", "-c", help="Config file to resolve."),
+    set_: List[str] = typer.Option([], "--set", help="Override one key: section.key=value."),
+) -> None:
+    """Print the configuration: every key with its meaning, or the resolved values."""
+    from deepcloth.pipeline import config as cfgmod
+    from deepcloth.pipeline import registry
+
+    if defaults and config_file is None and not set_:
+        typer.echo(cfgmod.render_default_yaml(registry.section_classes()), nl=False)
+        return
+    import yaml
+
+    resolved = cfgmod.resolve(registry.section_classes(), config_file, set_)
+    typer.echo(yaml.safe_dump(cfgmod.to_plain(resolved), sort_keys=False), nl=False)
+
+
+@app.command()
+def doctor() -> None:
+    """Check dependencies, the renderer and the body model."""
+    from deepcloth.doctor import run_checks
+
+    ok = run_checks(out_console)
+    if not ok:
+        raise typer.Exit(70)
+
+
+body_app = typer.Typer(help="Body-model utilities.", no_args_is_help=True)
+app.add_typer(body_app, name="body")
+
+
+@body_app.command("convert")
+def body_convert(
+    src: Path = typer.Argument(..., help="Your SMPL/SMPL-X .pkl model file (it is unpickled: use only a file you trust)."),
+    dst: Path = typer.Argument(..., help="The .npz to write (loadable without pickle)."),
+) -> None:
+    """Convert a licensed SMPL/SMPL-X .pkl into a pickle-free .npz."""
+    from deepcloth.body.smpl import convert_pkl_to_npz
+
+    convert_pkl_to_npz(src, dst)
+    out_console.print(str(dst))
+
+
+def _register_optional() -> None:
+    """Sub-apps that live in deepcloth/commands/ (motion, synth)."""
+    import importlib
+
+    for mod_name, name, help_text in (
+        ("deepcloth.commands.synth", "synth", "Make training data and virtual scans."),
+        ("deepcloth.commands.motion", "motion", "Import, retarget and preview motions."),
+    ):
+        try:
+            mod = importlib.import_module(mod_name)
+        except ModuleNotFoundError as e:
+            if e.name != mod_name:
+                raise
+            continue
+        sub = mod.app
+        if name == "synth":
+            try:
+                scans_mod = importlib.import_module("deepcloth.commands.scans")
+                sub.command("scans")(scans_mod.scans)
+            except ModuleNotFoundError as e:
+                if e.name != "deepcloth.commands.scans":
+                    raise
+        app.add_typer(sub, name=name, help=help_text)
+
+
+_register_optional()
+
+
+# --------------------------------------------------------------------------- entry point
+def main(argv: list[str] | None = None) -> int:
+    import click
+
+    try:
+        rc = app(args=argv, prog_name="deepcloth", standalone_mode=False)
+        return int(rc or 0)
+    except DeepclothError as e:
+        if STATE.debug:
+            traceback.print_exc()
+        console.print(f"[bold red]error:[/] {e}", markup=True, highlight=False)
+        return e.exit_code
+    except click.exceptions.Exit as e:
+        return int(e.exit_code or 0)
+    except click.exceptions.Abort:
+        console.print("aborted.")
+        return 130
+    except click.ClickException as e:
+        console.print(f"[bold red]error:[/] {e.format_message()}", highlight=False)
+        return 64
+    except KeyboardInterrupt:
+        console.print("interrupted.")
+        return 130
+    except Exception as e:  # noqa: BLE001 - the last line of defence: one sentence, code 70
+        if STATE.debug:
+            traceback.print_exc()
+        console.print(f"[bold red]internal error:[/] {type(e).__name__}: {e} (rerun with --debug for the traceback)",
+                      highlight=False)
+        return 70
+
+
+def entry() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,46 @@
+# deepcloth default configuration: every key, its default and what it means.
+# Override with --config FILE (same layout, any subset) or --set section.key=value.
+
+body:
+  # Body model: "anny" (default, ships with deepcloth), "smpl" or "smplx" (needs model_path).
+  model: anny
+  # SMPL / SMPL-X model file (.npz, converted once with `deepcloth body convert` from a .pkl).
+  model_path: ''
+  # "neutral", "female" or "male": Anny's default gender phenotype (0.5, 1.0, 0.0); for SMPL the
+  # gender of the supplied file (informational, the file decides).
+  gender: neutral
+  # Anny skeleton: "default" (Anny's own rig) or "cmu_mb" (CMU-like bone names, for BVH motions).
+  rig: default
+  # SMPL / SMPL-X only: UV atlas file (.npz with `vt`, `ft`, or an .obj with vt/f) for the body UV
+  # layout.
+  uv_path: ''
+  # Zero pose = T-pose (arms horizontal along ±X); false keeps the model's own rest pose (Anny's
+  # A-pose).
+  tpose: true
+  # SMPL / SMPL-X only: how many shape coefficients (betas) to use.
+  num_betas: 10
+
+cleanup:
+  # Units of the scan file; auto picks the unit that makes the person 0.5-2.5 m tall.
+  units: auto
+  # Up axis of the scan file; auto detects it from the body's shape (feet wider than the head).
+  up: auto
+  # Decimate meshes with more faces than this (quadric edge collapse); 0 keeps every face.
+  target_faces: 200000
+  # Vertices closer than this (millimetres) are merged into one.
+  merge_distance_mm: 0.1
+  # Floating pieces whose surface area is below this fraction of the largest piece are removed.
+  min_component_fraction: 0.01
+  # Point clouds: neighbours used by statistical outlier removal (0 disables it).
+  outlier_nb_neighbors: 20
+  # Point clouds: points farther than this many standard deviations of the mean neighbour distance
+  # are outliers.
+  outlier_std_ratio: 2.0
+  # Point clouds without normals: neighbours used to estimate and orient normals.
+  normal_neighbors: 30
+  # Point clouds: octree depth of the Poisson reconstruction (9 resolves about 4 mm on a person).
+  poisson_depth: 9
+  # Point clouds: Poisson vertices below this quantile of the sample density are trimmed away.
+  poisson_density_quantile: 0.02
+  # Point clouds with more points are evenly thinned to about this many before reconstruction.
+  max_points: 300000
