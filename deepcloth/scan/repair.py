@@ -281,6 +281,76 @@ def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # point clouds
 
+ORIENT_POINTS = 20_000
+"""Normal orientation runs on at most this many points; the others take the sign of their nearest
+oriented neighbour."""
+
+
+def _viewpoints(pts: np.ndarray) -> np.ndarray:
+    """Virtual scanner positions around a standing person (pipeline frame, Z up): 12 azimuths at
+    three heights on a cylinder of twice the body's horizontal size, plus one above and one below."""
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    centre = (lo + hi) / 2
+    height = max(hi[2] - lo[2], 1e-6)
+    radius = 2.0 * max(hi[0] - lo[0], hi[1] - lo[1], 0.5 * height)
+    out = []
+    for z in (lo[2] + 0.15 * height, lo[2] + 0.55 * height, hi[2] + 0.25 * height):
+        for a in np.linspace(0, 2 * np.pi, 12, endpoint=False):
+            out.append([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a), z])
+    out.append([centre[0], centre[1], hi[2] + 1.5 * height])
+    out.append([centre[0], centre[1], lo[2] - 1.5 * height])
+    return np.asarray(out)
+
+
+def _oriented_normals(pcd, normal_neighbors: int) -> np.ndarray:
+    """Outward signs for estimated (unsigned) normals, by visibility from virtual viewpoints: a
+    point seen from a viewpoint (open3d hidden point removal) has its outward side facing it.
+    Points no viewpoint sees take the sign of their nearest seen neighbour."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(pcd.points)
+    nrm = np.asarray(pcd.normals).copy()
+    n = len(pts)
+    idx = np.linspace(0, n - 1, ORIENT_POINTS).astype(np.int64) if n > ORIENT_POINTS else np.arange(n)
+    sub_p, sub_n = pts[idx], nrm[idx]
+    sub = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub_p))
+    diameter = float(np.linalg.norm(sub_p.max(axis=0) - sub_p.min(axis=0)))
+    votes = np.zeros(len(idx))
+    for cam in _viewpoints(sub_p):
+        try:
+            _, seen = sub.hidden_point_removal(cam, diameter * 100.0)
+        except RuntimeError:
+            continue  # degenerate hull from this viewpoint
+        seen = np.asarray(seen, dtype=np.int64)
+        if not len(seen):
+            continue
+        to_cam = cam - sub_p[seen]
+        to_cam /= np.linalg.norm(to_cam, axis=1, keepdims=True)
+        votes[seen] += np.einsum("ij,ij->i", sub_n[seen], to_cam)
+    voted = np.abs(votes) > 1e-9
+    if not voted.any():
+        # no viewpoint saw anything usable: fall back to pointing away from the vertical axis
+        axis_xy = np.median(sub_p[:, :2], axis=0)
+        votes = np.einsum("ij,ij->i", sub_n[:, :2], sub_p[:, :2] - axis_xy)
+        voted = np.ones(len(idx), bool)
+    sign = np.sign(votes)
+    if not voted.all():
+        _, near = cKDTree(sub_p[voted]).query(sub_p[~voted], k=1)
+        sign[~voted] = sign[voted][near]
+    sub_n = sub_n * sign[:, None]
+    # two passes of neighbourhood agreement fix isolated wrong votes (armpits, crotch)
+    _, knn = cKDTree(sub_p).query(sub_p, k=min(11, len(sub_p)))
+    for _ in range(2):
+        agree = np.einsum("ij,ij->i", sub_n, sub_n[knn[:, 1:]].sum(axis=1))
+        sub_n[agree < 0] *= -1
+    if n > len(idx):
+        _, nearest = cKDTree(sub_p).query(pts, k=1)
+        flip = np.einsum("ij,ij->i", nrm, sub_n[nearest]) < 0
+        nrm[flip] *= -1
+        return nrm
+    return sub_n
+
 
 def reconstruct_points(points: np.ndarray, normals: np.ndarray | None, colors: np.ndarray | None,
                        steps: dict | None = None, *, outlier_nb_neighbors: int = 20, outlier_std_ratio: float = 2.0,
@@ -314,16 +384,7 @@ def reconstruct_points(points: np.ndarray, normals: np.ndarray | None, colors: n
         np.linalg.norm(np.asarray(pcd.normals), axis=1) < 1e-6).any()
     if estimated:
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=int(normal_neighbors)))
-        try:
-            pcd.orient_normals_consistent_tangent_plane(min(int(normal_neighbors), 15))
-        except RuntimeError:
-            pass  # falls back to the radial orientation below
-        nrm = np.asarray(pcd.normals)
-        # global sign: a person's surface normals point away from the body's vertical axis
-        axis_xy = np.median(pts[:, :2], axis=0)
-        radial = np.concatenate([pts[:, :2] - axis_xy, np.zeros((len(pts), 1))], axis=1)
-        if np.einsum("ij,ij->i", nrm, radial).sum() < 0:
-            pcd.normals = o3d.utility.Vector3dVector(-nrm)
+        pcd.normals = o3d.utility.Vector3dVector(_oriented_normals(pcd, normal_neighbors))
     else:
         pcd.normalize_normals()
     steps["normals_estimate"] = {"estimated": bool(estimated), "seconds": round(time.perf_counter() - t, 4)}

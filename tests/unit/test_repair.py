@@ -127,8 +127,11 @@ def test_point_cloud_reconstruction_with_outliers_and_no_normals(person):
     # the reconstruction lies on the person: mean distance of its vertices to the true surface
     _, dist, _ = trimesh.proximity.closest_point(person, rec.vertices[::10])
     assert np.median(dist) < 0.01
-    # and it is not inside out (outward normals give a positive volume for the closed part)
-    assert rec.volume > 0
+    # and it is not inside out anywhere: face normals agree with the true surface's
+    centres = rec.triangles_center[::10]
+    _, _, tri = trimesh.proximity.closest_point(person, centres)
+    agree = np.einsum("ij,ij->i", rec.face_normals[::10], person.face_normals[tri]) > 0
+    assert agree.mean() > 0.97
 
 
 def test_too_few_points_refused():
