@@ -1,0 +1,568 @@
+"""Virtual scanner: dress a body, look at it with depth cameras, fuse, reconstruct — with the truth.
+
+Everything the scan front end (``align``, ``segment``) is measured against comes from here. A scene
+is a list of labelled :class:`Part` meshes (the body, each garment, shoes, hair) in the pipeline
+frame (metres, Z up). :func:`scan_parts` casts rays from a ring of virtual depth cameras
+(open3d ``RaycastingScene``: a perfect pinhole depth camera), keeps the first hit per pixel, drops
+grazing hits as a real sensor does, adds depth noise along the ray and so leaves the holes a real
+scanner leaves (armpits, crotch, under the chin, soles). :func:`reconstruct` turns the fused,
+oriented point cloud into one watertight surface by screened Poisson reconstruction and trims the
+low-density hallucinated parts; :func:`virtual_scan` transfers the per-point part labels onto the
+reconstructed vertices, which is the ground-truth segmentation.
+
+Garments (:func:`dress_body`) are built on the body itself: an offset shell over a selection of
+body vertices (T-shirt, long sleeves, tank top, pants, shorts, shoes, hair cap) or a swept hull
+around hips and legs (skirt, the lower half of a dress). They follow any shape and pose because
+they are made after posing.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from deepcloth.body.base import REGIONS, vertex_normals
+from deepcloth.errors import InputError, StorageError
+
+LABELS: tuple[str, ...] = ("skin", "upper", "lower", "skirt", "shoes", "hair")
+"""Segmentation classes, shared with ``deepcloth.garment.segment``: skin (and the bare head), upper
+garment, lower garment (pants, shorts), skirt or dress, shoes, hair."""
+
+_R = {name: i for i, name in enumerate(REGIONS)}
+
+
+@dataclass
+class Part:
+    """One labelled surface of a scene."""
+
+    name: str
+    label: int
+    """Index into ``LABELS``."""
+    vertices: np.ndarray
+    faces: np.ndarray
+
+
+@dataclass(frozen=True)
+class Outfit:
+    """A procedural outfit: which pieces, how loose."""
+
+    name: str
+    upper: str | None = "tshirt"
+    """'tshirt', 'longsleeve', 'tank' or None."""
+    lower: str | None = "pants"
+    """'pants', 'shorts' or None."""
+    skirt: str | None = None
+    """'skirt', 'dress' (a sleeveless top and a skirt, both labelled skirt) or None."""
+    shoes: bool = True
+    hair: bool = True
+    looseness: float = 0.015
+    """Extra offset (m) that garments gain away from the body, on top of a 6 mm base."""
+
+
+OUTFITS: dict[str, Outfit] = {
+    o.name: o
+    for o in (
+        Outfit("tshirt_pants", "tshirt", "pants"),
+        Outfit("longsleeve_shorts", "longsleeve", "shorts", looseness=0.01),
+        Outfit("tank_skirt", "tank", None, "skirt", hair=True, looseness=0.012),
+        Outfit("dress", None, None, "dress", shoes=True, hair=True),
+        Outfit("loose_tshirt_shorts", "tshirt", "shorts", looseness=0.03, hair=False),
+    )
+}
+
+
+@dataclass(frozen=True)
+class ScanConfig:
+    """How the virtual scanner looks at a scene."""
+
+    cameras_per_ring: int = 8
+    """Cameras on each horizontal ring around the person."""
+    ring_heights: tuple[float, ...] = (0.25, 0.6, 1.0)
+    """Camera heights as fractions of the scene height."""
+    distance: float = 2.2
+    """Camera distance from the vertical axis of the scene (m)."""
+    resolution: tuple[int, int] = (120, 200)
+    """Depth image width, height (pixels)."""
+    fov_deg: float = 60.0
+    """Vertical field of view."""
+    noise_mm: float = 1.5
+    """Standard deviation of the depth noise along each ray."""
+    grazing_cos: float = 0.2
+    """Hits whose surface normal is closer than this cosine to perpendicular to the ray are lost."""
+    dropout: float = 0.01
+    """Fraction of valid pixels dropped at random."""
+    poisson_depth: int = 8
+    """Octree depth of the screened Poisson reconstruction."""
+    trim_quantile: float = 0.03
+    """Poisson vertices of the lowest-density quantile are removed (hallucinated surface)."""
+
+
+# ------------------------------------------------------------------------------------------------
+# Dressing
+
+
+def _smooth_field(points: np.ndarray, rng: np.random.Generator, scale: float = 0.15) -> np.ndarray:
+    """A smooth random field in [0, 1] over 3-D points (sum of a few random plane waves)."""
+    f = np.zeros(len(points))
+    for _ in range(4):
+        k = rng.normal(size=3)
+        k *= (2 * np.pi / scale) / np.linalg.norm(k) * rng.uniform(0.5, 1.0)
+        f += np.sin(points @ k + rng.uniform(0, 2 * np.pi))
+    return 0.5 + f / 8.0
+
+
+def _along(rest: np.ndarray, sel: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Normalised coordinate in [0, 1] of ``rest[sel]`` along ``axis``: 0 nearest the body centre."""
+    t = rest[sel] @ axis
+    return (t - t.min()) / max(t.max() - t.min(), 1e-9)
+
+
+def _selections(rest: np.ndarray, regions: np.ndarray) -> dict[str, np.ndarray]:
+    """Boolean vertex masks of the garment pieces, from the rest pose and the body regions."""
+    reg = regions
+    z = rest[:, 2]
+    torso = reg == _R["torso"]
+    tz = z[torso]
+    waist = tz.min() + 0.36 * (tz.max() - tz.min())
+    hip = tz.min() + 0.12 * (tz.max() - tz.min())
+    masks: dict[str, np.ndarray] = {}
+    lat = np.abs(rest[:, 0])
+
+    def frac(region: str, key: np.ndarray) -> np.ndarray:
+        out = np.full(len(rest), np.nan)
+        m = reg == _R[region]
+        k = key[m]
+        out[m] = (k - k.min()) / max(k.max() - k.min(), 1e-9)
+        return out
+
+    up_arm = frac("upper_arm", lat)
+    fore = frac("forearm", lat)
+    thigh_down = frac("thigh", -z)
+    shin_down = frac("shin", -z)
+    upper_torso = torso & (z >= waist)
+    masks["tshirt"] = upper_torso | (up_arm < 0.65)
+    masks["longsleeve"] = upper_torso | (up_arm <= 1.0) | (fore < 0.85)
+    masks["tank"] = upper_torso & ~(frac("torso", z) > 0.93)
+    lower_torso = torso & (z < waist)
+    masks["pants"] = lower_torso | (thigh_down <= 1.0) | (shin_down < 0.88)
+    masks["shorts"] = lower_torso | (thigh_down < 0.55)
+    masks["shoes"] = (reg == _R["foot"]) | (shin_down > 0.93)
+    head = reg == _R["head_neck"]
+    hz = z[head]
+    head_top = hz.max()
+    head_h = head_top - hz.min()
+    # hair: the upper back of the head and the crown, not the face (the body faces -Y)
+    crown = head & (z > head_top - 0.28 * head_h)
+    back = head & (z > head_top - 0.55 * head_h) & (rest[:, 1] > np.median(rest[head, 1]) + 0.01)
+    masks["hair"] = crown | back
+    masks["_waist"] = np.array([waist])
+    masks["_hip"] = np.array([hip])
+    return masks
+
+
+def _offset_part(name, label, mask, posed, normals, faces, offset) -> Part:
+    fmask = mask[faces].all(axis=1)
+    sub = faces[fmask]
+    used = np.unique(sub)
+    remap = -np.ones(len(posed), dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    verts = posed[used] + normals[used] * offset[used, None]
+    return Part(name, label, verts, remap[sub])
+
+
+def _skirt_hull(posed: np.ndarray, regions: np.ndarray, top_z: float, bottom_z: float,
+                margin: float, flare: float, n_theta: int = 48, n_z: int = 24) -> Part:
+    """A closed-around, open-ended tube enclosing hips and legs between two heights (a skirt)."""
+    legs = np.isin(regions, [_R["torso"], _R["thigh"], _R["shin"]])
+    pts = posed[legs]
+    band = (pts[:, 2] < top_z + 0.03) & (pts[:, 2] > bottom_z - 0.05)
+    pts = pts[band]
+    centre = np.median(pts[:, :2], axis=0)
+    theta = np.linspace(0, 2 * np.pi, n_theta, endpoint=False)
+    zs = np.linspace(top_z, bottom_z, n_z)
+    ang = np.arctan2(pts[:, 1] - centre[1], pts[:, 0] - centre[0]) % (2 * np.pi)
+    rad = np.linalg.norm(pts[:, :2] - centre, axis=1)
+    r = np.zeros((n_z, n_theta))
+    sector = np.floor(ang / (2 * np.pi) * n_theta).astype(int) % n_theta
+    for i, zc in enumerate(zs):
+        near = np.abs(pts[:, 2] - zc) < 0.04
+        for s in range(n_theta):
+            sel = near & (np.abs((sector - s + n_theta // 2) % n_theta - n_theta // 2) <= 1)
+            r[i, s] = rad[sel].max() if sel.any() else 0.0
+    r = np.maximum.accumulate(r, axis=0)  # A-line: never narrower lower down
+    r = (r + np.roll(r, 1, 1) + np.roll(r, -1, 1)) / 3.0
+    r += margin + flare * np.linspace(0, 1, n_z)[:, None] ** 1.5
+    x = centre[0] + r * np.cos(theta)[None]
+    y = centre[1] + r * np.sin(theta)[None]
+    verts = np.stack([x, y, np.repeat(zs[:, None], n_theta, 1)], -1).reshape(-1, 3)
+    faces = []
+    for i in range(n_z - 1):
+        for s in range(n_theta):
+            a, b = i * n_theta + s, i * n_theta + (s + 1) % n_theta
+            c, d = a + n_theta, b + n_theta
+            faces += [(a, c, b), (b, c, d)]
+    return Part("skirt", LABELS.index("skirt"), verts, np.asarray(faces, dtype=np.int64))
+
+
+def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: np.ndarray,
+               outfit: Outfit, rng: np.random.Generator) -> list[Part]:
+    """The body and its garments as labelled parts. ``posed``/``rest``: (V, 3) posed and rest-pose
+    vertices of the same body; ``regions``: (V,) index into ``REGIONS``."""
+    posed = np.asarray(posed, np.float64)
+    normals = vertex_normals(posed, faces)
+    masks = _selections(rest, regions)
+    field_ = _smooth_field(rest, rng)
+    base = 0.006
+    parts = [Part("body", LABELS.index("skin"), posed, np.asarray(faces, np.int64))]
+    waist_rest = masks["_waist"][0]
+    hem = np.clip((waist_rest + 0.25 - rest[:, 2]) / 0.25, 0, 1)  # looser towards a top's hem
+
+    if outfit.upper:
+        off = base + outfit.looseness * (0.6 * field_ + 0.8 * hem) + 0.004
+        parts.append(_offset_part(outfit.upper, LABELS.index("upper"), masks[outfit.upper],
+                                  posed, normals, faces, off))
+    if outfit.lower:
+        off = base + outfit.looseness * 0.6 * field_
+        parts.append(_offset_part(outfit.lower, LABELS.index("lower"), masks[outfit.lower],
+                                  posed, normals, faces, off))
+    if outfit.skirt:
+        lab = LABELS.index("skirt")
+        if outfit.skirt == "dress":
+            off = base + outfit.looseness * (0.6 * field_ + 0.8 * hem)
+            parts.append(_offset_part("dress_top", lab, masks["tank"], posed, normals, faces, off))
+        waist_idx = np.flatnonzero((regions == _R["torso"]) & (np.abs(rest[:, 2] - waist_rest) < 0.015))
+        top_z = float(posed[waist_idx, 2].mean()) if len(waist_idx) else float(posed[:, 2].mean())
+        knee = np.flatnonzero(regions == _R["shin"])
+        knee_z = float(posed[knee, 2].max()) if len(knee) else top_z - 0.5
+        length = rng.uniform(0.75, 1.05) * (top_z - knee_z)
+        parts.append(_skirt_hull(posed, regions, top_z, top_z - length, margin=base + 0.004,
+                                 flare=rng.uniform(0.02, 0.08)))
+    if outfit.shoes:
+        off = np.full(len(posed), 0.008)
+        sole = masks["shoes"] & (normals[:, 2] < -0.5)
+        off[sole] = 0.018
+        parts.append(_offset_part("shoes", LABELS.index("shoes"), masks["shoes"], posed, normals,
+                                  faces, off))
+    if outfit.hair:
+        off = 0.012 + 0.01 * field_
+        parts.append(_offset_part("hair", LABELS.index("hair"), masks["hair"], posed, normals, faces,
+                                  off))
+    return parts
+
+
+# ------------------------------------------------------------------------------------------------
+# Scanning
+
+
+def _cameras(center: np.ndarray, height: float, cfg: ScanConfig, rng: np.random.Generator):
+    """(eye, target) pairs on rings around the vertical axis through ``center``."""
+    cams = []
+    for k, h in enumerate(cfg.ring_heights):
+        phase = rng.uniform(0, 2 * np.pi)
+        for i in range(cfg.cameras_per_ring):
+            a = phase + 2 * np.pi * i / cfg.cameras_per_ring
+            eye = np.array([center[0] + cfg.distance * np.cos(a), center[1] + cfg.distance * np.sin(a),
+                            h * height])
+            target = np.array([center[0], center[1], np.clip(h * height, 0.3 * height, 0.7 * height)])
+            cams.append((eye, target))
+    return cams
+
+
+def _rays(eye: np.ndarray, target: np.ndarray, cfg: ScanConfig) -> np.ndarray:
+    w, h = cfg.resolution
+    fwd = target - eye
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    f = 0.5 * h / np.tan(np.radians(cfg.fov_deg) / 2)
+    u, v = np.meshgrid(np.arange(w) - (w - 1) / 2, np.arange(h) - (h - 1) / 2)
+    d = fwd[None, None] * f + right[None, None] * u[..., None] - up[None, None] * v[..., None]
+    d = d.reshape(-1, 3)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.concatenate([np.broadcast_to(eye, d.shape), d], axis=1)
+
+
+def scan_parts(parts: list[Part], cfg: ScanConfig, rng: np.random.Generator):
+    """Depth images of the scene from every camera, back-projected and fused.
+
+    Returns ``points`` (N, 3), ``normals`` (N, 3) facing the camera that saw each point (estimated
+    from the points themselves, as a real pipeline must), and ``labels`` (N,) of the part hit."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    gid_label = {}
+    for p in parts:
+        m = o3d.t.geometry.TriangleMesh()
+        m.vertex.positions = o3d.core.Tensor(p.vertices.astype(np.float32))
+        m.triangle.indices = o3d.core.Tensor(p.faces.astype(np.int32))
+        gid_label[scene.add_triangles(m)] = p.label
+    allv = np.concatenate([p.vertices for p in parts])
+    center = 0.5 * (allv.min(0) + allv.max(0))
+    height = float(allv[:, 2].max() - allv[:, 2].min())
+    pts, lab, eyes = [], [], []
+    lut = np.full(max(gid_label) + 2, -1, dtype=np.int64)
+    for g, l in gid_label.items():
+        lut[g] = l
+    for eye, target in _cameras(center, height, cfg, rng):
+        rays = _rays(eye, target, cfg)
+        ans = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+        t = ans["t_hit"].numpy().astype(np.float64)
+        n = ans["primitive_normals"].numpy().astype(np.float64)
+        gid = ans["geometry_ids"].numpy().astype(np.int64)
+        ok = np.isfinite(t)
+        cosang = np.abs(np.einsum("ij,ij->i", n, rays[:, 3:]))
+        ok &= cosang > cfg.grazing_cos
+        ok &= rng.random(len(t)) > cfg.dropout
+        tt = t[ok] + rng.normal(0, cfg.noise_mm / 1000.0, ok.sum())
+        pts.append(rays[ok, :3] + rays[ok, 3:] * tt[:, None])
+        lab.append(lut[np.clip(gid[ok], 0, len(lut) - 1)])
+        eyes.append(np.broadcast_to(eye, (ok.sum(), 3)))
+    points = np.concatenate(pts)
+    labels = np.concatenate(lab)
+    eye = np.concatenate(eyes)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.02, max_nn=20))
+    normals = np.asarray(pcd.normals)
+    flip = np.einsum("ij,ij->i", normals, eye - points) < 0
+    normals[flip] *= -1
+    return points, normals, labels
+
+
+def reconstruct(points: np.ndarray, normals: np.ndarray, depth: int = 8,
+                trim_quantile: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+    """Screened Poisson surface of an oriented point cloud; low-density vertices trimmed and only
+    the largest connected piece kept. Returns (vertices, faces)."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.normals = o3d.utility.Vector3dVector(normals)
+    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth)
+    dens = np.asarray(dens)
+    mesh.remove_vertices_by_mask(dens < np.quantile(dens, trim_quantile))
+    tri, counts, _ = mesh.cluster_connected_triangles()
+    tri, counts = np.asarray(tri), np.asarray(counts)
+    if len(counts):
+        mesh.remove_triangles_by_mask(tri != counts.argmax())
+        mesh.remove_unreferenced_vertices()
+    v = np.asarray(mesh.vertices).astype(np.float64)
+    f = np.asarray(mesh.triangles).astype(np.int64)
+    if len(f) == 0:
+        raise InputError("Poisson reconstruction of the virtual scan produced no surface.")
+    return v, f
+
+
+@dataclass
+class VirtualScan:
+    """A reconstructed scan and its truth."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    labels: np.ndarray
+    """(V,) index into ``LABELS`` of the part each scan vertex came from."""
+    parts: list[Part]
+    truth: dict = field(default_factory=dict)
+    """Body parameters and truth arrays (``body_vertices``, ``joints``), JSON-able except arrays."""
+
+
+def virtual_scan(parts: list[Part], cfg: ScanConfig = ScanConfig(), seed: int = 0,
+                 truth: dict | None = None) -> VirtualScan:
+    """Scan a scene of labelled parts into a fused, noisy, holed, reconstructed mesh with labels."""
+    rng = np.random.default_rng(seed)
+    points, normals, labels = scan_parts(parts, cfg, rng)
+    if len(points) < 1000:
+        raise InputError("the virtual cameras saw almost nothing of the scene.")
+    v, f = reconstruct(points, normals, cfg.poisson_depth, cfg.trim_quantile)
+    _, idx = cKDTree(points).query(v, k=5)
+    votes = labels[idx]
+    lab = np.array([np.bincount(r, minlength=len(LABELS)).argmax() for r in votes], dtype=np.int64)
+    return VirtualScan(v, f, lab, parts, dict(truth or {}))
+
+
+# ------------------------------------------------------------------------------------------------
+# Scenes
+
+
+def to_pipeline_frame(parts: list[Part], truth_points: dict[str, np.ndarray] | None = None,
+                      yaw: float = 0.0):
+    """Rotate a Z-up scene by ``yaw`` about Z, then put its lowest point at z=0 and centre it in XY
+    (the frame ``cleanup`` hands on). Applies the same motion to the arrays in ``truth_points``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    allv = np.concatenate([p.vertices for p in parts]) @ R.T
+    shift = np.array([-0.5 * (allv[:, 0].min() + allv[:, 0].max()),
+                      -0.5 * (allv[:, 1].min() + allv[:, 1].max()), -allv[:, 2].min()])
+    out = [Part(p.name, p.label, p.vertices @ R.T + shift, p.faces) for p in parts]
+    moved = {k: np.asarray(v) @ R.T + shift for k, v in (truth_points or {}).items()}
+    return out, moved, R, shift
+
+
+def anny_scene(body, shape: np.ndarray, pose: np.ndarray, outfit: Outfit, seed: int = 0,
+               yaw: float = 0.0):
+    """Pose ``body`` (a BodyModel), dress it in ``outfit`` and move it into the pipeline frame.
+
+    Returns (parts, truth) where truth holds the parameters and the truth body vertices and joints
+    in the scene frame."""
+    rng = np.random.default_rng(seed)
+    out = body.forward(pose=pose, shape=shape)
+    rest = body.tpose_vertices(shape)
+    parts = dress_body(out.vertices, body.faces, body.regions, rest, outfit, rng)
+    parts, moved, R, shift = to_pipeline_frame(
+        parts, {"body_vertices": out.vertices, "joints": out.joints}, yaw)
+    truth = {
+        "source": "anny",
+        "body": getattr(body, "name", "body"),
+        "outfit": outfit.name,
+        "shape": np.asarray(shape, float).tolist(),
+        "pose": np.asarray(pose, float).tolist(),
+        "yaw": float(yaw),
+        "frame_rotation": R.tolist(),
+        "frame_shift": shift.tolist(),
+        "body_vertices": moved["body_vertices"],
+        "joints": moved["joints"],
+    }
+    return parts, truth
+
+
+def load_obj_labelled(path: Path, labels_path: Path | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Read a plain OBJ (v/f lines only, polygons fanned into triangles) and optional per-vertex
+    labels, one integer a line ('#' lines ignored)."""
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise StorageError(f"cannot read {path}: {e.strerror}.") from e
+    verts, faces = [], []
+    for line in text.splitlines():
+        if line.startswith("v "):
+            verts.append([float(x) for x in line.split()[1:4]])
+        elif line.startswith("f "):
+            idx = [int(tok.split("/")[0]) for tok in line.split()[1:]]
+            idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
+            faces += [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
+    v = np.asarray(verts, np.float64)
+    f = np.asarray(faces, np.int64)
+    if len(v) == 0 or len(f) == 0 or not np.isfinite(v).all():
+        raise InputError(f"{path} holds no usable triangle mesh.")
+    lab = None
+    if labels_path is not None:
+        rows = [ln.strip() for ln in Path(labels_path).read_text().splitlines()]
+        lab = np.asarray([int(r) for r in rows if r and not r.startswith("#")], np.int64)
+        if len(lab) != len(v):
+            raise InputError(f"{labels_path} has {len(lab)} labels for {len(v)} vertices.")
+    return v, f, lab
+
+
+COMPOSITE_LABELS = {0: LABELS.index("skin"), 1: LABELS.index("upper"), 2: LABELS.index("shoes")}
+"""Composite labels (0 body, 1 outfit, 2 shoes) as ``LABELS``; the outfit is one mesh (top and
+bottom together), so evaluation on composites merges upper, lower and skirt into one class."""
+
+
+def composite_scene(obj_path: Path, labels_path: Path, yaw: float = 0.0):
+    """A shared composite (metres, Y up) as parts in the pipeline frame (Z up)."""
+    v, f, lab = load_obj_labelled(obj_path, labels_path)
+    v = v @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]]).T  # Y up -> Z up
+    parts = []
+    for raw, target in COMPOSITE_LABELS.items():
+        fm = (lab[f] == raw).all(axis=1)
+        if fm.any():
+            sub = f[fm]
+            used = np.unique(sub)
+            remap = -np.ones(len(v), np.int64)
+            remap[used] = np.arange(len(used))
+            name = {0: "body", 1: "outfit", 2: "shoes"}[raw]
+            parts.append(Part(name, target, v[used], remap[sub]))
+    parts, _, R, shift = to_pipeline_frame(parts, None, yaw)
+    return parts, {"source": "composite", "file": Path(obj_path).name, "yaw": float(yaw),
+                   "frame_rotation": R.tolist(), "frame_shift": shift.tolist()}
+
+
+def write_virtual_scan(scan: VirtualScan, folder: Path) -> dict[str, Path]:
+    """Write ``scan.ply``, ``labels.npy``, ``truth.json`` (+ ``truth.npz`` with the truth arrays)
+    and one ``part_<name>.ply`` per scene part into ``folder``."""
+    import trimesh
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    files = {"scan": folder / "scan.ply", "labels": folder / "labels.npy",
+             "truth": folder / "truth.json", "arrays": folder / "truth.npz"}
+    trimesh.Trimesh(scan.vertices, scan.faces, process=False).export(files["scan"])
+    np.save(files["labels"], scan.labels)
+    arrays = {k: np.asarray(v) for k, v in scan.truth.items() if isinstance(v, np.ndarray)}
+    meta = {k: v for k, v in scan.truth.items() if not isinstance(v, np.ndarray)}
+    meta["labels"] = list(LABELS)
+    meta["parts"] = []
+    for p in scan.parts:
+        pf = folder / f"part_{p.name}.ply"
+        trimesh.Trimesh(p.vertices, p.faces, process=False).export(pf)
+        meta["parts"].append({"name": p.name, "label": LABELS[p.label], "file": pf.name})
+    np.savez_compressed(files["arrays"], **arrays)
+    files["truth"].write_text(json.dumps(meta, indent=1))
+    return files
+
+
+def read_virtual_scan(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """(vertices, faces, labels, truth) of a folder written by :func:`write_virtual_scan`; the truth
+    dict carries the arrays of ``truth.npz`` too."""
+    import trimesh
+
+    folder = Path(folder)
+    m = trimesh.load(folder / "scan.ply", process=False, force="mesh")
+    truth = json.loads((folder / "truth.json").read_text())
+    with np.load(folder / "truth.npz", allow_pickle=False) as z:
+        truth.update({k: z[k] for k in z.files})
+    return (np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64),
+            np.load(folder / "labels.npy", allow_pickle=False), truth)
+
+
+def splat_views(layers: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]], size: int = 360,
+                views: tuple[float, ...] = (0.0, 90.0, 180.0)) -> np.ndarray:
+    """An RGB picture (H, W*len(views), 3) uint8 of coloured point sets seen orthographically from
+    the side at each yaw in ``views`` (degrees, 0 = looking along +Y at the front of a body facing
+    -Y). ``layers``: (points (N, 3), colours (N, 3) in [0, 1], normals (N, 3) or None); later layers
+    are drawn over earlier ones at equal depth. Points are splatted into a z-buffer (no GPU, no
+    display needed)."""
+    allp = np.concatenate([p for p, _, _ in layers])
+    lo, hi = allp.min(0), allp.max(0)
+    centre = 0.5 * (lo + hi)
+    extent = float(max(hi[2] - lo[2], np.linalg.norm(hi[:2] - lo[:2]))) * 1.05 + 1e-6
+    px = size / extent
+    tiles = []
+    for yaw in views:
+        a = np.radians(yaw)
+        right = np.array([np.cos(a), np.sin(a), 0.0])
+        view = np.array([-np.sin(a), np.cos(a), 0.0])  # direction the camera looks along
+        img = np.full((size, size, 3), 255, np.uint8)
+        zbuf = np.full((size, size), np.inf)
+        for layer, (p, c, n) in enumerate(layers):
+            q = p - centre
+            u = np.clip(((q @ right) * px + size / 2).astype(int), 0, size - 1)
+            v = np.clip((size / 2 - q[:, 2] * px).astype(int), 0, size - 1)
+            d = q @ view - 1e-3 * layer
+            shade = np.ones(len(p)) if n is None else 0.45 + 0.55 * np.abs(n @ view)
+            col = np.clip(c * shade[:, None], 0, 1)
+            order = np.argsort(-d)  # far first, near last wins
+            for du in (0, 1):
+                for dv in (0, 1):
+                    uu, vv = np.clip(u[order] + du, 0, size - 1), np.clip(v[order] + dv, 0, size - 1)
+                    dd = d[order]
+                    closer = dd <= zbuf[vv, uu] + 0.01
+                    img[vv[closer], uu[closer]] = (col[order][closer] * 255).astype(np.uint8)
+                    np.minimum.at(zbuf, (vv, uu), dd)
+        tiles.append(img)
+    return np.concatenate(tiles, axis=1)
+
+
+LABEL_COLOURS = np.array([[0.93, 0.75, 0.62], [0.20, 0.40, 0.90], [0.20, 0.65, 0.30],
+                          [0.85, 0.25, 0.60], [0.25, 0.25, 0.25], [0.55, 0.35, 0.10]])
+"""RGB in [0, 1] of each of ``LABELS`` in previews."""
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """Write an RGB uint8 image."""
+    import cv2
+
+    if not cv2.imwrite(str(path), np.ascontiguousarray(image[..., ::-1])):
+        raise StorageError(f"cannot write the picture {path}.")
