@@ -72,21 +72,23 @@ def clean(scan: Scan, *, units: str = "auto", up: str = "auto", target_faces: in
         "steps": {},
     }
     steps = report["steps"]
+    v, faces, normals_in, colors = scan.vertices, scan.faces, scan.normals, scan.colors
+    if scan.kind == "points":
+        with _step(progress, "removing outlier points"):
+            v, normals_in, colors = filter_points(v, normals_in, colors, steps, outlier_nb_neighbors=outlier_nb_neighbors,
+                                                  outlier_std_ratio=outlier_std_ratio, max_points=max_points)
     t = time.perf_counter()
     with _step(progress, "detecting units and up axis"):
-        frame = detect_frame(scan.vertices, scan.faces if scan.kind == "mesh" else None, units=units, up=up)
+        frame = detect_frame(v, faces if scan.kind == "mesh" else None, units=units, up=up)
     steps["frame"] = {"seconds": round(time.perf_counter() - t, 4)}
-    v = frame.apply(scan.vertices)
-    normals_in = frame.rotate_normals(scan.normals) if scan.normals is not None else None
-    colors = scan.colors
-    faces = scan.faces
+    v = frame.apply(v)
+    normals_in = frame.rotate_normals(normals_in) if normals_in is not None else None
     if scan.kind == "points":
         with _step(progress, "reconstructing a surface from points"):
+            # thinning and outlier removal are done: only normals and Poisson remain
             v, faces, colors = reconstruct_points(
-                v, normals_in, colors, steps, outlier_nb_neighbors=outlier_nb_neighbors,
-                outlier_std_ratio=outlier_std_ratio, normal_neighbors=normal_neighbors,
-                poisson_depth=poisson_depth, poisson_density_quantile=poisson_density_quantile,
-                max_points=max_points)
+                v, normals_in, colors, steps, normal_neighbors=normal_neighbors, poisson_depth=poisson_depth,
+                poisson_density_quantile=poisson_density_quantile, prefiltered=True)
     with _step(progress, "repairing the mesh"):
         v, faces, normals, colors = repair_mesh(
             v, faces, colors, steps, merge_distance=merge_distance_mm * 1e-3,
@@ -352,20 +354,17 @@ def _oriented_normals(pcd, normal_neighbors: int) -> np.ndarray:
     return sub_n
 
 
-def reconstruct_points(points: np.ndarray, normals: np.ndarray | None, colors: np.ndarray | None,
-                       steps: dict | None = None, *, outlier_nb_neighbors: int = 20, outlier_std_ratio: float = 2.0,
-                       normal_neighbors: int = 30, poisson_depth: int = 9, poisson_density_quantile: float = 0.02,
-                       max_points: int = 300_000) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Point cloud (meters, Z up) -> triangle mesh (vertices, faces, colours) with open3d."""
+def filter_points(points: np.ndarray, normals: np.ndarray | None, colors: np.ndarray | None,
+                  steps: dict | None = None, *, outlier_nb_neighbors: int = 20, outlier_std_ratio: float = 2.0,
+                  max_points: int = 300_000) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Even thinning to ``max_points`` and statistical outlier removal (open3d). Both are
+    scale-free, so this runs in the user's units, before the frame is detected (stray points
+    would otherwise distort the extents used for units and up axis)."""
     import open3d as o3d
 
     steps = {} if steps is None else steps
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, np.float64)))
-    if normals is not None:
-        pcd.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, np.float64))
-    if colors is not None:
-        pcd.colors = o3d.utility.Vector3dVector(np.ascontiguousarray(colors, np.float64))
+    pcd = _pcd(points, normals, colors)
     n0 = len(pcd.points)
     t = time.perf_counter()
     if n0 > max_points:
@@ -378,6 +377,37 @@ def reconstruct_points(points: np.ndarray, normals: np.ndarray | None, colors: n
     steps["outliers"] = {"points_removed": n1 - len(pcd.points), "seconds": round(time.perf_counter() - t, 4)}
     if len(pcd.points) < MIN_POINTS:
         raise InputError(f"The point cloud has only {len(pcd.points)} usable points; at least {MIN_POINTS} are needed.")
+    return (np.asarray(pcd.points).copy(), np.asarray(pcd.normals).copy() if pcd.has_normals() else None,
+            np.asarray(pcd.colors).copy() if pcd.has_colors() else None)
+
+
+def _pcd(points, normals, colors):
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, np.float64)))
+    if normals is not None:
+        pcd.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, np.float64))
+    if colors is not None:
+        pcd.colors = o3d.utility.Vector3dVector(np.ascontiguousarray(colors, np.float64))
+    return pcd
+
+
+def reconstruct_points(points: np.ndarray, normals: np.ndarray | None, colors: np.ndarray | None,
+                       steps: dict | None = None, *, outlier_nb_neighbors: int = 20, outlier_std_ratio: float = 2.0,
+                       normal_neighbors: int = 30, poisson_depth: int = 9, poisson_density_quantile: float = 0.02,
+                       max_points: int = 300_000, prefiltered: bool = False,
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Point cloud (meters, Z up) -> triangle mesh (vertices, faces, colours) with open3d:
+    :func:`filter_points` (skipped when ``prefiltered``), normals (estimated and oriented when
+    missing), screened Poisson, density trimming and a crop to the points' bounding box."""
+    import open3d as o3d
+
+    steps = {} if steps is None else steps
+    if not prefiltered:
+        points, normals, colors = filter_points(
+            points, normals, colors, steps, outlier_nb_neighbors=outlier_nb_neighbors,
+            outlier_std_ratio=outlier_std_ratio, max_points=max_points)
+    pcd = _pcd(points, normals, colors)
     t = time.perf_counter()
     pts = np.asarray(pcd.points)
     estimated = not pcd.has_normals() or not np.isfinite(np.asarray(pcd.normals)).all() or (
@@ -389,7 +419,10 @@ def reconstruct_points(points: np.ndarray, normals: np.ndarray | None, colors: n
         pcd.normalize_normals()
     steps["normals_estimate"] = {"estimated": bool(estimated), "seconds": round(time.perf_counter() - t, 4)}
     t = time.perf_counter()
-    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=int(poisson_depth))
+    try:
+        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=int(poisson_depth))
+    except RuntimeError as err:
+        raise StageError(f"Poisson reconstruction failed: {str(err)[:120]}.") from None
     dens = np.asarray(dens)
     nv = len(mesh.vertices)
     if nv == 0:

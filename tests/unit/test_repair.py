@@ -212,3 +212,16 @@ def test_stage_on_composite_y_up(tmp_path):
     assert metrics["units"] == "m" and metrics["up"] == "+y"
     assert abs(metrics["height_m"] - 1.673) < 0.005
     assert metrics["faces"] == 35308                              # a clean input loses nothing
+
+
+def test_clean_point_cloud_with_room_clutter_in_mm_y_up(person):
+    """Stray points are removed before units and up axis are measured, so clutter around the
+    person does not spoil the frame."""
+    pts, _ = trimesh.sample.sample_surface_even(person, 12000, seed=2)
+    clutter = np.random.default_rng(0).uniform([-2, -2, -0.5], [2, 2, 3], size=(200, 3))
+    user = corpus.to_user_frame(trimesh.PointCloud(np.concatenate([pts, clutter])), "+y", 1000.0)
+    out = clean(_scan(user.vertices, np.zeros((0, 3)), kind="points"), poisson_depth=7)
+    assert (out.frame.units, out.frame.up) == ("mm", "+y")
+    assert out.report["steps"]["outliers"]["points_removed"] >= 190
+    assert abs(out.report["height_m"] - 1.75) < 0.03
+    assert np.abs(out.vertices[:, :2]).max() < 0.6               # no clutter left in the mesh
