@@ -251,36 +251,77 @@ def _frames(vertices, faces, face_idx, bary):
 
 @dataclass
 class SurfaceBinding:
-    """Garment vertices bound to a body surface: triangle, barycentrics, offset in the local frame."""
+    """Garment vertices bound to a body surface at K places each: triangle, barycentrics, offset in
+    the local frame there, and a weight. K = 1 is the closest point; more places (the nearest body
+    vertices around it) blend their predictions, which smooths the garment where the body folds
+    (armpits, crotch) instead of tearing it between two body parts."""
 
     face: np.ndarray
-    """(N,) body triangle."""
+    """(N, K) body triangles."""
     bary: np.ndarray
-    """(N, 3) barycentrics of the closest point."""
+    """(N, K, 3) barycentrics."""
     local: np.ndarray
-    """(N, 3) offset in the (tangent, bitangent, normal) frame at that point."""
+    """(N, K, 3) offset in the (tangent, bitangent, normal) frame at that place."""
+    weight: np.ndarray
+    """(N, K) blending weights, rows sum to 1."""
     body_faces: np.ndarray
     """(F, 3) body triangles the binding refers to."""
 
     def apply(self, body_vertices: np.ndarray) -> np.ndarray:
         """Garment vertices (N, 3) or (T, N, 3) on body vertices (V, 3) or (T, V, 3)."""
-        pts, fr = _frames(body_vertices, self.body_faces, self.face, self.bary)
-        return pts + np.einsum("...nij,nj->...ni", fr, self.local)
+        n, k = self.face.shape
+        pts, fr = _frames(body_vertices, self.body_faces, self.face.reshape(-1), self.bary.reshape(-1, 3))
+        pred = pts + np.einsum("...nij,nj->...ni", fr, self.local.reshape(-1, 3))
+        pred = pred.reshape(pred.shape[:-2] + (n, k, 3))
+        return np.einsum("...nkc,nk->...nc", pred, self.weight)
 
 
-def bind_to_surface(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray) -> SurfaceBinding:
-    """Bind points to the closest point of the body surface (exact on that body)."""
+def bind_to_surface(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, neighbours: int = 12, radius: float = 0.03) -> SurfaceBinding:
+    """Bind points to the body surface: the closest point (weight 1) plus the ``neighbours`` - 1
+    nearest body vertices, weighted by a Gaussian of their distance to the closest point
+    (``radius`` m). Exact on the body it was made on, for any K."""
     import trimesh
+    from scipy.spatial import cKDTree
 
     f = np.asarray(body_faces, dtype=np.int64)
-    m = trimesh.Trimesh(np.asarray(body_vertices, dtype=np.float64), f, process=False)
-    cp, _, tri = trimesh.proximity.closest_point(m, np.asarray(points, dtype=np.float64))
+    bv = np.asarray(body_vertices, dtype=np.float64)
+    p = np.asarray(points, dtype=np.float64)
+    m = trimesh.Trimesh(bv, f, process=False)
+    cp, _, tri = trimesh.proximity.closest_point(m, p)
     bc = trimesh.triangles.points_to_barycentric(m.triangles[tri], cp)
     bc = np.clip(bc, 0.0, 1.0)
     bc /= np.maximum(bc.sum(1, keepdims=True), 1e-12)
-    pts, fr = _frames(m.vertices, f, tri, bc)
-    local = np.einsum("nij,ni->nj", fr, np.asarray(points) - pts)
-    return SurfaceBinding(tri.astype(np.int64), bc, local, f)
+    faces_k = [tri[:, None].astype(np.int64)]
+    bary_k = [bc[:, None]]
+    w_k = [np.ones((len(p), 1))]
+    k = int(neighbours) - 1
+    if k > 0:
+        # one incident triangle per body vertex, the vertex as its corner
+        used = np.zeros(len(bv), dtype=bool)
+        inc_face = np.zeros(len(bv), dtype=np.int64)
+        inc_corner = np.zeros(len(bv), dtype=np.int64)
+        for c in range(3):
+            new = ~used[f[:, c]]
+            idx = np.nonzero(new)[0]
+            inc_face[f[idx, c]] = idx
+            inc_corner[f[idx, c]] = c
+            used[f[idx, c]] = True
+        d, nn = cKDTree(bv[used]).query(cp, k=k)
+        ids = np.nonzero(used)[0][nn]
+        fk = inc_face[ids]
+        b = np.zeros(fk.shape + (3,))
+        np.put_along_axis(b, inc_corner[ids][..., None], 1.0, axis=-1)
+        faces_k.append(fk)
+        bary_k.append(b)
+        w_k.append(np.exp(-0.5 * (d / radius) ** 2))
+    face = np.concatenate(faces_k, 1)
+    bary = np.concatenate(bary_k, 1)
+    w = np.concatenate(w_k, 1)
+    w /= w.sum(1, keepdims=True)
+    pts, fr = _frames(bv, f, face.reshape(-1), bary.reshape(-1, 3))
+    rep = np.repeat(p, face.shape[1], axis=0)
+    local = np.einsum("nij,ni->nj", fr, rep - pts).reshape(face.shape + (3,))
+    return SurfaceBinding(face, bary, local, w, f)
 
 
 # --------------------------------------------------------------------------------------------
@@ -392,17 +433,19 @@ def load_garments(body, outfits=OUTFITS, root: str | Path | None = None, hm08: n
 
 
 def follow_quality(garment: MakeHumanGarment, body_vertices: np.ndarray, body_faces: np.ndarray, rest_body_vertices: np.ndarray) -> dict[str, float]:
-    """How well a bound garment follows a body: penetration (share of garment vertices inside the
-    body and their mean depth, mm) and stretch (edge length ratio to the rest garment: p99 and max
-    of |ratio - 1|) relative to how much the body's own edges stretch (``body_stretch_p99``)."""
+    """How well a bound garment follows a body (``body_vertices``, e.g. posed) from a reference
+    state of the same body (``rest_body_vertices``, e.g. its rest pose): penetration (share of
+    garment vertices inside the body and their mean depth, mm) and stretch (|edge length ratio - 1|
+    of the garment between the two states: p99 and max) beside the body's own (``body_stretch_p99``)."""
     import trimesh
 
     gv = garment.binding.apply(body_vertices)
+    g0 = garment.binding.apply(rest_body_vertices)
     body = trimesh.Trimesh(body_vertices, body_faces, process=False)
     sd = trimesh.proximity.signed_distance(body, gv)  # > 0 inside
     inside = sd > 1e-4
     e = np.concatenate([garment.faces[:, [0, 1]], garment.faces[:, [1, 2]], garment.faces[:, [2, 0]]])
-    l0 = np.linalg.norm(garment.rest_vertices[e[:, 0]] - garment.rest_vertices[e[:, 1]], axis=1)
+    l0 = np.linalg.norm(g0[e[:, 0]] - g0[e[:, 1]], axis=1)
     l1 = np.linalg.norm(gv[e[:, 0]] - gv[e[:, 1]], axis=1)
     ok = l0 > 1e-6
     st = np.abs(l1[ok] / l0[ok] - 1.0)
@@ -416,4 +459,20 @@ def follow_quality(garment: MakeHumanGarment, body_vertices: np.ndarray, body_fa
         "stretch_p99": float(np.percentile(st, 99)),
         "stretch_max": float(st.max()),
         "body_stretch_p99": float(np.percentile(np.abs(b1[bok] / b0[bok] - 1.0), 99)),
+        "body_stretch_max": float(np.abs(b1[bok] / b0[bok] - 1.0).max()),
     }
+
+
+def write_hm08_subset(base_obj: str | Path, clothes_root: str | Path, body, out: str | Path, outfits=OUTFITS) -> int:
+    """Write the hm08 vertices that Anny and the bindings of ``outfits`` use (``index``,
+    ``position``) to an .npz: how ``deepcloth/data/makehuman/hm08_used_vertices.npz`` was made from
+    MakeHuman's ``base_hm08.obj``. Returns the number of vertices written."""
+    h = load_hm08_vertices(base_obj)
+    used = [np.asarray(body.base_mesh_vertex_indices, dtype=np.int64)]
+    for o in outfits:
+        clo = parse_mhclo(outfit_dir(o, clothes_root) / f"{o}.mhclo")
+        used.append(clo.ref.ravel())
+        used.extend(np.array(v[:2], dtype=np.int64) for v in clo.scales.values())
+    idx = np.unique(np.concatenate(used))
+    np.savez_compressed(Path(out), index=idx.astype(np.int32), position=h[idx])
+    return int(len(idx))

@@ -25,6 +25,9 @@ from deepcloth.garment.masks import FieldVariant, bidistance
 from deepcloth.garment.types import GarmentType, garment_type
 
 FORMAT_VERSION = 1
+REACH_ANGLE_DEG = 15.0
+"""A garment vertex counts as reached by a body ray when its offset from its closest body point is
+within this angle of the body's smooth normal there."""
 
 
 @dataclass
@@ -220,9 +223,9 @@ def encode_tpose(
         off = gv - cp
         dist = np.linalg.norm(off, axis=1)
         cosang = np.sum(off * fr[..., 2], axis=1) / np.maximum(dist, 1e-12)
-        # a ray reaches the vertex when the offset runs along the smooth normal (within 25 degrees)
+        # a ray reaches the vertex when the offset runs along the smooth normal (within 15 degrees)
         # or the vertex sits on the body (offset below 1 mm); and it is within the ray range
-        reached = ((cosang > np.cos(np.radians(25.0))) | (dist < 1e-3)) & (dist <= dmax)
+        reached = ((cosang > np.cos(np.radians(REACH_ANGLE_DEG))) | (dist < 1e-3)) & (dist <= dmax)
         vuv = lo.point_uv(vf, vb)
     else:
         vuv, reached = lo.to_uv(gv, root)

@@ -79,12 +79,21 @@ class CylinderBody:
         return np.concatenate([side, caps])
 
     def forward(self, pose=None, shape=None, translation=None) -> BodyOutput:
-        rot = _rodrigues(np.zeros(3) if pose is None else np.asarray(pose).reshape(-1, 3)[0])
-        t = np.zeros(3) if translation is None else np.asarray(translation, dtype=np.float64)
-        v = self.tpose_vertices(shape) @ rot.T + t
-        m = np.eye(4)
-        m[:3, :3], m[:3, 3] = rot, t
-        return BodyOutput(vertices=v, bone_transforms=m[None], joints=t[None].copy(), skinning=m[None])
+        """``pose`` (1, 3) or (T, 1, 3) axis-angle of the bone, ``translation`` (3,) or (T, 3)."""
+        single = pose is None or np.ndim(pose) <= 2
+        p = np.zeros((1, 1, 3)) if pose is None else np.asarray(pose, dtype=np.float64).reshape(-1, 1, 3)
+        t = np.zeros((1, 3)) if translation is None else np.asarray(translation, dtype=np.float64).reshape(-1, 3)
+        n = max(len(p), len(t))
+        p, t = np.broadcast_to(p, (n, 1, 3)), np.broadcast_to(t, (n, 3))
+        v0 = self.tpose_vertices(shape)
+        ms = np.tile(np.eye(4), (n, 1, 1))
+        for k in range(n):
+            ms[k, :3, :3], ms[k, :3, 3] = _rodrigues(p[k, 0]), t[k]
+        v = np.einsum("tab,vb->tva", ms[:, :3, :3], v0) + t[:, None]
+        out = BodyOutput(vertices=v, bone_transforms=ms[:, None], joints=t[:, None].copy(), skinning=ms[:, None].copy())
+        if single and n == 1:
+            out = BodyOutput(vertices=v[0], bone_transforms=ms[0][None], joints=t[0][None].copy(), skinning=ms[0][None].copy())
+        return out
 
     def vertex_normals(self, vertices: np.ndarray) -> np.ndarray:
         return vertex_normals(vertices, self.faces)

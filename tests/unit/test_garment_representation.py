@@ -1,0 +1,246 @@
+"""The garment representation on analytic cases with known answers (a cylinder 'body')."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from deepcloth.errors import ConfigError, InputError
+from deepcloth.garment import (
+    GarmentType,
+    bidistance,
+    decode,
+    decode_arrays,
+    encode_posed,
+    encode_tpose,
+    load_maps,
+    mask_from_field,
+    save_maps,
+)
+from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout, rasterize_atlas, texel_uv
+from deepcloth.garment.mesh_from_map import boundary_edge_count
+from deepcloth.garment.metrics import roundtrip_error, seam_tears
+from deepcloth.garment.procedural_simple import CylinderBody, _rodrigues, cylinder_shell
+
+
+@pytest.fixture(scope="module")
+def body():
+    return CylinderBody(radius=0.15, height=1.0, segments=96, rings=48)
+
+
+@pytest.fixture(scope="module")
+def shell():
+    return cylinder_shell(0.17, -0.2, 0.3)
+
+
+# --- layout ------------------------------------------------------------------------------------
+
+
+def test_raster_covers_triangles_and_barycentrics_reproduce_uv(body):
+    ras = BodyAtlasLayout(body).rasterize(128)
+    sel = ras.valid
+    uv = texel_uv(128)[sel]
+    rec = np.einsum("nkc,nk->nc", body.face_uvs[ras.face[sel]], ras.bary[sel])
+    assert np.abs(rec - uv).max() < 1e-9
+    # side island: u in [0.05, 0.95], v in [0.3, 0.95] -> about 0.585 of the image
+    assert abs(sel.mean() - (0.9 * 0.65 + 2 * np.pi * 0.01)) < 0.02
+    assert len(np.unique(ras.island[sel])) == 3
+
+
+def test_gutter_points_lie_on_island_borders(body):
+    ras = BodyAtlasLayout(body).rasterize(64)
+    assert len(ras.gutter_texel) > 0
+    assert (np.isclose(ras.gutter_bary, 0.0).sum(1) >= 1).all()
+    uv = np.einsum("nkc,nk->nc", body.face_uvs[ras.gutter_face], ras.gutter_bary)
+    px = texel_uv(64).reshape(-1, 2)[ras.gutter_texel]
+    assert np.linalg.norm(uv - px, axis=1).max() < 1.5 / 64
+
+
+def test_bad_resolution_and_uvs_raise(body):
+    with pytest.raises(ConfigError):
+        BodyAtlasLayout(body).rasterize(8)
+    with pytest.raises(Exception):
+        rasterize_atlas(body.faces, body.face_uvs[:-1], 64)
+
+
+# --- encoding ----------------------------------------------------------------------------------
+
+
+def test_cylindrical_shell_has_known_distance_and_mask(body, shell):
+    maps = encode_tpose(shell, body, kind=GarmentType.UPPER, resolution=128)
+    d = maps.distance[maps.mask]
+    assert np.abs(d - 0.02).max() < 5e-4  # shell 2 cm outside the 0.15 m cylinder (polygon sag)
+    # known mask: the side-island texels whose body point lies between the shell's heights
+    lay = BodyAtlasLayout(body)
+    ras = lay.rasterize(128)
+    pts, _ = lay.surface(body.tpose_vertices(), ras.face[ras.valid], ras.bary[ras.valid])
+    expect = np.zeros((128, 128), dtype=bool)
+    z = pts[:, 2]
+    expect[ras.valid] = (z > -0.2) & (z < 0.3) & (ras.island[ras.valid] == ras.island[64, 64])
+    assert (maps.mask & ~expect).sum() == 0
+    # only the texel rows at the two hems may differ (a texel is 1/(0.65*128) m high)
+    assert (expect & ~maps.mask).sum() <= 2 * 0.9 * 128 + 4
+    assert maps.vertex_reached.all()
+
+
+def test_cylinder_band_roundtrip_is_stitched_and_accurate(body, shell):
+    maps = encode_tpose(shell, body, resolution=128)
+    rec = decode(maps, body)
+    # a tube: one component, Euler characteristic 0, boundary only at the two hems
+    assert rec.euler_number == 0
+    assert seam_tears(shell, rec, 0.02, rec.vertex_attributes["seam"] > 0) == 0
+    assert seam_tears(shell, rec, 0.02) == 0
+    err = roundtrip_error(shell, rec)
+    assert err["to_orig_p99"] < 0.1 and err["mean"] < 0.5
+
+
+def test_seam_stitching_adds_no_boundary_edges(body):
+    # a closed band all around: without stitching the seam column would add two boundary rows
+    full = cylinder_shell(0.17, -0.45, 0.45)
+    maps = encode_tpose(full, body, resolution=64)
+    rec = decode(maps, body)
+    assert seam_tears(full, rec, 0.03, rec.vertex_attributes["seam"] > 0) == 0
+    # the boundary is two rings of about one edge per texel column of the seamed island
+    assert boundary_edge_count(rec.faces) <= 2 * (0.9 * 64 + 4)
+
+
+def test_correspondence_is_fixed_across_poses(body, shell):
+    maps = encode_tpose(shell, body, resolution=64)
+    faces0, v0, uv0 = decode_arrays(maps, body)
+    poses = np.array([[[0.3, -0.5, 0.8]], [[1.2, 0.1, 0.0]]])
+    trans = np.array([[0.1, 0.2, -0.3], [0.0, -0.5, 1.0]])
+    posed = np.stack([np.asarray(shell.vertices) @ _rodrigues(p[0]).T + t for p, t in zip(poses, trans)])
+    shifts = np.stack([encode_posed(maps, g, body, p, None, t, garment_faces=shell.faces) for g, p, t in zip(posed, poses, trans)])
+    # in the body's local frame a rigidly moved shell has the same shift everywhere: (0, 0, 2 cm)
+    s = shifts[:, maps.mask]
+    assert np.abs(s - np.array([0, 0, 0.02])).max() < 5e-4
+    # one triangulation for all frames; vertex i follows the rigid motion
+    f1, v1, uv1 = decode_arrays(maps, body, pose=poses, translation=trans, shift=shifts)
+    assert np.array_equal(f1, faces0) and np.array_equal(uv1, uv0)
+    for k in range(2):
+        expect = v0 @ _rodrigues(poses[k, 0]).T + trans[k]
+        assert np.abs(v1[k] - expect).max() < 1e-3
+
+
+def test_vertex_uv_is_the_sub_vertex(body, shell):
+    maps = encode_tpose(shell, body, resolution=64)
+    lay = BodyAtlasLayout(body)
+    uv = lay.point_uv(maps.vertex_body_face, maps.vertex_body_bary)
+    assert np.allclose(uv, maps.vertex_uv)
+    p, fr = lay.surface(body.tpose_vertices(), maps.vertex_body_face, maps.vertex_body_bary)
+    off = np.asarray(shell.vertices) - p
+    assert np.abs(np.linalg.norm(off, axis=1) - 0.02).max() < 5e-4
+
+
+def test_unreached_vertices_fall_back_to_nearest_point(body):
+    # a wide cuff that runs past the cylinder's top: no body normal ray reaches its upper part
+    cuff = cylinder_shell(0.3, 0.2, 0.65, segments=96, rings=18)
+    maps = encode_tpose(cuff, body, resolution=64, max_distance=0.2)
+    z = np.asarray(cuff.vertices)[:, 2]
+    assert not maps.vertex_reached[z > 0.51].any()
+    assert maps.vertex_reached[z < 0.45].all()
+    # the fallback: the nearest body point (the rim of the top) for the unreached ones
+    lay = BodyAtlasLayout(body)
+    p, _ = lay.surface(body.tpose_vertices(), maps.vertex_body_face, maps.vertex_body_bary)
+    top = z > 0.51
+    assert np.allclose(p[top, 2], 0.5, atol=1e-6) and np.allclose(np.hypot(p[top, 0], p[top, 1]), 0.15, atol=1e-3)
+    # what it costs: the map holds only what the rays reach (here up to the rim's tilted rays)
+    rec = decode(maps, body)
+    d = np.abs(trimesh.proximity.closest_point(rec, np.asarray(cuff.vertices))[1])
+    assert d[z > 0.64].min() > 0.02 and d[(z > 0.25) & (z < 0.45)].max() < 2e-3
+
+
+def test_save_load_roundtrip(tmp_path, body, shell):
+    maps = encode_tpose(shell, body, resolution=64)
+    p = tmp_path / "m.npz"
+    save_maps(maps, p)
+    with np.load(p, allow_pickle=False) as z:
+        assert "mask" in z.files
+    back = load_maps(p)
+    assert np.array_equal(back.mask, maps.mask) and np.allclose(back.tpose, maps.tpose)
+    assert back.garment_type == maps.garment_type and back.resolution == 64
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(InputError):
+        load_maps(tmp_path / "bad.npz")
+
+
+def test_empty_garment_and_bad_inputs_raise(body, shell):
+    far = cylinder_shell(0.6, -0.2, 0.3, segments=24, rings=2)
+    maps = encode_tpose(far, body, resolution=64, max_distance=0.1)
+    assert not maps.mask.any()
+    with pytest.raises(InputError):
+        decode(maps, body)
+    bad = trimesh.Trimesh(np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), np.array([[0, 1, 2]]), process=False)
+    with pytest.raises(InputError):
+        encode_tpose(bad, body, resolution=64)
+    with pytest.raises(ConfigError):
+        encode_tpose(shell, body, kind="poncho")
+
+
+# --- bi-distance -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("variant", ["plain", "truncated", "cosine"])
+def test_bidistance_changes_sign_exactly_at_the_mask_border(variant):
+    rng = np.random.default_rng(0)
+    m = np.zeros((64, 64), dtype=bool)
+    m[10:40, 5:50] = True
+    m[rng.integers(0, 64, 30), rng.integers(0, 64, 30)] ^= True
+    f = bidistance(m, variant)
+    assert np.array_equal(mask_from_field(f), m)
+    if variant != "plain":
+        assert np.abs(f).max() <= max(1.0, 8 / 128) + 1e-12
+
+
+def test_bidistance_values_on_a_rectangle():
+    m = np.zeros((64, 64), dtype=bool)
+    m[10:40, 5:50] = True
+    f = bidistance(m)
+    # inside: distance to the nearest outside texel; the texels on either side of the border: +-1
+    assert np.isclose(f[25, 20], 15 / 64) and np.isclose(f[10, 20], 1 / 64) and np.isclose(f[9, 20], -1 / 64)
+    assert np.isclose(f[0, 20], -10 / 64)
+    assert np.isclose(bidistance(m, "truncated", tau=4 / 64)[25, 20], 4 / 64)
+
+
+def test_bidistance_empty_and_full_masks():
+    assert (bidistance(np.zeros((32, 32), bool)) < 0).all()
+    assert (bidistance(np.ones((32, 32), bool)) > 0).all()
+    with pytest.raises(ConfigError):
+        bidistance(np.zeros((4, 4)), "gaussian")
+
+
+# --- cylinder layout ---------------------------------------------------------------------------
+
+
+def test_cylinder_layout_skirt_position_roundtrip(body):
+    # a cone 'skirt' hanging from 0.05 m to 0.5 m below the root of a body whose root is the origin
+    th = np.linspace(0, 2 * np.pi, 128, endpoint=False)
+    z = np.linspace(0.05, -0.5, 30)
+    zz, tt = np.meshgrid(z, th, indexing="ij")
+    r = 0.2 + 0.2 * (0.05 - zz)
+    v = np.stack([r * np.cos(tt), r * np.sin(tt), zz], -1).reshape(-1, 3)
+    f = []
+    for i in range(29):
+        for j in range(128):
+            a, b = i * 128 + j, i * 128 + (j + 1) % 128
+            f += [(a, b + 128, a + 128), (a, b, b + 128)]
+    skirt = trimesh.Trimesh(v, np.asarray(f), process=False)
+    maps = encode_tpose(skirt, body, kind=GarmentType.SKIRT, resolution=128)
+    assert maps.layout == "cylinder" and maps.tpose.shape == (128, 128, 3)
+    lay = CylinderLayout(y0=maps.y0, drop_max=maps.drop_max)
+    uv, ok = lay.to_uv(v, np.zeros(3))
+    assert ok.all() and np.allclose(uv, maps.vertex_uv)
+    # the mask is the annulus between the drops 0.15 and 0.7 m
+    rad = np.linalg.norm(texel_uv(128) - 0.5, axis=-1) / lay.scale
+    inner = (rad > 0.15 + 0.02) & (rad < 0.7 - 0.02)
+    assert maps.mask[inner].all() and not maps.mask[(rad < 0.13) | (rad > 0.72)].any()
+    rec = decode(maps, body)
+    err = roundtrip_error(skirt, rec)
+    assert err["to_orig_p99"] < 1.0 and err["mean"] < 3.0
+    assert rec.euler_number == 0  # an annulus: no seam, no hole
+    # posed: the position map relative to the posed root, back to the same skirt moved along
+    t = np.array([0.3, -0.1, 0.2])
+    pose = np.zeros((1, 3))
+    shift = encode_posed(maps, v + t, body, pose, None, t, garment_faces=skirt.faces)
+    recp = decode(maps, body, pose=pose, translation=t, shift=shift)
+    assert np.allclose(recp.vertices, rec.vertices + t, atol=1e-5)
