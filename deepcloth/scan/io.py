@@ -203,12 +203,13 @@ def _finish(path: Path, fmt: str, vertices, faces=None, colors=None, normals=Non
         ext_pts = v[used]
     else:
         ext_pts = v
-    diag = float(np.linalg.norm(ext_pts.max(axis=0) - ext_pts.min(axis=0)))
+    with np.errstate(over="ignore", invalid="ignore"):
+        diag = float(np.linalg.norm(ext_pts.max(axis=0) - ext_pts.min(axis=0)))
     if diag < MIN_DIAGONAL:
         raise InputError(
             f"Scan {path} is {diag:.3g} units across, too small to be a person in any unit (m, dm, cm, mm)."
         )
-    if diag > MAX_DIAGONAL:
+    if not diag <= MAX_DIAGONAL:
         raise InputError(
             f"Scan {path} is {diag:.3g} units across, too large to be a person in any unit (m, dm, cm, mm)."
         )
@@ -1313,6 +1314,8 @@ def _colmap_cameras_bin(data: bytes, path: Path) -> dict[int, int]:
         params = r.take(f"<{counts[model]}d")
         if not np.isfinite(params).all():
             raise InputError(f"Scan {path} has camera {cid} with non-finite parameters.")
+        if cid in cams:
+            raise InputError(f"Scan {path} lists camera {cid} twice.")
         cams[cid] = model
     return cams
 
@@ -1391,6 +1394,8 @@ def _colmap_cameras_txt(data: bytes, path: Path) -> dict[int, int]:
             raise InputError(f"Scan {path} has camera {cid} with an unknown model or wrong parameter count.")
         if not (0 < w < 1 << 20 and 0 < h < 1 << 20) or not np.isfinite(params).all():
             raise InputError(f"Scan {path} has camera {cid} with a bad size or non-finite parameters.")
+        if cid in cams:
+            raise InputError(f"Scan {path} lists camera {cid} twice.")
         cams[cid] = model
     return cams
 
@@ -1422,6 +1427,8 @@ def _colmap_images_txt(data: bytes, path: Path) -> tuple[dict[int, tuple[int, in
             raise InputError(f"Scan {path} has a malformed image entry.") from None
         if len(vals) % 3 or not np.isfinite(pose).all() or not np.isfinite(vals).all():
             raise InputError(f"Scan {path} has image {iid} with malformed or non-finite data.")
+        if iid in imgs:
+            raise InputError(f"Scan {path} lists image {iid} twice.")
         imgs[iid] = (cid, len(vals) // 3)
         for pid3 in vals[2::3]:
             if pid3 != -1:

@@ -207,3 +207,41 @@ def test_crafted_colmap_models(tmp_path):
     empty.mkdir()
     with pytest.raises(InputError, match="COLMAP"):
         read_scan(empty)
+
+
+@pytest.mark.parametrize("text", [False, True])
+def test_mutated_colmap_models_never_reach_pycolmap_broken(tmp_path, text):
+    """Truncated or byte-flipped sparse models end in InputError or read fine; pycolmap (native
+    code) must never be handed one that crashes the process."""
+    import shutil
+
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    rec.add_camera(pycolmap.Camera(model="SIMPLE_PINHOLE", width=64, height=48, params=[40, 32, 24], camera_id=1))
+    for x in corpus.person_mesh().vertices[::60]:
+        rec.add_point3D(np.asarray(x, float), pycolmap.Track(), np.array([1, 2, 3], np.uint8))
+    good = tmp_path / "good"
+    good.mkdir()
+    (rec.write_text if text else rec.write)(str(good))
+    ext = ".txt" if text else ".bin"
+    rng = np.random.default_rng(11)
+    outcomes = {"read": 0, "refused": 0}
+    for i in range(45):
+        model = tmp_path / f"m{i}"
+        shutil.copytree(good, model)
+        f = (model / str(rng.choice(["cameras", "images", "points3D"]))).with_suffix(ext)
+        b = bytearray(f.read_bytes())
+        if i % 3 == 0:
+            b = b[: int(rng.integers(0, len(b)))]
+        else:
+            for pos in rng.integers(0, len(b), int(rng.integers(1, 6))):
+                b[pos] = int(rng.integers(0, 256)) if i % 3 == 1 else ord(str(rng.choice(list("0123456789-.e "))))
+        f.write_bytes(bytes(b))
+        try:
+            read_scan(model)
+            outcomes["read"] += 1
+        except InputError as err:
+            _one_sentence(str(err))
+            outcomes["refused"] += 1
+    assert outcomes["refused"] > 0
