@@ -170,6 +170,7 @@ def stage(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config file; default: the run folder's saved config."),
     set_: List[str] = typer.Option([], "--set", help="Override one key: section.key=value (repeatable)."),
     force: bool = typer.Option(False, "--force", help="Recompute even if cached."),
+    saved_config: bool = typer.Option(True, "--saved-config/--no-saved-config", help="Start from the run folder's saved config (default) or from the defaults."),
     lock_timeout: float = typer.Option(600.0, "--lock-timeout", help="Seconds to wait for a run folder another process is writing."),
 ) -> None:
     """Run one stage in a run folder (for debugging, and what the Snakefile calls)."""
@@ -177,7 +178,7 @@ def stage(
 
     registry.get(name)
     run_dir = run_dir.resolve()
-    resolved = runner.resolve_config(run_dir, config, set_, reuse_saved=True)
+    resolved = runner.resolve_config(run_dir, config, set_, reuse_saved=saved_config)
     runner.prepare_run_dir(run_dir, scan)
     setup_logging(run_dir)
     results = runner.run_stages(run_dir, [name], resolved, force=force,
@@ -310,7 +311,10 @@ _register_optional()
 
 # --------------------------------------------------------------------------- entry point
 def main(argv: list[str] | None = None) -> int:
-    import click
+    try:  # typer >= 0.20 vendors click as typer._click
+        from typer._click.exceptions import ClickException  # type: ignore[import-not-found]
+    except ImportError:  # pragma: no cover - older typer
+        from click import ClickException
 
     try:
         rc = app(args=argv, prog_name="deepcloth", standalone_mode=False)
@@ -320,12 +324,12 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         console.print(f"[bold red]error:[/] {e}", markup=True, highlight=False)
         return e.exit_code
-    except click.exceptions.Exit as e:
-        return int(e.exit_code or 0)
-    except click.exceptions.Abort:
+    except typer.Exit as e:
+        return int(getattr(e, "exit_code", 0) or 0)
+    except typer.Abort:
         console.print("aborted.")
         return 130
-    except click.ClickException as e:
+    except ClickException as e:
         console.print(f"[bold red]error:[/] {e.format_message()}", highlight=False)
         return 64
     except KeyboardInterrupt:
