@@ -224,8 +224,10 @@ def encode_tpose(
         dist = np.linalg.norm(off, axis=1)
         cosang = np.sum(off * fr[..., 2], axis=1) / np.maximum(dist, 1e-12)
         # a ray reaches the vertex when the offset runs along the smooth normal (within 15 degrees)
-        # or the vertex sits on the body (offset below 1 mm); and it is within the ray range
-        reached = ((cosang > np.cos(np.radians(REACH_ANGLE_DEG))) | (dist < 1e-3)) & (dist <= dmax)
+        # inside the ray range: outward up to max_distance, inward (a garment sunk into the body)
+        # up to back_offset; or when the vertex sits on the body (offset below 1 mm)
+        c = np.cos(np.radians(REACH_ANGLE_DEG))
+        reached = ((cosang > c) & (dist <= dmax)) | ((cosang < -c) & (dist <= back_offset)) | (dist < 1e-3)
         vuv = lo.point_uv(vf, vb)
     else:
         vuv, reached = lo.to_uv(gv, root)
