@@ -376,7 +376,9 @@ def _read_ply(data: bytes, path: Path) -> Scan:
     else:
         order = "<" if fmt == "binary_little_endian" else ">"
         tables = _ply_binary(body, elements, order, path)
-    vt = tables["vertex"]
+    # only scalar vertex properties carry positions, normals and colours
+    scalar = {p.name for p in vert_el.props if p.count_dtype is None}
+    vt = {k: val for k, val in tables["vertex"].items() if k in scalar}
     for axis in ("x", "y", "z"):
         if axis not in vt:
             raise InputError(f"Scan {path} has no '{axis}' property on its PLY vertices.")

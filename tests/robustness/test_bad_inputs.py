@@ -245,3 +245,11 @@ def test_mutated_colmap_models_never_reach_pycolmap_broken(tmp_path, text):
             _one_sentence(str(err))
             outcomes["refused"] += 1
     assert outcomes["refused"] > 0
+
+
+def test_ply_positions_declared_as_lists_refused(tmp_path):
+    p = tmp_path / "listy.ply"
+    header = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty list uchar float x\nproperty float y\nproperty float z\nend_header\n"
+    p.write_bytes(header + b"2 0 1 0 0\n1 0 0 0\n")
+    with pytest.raises(InputError, match="'x'"):
+        read_scan(p)
