@@ -21,6 +21,8 @@ VERSION = 1
 SECTIONS: tuple[str, ...] = ()
 INPUTS = {"scan": "user"}
 OUTPUTS = {"mesh": "mesh.ply", "frame": "frame.json", "report": "report.json"}
+LOW_CONFIDENCE = 0.5
+"""Detected units or up axis below this confidence are logged as a warning."""
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,13 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
         scan = io.read_scan(inputs["scan"])
     t_read = time.perf_counter() - t
     cleaned = repair.clean(scan, **dataclasses.asdict(cfg), progress=ctx.progress)
+    fr = cleaned.frame
+    if fr.units_source == "auto" and fr.units_confidence < LOW_CONFIDENCE:
+        ctx.log.warning("cleanup: the scan's units are uncertain (read as %s, confidence %.2f); "
+                        "set cleanup.units if the person is not %.2f m tall.", fr.units, fr.units_confidence, fr.height_m)
+    if fr.up_source == "auto" and fr.up_confidence < LOW_CONFIDENCE:
+        ctx.log.warning("cleanup: the scan's up axis is uncertain (read as %s, confidence %.2f); "
+                        "set cleanup.up if that is wrong.", fr.up, fr.up_confidence)
     t = time.perf_counter()
     io.write_mesh(out / OUTPUTS["mesh"], cleaned.vertices, cleaned.faces, cleaned.normals, cleaned.colors)
     cleaned.frame.save(out / OUTPUTS["frame"])

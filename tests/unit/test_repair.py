@@ -225,3 +225,16 @@ def test_clean_point_cloud_with_room_clutter_in_mm_y_up(person):
     assert out.report["steps"]["outliers"]["points_removed"] >= 190
     assert abs(out.report["height_m"] - 1.75) < 0.03
     assert np.abs(out.vertices[:, :2]).max() < 0.6               # no clutter left in the mesh
+
+
+def test_stage_warns_on_uncertain_units(tmp_path, caplog):
+    odd = corpus.to_user_frame(corpus.person_mesh(), "+z", 2.0)      # 3.5 units tall: no unit fits
+    path = tmp_path / "odd.ply"
+    odd.export(path, file_type="ply", encoding="binary")
+    out = tmp_path / "out"
+    out.mkdir()
+    with caplog.at_level("WARNING", logger="deepcloth"):
+        metrics = cleanup.run({"scan": path}, cleanup.Config(), out, Context())
+    assert metrics["units_confidence"] < cleanup.LOW_CONFIDENCE
+    assert "units are uncertain" in caplog.text and "cleanup.units" in caplog.text
+    assert "up axis is uncertain" not in caplog.text
