@@ -276,7 +276,7 @@ class SurfaceBinding:
         return np.einsum("...nkc,nk->...nc", pred, self.weight)
 
 
-def bind_to_surface(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, neighbours: int = 12, radius: float = 0.03) -> SurfaceBinding:
+def bind_to_surface(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, neighbours: int = 24, radius: float = 0.05) -> SurfaceBinding:
     """Bind points to the body surface: the closest point (weight 1) plus the ``neighbours`` - 1
     nearest body vertices, weighted by a Gaussian of their distance to the closest point
     (``radius`` m). Exact on the body it was made on, for any K."""
@@ -436,7 +436,8 @@ def follow_quality(garment: MakeHumanGarment, body_vertices: np.ndarray, body_fa
     """How well a bound garment follows a body (``body_vertices``, e.g. posed) from a reference
     state of the same body (``rest_body_vertices``, e.g. its rest pose): penetration (share of
     garment vertices inside the body and their mean depth, mm) and stretch (|edge length ratio - 1|
-    of the garment between the two states: p99 and max) beside the body's own (``body_stretch_p99``)."""
+    of the garment between the two states: p99 and max) beside that of the body surface under the
+    garment (``body_stretch_p99`` / ``_max``: the skinning's own stretch the garment inherits)."""
     import trimesh
 
     gv = garment.binding.apply(body_vertices)
@@ -449,7 +450,8 @@ def follow_quality(garment: MakeHumanGarment, body_vertices: np.ndarray, body_fa
     l1 = np.linalg.norm(gv[e[:, 0]] - gv[e[:, 1]], axis=1)
     ok = l0 > 1e-6
     st = np.abs(l1[ok] / l0[ok] - 1.0)
-    be = np.concatenate([body_faces[:, [0, 1]], body_faces[:, [1, 2]]])
+    under = np.asarray(body_faces)[np.unique(garment.binding.face[:, 0])]  # body faces under the garment
+    be = np.concatenate([under[:, [0, 1]], under[:, [1, 2]], under[:, [2, 0]]])
     b0 = np.linalg.norm(rest_body_vertices[be[:, 0]] - rest_body_vertices[be[:, 1]], axis=1)
     b1 = np.linalg.norm(body_vertices[be[:, 0]] - body_vertices[be[:, 1]], axis=1)
     bok = b0 > 1e-6

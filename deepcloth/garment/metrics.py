@@ -14,15 +14,14 @@ def surface_distances(a, b) -> np.ndarray:
 
 
 def roundtrip_error(original, reconstructed) -> dict[str, float]:
-    """Point-to-surface distances in mm both ways: original -> reconstruction (``to_rec``: what
-    the map lost) and reconstruction -> original (``to_orig``: what it invented); ``mean``/``p99``
-    are over the pooled distances of both directions."""
+    """Point-to-surface distances in mm both ways: original vertices -> reconstruction (``to_rec``:
+    what the map lost) and reconstruction vertices -> original (``to_orig``: what it invented).
+    ``mean`` and ``p99`` are those of the worse direction (so neither vertex count dominates)."""
     d1 = surface_distances(original, reconstructed) * 1000.0
     d2 = surface_distances(reconstructed, original) * 1000.0
-    both = np.concatenate([d1, d2])
     return {
-        "mean": float(both.mean()),
-        "p99": float(np.percentile(both, 99)),
+        "mean": float(max(d1.mean(), d2.mean())),
+        "p99": float(max(np.percentile(d1, 99), np.percentile(d2, 99))),
         "to_rec_mean": float(d1.mean()),
         "to_rec_p99": float(np.percentile(d1, 99)),
         "to_orig_mean": float(d2.mean()),
