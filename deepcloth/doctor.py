@@ -37,6 +37,9 @@ def run_checks(console) -> bool:
             ok_all = False
             t.add_row(name, "[red]FAIL[/]", f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
 
+    from deepcloth._warp import quiet_warp
+
+    row("warp init", lambda: (quiet_warp(), "quiet")[1])
     for pkg in PACKAGES:
         row(f"import {pkg}", lambda pkg=pkg: (importlib.import_module(pkg), _version(pkg))[1])
 

@@ -94,9 +94,9 @@ _LOAD_LOCK = threading.Lock()
 @lru_cache(maxsize=4)
 def _load_anny(rig: str):
     """Load ``anny.Anny`` once per process and rig."""
-    import os
+    from deepcloth._warp import quiet_warp
 
-    os.environ.setdefault("WARP_QUIET", "1")
+    quiet_warp()
     try:
         import anny
     except ImportError as err:  # pragma: no cover - the wheel is a dependency

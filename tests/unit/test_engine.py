@@ -252,3 +252,15 @@ def test_default_yaml_matches_the_dataclasses():
         "deepcloth/configs/default.yaml is out of date: regenerate it with "
         "`deepcloth config > deepcloth/configs/default.yaml`"
     )
+
+
+def test_listing_the_stages_imports_no_heavy_library():
+    """The CLI must start fast: stage modules import torch/open3d/warp only inside run()."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from deepcloth.pipeline import registry; registry.section_classes(); "
+            "print(','.join(m for m in ('torch', 'open3d', 'warp', 'newton', 'pymeshlab') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "", f"imported at registry time: {r.stdout.strip()}"
