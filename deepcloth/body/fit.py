@@ -67,6 +67,9 @@ class FitConfig:
     """Weight of the robust pull of body points towards the scan (weak: loose clothes allowed)."""
     scan_weight: float = 1.0
     """Weight of the robust scan-to-body term."""
+    clothes_weight: float = 0.7
+    """Relative weight of scan points outside the body in the scan-to-body term (clothes stand off
+    the body; points the body pokes through weigh 1)."""
     robust_sigma: float = 0.03
     """Geman-McClure scale (m) of the scan-to-body term."""
     pose_prior: float = 0.002
@@ -306,10 +309,12 @@ def _fit(body, vertices, faces, cfg, progress):
             "(pose in T-pose world axes), so it cannot be fitted.")
 
     steps_done = 0
-    S_small = S[rng.choice(len(S), size=min(1500, len(S)), replace=False)]
+    small_idx = rng.choice(len(S), size=min(1500, len(S)), replace=False)
+    S_small = S[small_idx]
     S_small_t = torch.tensor(S_small, dtype=torch.float32)
+    SN_small_t = SN_t[small_idx]
 
-    def energy(pts, sigma, w_out, w_in, targets=S, targets_t=S_t):
+    def energy(pts, sigma, w_out, w_in, targets=S, targets_t=S_t, targets_n=SN_t):
         """Robust two-way scan/body energy of posed body points ``pts`` (n, 3)."""
         pn = pts.detach().numpy()
         _, nn_s = s_tree.query(pn)
@@ -319,7 +324,10 @@ def _fit(body, vertices, faces, cfg, progress):
         e_out = (out * out).mean() * 1e4 * w_out
         e_in = _gm(((pts - q) ** 2).sum(-1), sigma).mean() * w_in
         _, nn_b = cKDTree(pn).query(targets)
-        e_scan = _gm(((targets_t - pts[nn_b]) ** 2).sum(-1), sigma).mean() * cfg.scan_weight
+        r = targets_t - pts[nn_b]
+        # scan points outside the body (clothes, hair) pull less than points the body pokes through
+        w_side = torch.where((r * targets_n).sum(-1) > 0, cfg.clothes_weight, 1.0)
+        e_scan = (w_side * _gm((r ** 2).sum(-1), sigma)).mean() * cfg.scan_weight
         return e_out + e_in + e_scan, (e_out, e_in, e_scan)
 
     # ---- initial hypotheses: facing x arms ---------------------------------------------------
@@ -344,7 +352,7 @@ def _fit(body, vertices, faces, cfg, progress):
                 R = rotvec_to_rotmat_torch(torch.tensor([0.0, 0.0, yaw]))
                 pts = sc * pts0 @ R.T
                 tr = torch.tensor([0.0, 0.0, float(S[:, 2].min() - pts[:, 2].min())])
-                e, _ = energy(pts + tr, 0.1, 0.0, 0.5, S_small, S_small_t)
+                e, _ = energy(pts + tr, 0.1, 0.0, 0.5, S_small, S_small_t, SN_small_t)
                 hyps.append((float(e), arm_name, P0, yaw, sc, tr, pts0))
     hyps.sort(key=lambda h: h[0])
     for h in hyps:
@@ -359,7 +367,7 @@ def _fit(body, vertices, faces, cfg, progress):
         for _ in range(cfg.init_steps):
             opt.zero_grad()
             pts = sc * pts0 @ rotvec_to_rotmat_torch(rot).T + tr
-            e, _ = energy(pts, 0.08, 0.02, 0.5, S_small, S_small_t)
+            e, _ = energy(pts, 0.08, 0.02, 0.5, S_small, S_small_t, SN_small_t)
             e.backward()
             opt.step()
         val = float(e.detach())

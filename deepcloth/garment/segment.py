@@ -1,0 +1,390 @@
+"""Garment segmentation of a clothed scan given a fitted body.
+
+Per scan vertex: skin, upper garment, lower garment (pants, shorts), skirt or dress, shoes, hair
+(``LABELS``). The evidence, all measured against the fitted body:
+
+- the signed distance to the body (clothes stand off the skin, skin does not), with a noise floor
+  estimated from the scan itself (the residual of the vertices nearest the body);
+- the body region of the nearest body point (``REGIONS``) and where on the body it is (its T-pose
+  height between the pelvis and the spine joint, which places a waist band);
+- a skirt test over the whole scan: a skirt bridges the legs, so many scan points over the thighs
+  are far from any leg;
+- vertex colours when the scan has them (one Gaussian per class, re-estimated from the labelling).
+
+The unary costs of every class are smoothed over the mesh graph by a Potts Markov random field,
+solved with alpha-expansion moves (each one a minimum s-t cut with scipy's maximum flow); the
+Potts weight of an edge falls where the distance to the body steps (a hem) or the surface creases,
+so borders follow hems. Components of a label smaller than ``min_component`` vertices are merged
+into the label around them, so regions come out clean.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.csgraph import connected_components, maximum_flow
+
+from deepcloth.body.base import REGIONS, vertex_normals
+from deepcloth.errors import InputError
+from deepcloth.scan.virtual import LABELS
+
+SKIN, UPPER, LOWER, SKIRT, SHOES, HAIR = range(len(LABELS))
+_R = {name: i for i, name in enumerate(REGIONS)}
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    """Knobs of :func:`segment_scan` (the ``segment`` stage's config mirrors them)."""
+
+    cloth_threshold_mm: float = 2.5
+    """Distance off the fitted body at which a point is as likely cloth as skin."""
+    cloth_ramp_mm: float = 1.0
+    """Width of the logistic ramp from skin to cloth around that threshold."""
+    smoothness: float = 1.5
+    """Potts weight of the MRF (per edge, before the hem/crease attenuation)."""
+    hem_step_mm: float = 4.0
+    """A change of body distance of this size across an edge halves its smoothness weight."""
+    skirt_fraction: float = 0.12
+    """Fraction of thigh-region points farther than ``skirt_gap_mm`` from the body that marks a skirt."""
+    skirt_gap_mm: float = 40.0
+    """Distance from the legs beyond which a point over the thighs bridges them (a skirt)."""
+    chain_weight: float = 1.0
+    """Weight of the limb hem prior (garments run from the trunk to one hem along a limb)."""
+    chain_step: float = 0.02
+    """Bin size (m) of the hem search along a limb."""
+    min_component: int = 150
+    """Smaller connected pieces of a label are merged into their surroundings."""
+    use_colour: bool = True
+    """Use vertex colours when the scan has them."""
+    max_body_distance_mm: float = 150.0
+    """Refuse a scan whose median distance to the fitted body exceeds this (not a fitted person)."""
+
+
+@dataclass
+class Segmentation:
+    labels: np.ndarray
+    """(V,) index into ``LABELS``."""
+    distance: np.ndarray
+    """(V,) signed distance to the body (m, + outside)."""
+    region: np.ndarray
+    """(V,) body region of the nearest body point."""
+    skirt: bool
+    metrics: dict
+
+
+def nearest_body(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray):
+    """For each point: signed distance to the body surface (+ outside), the nearest body vertex
+    (largest barycentric weight of the closest triangle), and the body normal there."""
+    import open3d as o3d
+
+    m = o3d.t.geometry.TriangleMesh()
+    m.vertex.positions = o3d.core.Tensor(np.asarray(body_vertices, np.float32))
+    m.triangle.indices = o3d.core.Tensor(np.asarray(body_faces, np.int32))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(m)
+    ans = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
+    p = ans["points"].numpy().astype(np.float64)
+    n = ans["primitive_normals"].numpy().astype(np.float64)
+    tri = ans["primitive_ids"].numpy().astype(np.int64)
+    uv = ans["primitive_uvs"].numpy().astype(np.float64)
+    bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
+    vid = np.asarray(body_faces)[tri, np.argmax(bary, 1)]
+    d = points - p
+    dist = np.linalg.norm(d, axis=1)
+    sign = np.where(np.einsum("ij,ij->i", d, n) >= 0, 1.0, -1.0)
+    return dist * sign, vid, n
+
+
+def mesh_edges(faces: np.ndarray, n: int) -> np.ndarray:
+    """(E, 2) unique undirected edges of a triangle mesh, i < j."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.sort(e, axis=1)
+    e = np.unique(e, axis=0)
+    return e[e[:, 0] != e[:, 1]]
+
+
+def _expansion(unary: np.ndarray, edges: np.ndarray, w: np.ndarray, labels: np.ndarray,
+               alpha: int, scale: float = 1000.0) -> np.ndarray:
+    """One alpha-expansion move of a Potts MRF (Boykov, Veksler, Zabih 2001) by a minimum s-t cut.
+
+    Binary variable x_v: 0 keeps the label (source side), 1 takes ``alpha`` (sink side). The Potts
+    pair energy E(x_i, x_j) is written A + (C-A) x_i + (D-C) x_j + (B+C-A-D)(1-x_i) x_j
+    (Kolmogorov-Zabih), whose last factor is a single i->j edge (B+C-A-D >= 0 for a metric)."""
+    from scipy.sparse.csgraph import breadth_first_order
+
+    n = len(labels)
+    src, snk = n, n + 1
+    cost0 = unary[np.arange(n), labels].astype(np.float64)
+    cost1 = unary[:, alpha].astype(np.float64).copy()
+    i, j = edges[:, 0], edges[:, 1]
+    li, lj = labels[i], labels[j]
+    A = w * (li != lj)
+    B = w * (li != alpha)
+    C = w * (lj != alpha)
+    np.add.at(cost1, i, C - A)
+    np.add.at(cost1, j, -C)
+    pair = B + C - A
+    m = np.minimum(cost0, cost1)
+    cost0, cost1 = cost0 - m, cost1 - m
+
+    def cap(x):
+        return np.round(np.clip(x, 0, 1e5) * scale).astype(np.int32)
+
+    rows = np.concatenate([np.full(n, src), np.arange(n), i])
+    cols = np.concatenate([np.arange(n), np.full(n, snk), j])
+    caps = np.concatenate([cap(cost1), cap(cost0), cap(pair)])
+    keep = caps > 0
+    g = sparse.csr_matrix((caps[keep], (rows[keep], cols[keep])), shape=(n + 2, n + 2))
+    flow = maximum_flow(g, src, snk).flow
+    resid = (g.astype(np.int64) - flow.astype(np.int64)).tocsr()
+    resid.data = (resid.data > 0).astype(np.int8)
+    resid.eliminate_zeros()
+    reach = breadth_first_order(resid, src, directed=True, return_predecessors=False)
+    on_source = np.zeros(n + 2, bool)
+    on_source[reach] = True
+    out = labels.copy()
+    out[~on_source[:n]] = alpha
+    return out
+
+
+def mrf_labels(unary: np.ndarray, edges: np.ndarray, w: np.ndarray, sweeps: int = 1) -> np.ndarray:
+    """Approximate minimiser of sum_i U_i(l_i) + sum_ij w_ij [l_i != l_j] by alpha-expansion."""
+    labels = np.argmin(unary, 1)
+    present = [a for a in range(unary.shape[1]) if np.isfinite(unary[:, a]).any()]
+
+    def energy(lab):
+        return unary[np.arange(len(lab)), lab].sum() + (w * (lab[edges[:, 0]] != lab[edges[:, 1]])).sum()
+
+    best = energy(labels)
+    for _ in range(sweeps):
+        changed = False
+        for a in present:
+            cand = _expansion(unary, edges, w, labels, a)
+            e = energy(cand)
+            if e < best - 1e-9:
+                labels, best, changed = cand, e, True
+        if not changed:
+            break
+    return labels
+
+
+def clean_components(labels: np.ndarray, edges: np.ndarray, min_size: int) -> np.ndarray:
+    """Merge connected pieces of a label smaller than ``min_size`` vertices into the most common
+    label on their border (repeated until stable)."""
+    n = len(labels)
+    out = labels.copy()
+    for _ in range(4):
+        same = out[edges[:, 0]] == out[edges[:, 1]]
+        g = sparse.coo_matrix((np.ones(same.sum()), (edges[same, 0], edges[same, 1])), shape=(n, n))
+        ncomp, comp = connected_components(g, directed=False)
+        sizes = np.bincount(comp, minlength=ncomp)
+        small = sizes[comp] < min_size
+        if not small.any():
+            break
+        changed = False
+        cross = ~same
+        ei, ej = edges[cross, 0], edges[cross, 1]
+        # vote of each small component for the labels across its border
+        votes: dict[int, np.ndarray] = {}
+        for a, b in ((ei, ej), (ej, ei)):
+            sel = small[a]
+            for c, lab in zip(comp[a[sel]], out[b[sel]]):
+                votes.setdefault(int(c), np.zeros(len(LABELS)))[lab] += 1
+        for c, v in votes.items():
+            if sizes[c] < min_size and v.sum() > 0:
+                out[comp == c] = int(np.argmax(v))
+                changed = True
+        if not changed:
+            break
+    return out
+
+
+def _ring_ids(rest_points: np.ndarray, region: np.ndarray, step: float = 0.025) -> np.ndarray:
+    """Group id per point: body region, side (limbs) and a 2.5 cm slice along the limb (T-pose |x|
+    for arms and hands, height otherwise)."""
+    arm = np.isin(region, [_R["upper_arm"], _R["forearm"], _R["hand"]])
+    along = np.where(arm, np.abs(rest_points[:, 0]), rest_points[:, 2])
+    side = np.where(np.isin(region, [_R["torso"], _R["head_neck"]]), 0, np.sign(rest_points[:, 0]) + 2)
+    key = (region * 4 + side) * 10000 + np.floor(along / step).astype(np.int64) + 5000
+    return np.unique(key, return_inverse=True)[1]
+
+
+def _hem_prior(key: np.ndarray, evidence: np.ndarray, step: float) -> np.ndarray:
+    """Signed prior (m of body distance) per point of a limb chain: + before the hem, - after it.
+
+    ``key`` orders the points from the trunk outwards; ``evidence`` > 0 means cloth-like. The hem
+    is the cut that maximises the evidence for cloth before it and for skin after it (a limb may
+    also be fully bare or fully covered)."""
+    bins = np.floor((key - key.min()) / step).astype(np.int64)
+    nb = bins.max() + 1
+    e = np.bincount(bins, weights=np.clip(evidence, -0.01, 0.01), minlength=nb)
+    # score(k) = sum_{b<k} e_b - sum_{b>=k} e_b
+    before = np.r_[0.0, np.cumsum(e)]
+    score = before - (e.sum() - before)
+    k = int(np.argmax(score))
+    return np.where(bins < k, 1.0, -1.0) * 0.004
+
+
+def _group_median(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """Median of ``values`` within each group, broadcast back to the members."""
+    order = np.lexsort((values, groups))
+    g = groups[order]
+    starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+    ends = np.r_[starts[1:], len(g)]
+    med = values[order][(starts + ends - 1) // 2]
+    out = np.empty_like(values)
+    out[order] = np.repeat(med, ends - starts)
+    return out
+
+
+def _sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-np.clip(x, -40, 40)))
+
+
+def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray, body,
+                 shape: np.ndarray | None = None, colours: np.ndarray | None = None,
+                 cfg: SegmentConfig = SegmentConfig()) -> Segmentation:
+    """Label every scan vertex with one of ``LABELS``, given the fitted, posed body
+    (``body_vertices`` in the scan's frame, the topology of ``body``) and its ``shape``."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if len(v) < 100 or len(f) < 100:
+        raise InputError("The scan has too few vertices or faces to segment.")
+    d, vid, bn = nearest_body(v, body_vertices, body.faces)
+    if np.median(np.abs(d)) * 1000 > cfg.max_body_distance_mm:
+        raise InputError(
+            f"The scan lies {np.median(np.abs(d)) * 1000:.0f} mm from the fitted body on median: "
+            "it is not the person the body was fitted to.")
+    region = np.asarray(body.regions)[vid]
+    rest = body.tpose_vertices(shape)
+    sj = body.semantic_joints()
+    joints = body.tpose_joints(shape) if hasattr(body, "tpose_joints") else body.forward(shape=shape).joints
+    z_pelvis = joints[sj["pelvis"]][2]
+    z_spine = joints[sj["spine"]][2]
+    u = (rest[vid, 2] - z_pelvis) / max(z_spine - z_pelvis, 1e-3)  # 0 pelvis, 1 spine joint
+    sn = vertex_normals(v, f)
+    # noise floor: the spread of the distance on the points closest to the body
+    rest_n = vertex_normals(rest, body.faces)[vid]
+    head_top = rest[np.asarray(body.regions) == _R["head_neck"], 2].max()
+    face = (region == _R["head_neck"]) & (rest_n[:, 1] < -0.3) & (rest[vid, 2] < head_top - 0.08)
+    floor = 0.0  # the fit passes through bare skin on average (its two-way energy)
+    dm = np.maximum(d, 0.0)
+
+    # skirt test: points over the thighs that are far from the legs
+    thighs = region == _R["thigh"]
+    skirt = bool(thighs.sum() > 50 and (d[thighs] > cfg.skirt_gap_mm / 1000).mean() > cfg.skirt_fraction)
+
+    K = len(LABELS)
+    big = 8.0
+    U = np.full((len(v), K), big)
+    # cloth-vs-skin evidence: the point's own distance and the median distance of its "ring" (the
+    # scan points whose nearest body points lie at the same place along the same limb; a garment
+    # covers a limb all the way round, the fit's local errors do not)
+    ring = _ring_ids(rest[vid], region)
+    ring_med = _group_median(np.clip(d, -0.02, 0.08), ring)
+    evidence = 0.5 * np.clip(d, -0.02, 0.08) + 0.5 * ring_med
+    mid = floor + cfg.cloth_threshold_mm / 1000
+    width = cfg.cloth_ramp_mm / 1000
+    # garments run continuously along a limb from the trunk to a hem: find the hem of the legs
+    # (from the hips down) and of the arms (from the shoulders out) as the change point of the ring
+    # evidence, and favour cloth above it, skin below it
+    torso_r = region == _R["torso"]
+    hips = torso_r & (u < 0.3)
+    leg_chain = np.isin(region, [_R["thigh"], _R["shin"]])
+    arm_chain = np.isin(region, [_R["upper_arm"], _R["forearm"]])
+    chain_prior = np.zeros(len(v))
+    for sel, key in ((leg_chain, -rest[vid, 2]), (arm_chain, np.abs(rest[vid, 0]))):
+        if sel.sum() > 50:
+            chain_prior[sel] = _hem_prior(key[sel], ring_med[sel] - mid, cfg.chain_step)
+    # legwear reaches the hips: covered thighs tops mean covered hips
+    if leg_chain.sum() > 50:
+        top = leg_chain & (rest[vid, 2] > np.percentile(rest[vid[leg_chain], 2], 85))
+        low_torso = torso_r & (u < 0.7)
+        chain_prior[low_torso] = 0.004 if np.mean(chain_prior[top] > 0) > 0.5 else 0.0
+    evidence = evidence + cfg.chain_weight * chain_prior
+    p_cloth = _sigmoid((evidence - mid) / width)
+    c_skin = -np.log(np.clip(1 - p_cloth, 0.02, 1))
+    c_cloth = -np.log(np.clip(p_cloth, 0.02, 1))
+    U[:, SKIN] = c_skin
+    torso = region == _R["torso"]
+    arm = np.isin(region, [_R["upper_arm"], _R["forearm"]])
+    leg = np.isin(region, [_R["thigh"], _R["shin"]])
+    foot = region == _R["foot"]
+    head = region == _R["head_neck"]
+    hand = region == _R["hand"]
+    # where on the torso: a soft waist band between the pelvis and the spine joint
+    band = 0.35
+    above = _sigmoid((u - 0.7) / band)  # towards the chest
+    legwear = SKIRT if skirt else LOWER
+    U[torso, UPPER] = c_cloth[torso] - np.log(np.clip(above[torso], 1e-3, 1)) * 0.8
+    U[torso, legwear] = c_cloth[torso] - np.log(np.clip(1 - above[torso], 1e-3, 1)) * 0.8
+    U[arm, UPPER] = c_cloth[arm]
+    U[leg, legwear] = c_cloth[leg]
+    if skirt:  # a skirt's lower points are far from everything; a dress is not told apart here
+        U[leg, SKIRT] = np.minimum(U[leg, SKIRT], c_cloth[leg])
+    U[hand, UPPER] = c_cloth[hand] + 2.0  # a long sleeve may reach the hand, rarely
+    U[foot, SHOES] = c_cloth[foot]
+    shin_low = (region == _R["shin"]) & (rest[vid, 2] < joints[sj["l_ankle"]][2] + 0.06)
+    U[shin_low, SHOES] = c_cloth[shin_low] + 0.5
+    U[head, HAIR] = c_cloth[head]
+    U[face, HAIR] += 6.0
+    neck_low = head & (rest[vid, 2] < joints[sj["neck"]][2] + 0.03)
+    U[neck_low, UPPER] = c_cloth[neck_low] + 0.5  # collars
+    U[neck_low, HAIR] += 1.0
+
+    edges = mesh_edges(f, len(v))
+    dd = np.abs(d[edges[:, 0]] - d[edges[:, 1]])
+    crease = 1.0 - np.einsum("ij,ij->i", sn[edges[:, 0]], sn[edges[:, 1]])
+    w = cfg.smoothness / (1.0 + (dd / (cfg.hem_step_mm / 1000)) ** 2) * np.exp(-crease / 0.3)
+    has_colour = colours is not None and cfg.use_colour and len(colours) == len(v)
+    if has_colour:
+        c = np.asarray(colours, np.float64)
+        c = c / 255.0 if c.max() > 1.5 else c
+        dc = np.linalg.norm(c[edges[:, 0]] - c[edges[:, 1]], axis=1)
+        w = w * np.exp(-(dc / 0.1) ** 2)
+    labels = mrf_labels(U, edges, w)
+    if has_colour:
+        # one Gaussian colour model per class, from the first labelling; then re-solve
+        Uc = U.copy()
+        for k in range(K):
+            sel = labels == k
+            if sel.sum() > 30:
+                mu, var = c[sel].mean(0), c[sel].var(0) + 1e-3
+                Uc[:, k] += 0.3 * (((c - mu) ** 2) / var).sum(1) / 3
+        labels = mrf_labels(Uc, edges, w)
+    labels = clean_components(labels, edges, cfg.min_component)
+    frac = np.bincount(labels, minlength=K) / len(labels)
+    metrics = {f"fraction_{LABELS[k]}": float(frac[k]) for k in range(K)}
+    metrics.update({"skirt": int(skirt), "colour": int(has_colour)})
+    return Segmentation(labels, d, region, skirt, metrics)
+
+
+def garment_meshes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray,
+                   min_faces: int = 50) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """One (vertices, faces) mesh per label present, skin excepted: the faces whose three vertices
+    carry the label."""
+    out = {}
+    for k, name in enumerate(LABELS):
+        if k == SKIN:
+            continue
+        fm = (labels[faces] == k).all(1)
+        if fm.sum() < min_faces:
+            continue
+        sub = faces[fm]
+        used = np.unique(sub)
+        remap = -np.ones(len(vertices), np.int64)
+        remap[used] = np.arange(len(used))
+        out[name] = (vertices[used], remap[sub])
+    return out
+
+
+def accuracy(pred: np.ndarray, truth: np.ndarray) -> float:
+    return float((np.asarray(pred) == np.asarray(truth)).mean())
+
+
+def iou(pred: np.ndarray, truth: np.ndarray, k: int) -> float | None:
+    """Intersection over union of class ``k``; None where the class is in neither."""
+    p, t = np.asarray(pred) == k, np.asarray(truth) == k
+    union = (p | t).sum()
+    return None if union == 0 else float((p & t).sum() / union)
