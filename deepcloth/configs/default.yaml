@@ -44,3 +44,27 @@ cleanup:
   poisson_density_quantile: 0.02
   # Point clouds with more points are evenly thinned to about this many before reconstruction.
   max_points: 300000
+
+align:
+  # Scan points sampled (area-weighted) for the fit.
+  scan_points: 4000
+  # Body points sampled (area-weighted) for the fit.
+  body_points: 2500
+  # Optimisation steps of the three coarse-to-fine stages (shoulders and hips; elbows, knees and
+  # head; wrists and ankles).
+  steps: [80, 80, 100]
+  # Pull of scan points outside the body relative to points the body pokes through (clothes stand
+  # off the skin).
+  clothes_weight: 0.7
+  # Penalty on body points outside the scan surface (the body may not poke out of clothes).
+  outside_weight: 1.0
+  # Weight of the pose prior (squared axis-angle of the fitted bones).
+  pose_prior: 0.002
+  # Weight of the shape prior (squared distance from the default shape).
+  shape_prior: 0.002
+  # Also fit a global scale (written to fit.json as ``scale``); otherwise it is only checked.
+  fit_scale: false
+  # Refuse the scan as 'not a person' when the fitted body stays farther than this on average.
+  max_residual_mm: 45.0
+  # Seed of the point sampling.
+  seed: 0
