@@ -94,12 +94,14 @@ def progress_factory():
     return factory
 
 
-def _body_sets(body: str | None, body_model: Path | None) -> list[str]:
+def _body_sets(body: str | None, body_model: Path | None, body_uv: Path | None = None) -> list[str]:
     sets = []
     if body:
         sets.append(f"body.model={body}")
     if body_model:
         sets.append(f"body.model_path={json.dumps(str(body_model.resolve()))}")
+    if body_uv:
+        sets.append(f"body.uv_path={json.dumps(str(body_uv.resolve()))}")
     return sets
 
 
@@ -135,6 +137,7 @@ def run(
     set_: List[str] = typer.Option([], "--set", help="Override one key: section.key=value (repeatable)."),
     body: Optional[str] = typer.Option(None, "--body", help="Body model: anny (default), smpl or smplx."),
     body_model: Optional[Path] = typer.Option(None, "--body-model", help="Model file for --body smpl/smplx (.npz)."),
+    body_uv: Optional[Path] = typer.Option(None, "--body-uv", help="UV atlas for --body smpl/smplx (.npz with vt/ft, or .obj)."),
     lock_timeout: float = typer.Option(0.0, "--lock-timeout", help="Seconds to wait for a run folder another process is writing."),
 ) -> None:
     """Run the pipeline on a scan (every stage is cached in the run folder)."""
@@ -145,7 +148,7 @@ def run(
         from deepcloth.errors import MissingInputError
 
         raise MissingInputError(f"scan {scan} does not exist.")
-    resolved = runner.resolve_config(None, config, [*set_, *_body_sets(body, body_model)], reuse_saved=False)
+    resolved = runner.resolve_config(None, config, [*set_, *_body_sets(body, body_model, body_uv)], reuse_saved=False)
     names = runner.select(from_stage, until)
     info = runner.prepare_run_dir(run_dir, scan)
     logfile = setup_logging(run_dir)
