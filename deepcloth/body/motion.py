@@ -216,7 +216,10 @@ def parse_bvh(text: str, name: str = "clip", source: str = "<text>") -> SourceCl
             else:
                 raise InputError(f"{source} has an unknown channel {c!r}.")
         local[:, k] = rot
-    scheme = detect_scheme(names)
+    try:
+        scheme = detect_scheme(names)
+    except InputError:
+        scheme = "unknown"  # readable, but retargeting will say it cannot map the joints
     clip = SourceClip(
         name=name, joint_names=names, parents=np.array(parents, dtype=np.int64), offsets=offs,
         end_offsets=np.array(end_offsets), local_rotations=local, root_positions=root_pos,
@@ -498,6 +501,8 @@ def _finish(body, shape, name, fps, deltas, root, meta, ground: str = "clip") ->
 def retarget(clip: SourceClip, body, shape: np.ndarray | None = None) -> Motion:
     """Retarget a source clip onto ``body`` (a BodyModel with the CMU-named rig, e.g.
     ``load_body(BodyConfig(rig="cmu_mb"))``) for one shape."""
+    if clip.scheme not in JOINT_MAPS:
+        raise InputError(f"The motion {clip.name!r} uses joint names deepcloth cannot map (CMU or DeepMimic names expected).")
     table = JOINT_MAPS[clip.scheme]
     src_index = {n: k for k, n in enumerate(clip.joint_names)}
     pairs = {}
@@ -724,6 +729,21 @@ def motion_names() -> list[str]:
     return sorted(builtin_clips()) + [f"procedural:{n}" for n in PROCEDURAL]
 
 
+def loop_clip(clip: SourceClip, min_seconds: float) -> SourceClip:
+    """Repeat a looping clip (its last frame equals its first) until it lasts ``min_seconds``; the
+    root advances by one cycle's horizontal displacement per repeat."""
+    n = clip.num_frames
+    if not clip.loop or n < 3 or (n - 1) / clip.fps >= min_seconds:
+        return clip
+    reps = int(np.ceil(min_seconds * clip.fps / (n - 1))) + 1
+    up = int(np.argmax(np.abs(clip.to_world[2])))  # the file axis that becomes world Z
+    step = clip.root_positions[-1] - clip.root_positions[0]
+    step[up] = 0.0
+    rots = [clip.local_rotations[:-1]] * reps + [clip.local_rotations[-1:]]
+    roots = [clip.root_positions[:-1] + k * step for k in range(reps)] + [clip.root_positions[-1:] + (reps - 1) * step]
+    return replace(clip, local_rotations=np.concatenate(rots), root_positions=np.concatenate(roots))
+
+
 def read_clip(path: str | Path) -> SourceClip:
     """Read a BVH or DeepMimic file by its content."""
     path = Path(path)
@@ -747,9 +767,12 @@ def load_motion(spec: str, body, shape: np.ndarray | None = None, fps: float = 3
         if spec not in clips and not Path(spec).is_file():
             raise MissingInputError(
                 f"No motion {spec!r}: give a .bvh / DeepMimic file or one of {', '.join(motion_names())}.")
-        m = resample(retarget(read_clip(path), body, shape), fps)
+        clip = loop_clip(read_clip(path), start_seconds + (seconds or 0.0))
+        m = resample(retarget(clip, body, shape), fps)
         if seconds is not None or start_seconds:
-            m = trim(m, seconds, start_seconds)
+            # a clip too short for the excerpt starts earlier (never before its first frame)
+            start = max(0.0, min(start_seconds, m.duration - (seconds or 0.0)))
+            m = trim(m, seconds, start)
         m.name = spec
     if blend_seconds > 0 or hold_seconds > 0:
         m = blend_from_rest(m, max(blend_seconds, 1.0 / fps), hold_seconds)

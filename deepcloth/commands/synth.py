@@ -1,0 +1,194 @@
+"""`deepcloth synth ...`: make the synthetic training data (garments, simulated sequences, manifest,
+pictures). Every command is resumable: finished items are skipped, a killed run continues."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from deepcloth.errors import InputError, UsageError
+
+app = typer.Typer(no_args_is_help=True, help="Make training data: procedural garments simulated with newton.")
+
+
+def _progress():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TimeRemainingColumn(), transient=False)
+
+
+def _indices(spec: Optional[str], n: int) -> list[int]:
+    """'3', '0-9', '1,4,7' or None (all) → indices below n."""
+    if not spec:
+        return list(range(n))
+    out: list[int] = []
+    try:
+        for part in spec.split(","):
+            if "-" in part:
+                a, b = part.split("-", 1)
+                out += list(range(int(a), int(b) + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise UsageError(f"Cannot read the index list {spec!r}: use e.g. 3, 0-9 or 1,4,7.") from None
+    bad = [i for i in out if not 0 <= i < n]
+    if bad:
+        raise UsageError(f"Indices {bad} are outside the plan's 0-{n - 1}.")
+    return out
+
+
+def _plan(out: Path, **overrides):
+    from deepcloth.synth.dataset import Plan, init_dataset, load_plan
+
+    given = {k: v for k, v in overrides.items() if v is not None}
+    if (out / "plan.json").is_file():
+        plan = load_plan(out)
+        if given:
+            import dataclasses
+
+            new = dataclasses.replace(plan, **given)
+            if new != plan:
+                raise UsageError(f"{out} already holds a plan with other settings; drop the plan options or use a new folder.")
+        return plan
+    if "kinds" in given:
+        given["kinds"] = tuple(given["kinds"].split(","))
+    plan = Plan(**given)
+    init_dataset(out, plan)
+    return plan
+
+
+@app.command("init")
+def init(
+    out: Path = typer.Argument(..., help="Dataset folder."),
+    garments: Optional[int] = typer.Option(None, help="Number of garments (default 20)."),
+    seed: Optional[int] = typer.Option(None, help="Master seed (default 0)."),
+    kinds: Optional[str] = typer.Option(None, help="Comma-separated garment kinds (default all)."),
+    sequences_per_garment: Optional[int] = typer.Option(None, help="Sequences per garment (default 1)."),
+    seconds: Optional[float] = typer.Option(None, help="Seconds of clip per sequence (default 2)."),
+    fps: Optional[float] = typer.Option(None, help="Frames per second (default 30)."),
+    vertices: Optional[int] = typer.Option(None, "--vertices", help="Target garment vertex count (default 2500)."),
+    drape_seconds: Optional[float] = typer.Option(None, help="T-pose drape time (default 1 s)."),
+    substeps: Optional[int] = typer.Option(None, help="Solver substeps per frame (default 20)."),
+) -> None:
+    """Write the dataset plan (plan.json); everything after is a function of it."""
+    plan = _plan(out, garments=garments, seed=seed, kinds=kinds, sequences_per_garment=sequences_per_garment,
+                 seconds=seconds, fps=fps, garment_vertices=vertices, drape_seconds=drape_seconds, substeps=substeps)
+    typer.echo(f"{out / 'plan.json'}: {plan.garments} garments × {plan.sequences_per_garment} sequences")
+
+
+@app.command("garments")
+def garments(
+    out: Path = typer.Argument(..., help="Dataset folder (created with its plan if new)."),
+    only: Optional[str] = typer.Option(None, "--only", help="Garment indices to make: 3, 0-9 or 1,4,7 (default all)."),
+    garments: Optional[int] = typer.Option(None, help="Plan: number of garments (new folders only)."),
+    seed: Optional[int] = typer.Option(None, help="Plan: master seed (new folders only)."),
+    kinds: Optional[str] = typer.Option(None, help="Plan: comma-separated kinds (new folders only)."),
+    vertices: Optional[int] = typer.Option(None, "--vertices", help="Plan: target garment vertex count."),
+    drape_seconds: Optional[float] = typer.Option(None, help="Plan: T-pose drape time."),
+) -> None:
+    """Build and drape the plan's garments (skips finished ones)."""
+    from deepcloth.synth.dataset import build_manifest, make_garment
+
+    plan = _plan(out, garments=garments, seed=seed, kinds=kinds, garment_vertices=vertices, drape_seconds=drape_seconds)
+    idx = _indices(only, plan.garments)
+    counts = {"accepted": 0, "rejected": 0}
+    with _progress() as prog:
+        task = prog.add_task("garments", total=len(idx))
+        for i in idx:
+            rec = make_garment(out, plan, i)
+            counts[rec["status"]] += 1
+            prog.update(task, advance=1, description=f"garments ({rec['name']} {rec.get('label', '')} {rec['status']})")
+    if only is None:
+        build_manifest(out)
+    typer.echo(f"garments: {counts['accepted']} accepted, {counts['rejected']} rejected")
+
+
+@app.command("sequences")
+def sequences(
+    out: Path = typer.Argument(..., help="Dataset folder with its garments made."),
+    only: Optional[str] = typer.Option(None, "--only", help="Garment indices whose sequences to make (default all)."),
+) -> None:
+    """Simulate the plan's sequences (skips finished ones); writes the manifest at the end."""
+    from deepcloth.synth.dataset import build_manifest, load_plan, make_sequence
+
+    plan = load_plan(out)
+    idx = _indices(only, plan.garments)
+    counts = {"accepted": 0, "rejected": 0}
+    with _progress() as prog:
+        task = prog.add_task("sequences", total=len(idx) * plan.sequences_per_garment)
+        for i in idx:
+            if not (out / "garments" / f"g{i:05d}.json").is_file():
+                raise InputError(f"Garment g{i:05d} is not made yet: run `deepcloth synth garments {out}` first.")
+            for j in range(plan.sequences_per_garment):
+                rec = make_sequence(out, plan, i, j)
+                counts[rec["status"]] += 1
+                prog.update(task, advance=1, description=f"sequences ({rec['name']} {rec['motion']} {rec['status']})")
+    if only is None:
+        build_manifest(out)
+    typer.echo(f"sequences: {counts['accepted']} accepted, {counts['rejected']} rejected")
+
+
+@app.command("manifest")
+def manifest(out: Path = typer.Argument(..., help="Dataset folder."),
+             verify: bool = typer.Option(False, help="Also check every shard's sha256.")) -> None:
+    """Write manifest.json (accepted shards with sha256, splits, totals)."""
+    from deepcloth.synth.dataset import build_manifest, verify_manifest
+
+    man = build_manifest(out)
+    t = man["totals"]
+    typer.echo(f"{out / 'manifest.json'}: {t['garments']} garments, {t['sequences']} sequences, {t['frames']} frames, "
+               f"{len(man['rejected'])} rejected")
+    if verify:
+        bad = verify_manifest(out)
+        if bad:
+            raise InputError(f"{len(bad)} shards do not match their hashes, first {bad[0]}.")
+        typer.echo("all shard hashes match")
+
+
+@app.command("stats")
+def stats(out: Path = typer.Argument(..., help="Dataset folder."),
+          json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the figures as JSON.")) -> None:
+    """Throughput, rejections, penetration/stretch and style coverage of a dataset."""
+    import json
+
+    from deepcloth.synth.report import dataset_stats, format_stats
+
+    st = dataset_stats(out)
+    typer.echo(format_stats(st))
+    if json_out:
+        json_out.write_text(json.dumps(st, indent=1))
+
+
+@app.command("preview")
+def preview(
+    out: Path = typer.Argument(..., help="Dataset folder."),
+    picture: Path = typer.Option(..., "--out", help="Contact sheet to write (.png)."),
+    which: str = typer.Option("rest", help="'rest' (draped), 'built' (before the drape) or 'both'."),
+    cols: int = typer.Option(6, help="Pictures per row."),
+    limit: int = typer.Option(36, help="At most this many garments."),
+) -> None:
+    """Contact sheet of the dataset's garments on their bodies."""
+    from deepcloth.synth.report import garment_sheet
+
+    garment_sheet(out, picture, which=which, cols=cols, limit=limit)
+    typer.echo(str(picture))
+
+
+@app.command("video")
+def video(
+    out: Path = typer.Argument(..., help="Dataset folder."),
+    sequence: str = typer.Argument(..., help="Sequence name, e.g. g00003_s00."),
+    movie: Path = typer.Option(..., "--out", help="Video (.mp4) or contact sheet (.png) to write."),
+    size: int = typer.Option(480, help="Frame size in pixels."),
+) -> None:
+    """Render a simulated sequence (body + garment) as an MP4 or a contact sheet of frames."""
+    from deepcloth.synth.report import sequence_video
+
+    sequence_video(out, sequence, movie, size=size)
+    typer.echo(str(movie))
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,441 @@
+"""The synthetic training set: a deterministic plan from a seed, garment shards (built and draped),
+sequence shards (simulated over a motion), a manifest with content hashes, and the splits.
+
+Layout of a dataset folder::
+
+    plan.json                       the plan (seed, counts, motions, settings) — fixes everything
+    garments/g00012.npz             one garment: T-pose mesh as built, draped rest mesh, style, body
+    garments/g00012.json            its record (status, stats, timings, sha256 of the npz)
+    sequences/g00012_s01.npz        one sequence: pose per frame, garment vertices per frame, ...
+    sequences/g00012_s01.json       its record (accepted / rejected and why, checks, timings)
+    manifest.json                   every accepted shard with sha256, split, kind, motion, frames
+    rejected.jsonl                  one line per rejected garment or sequence
+
+Every item is computed from its own seed (``[plan.seed, item index]``), written atomically (temporary
+file, then ``os.replace``) and skipped when its record exists with the same spec hash, so a killed run
+continues where it stopped and gives the same shards as an uninterrupted one.
+
+Splits (by garment, body and motion): every garment has its own body; garment ``i`` is in ``test`` when
+``i % 10 == 9``, ``val`` when ``i % 10 == 8``, else ``train``; the plan's ``test_motions`` are used by
+test garments only (unseen motions), test garments also get the training motions.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import time
+import uuid
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from deepcloth.errors import ConfigError, InputError, StorageError
+from deepcloth.synth.garments import KINDS, STYLE_PARAMS
+
+FORMAT_VERSION = 1
+
+PHENOTYPE_RANGES: dict[str, tuple[float, float]] = {
+    "gender": (0.0, 1.0),
+    "age": (0.45, 0.95),
+    "muscle": (0.1, 0.9),
+    "weight": (0.1, 0.9),
+    "height": (0.1, 0.9),
+    "proportions": (0.2, 0.8),
+}
+"""Sampled range of each Anny phenotype value (adults: Anny's age 0.5 ≈ 25 years, 1.0 ≈ 90)."""
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What to generate; the whole dataset is a function of it."""
+
+    seed: int = 0
+    """Master seed; item i uses the seed sequence [seed, i]."""
+    garments: int = 20
+    """Number of garments (each on its own sampled body)."""
+    kinds: tuple[str, ...] = KINDS
+    """Garment kinds, assigned round-robin."""
+    sequences_per_garment: int = 1
+    """Simulated sequences per garment."""
+    seconds: float = 2.0
+    """Length of each sequence's clip excerpt (before the blend from rest)."""
+    blend_seconds: float = 0.5
+    """Blend from the T-pose into the clip."""
+    fps: float = 30.0
+    """Frames per second of the sequences."""
+    train_motions: tuple[str, ...] = (
+        "cmu_131_01", "cmu_01_01", "deepmimic_walk", "deepmimic_run", "deepmimic_jog",
+        "procedural:arm_raise", "procedural:arms_forward", "procedural:squat", "procedural:leg_raise",
+    )
+    """Motions of the training and validation garments."""
+    test_motions: tuple[str, ...] = ("cmu_131_03", "deepmimic_dance_a", "procedural:torso_twist")
+    """Motions only the test garments see."""
+    garment_vertices: int = 2500
+    """Target vertex count of a garment mesh."""
+    drape_seconds: float = 1.0
+    """Settling time of the T-pose drape."""
+    substeps: int = 20
+    """Solver substeps per frame."""
+    iterations: int = 5
+    """VBD iterations per substep."""
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["format_version"] = FORMAT_VERSION
+        return d
+
+    @staticmethod
+    def from_json(d: dict) -> "Plan":
+        names = {f.name for f in fields(Plan)}
+        unknown = set(d) - names - {"format_version"}
+        if unknown:
+            raise ConfigError(f"Unknown plan keys {sorted(unknown)}.")
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
+        plan = Plan(**kw)
+        plan.validate()
+        return plan
+
+    def validate(self) -> None:
+        bad = [k for k in self.kinds if k not in KINDS]
+        if bad:
+            raise ConfigError(f"Unknown garment kinds {bad}; choose from {', '.join(KINDS)}.")
+        if self.garments < 1 or self.sequences_per_garment < 0:
+            raise ConfigError("A plan needs at least one garment and a non-negative sequence count.")
+        if not self.fps > 0 or not self.seconds > 0:
+            raise ConfigError("fps and seconds must be positive.")
+
+
+def split_of(index: int) -> str:
+    return "test" if index % 10 == 9 else "val" if index % 10 == 8 else "train"
+
+
+@dataclass
+class GarmentSpec:
+    index: int
+    kind: str
+    style: dict
+    body_shape: dict
+    split: str
+
+    @property
+    def name(self) -> str:
+        return f"g{self.index:05d}"
+
+
+@dataclass
+class SequenceSpec:
+    garment: int
+    index: int
+    motion: str
+    start_seconds: float
+    split: str
+
+    @property
+    def name(self) -> str:
+        return f"g{self.garment:05d}_s{self.index:02d}"
+
+
+def garment_spec(plan: Plan, i: int) -> GarmentSpec:
+    """The i-th garment of a plan (kind, style, body phenotype), from its own seed."""
+    from deepcloth.synth.garments import sample_style
+
+    rng = np.random.default_rng([plan.seed, i, 0])
+    kind = plan.kinds[i % len(plan.kinds)]
+    style = sample_style(kind, rng)
+    shape = {k: round(float(rng.uniform(lo, hi)), 4) for k, (lo, hi) in PHENOTYPE_RANGES.items()}
+    return GarmentSpec(index=i, kind=kind, style=style, body_shape=shape, split=split_of(i))
+
+
+def sequence_specs(plan: Plan, i: int) -> list[SequenceSpec]:
+    """The sequences of garment i: motion (unseen ones for test garments first) and start time."""
+    rng = np.random.default_rng([plan.seed, i, 1])
+    split = split_of(i)
+    pool = list(plan.train_motions)
+    first = list(plan.test_motions) if split == "test" else []
+    out = []
+    for j in range(plan.sequences_per_garment):
+        motion = first[j] if j < len(first) else pool[int(rng.integers(len(pool)))]
+        out.append(SequenceSpec(garment=i, index=j, motion=motion, start_seconds=float(rng.uniform(0, 1)),
+                                split=split))
+    return out
+
+
+def spec_hash(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=float).encode()).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------------------------------------
+# Shard I/O
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise StorageError(f"Cannot write {str(path)!r}: {err}.") from err
+
+
+def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> str:
+    """Write arrays as an uncompressed-deterministic npz (zip with fixed timestamps) atomically;
+    returns its sha256."""
+    import zipfile
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for k in sorted(arrays):
+            a = np.asarray(arrays[k])
+            if a.dtype == object:
+                raise StorageError(f"Shard array {k!r} has dtype object; shards never hold pickles.")
+            b = io.BytesIO()
+            np.lib.format.write_array(b, a, allow_pickle=False)
+            info = zipfile.ZipInfo(k + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            zf.writestr(info, b.getvalue())
+    data = buf.getvalue()
+    _atomic_write_bytes(path, data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def read_shard(path: str | Path) -> dict[str, np.ndarray]:
+    """Read a shard (never unpickles)."""
+    path = Path(path)
+    if not path.is_file():
+        raise StorageError(f"The shard {str(path)!r} does not exist.")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError) as err:
+        raise InputError(f"The shard {str(path)!r} is unreadable: {err}.") from err
+
+
+def write_record(path: Path, record: dict) -> None:
+    _atomic_write_bytes(path, (json.dumps(record, indent=1, sort_keys=True, default=float) + "\n").encode())
+
+
+def read_record(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _done(record_path: Path, key: str) -> dict | None:
+    rec = read_record(record_path)
+    if rec is None or rec.get("spec_hash") != key:
+        return None
+    npz = record_path.with_suffix(".npz")
+    if rec.get("status") == "accepted" and (not npz.is_file() or sha256_file(npz) != rec.get("sha256")):
+        return None
+    return rec
+
+
+def _log_rejected(root: Path, rec: dict) -> None:
+    line = json.dumps({k: rec[k] for k in ("name", "reason", "kind", "motion") if k in rec}, sort_keys=True)
+    with open(root / "rejected.jsonl", "a") as fh:
+        fh.write(line + "\n")
+
+
+# ------------------------------------------------------------------------------------------------
+# Plan file
+
+
+def init_dataset(root: str | Path, plan: Plan) -> Path:
+    """Create (or reopen) a dataset folder with its plan; a different existing plan is an error."""
+    root = Path(root)
+    plan.validate()
+    root.mkdir(parents=True, exist_ok=True)
+    p = root / "plan.json"
+    if p.is_file():
+        old = read_record(p)
+        if old is not None and Plan.from_json(old) != plan:
+            raise ConfigError(f"{str(root)!r} holds a different plan; use another folder or the same settings.")
+    else:
+        write_record(p, plan.to_json())
+    return root
+
+
+def load_plan(root: str | Path) -> Plan:
+    p = Path(root) / "plan.json"
+    rec = read_record(p)
+    if rec is None:
+        raise InputError(f"{str(root)!r} has no readable plan.json; run `deepcloth synth garments` first.")
+    return Plan.from_json(rec)
+
+
+# ------------------------------------------------------------------------------------------------
+# The work items
+
+
+def _body():
+    from deepcloth.body import BodyConfig, load_body
+
+    return load_body(BodyConfig(rig="cmu_mb"))
+
+
+def _sim_config(plan: Plan, **kw):
+    from deepcloth.synth.simulate import SimConfig
+
+    return SimConfig(fps=plan.fps, substeps=plan.substeps, iterations=plan.iterations,
+                     drape_seconds=plan.drape_seconds, **kw)
+
+
+def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None = None) -> dict:
+    """Build and drape garment i; writes garments/gNNNNN.npz (+ .json); skips it when done."""
+    from deepcloth.synth.garments import Landmarks, build_garment, manifold_report
+    from deepcloth.synth.simulate import drape, frame_checks, _edges
+
+    root = Path(root)
+    spec = garment_spec(plan, i)
+    key = spec_hash(dict(spec=asdict(spec), plan=plan.to_json(), drape_frames=drape_frames, v=FORMAT_VERSION))
+    rec_path = root / "garments" / f"{spec.name}.json"
+    done = _done(rec_path, key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    body = _body()
+    shape = body.shape_from_dict(spec.body_shape)
+    bv = body.tpose_vertices(shape)
+    lm = Landmarks.from_body(body, shape)
+    g = build_garment(spec.kind, spec.style, bv, body.faces, lm, target_vertices=plan.garment_vertices)
+    t_build = time.perf_counter() - t0
+    rep = manifold_report(g.vertices, g.faces)
+    cfg = _sim_config(plan)
+    res = drape(g.vertices, g.faces, bv, body.faces, cfg, pinned=g.pinned, frames=drape_frames)
+    rest = res.vertices[-1].astype(np.float64)
+    e = _edges(g.faces)
+    rl = np.linalg.norm(g.vertices[e[:, 0]] - g.vertices[e[:, 1]], axis=1)
+    chk = frame_checks(rest, g.faces, bv, body.faces, e, rl)
+    record = dict(name=spec.name, index=i, kind=spec.kind, label=g.label, split=spec.split, style=spec.style,
+                  body_shape=spec.body_shape, spec_hash=key, vertices=int(len(g.vertices)),
+                  faces=int(len(g.faces)), manifold=rep, physical=g.physical, drape_checks=chk,
+                  build_seconds=t_build, drape_seconds=res.seconds, drape_frames=int(len(res.vertices)))
+    ok = res.stable and chk["depth_max"] <= 0.002 and chk["stretch_p99"] <= 1.1 and rep["manifold"]
+    if not ok:
+        record.update(status="rejected", reason=res.reason or ("not_manifold" if not rep["manifold"] else
+                      "penetration" if chk["depth_max"] > 0.002 else "stretch"))
+        write_record(rec_path, record)
+        _log_rejected(root, record)
+        return record
+    names = list(STYLE_PARAMS[spec.kind])
+    arrays = dict(
+        kind=np.array(spec.kind), label=np.array(g.label), split=np.array(spec.split),
+        style_names=np.array(names), style_values=np.array([spec.style[k] for k in names], dtype=np.float64),
+        body_shape=np.asarray(shape, dtype=np.float64), body_shape_names=np.array(body.shape_labels),
+        built_vertices=g.vertices.astype(np.float32), rest_vertices=rest.astype(np.float32),
+        faces=g.faces.astype(np.int32), pinned=g.pinned.astype(np.int32), seed=np.array([plan.seed, i], np.int64),
+    )
+    record.update(status="accepted", sha256=write_shard(rec_path.with_suffix(".npz"), arrays))
+    write_record(rec_path, record)
+    return record
+
+
+def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | None = None, progress=None) -> dict:
+    """Simulate sequence j of garment i (which must be done); writes sequences/gNNNNN_sJJ.npz."""
+    from deepcloth.body.motion import load_motion
+    from deepcloth.synth.simulate import CheckConfig, simulate_sequence
+
+    root = Path(root)
+    spec = sequence_specs(plan, i)[j]
+    g_rec = read_record(root / "garments" / f"g{i:05d}.json")
+    if g_rec is None:
+        raise InputError(f"Garment g{i:05d} has not been made yet; run `deepcloth synth garments` first.")
+    key = spec_hash(dict(spec=asdict(spec), garment=g_rec.get("sha256", g_rec.get("spec_hash")),
+                         plan=plan.to_json(), frames=frames, v=FORMAT_VERSION))
+    rec_path = root / "sequences" / f"{spec.name}.json"
+    done = _done(rec_path, key)
+    if done is not None:
+        return done
+    record = dict(name=spec.name, garment=i, index=j, kind=g_rec["kind"], motion=spec.motion, split=spec.split,
+                  spec_hash=key, start_seconds=spec.start_seconds)
+    if g_rec.get("status") != "accepted":
+        record.update(status="rejected", reason="garment_rejected")
+        write_record(rec_path, record)
+        return record
+    g = read_shard(root / "garments" / f"g{i:05d}.npz")
+    body = _body()
+    shape = g["body_shape"].astype(np.float64)
+    m = load_motion(spec.motion, body, shape, fps=plan.fps, seconds=plan.seconds, start_seconds=spec.start_seconds,
+                    blend_seconds=plan.blend_seconds, hold_seconds=2.0 / plan.fps)
+    if frames is not None:
+        m = m.slice(0, min(frames + 1, m.num_frames))
+    out = body.forward(m.pose, shape, m.translation)
+    pins = out.skinning[:, 0]
+    t0 = time.perf_counter()
+    res = simulate_sequence(g["rest_vertices"].astype(np.float64), g["faces"].astype(np.int64),
+                            g["pinned"].astype(np.int64), out.vertices, body.faces, pins, _sim_config(plan),
+                            CheckConfig(), progress=progress)
+    record.update(frames=int(len(res.vertices)), sim_seconds=res.seconds, build_seconds=res.build_seconds,
+                  wall_seconds=time.perf_counter() - t0, checks=res.stats, rest_frames=int(m.rest_frames))
+    if not res.stable:
+        record.update(status="rejected", reason=res.reason)
+        write_record(rec_path, record)
+        _log_rejected(root, record)
+        return record
+    arrays = dict(
+        kind=g["kind"], label=g["label"], split=np.array(spec.split), motion=np.array(spec.motion),
+        style_names=g["style_names"], style_values=g["style_values"], body_shape=g["body_shape"],
+        body_shape_names=g["body_shape_names"], pose=m.pose.astype(np.float32),
+        translation=m.translation.astype(np.float32), fps=np.array(float(plan.fps)), rest_frames=np.array(m.rest_frames),
+        garment_rest=g["rest_vertices"], faces=g["faces"], pinned=g["pinned"],
+        garment_vertices=res.vertices.astype(np.float32), seed=np.array([plan.seed, i, j], np.int64),
+        bone_names=np.array(body.bone_names),
+    )
+    record.update(status="accepted", sha256=write_shard(rec_path.with_suffix(".npz"), arrays))
+    write_record(rec_path, record)
+    return record
+
+
+# ------------------------------------------------------------------------------------------------
+# Manifest
+
+
+def build_manifest(root: str | Path) -> dict:
+    """Scan the records, write manifest.json (accepted shards with sha256) and return it."""
+    root = Path(root)
+    plan = load_plan(root)
+    shards, rejected = [], []
+    for sub in ("garments", "sequences"):
+        for rp in sorted((root / sub).glob("*.json")):
+            rec = read_record(rp)
+            if rec is None:
+                continue
+            if rec.get("status") == "accepted":
+                shards.append(dict(path=f"{sub}/{rp.stem}.npz", sha256=rec["sha256"], type=sub[:-1],
+                                   kind=rec.get("kind"), split=rec.get("split"), motion=rec.get("motion"),
+                                   frames=rec.get("frames", rec.get("drape_frames")), garment=rec.get("garment", rec.get("index"))))
+            else:
+                rejected.append(dict(name=rec.get("name"), reason=rec.get("reason")))
+    man = dict(format_version=FORMAT_VERSION, plan=plan.to_json(), shards=shards, rejected=rejected,
+               totals=dict(garments=sum(s["type"] == "garment" for s in shards),
+                           sequences=sum(s["type"] == "sequence" for s in shards),
+                           frames=int(sum((s["frames"] or 0) for s in shards if s["type"] == "sequence"))))
+    write_record(root / "manifest.json", man)
+    return man
+
+
+def verify_manifest(root: str | Path) -> list[str]:
+    """Paths of the shards whose content hash no longer matches the manifest."""
+    root = Path(root)
+    man = read_record(root / "manifest.json")
+    if man is None:
+        raise InputError(f"{str(root)!r} has no manifest.json.")
+    return [s["path"] for s in man["shards"] if not (root / s["path"]).is_file()
+            or sha256_file(root / s["path"]) != s["sha256"]]

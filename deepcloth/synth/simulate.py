@@ -1,0 +1,369 @@
+"""Cloth simulation with newton (VBD) against the skinned body, and the quality checks.
+
+The body is one ``newton.Mesh`` collision shape (``has_particle_collision``) whose points and
+velocities are rewritten and refitted every substep (linear interpolation between the skinned body
+of consecutive frames); its collision bounding box is widened to the whole motion, because newton
+freezes it at ``finalize``. The garment is one cloth mesh (StVK triangles + dihedral bending) with
+soft per-vertex contacts. Pinned vertices (waistbands) are kinematic and follow a body-attached frame:
+the pelvis bone's rigid transform (nearest-vertex skinning stretches waistbands under hip flexion).
+
+Warp runs CPU kernels on one thread; run one simulation process per core (the Snakemake workflow
+does). A CUDA device, where one exists, is used by passing ``device="cuda"``.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from deepcloth.errors import StageError
+
+os.environ.setdefault("WARP_QUIET", "1")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Physical and numerical settings of one cloth simulation."""
+
+    fps: float = 30.0
+    """Output frames per second (the motion is resampled to it)."""
+    substeps: int = 20
+    """Solver substeps per output frame (stretch is set by substeps × iterations, not stiffness)."""
+    iterations: int = 5
+    """VBD iterations per substep."""
+    density: float = 0.15
+    """Cloth mass per area, kg/m² (cotton jersey ≈ 0.15)."""
+    tri_ke: float = 1.0e4
+    """Membrane (StVK) stretch stiffness."""
+    tri_ka: float = 1.0e4
+    """Membrane area stiffness."""
+    tri_kd: float = 1.0e-5
+    """Membrane damping."""
+    edge_ke: float = 2.0e-3
+    """Bending stiffness (dihedral angle); larger gives bigger, rounder folds."""
+    edge_kd: float = 1.0e-6
+    """Bending damping."""
+    particle_radius: float = 0.004
+    """Contact thickness of the cloth particles, m."""
+    contact_ke: float = 2.0e4
+    """Soft contact stiffness against the body."""
+    contact_kd: float = 1.0e-3
+    """Soft contact damping."""
+    contact_mu: float = 0.4
+    """Friction between cloth and body."""
+    contact_gap: float = 0.008
+    """Detection distance added to the contact radius, m."""
+    gravity: float = 9.81
+    """m/s², along -Z."""
+    drape_seconds: float = 1.5
+    """Settling time of the T-posed drape under gravity."""
+    device: str = "cpu"
+    """Warp device ("cpu" or "cuda")."""
+
+
+@dataclass
+class SimResult:
+    """Output of a simulation: garment vertices per frame plus timings and the checks."""
+
+    vertices: np.ndarray
+    """(T, N, 3) float32 garment vertices per output frame."""
+    seconds: float
+    """Wall time of the stepping (excluding model building)."""
+    build_seconds: float
+    stable: bool = True
+    reason: str = ""
+    """Why the run is unstable ('' when it is stable)."""
+    stats: dict = field(default_factory=dict)
+
+
+def _wp():
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.config.verbose = False
+    return wp
+
+
+class ClothSim:
+    """One garment against one moving body. Call ``step(body_vertices_next, pin_next)`` per output
+    frame; positions come back with ``positions()``."""
+
+    def __init__(self, garment_vertices: np.ndarray, garment_faces: np.ndarray, body_vertices: np.ndarray,
+                 body_faces: np.ndarray, cfg: SimConfig, pinned: np.ndarray | None = None,
+                 bounds: tuple[np.ndarray, np.ndarray] | None = None):
+        t0 = time.perf_counter()
+        wp = _wp()
+        import newton
+
+        self.wp, self.newton, self.cfg = wp, newton, cfg
+        self.device = wp.get_device(cfg.device)
+        gv = np.asarray(garment_vertices, dtype=np.float64)
+        bv = np.asarray(body_vertices, dtype=np.float64)
+        builder = newton.ModelBuilder(gravity=(0.0, 0.0, -cfg.gravity), up_axis=newton.Axis.Z)
+        shape_cfg = newton.ModelBuilder.ShapeConfig()
+        shape_cfg.has_particle_collision = True
+        shape_cfg.has_shape_collision = False
+        shape_cfg.mu = cfg.contact_mu
+        shape_cfg.ke = cfg.contact_ke
+        shape_cfg.kd = cfg.contact_kd
+        shape_cfg.density = 0.0
+        self.body_mesh = newton.Mesh(bv.astype(np.float32), np.asarray(body_faces, np.int32).ravel(),
+                                     compute_inertia=False, is_solid=True)
+        self.shape = builder.add_shape_mesh(-1, mesh=self.body_mesh, cfg=shape_cfg)
+        builder.add_cloth_mesh(
+            pos=wp.vec3(0.0, 0.0, 0.0), rot=wp.quat_identity(), scale=1.0, vel=wp.vec3(0.0, 0.0, 0.0),
+            vertices=[wp.vec3(*p) for p in gv], indices=np.asarray(garment_faces, np.int64).ravel().tolist(),
+            density=cfg.density, tri_ke=cfg.tri_ke, tri_ka=cfg.tri_ka, tri_kd=cfg.tri_kd,
+            edge_ke=cfg.edge_ke, edge_kd=cfg.edge_kd, particle_radius=cfg.particle_radius,
+        )
+        builder.color(include_bending=True)
+        self.model = builder.finalize(device=self.device)
+        m = self.model
+        m.soft_contact_ke = cfg.contact_ke
+        m.soft_contact_kd = cfg.contact_kd
+        m.soft_contact_mu = cfg.contact_mu
+        # widen the body's (frozen) collision box to everything the motion reaches
+        if bounds is None:
+            lo, hi = bv.min(0) - 1.0, bv.max(0) + 1.0
+        else:
+            lo, hi = np.asarray(bounds[0]) - 0.2, np.asarray(bounds[1]) + 0.2
+        lower = m.shape_collision_aabb_lower.numpy()
+        upper = m.shape_collision_aabb_upper.numpy()
+        lower[self.shape] = lo
+        upper[self.shape] = hi
+        m.shape_collision_aabb_lower.assign(lower)
+        m.shape_collision_aabb_upper.assign(upper)
+        self.pinned = np.zeros(0, np.int64) if pinned is None else np.asarray(pinned, np.int64)
+        if len(self.pinned):
+            flags = m.particle_flags.numpy()
+            flags[self.pinned] &= ~int(newton.ParticleFlags.ACTIVE)
+            m.particle_flags.assign(flags)
+        self.solver = newton.solvers.SolverVBD(model=m, iterations=cfg.iterations,
+                                               particle_enable_self_contact=False)
+        self.pipeline = newton.CollisionPipeline(m, soft_contact_gap=cfg.contact_gap)
+        self.contacts = self.pipeline.contacts()
+        self.state0, self.state1 = m.state(), m.state()
+        self.control = m.control()
+        self.wmesh = self.body_mesh.mesh  # the finalized wp.Mesh
+        self.body_now = bv.astype(np.float32)
+        self.pin_now = gv[self.pinned].astype(np.float32) if len(self.pinned) else None
+        self.rest_edges = _edges(np.asarray(garment_faces))
+        self.rest_lengths = np.linalg.norm(gv[self.rest_edges[:, 0]] - gv[self.rest_edges[:, 1]], axis=1)
+        self.build_seconds = time.perf_counter() - t0
+
+    def positions(self) -> np.ndarray:
+        return self.state0.particle_q.numpy().astype(np.float64)
+
+    def velocities(self) -> np.ndarray:
+        return self.state0.particle_qd.numpy().astype(np.float64)
+
+    def step(self, body_next: np.ndarray, pin_next: np.ndarray | None = None) -> None:
+        """Advance one output frame, moving the body from its current to ``body_next`` (V, 3) and
+        the pinned vertices to ``pin_next`` (P, 3)."""
+        wp, cfg = self.wp, self.cfg
+        n = cfg.substeps
+        dt = 1.0 / cfg.fps / n
+        b0, b1 = self.body_now, np.asarray(body_next, dtype=np.float32)
+        vel = ((b1 - b0) / (1.0 / cfg.fps)).astype(np.float32)
+        p0 = self.pin_now
+        p1 = None if pin_next is None else np.asarray(pin_next, dtype=np.float32)
+        for k in range(1, n + 1):
+            a = k / n
+            self.wmesh.points.assign(b0 + (b1 - b0) * a)
+            self.wmesh.velocities.assign(vel)
+            self.wmesh.refit()
+            if p0 is not None and p1 is not None:
+                q = self.state0.particle_q.numpy()
+                q[self.pinned] = p0 + (p1 - p0) * a
+                self.state0.particle_q.assign(q)
+                qd = self.state0.particle_qd.numpy()
+                qd[self.pinned] = (p1 - p0) * cfg.fps
+                self.state0.particle_qd.assign(qd)
+            self.state0.clear_forces()
+            self.pipeline.collide(self.state0, self.contacts)
+            self.solver.step(self.state0, self.state1, self.control, self.contacts, dt)
+            self.state0, self.state1 = self.state1, self.state0
+            if p0 is not None and p1 is not None:
+                q = self.state0.particle_q.numpy()
+                q[self.pinned] = p0 + (p1 - p0) * a
+                self.state0.particle_q.assign(q)
+        self.body_now = b1
+        if p1 is not None:
+            self.pin_now = p1
+
+
+def _edges(faces: np.ndarray) -> np.ndarray:
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    return np.unique(e, axis=0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Quality checks
+
+
+@dataclass(frozen=True)
+class CheckConfig:
+    """Rejection thresholds of a simulated sequence."""
+
+    max_speed: float = 15.0
+    """m/s: any garment vertex faster than this is an explosion."""
+    max_stretch_p99: float = 1.1
+    """99th percentile of edge length / rest length, per frame."""
+    max_depth: float = 0.002
+    """m: deepest garment vertex inside the body."""
+    max_poke: float = 0.002
+    """m: body vertices more than this outside a garment triangle that covers them."""
+    max_poke_count: int = 20
+    """How many poking body vertices a frame may have (hands, face or feet at openings can graze a
+    hem, so a handful is tolerated)."""
+
+
+def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body_f: np.ndarray,
+                 rest_edges: np.ndarray, rest_lengths: np.ndarray, boundary: np.ndarray | None = None) -> dict:
+    """Stretch, garment-in-body depth and body-through-garment counts of one frame."""
+    import open3d as o3d
+
+    g = np.asarray(garment_v, dtype=np.float64)
+    stretch = np.linalg.norm(g[rest_edges[:, 0]] - g[rest_edges[:, 1]], axis=1) / np.maximum(rest_lengths, 1e-9)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(body_v, np.float32)), o3d.core.Tensor(np.asarray(body_f, np.uint32)))
+    sd = scene.compute_signed_distance(o3d.core.Tensor(g.astype(np.float32))).numpy()
+    inside = -sd
+    # body points poking through the garment: body vertices near the garment but on its outer side
+    gscene = o3d.t.geometry.RaycastingScene()
+    gscene.add_triangles(o3d.core.Tensor(g.astype(np.float32)), o3d.core.Tensor(np.asarray(garment_f, np.uint32)))
+    bv = np.asarray(body_v, np.float32)
+    ans = gscene.compute_closest_points(o3d.core.Tensor(bv))
+    cp = ans["points"].numpy()
+    nrm = ans["primitive_normals"].numpy()
+    tri = ans["primitive_ids"].numpy()
+    d = bv - cp
+    dist = np.linalg.norm(d, axis=1)
+    side = np.einsum("ij,ij->i", d, nrm)
+    near = dist < 0.03
+    if boundary is not None and len(boundary):
+        on_edge = np.isin(np.asarray(garment_f)[tri], boundary).any(axis=1)
+        near &= ~on_edge
+    poke = near & (side > 0.002) & (side > 0.7 * dist)
+    return dict(stretch_p99=float(np.percentile(stretch, 99)), stretch_max=float(stretch.max()),
+                depth_max=float(max(inside.max(), 0.0)), inside_count=int((inside > 0.002).sum()),
+                poke_count=int(poke.sum()), poke_max=float(side[poke].max()) if poke.any() else 0.0)
+
+
+def judge(stats_per_frame: list[dict], speeds: np.ndarray, positions_finite: bool, chk: CheckConfig) -> tuple[bool, str]:
+    """Accept or reject a run from its per-frame checks; the reason names the first failed test."""
+    if not positions_finite:
+        return False, "nan"
+    if len(speeds) and float(np.max(speeds)) > chk.max_speed:
+        return False, "explosive_speed"
+    if any(s["stretch_p99"] > chk.max_stretch_p99 for s in stats_per_frame):
+        return False, "stretch"
+    if any(s["depth_max"] > chk.max_depth for s in stats_per_frame):
+        return False, "penetration"
+    if any(s["poke_count"] > chk.max_poke_count for s in stats_per_frame):
+        return False, "body_poke_through"
+    return True, ""
+
+
+def summarize(stats_per_frame: list[dict]) -> dict:
+    if not stats_per_frame:
+        return {}
+    keys = stats_per_frame[0].keys()
+    out = {}
+    for k in keys:
+        vals = np.array([s[k] for s in stats_per_frame], dtype=np.float64)
+        out[f"{k}_max"] = float(vals.max())
+        out[f"{k}_mean"] = float(vals.mean())
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Drape and sequence
+
+
+def pelvis_frames(skinning: np.ndarray, bone: int = 0) -> np.ndarray:
+    """(T, 4, 4) rigid body-attached frames for pinned vertices: one bone's skinning transform."""
+    return np.asarray(skinning)[:, bone]
+
+
+def drape(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body_f: np.ndarray,
+          cfg: SimConfig, pinned: np.ndarray | None = None, frames: int | None = None) -> SimResult:
+    """Settle a garment under gravity on the static T-posed body (real folds); returns the
+    trajectory (the last frame is the draped rest shape)."""
+    n = frames if frames is not None else max(1, int(round(cfg.drape_seconds * cfg.fps)))
+    sim = ClothSim(garment_v, garment_f, body_v, body_f, cfg, pinned=pinned)
+    out = []
+    t0 = time.perf_counter()
+    pin = None if pinned is None or not len(pinned) else np.asarray(garment_v)[pinned]
+    for _ in range(n):
+        sim.step(body_v, pin)
+        out.append(sim.positions().astype(np.float32))
+    secs = time.perf_counter() - t0
+    traj = np.stack(out)
+    finite = bool(np.all(np.isfinite(traj)))
+    res = SimResult(vertices=traj, seconds=secs, build_seconds=sim.build_seconds)
+    if not finite:
+        res.stable, res.reason = False, "nan"
+    return res
+
+
+def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.ndarray, body_frames: np.ndarray,
+                      body_f: np.ndarray, pin_frames: np.ndarray | None, cfg: SimConfig,
+                      chk: CheckConfig | None = None, check_every: int = 1, progress=None) -> SimResult:
+    """Simulate a draped garment (T-pose rest) on the body moving through ``body_frames`` (T, V, 3)
+    (frame 0 = the drape pose). ``pin_frames`` (T, 4, 4): body-attached frames of the pinned
+    vertices. Checks every ``check_every``-th frame; stops early at NaN or explosion."""
+    chk = chk or CheckConfig()
+    body_frames = np.asarray(body_frames, dtype=np.float64)
+    lo = body_frames.reshape(-1, 3).min(0)
+    hi = body_frames.reshape(-1, 3).max(0)
+    sim = ClothSim(garment_v, garment_f, body_frames[0], body_f, cfg, pinned=pinned, bounds=(lo, hi))
+    from deepcloth.synth.garments import boundary_loops
+
+    loops = boundary_loops(garment_f)
+    boundary = np.concatenate(loops) if loops else np.zeros(0, np.int64)
+    pin_rest = np.asarray(garment_v, dtype=np.float64)[pinned] if len(pinned) else None
+    inv0 = np.linalg.inv(pin_frames[0]) if pin_frames is not None else None
+    out = [np.asarray(garment_v, dtype=np.float32)]
+    stats, speeds = [], []
+    t0 = time.perf_counter()
+    reason = ""
+    for f in range(1, len(body_frames)):
+        pin = None
+        if pin_rest is not None and pin_frames is not None:
+            m = pin_frames[f] @ inv0
+            pin = pin_rest @ m[:3, :3].T + m[:3, 3]
+        sim.step(body_frames[f], pin)
+        q = sim.positions()
+        if not np.all(np.isfinite(q)):
+            reason = "nan"
+            out.append(q.astype(np.float32))
+            break
+        v = sim.velocities()
+        speeds.append(float(np.linalg.norm(v, axis=1).max()))
+        out.append(q.astype(np.float32))
+        if speeds[-1] > chk.max_speed:
+            reason = "explosive_speed"
+            break
+        if f % check_every == 0 or f == len(body_frames) - 1:
+            stats.append(frame_checks(q, garment_f, body_frames[f], body_f, sim.rest_edges, sim.rest_lengths,
+                                      boundary))
+        if progress is not None:
+            progress(f)
+    secs = time.perf_counter() - t0
+    traj = np.stack(out)
+    if reason:
+        ok = False
+    else:
+        ok, reason = judge(stats, np.array(speeds), bool(np.all(np.isfinite(traj))), chk)
+    st = summarize(stats)
+    st.update(frames=len(traj) - 1, seconds_per_frame=secs / max(1, len(traj) - 1),
+              max_speed=float(max(speeds)) if speeds else 0.0, vertices=int(len(garment_v)))
+    return SimResult(vertices=traj, seconds=secs, build_seconds=sim.build_seconds, stable=ok, reason=reason, stats=st)
+
+
+def config_dict(cfg) -> dict:
+    return asdict(cfg)

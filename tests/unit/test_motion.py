@@ -1,0 +1,153 @@
+"""Motions: BVH / DeepMimic parsing of the real files, retargeting onto Anny's cmu_mb rig,
+procedural clips, resampling and the blend from the rest pose."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deepcloth.body import motion as M
+from deepcloth.errors import InputError, MissingInputError
+
+SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "mocap"
+
+
+def _shared(rel: str) -> Path:
+    p = SHARED / rel
+    if not p.is_file():
+        pytest.skip(f"third-party mocap {rel} not found beside the checkout ({SHARED})")
+    return p
+
+
+@pytest.fixture(scope="module")
+def body():
+    from deepcloth.body import BodyConfig, load_body
+
+    return load_body(BodyConfig(rig="cmu_mb"))
+
+
+@pytest.mark.parametrize("name,frames", [("01_01", 2752), ("131_01", 994), ("131_03", 1102)])
+def test_bvh_parses_real_cmu_files(name, frames):
+    clip = M.read_bvh(_shared(f"cmu/{name}.bvh"))
+    assert len(clip.joint_names) == 31
+    assert clip.joint_names[0] == "Hips"
+    assert clip.num_frames == frames
+    assert clip.fps == pytest.approx(120.0, rel=1e-3)
+    assert clip.scheme == ("cmu_mb" if name == "01_01" else "cmu_asf")
+    # CMU length unit is ~0.056 m: the leg-length estimate must land near it
+    assert 0.045 < clip.unit_m < 0.07
+    rot, pos = clip.world()
+    assert rot.shape == (frames, 31, 3, 3) and np.all(np.isfinite(pos))
+
+
+def test_builtin_clips_are_committed_at_30fps():
+    clips = M.builtin_clips()
+    for key in ("cmu_01_01", "cmu_131_01", "cmu_131_03", "deepmimic_walk", "deepmimic_dance_a"):
+        assert key in clips
+    c = M.read_clip(clips["cmu_131_01"])
+    assert c.fps == pytest.approx(30.0, rel=1e-3) and c.num_frames == 249
+    assert (M.MOTIONS_DIR / "CMU_USAGE.txt").is_file() and (M.MOTIONS_DIR / "LICENSE_DEEPMIMIC_MIT").is_file()
+
+
+def test_bvh_rejects_malformed_text():
+    with pytest.raises(InputError):
+        M.parse_bvh("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0\n", source="bad.bvh")
+    with pytest.raises(InputError):
+        M.parse_bvh("not a bvh at all")
+    good = "HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}\nMOTION\nFrames: 2\nFrame Time: 0.5\n0 0 0\nnan 0 0\n"
+    with pytest.raises(InputError):
+        M.parse_bvh(good)
+    with pytest.raises(MissingInputError):
+        M.read_bvh("/nonexistent/clip.bvh")
+
+
+def test_bvh_channel_order_and_positions():
+    text = ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n"
+            "JOINT Knee\n{\nOFFSET 0 -1 0\nCHANNELS 3 Zrotation Xrotation Yrotation\nEnd Site\n{\nOFFSET 0 -1 0\n}\n}\n}\n"
+            "MOTION\nFrames: 1\nFrame Time: 0.1\n1 2 3 90 0 0 0 0 0\n")
+    c = M.parse_bvh(text)
+    assert c.root_positions[0].tolist() == [1, 2, 3]
+    _, pos = c.world()
+    # Z rotation by 90 degrees turns the (0,-1,0) offset into (+1,0,0)
+    assert np.allclose(pos[0, 1], [2, 2, 3], atol=1e-9)
+    assert np.allclose(c.end_offsets[1], [0, -1, 0])
+
+
+def test_deepmimic_reader():
+    clip = M.read_deepmimic(_shared("deepmimic/humanoid3d_walk.txt"))
+    assert len(clip.joint_names) == 15 and clip.num_frames == 39
+    assert clip.fps == pytest.approx(30.0, rel=1e-3) and clip.loop
+    longer = M.loop_clip(clip, 5.0)
+    assert (longer.num_frames - 1) / longer.fps >= 5.0
+    # the root keeps advancing over the repeats (a walk goes somewhere)
+    assert abs(longer.root_positions[-1, 0] - longer.root_positions[0, 0]) > 2 * abs(clip.root_positions[-1, 0] - clip.root_positions[0, 0])
+
+
+def _joint(body, name):
+    return body.bone_names.index(name)
+
+
+@pytest.mark.parametrize("spec", ["cmu_131_01", "cmu_01_01", "deepmimic_walk"])
+def test_retarget_keeps_bone_lengths_and_feet_on_the_floor(body, spec):
+    m = M.load_motion(spec, body, None, fps=30, seconds=3.0, blend_seconds=0)
+    out = body.forward(m.pose, None, m.translation)
+    tj = body.tpose_joints()
+    for a, b in (("LeftUpLeg", "LeftLeg"), ("LeftLeg", "LeftFoot"), ("RightArm", "RightForeArm"), ("Spine1", "Neck")):
+        ia, ib = _joint(body, a), _joint(body, b)
+        rest = np.linalg.norm(tj[ia] - tj[ib])
+        posed = np.linalg.norm(out.joints[:, ia] - out.joints[:, ib], axis=1)
+        assert np.allclose(posed, rest, atol=1e-6)
+    feet = [_joint(body, n) for n in ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase")]
+    lowest = out.joints[:, feet, 2].min(axis=1)
+    rest_foot = tj[feet, 2].min()
+    assert lowest.min() == pytest.approx(rest_foot, abs=0.03)  # grounded (over the whole clip, exactly)
+    assert np.median(lowest) - rest_foot < 0.08  # a foot is near the floor most of the time
+    hips = out.joints[:, 0, 2]
+    assert np.all(hips > rest_foot + 0.45) and np.all(hips < 0.45)  # upright, plausible hip height
+    assert np.all(out.vertices[:, :, 2].min(axis=1) > m.floor_z - 0.05)
+
+
+def test_retarget_aligns_rest_poses(body):
+    """01_01 starts in a T-pose (like the target); 131_01 rests with the arms down."""
+    lh, la = _joint(body, "LeftHand"), _joint(body, "LeftArm")
+    t = body.forward(M.load_motion("cmu_01_01", body, fps=30, seconds=0.1, blend_seconds=0).pose[:1], None).joints[0]
+    assert abs(t[lh, 2] - t[la, 2]) < 0.08
+    d = body.forward(M.load_motion("cmu_131_01", body, fps=30, seconds=0.1, blend_seconds=0).pose[:1], None).joints[0]
+    assert d[la, 2] - d[lh, 2] > 0.3
+    # the walk heads towards -Y (the body's front) after the heading normalisation
+    for spec, secs in (("cmu_131_01", None), ("deepmimic_walk", 3.0)):
+        w = M.load_motion(spec, body, fps=30, seconds=secs, blend_seconds=0)
+        assert w.translation[-1, 1] < -1.5
+        assert abs(w.translation[-1, 0]) < 0.7 * abs(w.translation[-1, 1])
+
+
+def test_resample_and_blend(body):
+    m = M.retarget(M.read_clip(M.builtin_clips()["deepmimic_walk"]), body)
+    r = M.resample(m, 60.0)
+    assert r.fps == 60.0 and r.duration == pytest.approx(m.duration, abs=1 / 60)
+    assert r.num_frames == pytest.approx(2 * m.num_frames, abs=2)
+    b = M.blend_from_rest(r, 0.5, hold_seconds=0.1)
+    assert b.rest_frames == 36 and b.num_frames == r.num_frames + 36
+    assert np.allclose(b.pose[:6], 0) and np.allclose(b.translation[:6], 0)
+    assert np.allclose(b.pose[b.rest_frames], r.pose[0])
+    step = np.abs(np.diff(b.pose[: b.rest_frames + 1], axis=0)).max()
+    assert step < 0.2  # smooth blend, no jump into the clip
+
+
+@pytest.mark.parametrize("name", M.PROCEDURAL)
+def test_procedural_clips(body, name):
+    m = M.procedural(name, body, fps=15, seconds=2.0)
+    assert m.num_frames == 31 and np.all(np.isfinite(m.pose))
+    assert np.abs(m.pose).max() > 0.3  # it moves
+    out = body.forward(m.pose, None, m.translation)
+    feet = [_joint(body, n) for n in ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase")]
+    lowest = out.joints[:, feet, 2].min(axis=1)
+    assert np.allclose(lowest, body.tpose_joints()[feet, 2].min(), atol=1e-6)  # stands on the floor every frame
+
+
+def test_unknown_motion_names(body):
+    with pytest.raises(MissingInputError):
+        M.load_motion("no_such_clip", body)
+    with pytest.raises(InputError):
+        M.procedural("moonwalk", body)

@@ -1,0 +1,63 @@
+# Synthetic training data in parallel: one job per garment (build + drape), one per garment's
+# sequences (simulation), then the manifest. Each job is a `deepcloth synth` call, so the same
+# workflow runs on one machine (`snakemake -s workflow/synth.smk -j N`) or on a cluster with an
+# executor plugin (e.g. `--executor slurm`). Warp runs CPU kernels on one thread: use -j = cores.
+#
+#   snakemake -s workflow/synth.smk -j 2 --config out=runs/synth garments=30 seed=0
+#
+# Every output is a record JSON written atomically after its shard, so an interrupted run resumes
+# (snakemake re-runs only missing outputs; the commands themselves also skip finished items).
+
+OUT = config.get("out", "runs/synth")
+N = int(config.get("garments", 20))
+SEQ = int(config.get("sequences_per_garment", 1))
+PLAN_OPTS = " ".join(
+    f"--{k.replace('_', '-')} {config[k]}"
+    for k in ("garments", "seed", "kinds", "sequences_per_garment", "seconds", "fps", "vertices",
+              "drape_seconds", "substeps")
+    if k in config
+)
+IDS = [f"{i:05d}" for i in range(N)]
+
+
+rule all:
+    input:
+        f"{OUT}/manifest.json",
+
+
+rule plan:
+    output:
+        f"{OUT}/plan.json",
+    shell:
+        "deepcloth synth init {OUT} " + PLAN_OPTS
+
+
+rule garment:
+    input:
+        f"{OUT}/plan.json",
+    output:
+        f"{OUT}/garments/g{{i}}.json",
+    log:
+        f"{OUT}/logs/garment_{{i}}.log",
+    shell:
+        "nice deepcloth synth garments {OUT} --only {wildcards.i} > {log} 2>&1"
+
+
+rule sequences:
+    input:
+        f"{OUT}/garments/g{{i}}.json",
+    output:
+        [f"{OUT}/sequences/g{{i}}_s{j:02d}.json" for j in range(SEQ)],
+    log:
+        f"{OUT}/logs/sequences_{{i}}.log",
+    shell:
+        "nice deepcloth synth sequences {OUT} --only {wildcards.i} > {log} 2>&1"
+
+
+rule manifest:
+    input:
+        expand(f"{OUT}/sequences/g{{i}}_s{{j}}.json", i=IDS, j=[f"{j:02d}" for j in range(SEQ)]),
+    output:
+        f"{OUT}/manifest.json",
+    shell:
+        "deepcloth synth manifest {OUT}"
