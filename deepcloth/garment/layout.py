@@ -284,10 +284,39 @@ class BodyAtlasLayout:
 
     name = "body_atlas"
 
-    def __init__(self, body):
+    def __init__(self, body, normal_smoothing: int = 0):
+        if normal_smoothing < 0:
+            raise ConfigError(f"normal_smoothing must be >= 0, got {normal_smoothing}.")
         self.body = body
         self.faces = np.asarray(body.faces, dtype=np.int64)
         self.face_uvs = np.asarray(body.face_uvs, dtype=np.float64)
+        self.normal_smoothing = int(normal_smoothing)
+        self._avg = None
+
+    def normals(self, vertices: np.ndarray) -> np.ndarray:
+        """Vertex normals (V, 3) or (T, V, 3) of the rays: area-weighted normals, then
+        ``normal_smoothing`` rounds of averaging over the one-ring (a smoother 'cage' direction
+        field: in concave places such as the crotch or the armpits the rays then leave the body
+        downwards instead of crossing towards the other leg or the torso)."""
+        n = vertex_normals(vertices, self.faces)
+        if self.normal_smoothing == 0:
+            return n
+        if self._avg is None:
+            from scipy.sparse import csr_matrix, diags
+
+            f = self.faces
+            e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+            e = np.concatenate([e, e[:, ::-1], np.stack([np.arange(n.shape[-2])] * 2, 1)])
+            a = csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n.shape[-2],) * 2)
+            a.data[:] = 1.0
+            self._avg = diags(1.0 / np.asarray(a.sum(1)).ravel()) @ a
+        flat = n.reshape((-1,) + n.shape[-2:])
+        out = np.empty_like(flat)
+        for i, x in enumerate(flat):
+            for _ in range(self.normal_smoothing):
+                x = self._avg @ x
+            out[i] = x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+        return out.reshape(n.shape)
 
     def rasterize(self, resolution: int = 128) -> Raster:
         """Texel -> (body face, barycentrics), cached per body model and resolution."""
@@ -302,7 +331,7 @@ class BodyAtlasLayout:
 
     def surface(self, vertices: np.ndarray, face_idx: np.ndarray, bary: np.ndarray):
         """Points (…, N, 3) and frames (…, N, 3, 3) of body locations, for (V, 3) or (T, V, 3)."""
-        return surface_frames(vertices, self.faces, self.face_uvs, face_idx, bary)
+        return surface_frames(vertices, self.faces, self.face_uvs, face_idx, bary, normals=self.normals(vertices))
 
     def texel_surface(self, vertices: np.ndarray, resolution: int = 128):
         """Per covered texel (row-major order of ``np.nonzero(raster.valid)``): points and frames."""

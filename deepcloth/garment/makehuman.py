@@ -252,9 +252,10 @@ def _frames(vertices, faces, face_idx, bary):
 @dataclass
 class SurfaceBinding:
     """Garment vertices bound to a body surface at K places each: triangle, barycentrics, offset in
-    the local frame there, and a weight. K = 1 is the closest point; more places (the nearest body
-    vertices around it) blend their predictions, which smooths the garment where the body folds
-    (armpits, crotch) instead of tearing it between two body parts."""
+    the local frame there, and a weight. Place 0 is the closest point; the others (the nearest body
+    vertices around it) blend their predictions of the tangential placement, which smooths the
+    garment where the body folds (armpits, crotch) instead of tearing it between two body parts;
+    the height over the body along the normal comes from the closest point alone."""
 
     face: np.ndarray
     """(N, K) body triangles."""
@@ -273,7 +274,11 @@ class SurfaceBinding:
         pts, fr = _frames(body_vertices, self.body_faces, self.face.reshape(-1), self.bary.reshape(-1, 3))
         pred = pts + np.einsum("...nij,nj->...ni", fr, self.local.reshape(-1, 3))
         pred = pred.reshape(pred.shape[:-2] + (n, k, 3))
-        return np.einsum("...nkc,nk->...nc", pred, self.weight)
+        blend = np.einsum("...nkc,nk->...nc", pred, self.weight)
+        # height over the body from the closest point (place 0), tangential placement blended:
+        # the blend smooths folds without pulling the garment into concave parts of the body
+        nrm = fr.reshape(fr.shape[:-3] + (n, k, 3, 3))[..., 0, :, 2]
+        return blend + np.sum((pred[..., 0, :] - blend) * nrm, -1, keepdims=True) * nrm
 
 
 def bind_to_surface(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, neighbours: int = 24, radius: float = 0.05) -> SurfaceBinding:

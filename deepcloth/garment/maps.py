@@ -66,6 +66,9 @@ class GarmentMaps:
     """Cylinder layout only: height range (m) mapped to the disk radius."""
     max_distance: float = 0.1
     """Largest normal distance searched (m)."""
+    normal_smoothing: int = 0
+    """Body atlas only: rounds of one-ring averaging of the body normals that give the ray (and
+    decoding) directions (see ``BodyAtlasLayout.normals``)."""
 
     @property
     def distance(self) -> np.ndarray:
@@ -82,12 +85,12 @@ class GarmentMaps:
         return GarmentMaps(**kw)
 
 
-def make_layout(kind: str, body=None, y0: float = 0.2, drop_max: float = 1.3):
+def make_layout(kind: str, body=None, y0: float = 0.2, drop_max: float = 1.3, normal_smoothing: int = 0):
     """The layout object of a layout name ('body_atlas' needs the body model)."""
     if kind == "body_atlas":
         if body is None:
             raise ConfigError("The body-atlas layout needs a body model.")
-        return BodyAtlasLayout(body)
+        return BodyAtlasLayout(body, normal_smoothing)
     if kind == "cylinder":
         return CylinderLayout(y0=y0, drop_max=drop_max)
     raise ConfigError(f"Unknown UV layout {kind!r}; choose body_atlas or cylinder.")
@@ -95,7 +98,7 @@ def make_layout(kind: str, body=None, y0: float = 0.2, drop_max: float = 1.3):
 
 def maps_layout(maps: GarmentMaps, body=None):
     """The layout object a :class:`GarmentMaps` was made with."""
-    return make_layout(maps.layout, body, maps.y0, maps.drop_max)
+    return make_layout(maps.layout, body, maps.y0, maps.drop_max, maps.normal_smoothing)
 
 
 def _raycaster(vertices: np.ndarray, faces: np.ndarray):
@@ -165,6 +168,7 @@ def encode_tpose(
     back_offset: float = 0.01,
     field_variant: FieldVariant | str = FieldVariant.PLAIN,
     body_vertices: np.ndarray | None = None,
+    normal_smoothing: int | None = None,
 ) -> GarmentMaps:
     """Encode a T-posed garment mesh (trimesh-like: ``vertices``, ``faces``) on ``body``.
 
@@ -183,7 +187,8 @@ def encode_tpose(
     bv = np.asarray(body.tpose_vertices(shp) if body_vertices is None else body_vertices, dtype=np.float64)
     gv, gf = _garment_arrays(garment)
     r = int(resolution)
-    lo = make_layout(lay, body, y0=gt.y0)
+    ns = int(gt.normal_smoothing if normal_smoothing is None else normal_smoothing)
+    lo = make_layout(lay, body, y0=gt.y0, normal_smoothing=ns)
     ras = lo.rasterize(r)
     scene = _raycaster(gv, gf)
     mask = np.zeros((r, r), dtype=bool)
@@ -252,6 +257,7 @@ def encode_tpose(
         y0=gt.y0 if lay == "cylinder" else 0.2,
         drop_max=getattr(lo, "drop_max", 1.3),
         max_distance=dmax,
+        normal_smoothing=ns if lay == "body_atlas" else 0,
     )
 
 
@@ -331,7 +337,7 @@ def encode_posed(
 # --------------------------------------------------------------------------------------------
 
 _ARRAYS = ("mask", "tpose", "field", "shape", "texel_face", "texel_bary", "vertex_uv", "vertex_body_face", "vertex_body_bary", "vertex_reached")
-_SCALARS = ("garment_type", "layout", "resolution", "field_variant", "y0", "drop_max", "max_distance")
+_SCALARS = ("garment_type", "layout", "resolution", "field_variant", "y0", "drop_max", "max_distance", "normal_smoothing")
 
 
 def save_maps(maps: GarmentMaps, path: str | Path) -> None:
@@ -369,6 +375,7 @@ def load_maps(path: str | Path) -> GarmentMaps:
     for k in ("garment_type", "layout", "field_variant"):
         kw[k] = str(data[k])
     kw["resolution"] = int(data["resolution"])
+    kw["normal_smoothing"] = int(data["normal_smoothing"])
     for k in ("y0", "drop_max", "max_distance"):
         kw[k] = float(data[k])
     r = kw["resolution"]

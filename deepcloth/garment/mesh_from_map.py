@@ -356,7 +356,7 @@ def map_mesh(maps: GarmentMaps, body, mask: np.ndarray | None = None, body_verti
     bv = None
     if maps.layout == "body_atlas":
         bv = body.tpose_vertices(maps.shape) if body_vertices is None else body_vertices
-    key = (id(body), maps.layout, maps.resolution, maps.y0, maps.drop_max, np.packbits(m).tobytes(),
+    key = (id(body), maps.layout, maps.resolution, maps.y0, maps.drop_max, maps.normal_smoothing, np.packbits(m).tobytes(),
            None if bv is None else hash(np.asarray(bv, dtype=np.float64).tobytes()))
     if key not in _MESH_CACHE:
         _MESH_CACHE[key] = build_map_mesh(m, lo, maps.resolution, bv)

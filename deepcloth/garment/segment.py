@@ -251,6 +251,9 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     f = np.asarray(faces, np.int64)
     if len(v) < 100 or len(f) < 100:
         raise InputError("The scan has too few vertices or faces to segment.")
+    from deepcloth.body.fit import check_person
+
+    check_person(v)
     d, vid, bn = nearest_body(v, body_vertices, body.faces)
     if np.median(np.abs(d)) * 1000 > cfg.max_body_distance_mm:
         raise InputError(

@@ -6,6 +6,10 @@ from enum import Enum
 from deepcloth.errors import ConfigError
 
 
+NORMAL_SMOOTHING = 0
+"""Default rounds of body-normal smoothing for the ray directions (see BodyAtlasLayout.normals)."""
+
+
 class GarmentType(str, Enum):
     """A garment type: its maps share one layout, so that styles of a type live in one image space."""
 
@@ -30,6 +34,11 @@ class GarmentType(str, Enum):
     def max_distance(self) -> float:
         """Largest normal distance (m) a body ray looks for the garment at (body-atlas types)."""
         return {GarmentType.SKIRT: 0.35, GarmentType.DRESS: 0.35, GarmentType.JUMPSUIT: 0.12}.get(self, 0.10)
+
+    @property
+    def normal_smoothing(self) -> int:
+        """Body-atlas rays: rounds of one-ring averaging of the body normals (0 for none)."""
+        return NORMAL_SMOOTHING
 
     @property
     def y0(self) -> float:
