@@ -418,3 +418,20 @@ def texel_spacing(layout, vertices: np.ndarray, resolution: int) -> float:
     pa, _ = layout.surface(vertices, f[ii, jj], b[ii, jj])
     pb, _ = layout.surface(vertices, f[ii, jj + 1], b[ii, jj + 1])
     return float(np.median(np.linalg.norm(pa - pb, axis=-1)))
+
+
+def body_surface_maps(layout: BodyAtlasLayout, body_vertices: np.ndarray, resolution: int = 128) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The body itself as UV maps (AnimNet's pose/shape input): position (…, R, R, 3) and unit
+    normal (…, R, R, 3) per covered texel (0 elsewhere), and the (R, R) bool coverage, for body
+    vertices (V, 3) or (T, V, 3)."""
+    ras = layout.rasterize(resolution)
+    r = ras.resolution
+    sel = ras.valid.reshape(-1)
+    bv = np.asarray(body_vertices, dtype=np.float64)
+    batch = bv.shape[:-2]
+    pos = np.zeros(batch + (r * r, 3))
+    nrm = np.zeros(batch + (r * r, 3))
+    p, fr = layout.surface(bv, ras.face.reshape(-1)[sel], ras.bary.reshape(-1, 3)[sel])
+    pos[..., sel, :] = p
+    nrm[..., sel, :] = fr[..., 2]
+    return pos.reshape(batch + (r, r, 3)), nrm.reshape(batch + (r, r, 3)), ras.valid

@@ -56,6 +56,17 @@ def test_gutter_points_lie_on_island_borders(body):
     assert np.linalg.norm(uv - px, axis=1).max() < 1.5 / 64
 
 
+def test_body_surface_maps_are_the_cylinder(body):
+    from deepcloth.garment import body_surface_maps
+
+    pos, nrm, valid = body_surface_maps(BodyAtlasLayout(body), body.tpose_vertices(), 64)
+    side = valid & (BodyAtlasLayout(body).rasterize(64).island == BodyAtlasLayout(body).rasterize(64).island[32, 32])
+    assert np.allclose(np.hypot(pos[side][:, 0], pos[side][:, 1]), 0.15, atol=2e-3)
+    mid = side & (np.abs(pos[..., 2]) < 0.45)  # away from the rims, whose normals lean to the caps
+    assert np.allclose(nrm[mid][:, 2], 0.0, atol=1e-6) and np.allclose(np.linalg.norm(nrm[valid], axis=1), 1.0)
+    assert (pos[~valid] == 0).all()
+
+
 def test_bad_resolution_and_uvs_raise(body):
     with pytest.raises(ConfigError):
         BodyAtlasLayout(body).rasterize(8)
