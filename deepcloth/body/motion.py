@@ -578,6 +578,9 @@ def retarget(clip: SourceClip, body, shape: np.ndarray | None = None) -> Motion:
 # Procedural clips (world-axis rotations in the T-pose frame, applied bone by bone)
 
 
+PROCEDURAL_SECONDS = 4.0
+"""Length of one cycle of a procedural clip."""
+
 PROCEDURAL = ("arm_raise", "arms_forward", "squat", "torso_twist", "leg_raise")
 """Names of the procedural clips (coverage of poses real clips rarely reach)."""
 
@@ -760,7 +763,12 @@ def load_motion(spec: str, body, shape: np.ndarray | None = None, fps: float = 3
     """A ready-to-simulate clip: a built-in name, ``procedural:NAME`` or a file path; retargeted,
     resampled to ``fps``, trimmed and blended from the rest pose (``blend_seconds`` 0: no blend)."""
     if spec.startswith("procedural:"):
-        m = procedural(spec.split(":", 1)[1], body, shape, fps=fps, seconds=seconds or 4.0, amplitude=amplitude)
+        # generated at their natural pace (one 4 s cycle), then cut like a real clip
+        m = procedural(spec.split(":", 1)[1], body, shape, fps=fps, seconds=PROCEDURAL_SECONDS, amplitude=amplitude)
+        if seconds is not None or start_seconds:
+            start = max(0.0, min(start_seconds, m.duration - (seconds or 0.0)))
+            m = trim(m, seconds, start)
+        m.name = spec
     else:
         clips = builtin_clips()
         path = clips.get(spec, Path(spec))

@@ -1,0 +1,99 @@
+"""Simulation: a short newton run on a coarse garment stays stable; the checks catch penetration
+and stretch; a resumed dataset run writes the same shards as an uninterrupted one."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from deepcloth.synth import dataset as D
+from deepcloth.synth import garments as G
+from deepcloth.synth import simulate as S
+
+TINY = dict(seed=5, garments=1, kinds=("skirt",), sequences_per_garment=1, seconds=0.1, blend_seconds=0.1, fps=30.0,
+            garment_vertices=900, drape_seconds=0.07, substeps=20, iterations=5,
+            train_motions=("procedural:leg_raise",), test_motions=("procedural:squat",))
+
+
+@pytest.fixture(scope="module")
+def body():
+    from deepcloth.body import BodyConfig, load_body
+
+    b = load_body(BodyConfig(rig="cmu_mb"))
+    return b, b.tpose_vertices(), G.Landmarks.from_body(b)
+
+
+def test_short_simulation_is_stable(body):
+    b, v, lm = body
+    g = G.build_garment("upper", {p: 0.5 for p in G.STYLE_PARAMS["upper"]}, v, b.faces, lm,
+                        target_vertices=350, voxel=0.016)
+    cfg = S.SimConfig()
+    dr = S.drape(g.vertices, g.faces, v, b.faces, cfg, frames=2)
+    assert dr.stable and dr.vertices.shape == (2, len(g.vertices), 3)
+    assert (dr.vertices[-1][:, 2] - g.vertices[:, 2]).mean() < 0  # gravity pulls it down
+    from deepcloth.body.motion import load_motion
+
+    m = load_motion("procedural:arm_raise", b, fps=30, seconds=0.1, blend_seconds=0)
+    frames = b.forward(m.pose[:3], None, m.translation[:3]).vertices
+    res = S.simulate_sequence(dr.vertices[-1].astype(np.float64), g.faces, np.zeros(0, np.int64), frames, b.faces,
+                              None, cfg)
+    assert res.stable, res.reason
+    assert res.vertices.shape == (3, len(g.vertices), 3) and np.all(np.isfinite(res.vertices))
+    assert res.stats["stretch_p99_max"] < 1.1 and res.stats["depth_max_max"] < 0.002
+    assert res.stats["max_speed"] < 5.0
+
+
+def test_checks_detect_penetration_and_stretch(body):
+    b, v, _ = body
+    # a small patch of triangles around a point on the belly, first outside, then pushed inside
+    front = v[np.argmin(v[:, 1] + 10 * np.abs(v[:, 2] - 0.1) + 10 * np.abs(v[:, 0]))]
+    grid = np.array([[x, 0.0, z] for z in (-0.02, 0.0, 0.02) for x in (-0.02, 0.0, 0.02)]) + front + [0, -0.01, 0]
+    faces = np.array([[0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [3, 4, 7], [3, 7, 6], [4, 5, 8], [4, 8, 7]])
+    e = S._edges(faces)
+    rl = np.linalg.norm(grid[e[:, 0]] - grid[e[:, 1]], axis=1)
+    ok = S.frame_checks(grid, faces, v, b.faces, e, rl)
+    assert ok["depth_max"] == 0 and ok["stretch_p99"] == pytest.approx(1.0)
+    inside = S.frame_checks(grid + [0, 0.03, 0], faces, v, b.faces, e, rl)
+    assert inside["depth_max"] > 0.01
+    stretched = S.frame_checks(grid * [1.3, 1, 1.3] - front * [0.3, 0, 0.3], faces, v, b.faces, e, rl)
+    assert stretched["stretch_p99"] > 1.2
+    good, _ = S.judge([ok], np.array([1.0]), True, S.CheckConfig())
+    bad, why = S.judge([inside], np.array([1.0]), True, S.CheckConfig())
+    assert good and not bad and why == "penetration"
+    assert S.judge([ok], np.array([40.0]), True, S.CheckConfig()) == (False, "explosive_speed")
+    assert S.judge([ok], np.array([1.0]), False, S.CheckConfig()) == (False, "nan")
+
+
+def _hashes(root):
+    man = D.build_manifest(root)
+    return {s["path"]: s["sha256"] for s in man["shards"]}
+
+
+def test_resumed_run_matches_uninterrupted(tmp_path):
+    plan = D.Plan(**TINY)
+    full, resumed = tmp_path / "full", tmp_path / "resumed"
+    for root in (full, resumed):
+        D.init_dataset(root, plan)
+    D.make_garment(full, plan, 0)
+    D.make_sequence(full, plan, 0, 0)
+    # the resumed run is killed after its garment, leaving a half-written temporary file behind
+    D.make_garment(resumed, plan, 0)
+    (resumed / "sequences").mkdir(exist_ok=True)
+    (resumed / "sequences" / ".g00000_s00.npz.dead.tmp").write_bytes(b"partial")
+    mtime = (resumed / "garments" / "g00000.npz").stat().st_mtime_ns
+    rec = D.make_garment(resumed, plan, 0)  # finished work is skipped, not redone
+    assert (resumed / "garments" / "g00000.npz").stat().st_mtime_ns == mtime
+    D.make_sequence(resumed, plan, 0, 0)
+    a, b = _hashes(full), _hashes(resumed)
+    assert a == b and len(a) == 2
+    assert rec["status"] == "accepted"
+    seq = D.read_shard(full / "sequences" / "g00000_s00.npz")
+    n = seq["garment_vertices"].shape[1]
+    assert seq["garment_vertices"].shape[0] == seq["pose"].shape[0] and seq["faces"].max() < n
+    assert str(seq["kind"]) == "skirt" and seq["style_values"].shape == (3,)
+    assert np.array_equal(seq["garment_vertices"][0], seq["garment_rest"])
+    assert D.verify_manifest(full) == []
+    (full / "sequences" / "g00000_s00.npz").write_bytes(b"corrupt")
+    assert D.verify_manifest(full) == ["sequences/g00000_s00.npz"]
+    assert json.loads((full / "plan.json").read_text())["seed"] == 5
