@@ -278,12 +278,24 @@ def _fit(body, vertices, faces, cfg, progress):
         scan_n = np.asarray(pc.normals)
         if np.mean(np.einsum("ij,ij->i", scan_n, scan_v - scan_v.mean(0))) < 0:
             scan_n = -scan_n
+    # vertices on the rim of a hole: a body point whose nearest scan point is there is not
+    # constrained by the scan (it may lie in the hole)
+    rim = np.zeros(len(scan_v), bool)
+    if scan_f is not None and len(scan_f):
+        e = np.sort(np.concatenate([scan_f[:, [0, 1]], scan_f[:, [1, 2]], scan_f[:, [2, 0]]]), axis=1)
+        uniq, counts = np.unique(e, axis=0, return_counts=True)
+        rim[uniq[counts == 1].ravel()] = True
+        rim_tree = cKDTree(scan_v[rim]) if rim.any() else None
+        if rim_tree is not None:
+            near_rim, _ = rim_tree.query(scan_v, distance_upper_bound=0.02)
+            rim |= np.isfinite(near_rim)
     si = area_sample(scan_v, scan_f, cfg.scan_points, rng)
     S = scan_v[si]
     SN = scan_n[si]
     s_tree = cKDTree(S)
     S_t = torch.tensor(S, dtype=torch.float32)
     SN_t = torch.tensor(SN, dtype=torch.float32)
+    inner_t = torch.tensor(~rim[si], dtype=torch.float32)
 
     sj = _semantic(body)
     J = len(body.bone_names)
@@ -321,8 +333,9 @@ def _fit(body, vertices, faces, cfg, progress):
         q = S_t[nn_s]
         d = ((pts - q) * SN_t[nn_s]).sum(-1)
         out = torch.relu(d - 0.003)
-        e_out = (out * out).mean() * 1e4 * w_out
-        e_in = _gm(((pts - q) ** 2).sum(-1), sigma).mean() * w_in
+        inner = inner_t[nn_s]
+        e_out = (inner * out * out).mean() * 1e4 * w_out
+        e_in = (inner * _gm(((pts - q) ** 2).sum(-1), sigma)).mean() * w_in
         _, nn_b = cKDTree(pn).query(targets)
         r = targets_t - pts[nn_b]
         # scan points outside the body (clothes, hair) pull less than points the body pokes through
@@ -333,7 +346,7 @@ def _fit(body, vertices, faces, cfg, progress):
     # ---- initial hypotheses: facing x arms ---------------------------------------------------
     major = info["major_axis"]
     yaw0 = float(np.arctan2(major[1], major[0]))  # the body's lateral axis is +X in the zero pose
-    arms = {"horizontal": 0.0, "down": np.radians(70), "up": np.radians(-65)}
+    arms = {"horizontal": 0.0, "A": np.radians(45), "down": np.radians(72), "up": np.radians(-65)}
     base_height = float(np.ptp(np.asarray(zero.vertices)[:, 2]))
     t_init = time.perf_counter()
     sub = rng.choice(len(bi), size=min(1500, len(bi)), replace=False)
@@ -360,10 +373,9 @@ def _fit(body, vertices, faces, cfg, progress):
     refined = []
     for val, arm_name, P0, yaw, sc0, tr0, pts0 in hyps[:4]:
         rot = torch.tensor([0.0, 0.0, yaw], requires_grad=True)
-        sc = torch.tensor(sc0, requires_grad=True)
+        sc = torch.tensor(sc0)  # the size comes from the scan's height, not from this rigid fit
         tr = tr0.clone().requires_grad_(True)
-        opt = torch.optim.Adam([{"params": [rot], "lr": 0.03}, {"params": [tr], "lr": 0.01},
-                                {"params": [sc], "lr": 0.005}])
+        opt = torch.optim.Adam([{"params": [rot], "lr": 0.03}, {"params": [tr], "lr": 0.01}])
         for _ in range(cfg.init_steps):
             opt.zero_grad()
             pts = sc * pts0 @ rotvec_to_rotmat_torch(rot).T + tr
@@ -420,26 +432,34 @@ def _fit(body, vertices, faces, cfg, progress):
 
     def run_stage(st, stage, n_steps):
         nonlocal steps_done
-        if stage > 0:  # re-linearise the shape where it now is
+        if stage > 0:  # re-linearise the shape where it now is (same tensor, same optimiser)
             st["skin"] = _Skinner(body, bi, st["s"].detach().numpy().astype(np.float64))
-            st["s"] = torch.tensor(st["skin"].shape0, dtype=torch.float32, requires_grad=True)
         sk, P, s_param, t, log_scale = st["skin"], st["P"], st["s"], st["t"], st["log_scale"]
         st["bones"] |= _paths_to(parents, [sj[k] for k in stage_targets[stage] if k in sj])
         bones = np.array(sorted(st["bones"]))
         mask = torch.zeros(J, 1)
         mask[bones] = 1.0
         non_root = torch.tensor([b for b in bones if b != 0], dtype=torch.long)
-        params = [{"params": [P], "lr": 0.02}, {"params": [t], "lr": 0.005},
-                  {"params": [s_param], "lr": 0.02}]
-        if cfg.fit_scale:
-            params.append({"params": [log_scale], "lr": 0.003})
-        opt = torch.optim.Adam(params)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, n_steps, eta_min=0.004)
+        if "opt" not in st:
+            params = [{"params": [P], "lr": 0.02}, {"params": [t], "lr": 0.005},
+                      {"params": [s_param], "lr": 0.02}]
+            if cfg.fit_scale:
+                params.append({"params": [log_scale], "lr": 0.003})
+            st["opt"] = torch.optim.Adam(params)
+            st["base_lr"] = [g["lr"] for g in st["opt"].param_groups]
+        opt = st["opt"]
+        decay = (1.0, 0.6, 0.4)[stage]
+
+        def set_lr(frac):
+            for g, lr0 in zip(opt.param_groups, st["base_lr"]):
+                g["lr"] = lr0 * decay * (0.2 + 0.8 * 0.5 * (1 + np.cos(np.pi * frac)))
+
         e = torch.zeros(())
         parts = (e, e, e)
         for i in range(n_steps):
             opt.zero_grad()
             frac = i / max(n_steps - 1, 1)
+            set_lr(frac)
             sigma = sigmas[stage][0] * (1 - frac) + sigmas[stage][1] * frac
             pts, _ = sk(P, s_param, torch.zeros(3))
             pts = torch.exp(log_scale) * pts + t
@@ -451,7 +471,6 @@ def _fit(body, vertices, faces, cfg, progress):
             e.backward()
             P.grad *= mask
             opt.step()
-            sched.step()
             if _boxed(body):
                 with torch.no_grad():
                     s_param.clamp_(0.0, 1.0)
@@ -459,6 +478,7 @@ def _fit(body, vertices, faces, cfg, progress):
             if progress is not None:
                 progress(1)
         st["loss"] = float(e.detach())
+        st["data"] = float(parts[1].detach() + parts[2].detach())
         log.debug("stage %d arms=%s yaw=%.0f bones=%d loss=%.4f out=%.4f in=%.4f scan=%.4f shape=%s",
                   stage, st["arms"], np.degrees(st["yaw"]), len(bones), st["loss"],
                   *(float(x.detach()) for x in parts), np.round(s_param.detach().numpy(), 2))
@@ -471,7 +491,9 @@ def _fit(body, vertices, faces, cfg, progress):
     flip = (best[0], best[1], best[2], best[3] + np.array([0.0, 0.0, np.pi], np.float32), best[4], best[5])
     starts = [best, flip] + [h for h in refined[1:] if h[1] != best[1]][:1]
     states = [run_stage(start(h), 0, cfg.steps[0]) for h in starts]
-    st = min(states, key=lambda x: x["loss"])
+    # choose by how well the scan is explained (the outside term is not comparable across poses
+    # that put limbs in different garments)
+    st = min(states, key=lambda x: x["data"])
     for stage in (1, 2):
         st = run_stage(st, stage, cfg.steps[stage])
     arm_name, rot0 = st["arms"], np.array([0.0, 0.0, st["yaw"]])
@@ -543,3 +565,45 @@ def chamfer_mm(a: np.ndarray, b: np.ndarray) -> float:
     da, _ = cKDTree(b).query(a)
     db, _ = cKDTree(a).query(b)
     return float(0.5 * (da.mean() + db.mean()) * 1000)
+
+
+def fit_to_vertices(body, target: np.ndarray, steps: int = 200) -> FitResult:
+    """Fit pose, shape and translation to a target mesh of the body's own topology by known
+    vertex correspondence (least squares); used to give truth joints to a body known only by its
+    vertices (e.g. the MakeHuman base mesh under a composite)."""
+    import torch
+
+    target = np.asarray(target, np.float64)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        idx = np.arange(len(target))
+        shape = np.asarray(body.default_shape(), np.float64)
+        J = len(body.bone_names)
+        T = torch.tensor(target, dtype=torch.float32)
+        P = torch.zeros(J, 3, requires_grad=True)
+        t = torch.tensor(target.mean(0) - np.asarray(body.forward(shape=shape).vertices).mean(0),
+                         dtype=torch.float32, requires_grad=True)
+        for rnd in range(2):
+            skin = _Skinner(body, idx, shape)
+            s = torch.tensor(shape, dtype=torch.float32, requires_grad=True)
+            opt = torch.optim.Adam([{"params": [P], "lr": 0.01}, {"params": [t], "lr": 0.003},
+                                    {"params": [s], "lr": 0.01}])
+            for _ in range(steps // 2):
+                opt.zero_grad()
+                pts, _ = skin(P, s, torch.zeros(3))
+                e = ((pts + t - T) ** 2).sum(-1).mean() + 1e-6 * (P ** 2).sum()
+                e.backward()
+                opt.step()
+                if _boxed(body):
+                    with torch.no_grad():
+                        s.clamp_(0.0, 1.0)
+            shape = s.detach().numpy().astype(np.float64)
+        pose = P.detach().numpy().astype(np.float64)
+        tr = t.detach().numpy().astype(np.float64)
+        out = body.forward(pose=pose, shape=shape)
+        verts = np.asarray(out.vertices) + tr
+        err = vertex_error_mm(verts, target)
+        return FitResult(pose, shape, tr, 1.0, verts, np.asarray(out.joints) + tr, {"vertex_error_mm": err})
+    finally:
+        torch.set_num_threads(threads)

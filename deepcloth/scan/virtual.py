@@ -566,3 +566,59 @@ def write_png(path: Path, image: np.ndarray) -> None:
 
     if not cv2.imwrite(str(path), np.ascontiguousarray(image[..., ::-1])):
         raise StorageError(f"cannot write the picture {path}.")
+
+
+def random_pose(body, rng: np.random.Generator, arms: str | None = None) -> np.ndarray:
+    """A plausible standing pose: arms down, out or up, bent elbows, legs a little apart, a turn
+    of the trunk and head; axis-angles in the protocol's T-pose world axes."""
+    sj = body.semantic_joints()
+    pose = np.zeros((len(body.bone_names), 3))
+    arms = arms or rng.choice(["down", "down", "out", "up"])
+    lift = {"down": rng.uniform(0.9, 1.25), "out": rng.uniform(0.2, 0.6), "up": rng.uniform(-0.9, -0.5)}[arms]
+    for side, sgn in (("l", 1.0), ("r", -1.0)):
+        pose[sj[f"{side}_shoulder"]] = [rng.uniform(-0.25, 0.25), sgn * (lift + rng.normal(0, 0.08)),
+                                        rng.uniform(-0.2, 0.2)]
+        pose[sj[f"{side}_elbow"]] = [0.0, 0.0, sgn * rng.uniform(0.0, 0.8)]
+        pose[sj[f"{side}_hip"]] = [rng.uniform(-0.25, 0.15), sgn * rng.uniform(0.0, 0.12), 0.0]
+        pose[sj[f"{side}_knee"]] = [rng.uniform(0.0, 0.3), 0.0, 0.0]
+    pose[sj["spine"]] = rng.normal(0, [0.06, 0.06, 0.15])
+    pose[sj["head"]] = rng.normal(0, [0.1, 0.05, 0.25])
+    return pose
+
+
+def random_shape(body, rng: np.random.Generator) -> np.ndarray:
+    """A shape vector within the body model's usual range (Anny: phenotypes in [0.15, 0.85])."""
+    s = np.asarray(body.default_shape(), np.float64).copy()
+    if getattr(body, "name", "") == "anny":
+        return rng.uniform(0.15, 0.85, size=len(s))
+    return s + rng.normal(0, 0.8, size=len(s))
+
+
+def make_scan_set(body, out: Path, count: int, seed: int = 0, outfits: tuple[str, ...] | None = None,
+                  cfg: ScanConfig = ScanConfig(), progress=None) -> list[Path]:
+    """Write ``count`` virtual scans of random Anny shapes and poses, cycling through ``outfits``
+    (default: all of ``OUTFITS``), into ``out/scan_XXX/``. Existing complete folders are kept."""
+    out = Path(out)
+    names = list(outfits or OUTFITS)
+    unknown = [n for n in names if n not in OUTFITS]
+    if unknown:
+        raise InputError(f"Unknown outfit(s) {unknown}; known: {', '.join(OUTFITS)}.")
+    folders = []
+    for i in range(count):
+        folder = out / f"scan_{i:03d}"
+        folders.append(folder)
+        if (folder / "truth.json").is_file() and (folder / "scan.ply").is_file():
+            if progress is not None:
+                progress(1)
+            continue
+        rng = np.random.default_rng([seed, i])
+        outfit = OUTFITS[names[i % len(names)]]
+        shape = random_shape(body, rng)
+        pose = random_pose(body, rng)
+        parts, truth = anny_scene(body, shape, pose, outfit, seed=seed * 1000 + i,
+                                  yaw=float(rng.uniform(0, 2 * np.pi)))
+        scan = virtual_scan(parts, cfg, seed=seed * 1000 + i, truth=truth)
+        write_virtual_scan(scan, folder)
+        if progress is not None:
+            progress(1)
+    return folders

@@ -1,0 +1,207 @@
+"""Benchmark of the scan front end: body alignment (align) and garment segmentation (segment).
+
+Cases: virtual scans with ground truth (random Anny shapes and poses, several outfits; made by
+``deepcloth.scan.virtual`` into runs/frontend/virtual), the two shared MakeHuman composites (outfits
+this code was never tuned on) and the unclothed GarmentCode bodies (another body model and
+topology). Every scan goes through cleanup's library (``deepcloth.scan.repair.clean``) first, as in
+the pipeline.
+
+    python bench/frontend.py [--quick] [--json FILE] [--count N]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+BENCH = "frontend"
+
+
+def _clean(v, f, name):
+    from deepcloth.scan import io, repair
+
+    scan = io.Scan(vertices=np.asarray(v, np.float64), faces=np.asarray(f, np.int64), kind="mesh",
+                   source=Path(name), format="obj")
+    c = repair.clean(scan)
+    return c
+
+
+def _transfer(src_points, src_labels, dst_points):
+    _, i = cKDTree(src_points).query(dst_points)
+    return src_labels[i]
+
+
+def virtual_cases(body, count: int, out: Path):
+    from deepcloth.scan.virtual import make_scan_set, read_virtual_scan
+
+    cases = []
+    for folder in make_scan_set(body, out, count, seed=0):
+        v, f, lab, truth = read_virtual_scan(folder)
+        c = _clean(v, f, folder.name)
+        # the virtual scans are already in the pipeline frame; cleanup re-anchors them
+        moved = c.frame.apply(v)
+        shift = c.frame.apply(np.zeros((1, 3)))[0] - np.zeros(3)
+        cases.append(dict(case=f"virtual/{folder.name}/{truth['outfit']}", kind="virtual",
+                          v=c.vertices, f=c.faces, colours=c.colors,
+                          labels=_transfer(moved, lab, c.vertices),
+                          body_vertices=c.frame.apply(truth["body_vertices"]),
+                          joints=c.frame.apply(truth["joints"]), merge=None, shift=shift))
+    return cases
+
+
+def composite_cases(body):
+    from deepcloth.body.fit import fit_to_vertices
+    from deepcloth.scan.virtual import load_obj_labelled
+
+    base = SHARED / "makehuman" / "base_hm08.obj"
+    cases = []
+    if not base.is_file():
+        return cases
+    bv, _, _ = load_obj_labelled(base)
+    truth_body = 0.1 * bv[np.asarray(body.base_mesh_vertex_indices)]  # decimetres -> metres, Y up
+    for name in ("mh_male_casualsuit01", "mh_female_sportsuit01"):
+        obj = SHARED / "composites" / f"{name}.obj"
+        if not obj.is_file():
+            continue
+        v, f, lab = load_obj_labelled(obj, obj.with_name(f"{name}_labels.txt"))
+        c = _clean(v, f, obj.name)
+        tb = c.frame.apply(truth_body)
+        ref = fit_to_vertices(body, tb)
+        cases.append(dict(case=f"composite/{name}", kind="composite", v=c.vertices, f=c.faces,
+                          colours=c.colors, labels=_transfer(c.frame.apply(v), lab, c.vertices),
+                          body_vertices=tb, joints=ref.joints, merge="composite",
+                          joint_truth_fit_mm=ref.metrics["vertex_error_mm"]))
+    return cases
+
+
+def body_cases():
+    from deepcloth.scan.virtual import load_obj_labelled
+
+    cases = []
+    for name in ("mean_all", "mean_all_tpose", "mean_female"):
+        obj = SHARED / "bodies" / "garmentcode" / f"{name}.obj"
+        if obj.is_file():
+            v, f, _ = load_obj_labelled(obj)
+            c = _clean(v, f, obj.name)
+            cases.append(dict(case=f"garmentcode/{name}", kind="unclothed", v=c.vertices, f=c.faces,
+                              colours=c.colors, labels=np.zeros(len(c.vertices), np.int64),
+                              body_vertices=None, joints=None, merge=None))
+    return cases
+
+
+def _merge_composite(labels):
+    """Our classes -> the composites' (0 body, 1 outfit, 2 shoes)."""
+    from deepcloth.scan.virtual import LABELS
+
+    m = np.zeros(len(LABELS), np.int64)
+    for k, name in enumerate(LABELS):
+        m[k] = {"skin": 0, "hair": 0, "upper": 1, "lower": 1, "skirt": 1, "shoes": 2}[name]
+    return m[labels]
+
+
+def run_case(body, case, records):
+    from deepcloth.body.fit import FitConfig, chamfer_mm, fit_body, vertex_error_mm
+    from deepcloth.garment.segment import SegmentConfig, accuracy, iou, segment_scan
+    from deepcloth.scan.virtual import LABELS
+
+    name = case["case"]
+
+    def rec(metric, value, unit):
+        if value is not None:
+            records.append({"bench": BENCH, "case": name, "metric": metric, "value": float(value), "unit": unit})
+
+    t = time.perf_counter()
+    fit = fit_body(body, case["v"], case["f"], FitConfig())
+    rec("align_time", time.perf_counter() - t, "s")
+    rec("align_residual", fit.metrics["residual_mean_mm"], "mm")
+    if case["body_vertices"] is not None:
+        rec("align_vertex_error", vertex_error_mm(fit.vertices, case["body_vertices"]), "mm")
+        sj = body.semantic_joints()
+        idx = np.array(list(sj.values()))
+        rec("align_joint_error", np.linalg.norm(fit.joints[idx] - case["joints"][idx], axis=1).mean() * 1000, "mm")
+    else:
+        rec("align_chamfer", chamfer_mm(fit.vertices, case["v"]), "mm")
+    t = time.perf_counter()
+    seg = segment_scan(case["v"], case["f"], fit.vertices, body, fit.shape, case["colours"], SegmentConfig())
+    rec("segment_time", time.perf_counter() - t, "s")
+    pred, truth = seg.labels, case["labels"]
+    if case["merge"] == "composite":
+        pred = _merge_composite(pred)
+        classes = {"skin": 0, "outfit": 1, "shoes": 2}
+    else:
+        classes = {n: k for k, n in enumerate(LABELS)}
+    rec("segment_accuracy", accuracy(pred, truth), "fraction")
+    for cname, k in classes.items():
+        rec(f"segment_iou_{cname}", iou(pred, truth, k), "fraction")
+
+
+def table(records):
+    metrics = ["align_vertex_error", "align_joint_error", "align_chamfer", "align_residual", "align_time",
+               "segment_accuracy", "segment_time"]
+    cases = list(dict.fromkeys(r["case"] for r in records))
+    by = {(r["case"], r["metric"]): r["value"] for r in records}
+    head = ["case"] + [m.replace("align_", "a_").replace("segment_", "s_") for m in metrics] + ["IoU per class"]
+    rows = []
+    for c in cases:
+        row = [c]
+        for m in metrics:
+            v = by.get((c, m))
+            row.append("" if v is None else (f"{v:.3f}" if m == "segment_accuracy" else f"{v:.1f}"))
+        ious = [(r["metric"][12:], r["value"]) for r in records if r["case"] == c and r["metric"].startswith("segment_iou_")]
+        row.append(" ".join(f"{k}={v:.2f}" for k, v in ious))
+        rows.append(row)
+    # means per kind
+    for kind in ("virtual", "composite", "garmentcode"):
+        sel = [c for c in cases if c.startswith(kind)]
+        if len(sel) > 1:
+            row = [f"mean {kind} ({len(sel)})"]
+            for m in metrics:
+                vals = [by[(c, m)] for c in sel if (c, m) in by]
+                row.append("" if not vals else (f"{np.mean(vals):.3f}" if m == "segment_accuracy" else f"{np.mean(vals):.1f}"))
+            row.append("")
+            rows.append(row)
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *rows)]
+    lines = [" | ".join(str(x).ljust(w) for x, w in zip(head, widths))]
+    lines.append("-|-".join("-" * w for w in widths))
+    lines += [" | ".join(str(x).ljust(w) for x, w in zip(r, widths)) for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="2 virtual scans and one composite (about a minute)")
+    ap.add_argument("--count", type=int, default=8, help="virtual scans in the full run")
+    ap.add_argument("--json", type=Path, help="write the records here")
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "frontend" / "virtual",
+                    help="folder of the virtual scan set (made on first use)")
+    args = ap.parse_args(argv)
+    from deepcloth.body import load_body
+
+    body = load_body("anny")
+    cases = virtual_cases(body, 2 if args.quick else args.count, args.out)
+    comp = composite_cases(body)
+    cases += comp[:1] if args.quick else comp
+    if not args.quick:
+        cases += body_cases()
+    records: list[dict] = []
+    for case in cases:
+        run_case(body, case, records)
+        print(f"done {case['case']}", file=sys.stderr, flush=True)
+    print(f"deepcloth bench {BENCH} on {platform.node()} ({platform.processor() or platform.machine()}), "
+          f"{len(cases)} scans")
+    print(table(records))
+    if args.json:
+        args.json.write_text(json.dumps(records, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,43 @@
+"""`deepcloth synth scans`: a set of virtual scans with their ground truth (body, labels, garments)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from deepcloth.errors import UsageError
+
+
+def scans(
+    out: Path = typer.Argument(..., help="Folder to write scan_000/, scan_001/, ... into."),
+    count: int = typer.Option(8, "--count", "-n", help="How many scans."),
+    seed: int = typer.Option(0, help="Seed of shapes, poses, yaw and sensor noise."),
+    outfits: Optional[str] = typer.Option(
+        None, help="Comma-separated outfits to cycle through (default: all): tshirt_pants, "
+                   "longsleeve_shorts, tank_skirt, dress, loose_tshirt_shorts."),
+    cameras: int = typer.Option(8, help="Virtual depth cameras per ring (3 rings)."),
+    noise_mm: float = typer.Option(1.5, help="Depth noise (standard deviation, mm)."),
+    poisson_depth: int = typer.Option(8, help="Octree depth of the Poisson reconstruction."),
+) -> None:
+    """Dress random Anny bodies, scan them with virtual depth cameras (noise, occlusion holes),
+    Poisson-reconstruct, and save scan.ply with its truth (truth.json, truth.npz, labels.npy,
+    part_*.ply). Complete scans already in OUT are kept."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from deepcloth.body import load_body
+    from deepcloth.scan.virtual import ScanConfig, make_scan_set
+
+    if count < 1:
+        raise UsageError("--count must be at least 1.")
+    if cameras < 1 or poisson_depth < 5 or noise_mm < 0:
+        raise UsageError("Use at least 1 camera, a Poisson depth of at least 5 and a noise >= 0.")
+    names = tuple(s.strip() for s in outfits.split(",")) if outfits else None
+    cfg = ScanConfig(cameras_per_ring=cameras, noise_mm=noise_mm, poisson_depth=poisson_depth)
+    body = load_body("anny")
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn()) as bar:
+        task = bar.add_task("virtual scans", total=count)
+        folders = make_scan_set(body, out, count, seed, names, cfg,
+                                progress=lambda n=1: bar.advance(task, n))
+    typer.echo(f"{len(folders)} virtual scans in {out}")

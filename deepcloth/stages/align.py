@@ -1,0 +1,103 @@
+"""align: fit the body model (pose, shape, translation) to the cleaned scan.
+
+Library code: ``deepcloth.body.fit`` (robust multi-start, coarse-to-fine fit with torch on the CPU).
+The body model is the ``body:`` config section (Anny by default, SMPL / SMPL-X from user files)."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from deepcloth.body.base import vertex_normals
+from deepcloth.body.fit import FitConfig, fit_body, residuals
+from deepcloth.errors import StorageError
+from deepcloth.pipeline.stage import Context
+from deepcloth.scan import io
+from deepcloth.scan.virtual import splat_views, write_png
+
+NAME = "align"
+VERSION = 1
+SECTIONS: tuple[str, ...] = ("body",)
+INPUTS = {"mesh": "cleanup.mesh", "frame": "cleanup.frame"}
+OUTPUTS = {"fit": "fit.json", "body": "body.ply", "residuals": "residuals.npy", "preview": "preview.png"}
+
+
+@dataclass(frozen=True)
+class Config:
+    scan_points: int = 4000
+    """Scan points sampled (area-weighted) for the fit."""
+    body_points: int = 2500
+    """Body points sampled (area-weighted) for the fit."""
+    steps: tuple[int, int, int] = (80, 80, 100)
+    """Optimisation steps of the three coarse-to-fine stages (shoulders and hips; elbows, knees
+    and head; wrists and ankles)."""
+    clothes_weight: float = 0.7
+    """Pull of scan points outside the body relative to points the body pokes through (clothes
+    stand off the skin)."""
+    outside_weight: float = 1.0
+    """Penalty on body points outside the scan surface (the body may not poke out of clothes)."""
+    pose_prior: float = 0.002
+    """Weight of the pose prior (squared axis-angle of the fitted bones)."""
+    shape_prior: float = 0.002
+    """Weight of the shape prior (squared distance from the default shape)."""
+    fit_scale: bool = False
+    """Also fit a global scale (written to fit.json as ``scale``); otherwise it is only checked."""
+    max_residual_mm: float = 45.0
+    """Refuse the scan as 'not a person' when the fitted body stays farther than this on average."""
+    seed: int = 0
+    """Seed of the point sampling."""
+
+
+def fit_config(cfg: Config) -> FitConfig:
+    return FitConfig(scan_points=cfg.scan_points, body_points=cfg.body_points, steps=tuple(cfg.steps),
+                     clothes_weight=cfg.clothes_weight, outside_weight=cfg.outside_weight,
+                     pose_prior=cfg.pose_prior, shape_prior=cfg.shape_prior, fit_scale=cfg.fit_scale,
+                     max_residual_mm=cfg.max_residual_mm, seed=cfg.seed)
+
+
+def preview(scan_v, scan_f, body_v, body_f, res) -> np.ndarray:
+    """Top row: the scan coloured by its distance to the fitted body (white on the body, red 3 cm
+    or more outside, blue where the body pokes out); bottom row: the scan in grey with the body in
+    skin colour wherever it reaches the surface."""
+    sn = vertex_normals(scan_v, scan_f)
+    bn = vertex_normals(body_v, body_f)
+    t = np.clip(res / 0.03, -1, 1)[:, None]
+    colour = np.where(t >= 0, (1 - t) * np.ones(3) + t * np.array([0.85, 0.1, 0.1]),
+                      (1 + t) * np.ones(3) - t * np.array([0.1, 0.2, 0.9]))
+    top = splat_views([(scan_v, colour, sn)])
+    bottom = splat_views([(scan_v, np.tile([[0.6, 0.65, 0.75]], (len(scan_v), 1)), sn),
+                          (body_v, np.tile([[0.93, 0.62, 0.5]], (len(body_v), 1)), bn)])
+    return np.concatenate([top, bottom], axis=0)
+
+
+def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[str, float | str]:
+    scan = io.read_scan(inputs["mesh"])
+    body = ctx.body()
+    fc = fit_config(cfg)
+    with ctx.progress("fitting the body", sum(fc.steps)) as advance:
+        res = fit_body(body, scan.vertices, scan.faces if scan.n_faces else None, fc, progress=advance)
+    r = residuals(scan.vertices, res.vertices, body.faces)
+    io.write_mesh(out / OUTPUTS["body"], res.vertices, body.faces)
+    np.save(out / OUTPUTS["residuals"], r.astype(np.float32))
+    doc = res.to_json(body)
+    doc["frame"] = Path(inputs["frame"]).name
+    doc["convention"] = "vertices = scale * body.forward(pose, shape).vertices + translation"
+    try:
+        (out / OUTPUTS["fit"]).write_text(json.dumps(doc, indent=1) + "\n")
+    except OSError as err:
+        raise StorageError(f"Cannot write {out / OUTPUTS['fit']}: {err.strerror or err}.") from err
+    write_png(out / OUTPUTS["preview"], preview(scan.vertices, scan.faces, res.vertices, body.faces, r))
+    m = res.metrics
+    return {
+        "residual_mean_mm": round(m["residual_mean_mm"], 2),
+        "residual_p90_mm": round(m["residual_p90_mm"], 2),
+        "outside_mm": round(m["outside_mm"], 2),
+        "iterations": m["iterations"],
+        "seconds_fit": round(m["time_s"], 2),
+        "arms": m["arms"],
+        "facing_deg": round(m["facing_deg"], 1),
+        "scale_check": round(m["scale"], 4),
+        "height_m": round(m["height_m"], 3),
+    }

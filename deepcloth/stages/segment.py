@@ -1,0 +1,103 @@
+"""segment: per-vertex garment labels of the cleaned scan, and one mesh per garment.
+
+Library code: ``deepcloth.garment.segment`` (evidence from the fitted body, Potts MRF solved by
+alpha-expansion). Labels: ``deepcloth.scan.virtual.LABELS`` (skin, upper, lower, skirt, shoes, hair).
+``garments.json`` lists the garment meshes; each is also written as ``<label>.ply`` in this folder
+and all of them together in ``garments.npz`` (``<label>_vertices``, ``<label>_faces``)."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from deepcloth.body.base import vertex_normals
+from deepcloth.errors import InputError, StorageError
+from deepcloth.garment.segment import SegmentConfig, garment_meshes, segment_scan
+from deepcloth.pipeline.stage import Context
+from deepcloth.scan import io
+from deepcloth.scan.virtual import LABEL_COLOURS, LABELS, splat_views, write_png
+
+NAME = "segment"
+VERSION = 1
+SECTIONS: tuple[str, ...] = ("body",)
+INPUTS = {"mesh": "cleanup.mesh", "fit": "align.fit", "body": "align.body"}
+OUTPUTS = {"labels": "labels.npy", "garments": "garments.json", "meshes": "garments.npz",
+           "preview": "preview.png"}
+
+
+@dataclass(frozen=True)
+class Config:
+    cloth_threshold_mm: float = 2.5
+    """Distance off the fitted body at which a scan point is as likely cloth as skin."""
+    cloth_ramp_mm: float = 1.0
+    """Width of the logistic ramp from skin to cloth around that threshold."""
+    smoothness: float = 1.5
+    """Potts weight of the MRF over the mesh graph (higher: larger, smoother regions)."""
+    hem_step_mm: float = 4.0
+    """A step of this size in the body distance across an edge (a hem) halves its smoothness."""
+    skirt_fraction: float = 0.12
+    """Fraction of thigh points far from the legs that marks a skirt or dress."""
+    skirt_gap_mm: float = 40.0
+    """Distance from the legs beyond which a point over the thighs bridges them."""
+    chain_weight: float = 1.0
+    """Weight of the limb hem prior (a garment runs from the trunk to one hem along a limb)."""
+    min_component: int = 150
+    """Label pieces with fewer vertices are merged into their surroundings."""
+    use_colour: bool = True
+    """Use the scan's vertex colours when it has them."""
+    min_garment_faces: int = 50
+    """Garments with fewer faces are not written as meshes."""
+
+
+def segment_config(cfg: Config) -> SegmentConfig:
+    return SegmentConfig(cloth_threshold_mm=cfg.cloth_threshold_mm, cloth_ramp_mm=cfg.cloth_ramp_mm,
+                         smoothness=cfg.smoothness, hem_step_mm=cfg.hem_step_mm,
+                         skirt_fraction=cfg.skirt_fraction, skirt_gap_mm=cfg.skirt_gap_mm,
+                         chain_weight=cfg.chain_weight, min_component=cfg.min_component,
+                         use_colour=cfg.use_colour)
+
+
+def preview(v: np.ndarray, f: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    return splat_views([(v, LABEL_COLOURS[labels], vertex_normals(v, f))])
+
+
+def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[str, float | str]:
+    scan = io.read_scan(inputs["mesh"])
+    if scan.n_faces == 0:
+        raise InputError("segment needs a triangle mesh; cleanup produced a point cloud.")
+    body = ctx.body()
+    try:
+        fit = json.loads(Path(inputs["fit"]).read_text())
+    except (OSError, ValueError) as err:
+        raise InputError(f"Cannot read the body fit {inputs['fit']}: {err}.") from err
+    fitted = io.read_scan(inputs["body"])
+    if fitted.n_vertices != len(body.skin_weights):
+        raise InputError(
+            f"The fitted body has {fitted.n_vertices} vertices but the {body.name} model has "
+            f"{len(body.skin_weights)}: align ran with another body model.")
+    shape = np.asarray(fit["shape"], np.float64)
+    with ctx.progress("segmenting garments", None):
+        seg = segment_scan(scan.vertices, scan.faces, fitted.vertices, body, shape, scan.colors,
+                           segment_config(cfg))
+    np.save(out / OUTPUTS["labels"], seg.labels.astype(np.int64))
+    meshes = garment_meshes(scan.vertices, scan.faces, seg.labels, cfg.min_garment_faces)
+    listing = []
+    arrays = {}
+    for name, (gv, gf) in meshes.items():
+        io.write_mesh(out / f"{name}.ply", gv, gf)
+        arrays[f"{name}_vertices"] = gv
+        arrays[f"{name}_faces"] = gf
+        listing.append({"label": name, "file": f"{name}.ply", "vertices": int(len(gv)),
+                        "faces": int(len(gf))})
+    np.savez_compressed(out / OUTPUTS["meshes"], **arrays)
+    doc = {"labels": list(LABELS), "garments": listing, "skirt": bool(seg.skirt)}
+    try:
+        (out / OUTPUTS["garments"]).write_text(json.dumps(doc, indent=1) + "\n")
+    except OSError as err:
+        raise StorageError(f"Cannot write {out / OUTPUTS['garments']}: {err.strerror or err}.") from err
+    write_png(out / OUTPUTS["preview"], preview(scan.vertices, scan.faces, seg.labels))
+    metrics = {k: round(v, 4) for k, v in seg.metrics.items()}
+    metrics["garments"] = len(listing)
+    return metrics

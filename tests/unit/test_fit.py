@@ -1,0 +1,123 @@
+"""Body alignment (deepcloth.body.fit): recovery of a known Anny pose and shape, robustness to the
+scan's frame, units, facing and missing surface, and refusal of scans that are not a person."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deepcloth.body import load_body
+from deepcloth.body.fit import FitConfig, check_person, fit_body, vertex_error_mm
+from deepcloth.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def body():
+    return load_body("anny")
+
+
+def _known(body, yaw: float):
+    sj = body.semantic_joints()
+    pose = np.zeros((len(body.bone_names), 3))
+    pose[0] = [0.0, 0.0, yaw]
+    pose[sj["l_shoulder"]] = [0.1, 1.05, 0.0]
+    pose[sj["r_shoulder"]] = [0.0, -0.95, 0.1]
+    pose[sj["l_elbow"]] = [0.0, 0.0, 0.4]
+    pose[sj["r_knee"]] = [0.15, 0.0, 0.0]
+    shape = np.array([0.3, 0.5, 0.6, 0.4, 0.65, 0.5])
+    out = body.forward(pose=pose, shape=shape)
+    v = out.vertices.copy()
+    shift = np.array([-0.5 * (v[:, 0].min() + v[:, 0].max()), -0.5 * (v[:, 1].min() + v[:, 1].max()),
+                      -v[:, 2].min()])
+    return v + shift, out.joints + shift
+
+
+def _joint_error(body, fit, joints):
+    idx = np.array(list(body.semantic_joints().values()))
+    return float(np.linalg.norm(fit.joints[idx] - joints[idx], axis=1).mean() * 1000)
+
+
+def test_recovers_known_pose_and_shape_facing_backwards(body):
+    v, joints = _known(body, yaw=2.6)  # faces away from the default direction
+    fit = fit_body(body, v, body.faces)
+    assert vertex_error_mm(fit.vertices, v) < 20.0
+    assert _joint_error(body, fit, joints) < 25.0
+    assert fit.metrics["residual_mean_mm"] < 8.0
+    assert abs(fit.metrics["scale"] - 1.0) < 0.03
+    assert fit.metrics["arms"] in ("down", "A")
+
+
+def test_survives_y_up_millimetres_through_cleanup(body):
+    from deepcloth.scan import io, repair
+
+    v, _ = _known(body, yaw=-0.8)
+    to_user = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # Z up -> Y up
+    user = (v @ to_user.T) * 1000.0  # millimetres
+    scan = io.Scan(vertices=user, faces=body.faces.copy(), kind="mesh", source=io.Path("synthetic.ply"),
+                   format="ply")
+    cleaned = repair.clean(scan, target_faces=0)
+    assert cleaned.frame.units == "mm" and cleaned.frame.up == "+y"
+    truth = cleaned.frame.apply(user)
+    fit = fit_body(body, cleaned.vertices, cleaned.faces)
+    assert vertex_error_mm(fit.vertices, truth) < 25.0
+
+
+def test_survives_twenty_percent_missing(body):
+    v, joints = _known(body, yaw=1.2)
+    f = body.faces
+    rng = np.random.default_rng(1)
+    centres = v[f].mean(1)
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    keep = np.ones(len(f), bool)
+    # cut holes around random seeds until 20 % of the area is gone
+    while area[~keep].sum() < 0.2 * area.sum():
+        seed = centres[rng.integers(len(f))]
+        keep &= np.linalg.norm(centres - seed, axis=1) > 0.08
+    sub = f[keep]
+    used = np.unique(sub)
+    remap = -np.ones(len(v), np.int64)
+    remap[used] = np.arange(len(used))
+    fit = fit_body(body, v[used], remap[sub])
+    assert vertex_error_mm(fit.vertices, v) < 30.0
+    assert _joint_error(body, fit, joints) < 35.0
+
+
+def _cube():
+    import trimesh
+
+    m = trimesh.creation.box(extents=(1.7, 1.7, 1.7))
+    m.vertices[:, 2] -= m.vertices[:, 2].min()
+    return trimesh.remesh.subdivide_to_size(m.vertices, m.faces, 0.2)
+
+
+def _plane(vertical: bool):
+    n = 30
+    a, b = np.meshgrid(np.linspace(-0.85, 0.85, n), np.linspace(0, 1.7, n))
+    pts = np.stack([a.ravel(), np.zeros(n * n), b.ravel()], 1) if vertical else \
+        np.stack([a.ravel(), b.ravel() - 0.85, np.zeros(n * n)], 1)
+    faces = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            k = i * n + j
+            faces += [(k, k + 1, k + n), (k + 1, k + n + 1, k + n)]
+    return pts, np.array(faces)
+
+
+@pytest.mark.parametrize("shape", ["cube", "vertical plane", "floor plane"])
+def test_refuses_what_is_not_a_person(body, shape):
+    v, f = _cube() if shape == "cube" else _plane(shape == "vertical plane")
+    with pytest.raises(InputError):
+        check_person(v)
+    with pytest.raises(InputError, match="person|flat|block|tall"):
+        fit_body(body, v, f, FitConfig(steps=(5, 5, 5)))
+
+
+def test_refuses_a_person_sized_box_by_its_residual(body):
+    """A 0.5 x 0.3 x 1.7 m box passes the size checks; the body cannot explain it."""
+    import trimesh
+
+    m = trimesh.creation.box(extents=(0.5, 0.3, 1.7))
+    v, f = trimesh.remesh.subdivide_to_size(m.vertices, m.faces, 0.1)
+    v[:, 2] -= v[:, 2].min()
+    check_person(v)
+    with pytest.raises(InputError, match="does not look like a person"):
+        fit_body(body, v, f, FitConfig(max_residual_mm=25.0))
