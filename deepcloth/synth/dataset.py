@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deepcloth.errors import ConfigError, InputError, StorageError
+from deepcloth.errors import ConfigError, InputError, MissingInputError, StorageError
 from deepcloth.synth.garments import KINDS, STYLE_PARAMS
 
 FORMAT_VERSION = 1
@@ -274,6 +274,8 @@ def init_dataset(root: str | Path, plan: Plan) -> Path:
 
 def load_plan(root: str | Path) -> Plan:
     p = Path(root) / "plan.json"
+    if not p.is_file():
+        raise MissingInputError(f"{str(root)!r} has no plan.json; run `deepcloth synth init` or `deepcloth synth garments` first.")
     rec = read_record(p)
     if rec is None:
         raise InputError(f"{str(root)!r} has no readable plan.json; run `deepcloth synth garments` first.")

@@ -151,3 +151,21 @@ def test_unknown_motion_names(body):
         M.load_motion("no_such_clip", body)
     with pytest.raises(InputError):
         M.procedural("moonwalk", body)
+
+
+def test_motion_show_writes_a_contact_sheet_and_a_video(tmp_path):
+    import cv2
+    from typer.testing import CliRunner
+
+    from deepcloth.commands.motion import app
+
+    runner = CliRunner()
+    png, mp4 = tmp_path / "walk.png", tmp_path / "walk.mp4"
+    r = runner.invoke(app, ["show", "deepmimic_walk", "--out", str(png), "--seconds", "0.5", "--frames", "3", "--size", "120"])
+    assert r.exit_code == 0, r.output
+    img = cv2.imread(str(png))
+    assert img.shape == (120, 360, 3) and (img < 250).any()  # three frames with a body drawn
+    r = runner.invoke(app, ["show", "procedural:squat", "--out", str(mp4), "--seconds", "0.3", "--size", "96"])
+    assert r.exit_code == 0, r.output
+    cap = cv2.VideoCapture(str(mp4))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 10
