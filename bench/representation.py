@@ -7,7 +7,9 @@ Cases ``<garment>/R<res>``: ``roundtrip_mean`` / ``roundtrip_p99`` (mm, point-to
 both directions pooled: original vertices to the reconstruction and back), ``to_rec_mean`` (mm, what
 the map lost), ``to_orig_mean`` (mm, what it invented), ``seam_tears`` (boundary edges on body seams
 farther than two texels from the garment's own boundary), ``extra_boundary`` (every boundary edge
-that far from the garment's own boundary: holes of any cause), ``convert_time`` (s, encode + decode,
+that far from the garment's own boundary: holes of any cause), ``open_seams`` (seam boundary edges
+more than 6 texels from the reconstruction's own mask border: seams left open inside the garment),
+``convert_time`` (s, encode + decode,
 median), ``unreached_fraction`` (garment vertices no body ray reaches) and ``unreached_to_rec_mean``
 (mm, their distance to the reconstruction: the cost of the nearest-point fallback).
 Cases ``<garment>/posed/R128``: the same after posing with a shift map. Cases ``<garment>/follow``:
@@ -46,7 +48,7 @@ def main() -> None:
     from deepcloth.garment import procedural_simple as ps
     from deepcloth.garment.layout import BodyAtlasLayout, texel_spacing
     from deepcloth.garment.maps import maps_layout
-    from deepcloth.garment.metrics import roundtrip_error, seam_tears, surface_distances
+    from deepcloth.garment.metrics import open_seam_edges, roundtrip_error, seam_tears, surface_distances
 
     records = []
 
@@ -95,6 +97,7 @@ def main() -> None:
             h = spacing[r] if maps.layout == "body_atlas" else 2 * maps.drop_max / r
             rec(case, "seam_tears", seam_tears(mesh, out, 2 * h, out.vertex_attributes["seam"] > 0), "count")
             rec(case, "extra_boundary", seam_tears(mesh, out, 2 * h), "count")
+            rec(case, "open_seams", open_seam_edges(out, out.vertex_attributes["seam"] > 0, h), "count")
             rec(case, "convert_time", dt, "s")
             unr = ~maps.vertex_reached
             rec(case, "unreached_fraction", unr.mean(), "ratio")
@@ -143,15 +146,15 @@ def _print(records, resolutions, machine):
     print(f"# representation bench ({machine}); mm unless noted; atlas texel size " + ", ".join(
         f"R{r}: {by['anny_atlas'][f'texel_size_R{r}']:.1f}" for r in resolutions))
     print()
-    print("| garment | R | mean | p99 | lost (to rec) | invented (to orig) | seam tears | extra boundary | unreached % | unreached err | time s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| garment | R | mean | p99 | lost (to rec) | invented (to orig) | seam tears | open seams | extra boundary | unreached % | unreached err | time s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for case, m in by.items():
         if "roundtrip_mean" not in m or "/posed/" in case:
             continue
         name, res = case.rsplit("/R", 1)
         ue = f"{m['unreached_to_rec_mean']:.1f}" if "unreached_to_rec_mean" in m else "-"
         print(f"| {name} | {res} | {m['roundtrip_mean']:.2f} | {m['roundtrip_p99']:.1f} | {m['to_rec_mean']:.2f} | {m['to_orig_mean']:.2f} | "
-              f"{int(m['seam_tears'])} | {int(m['extra_boundary'])} | {100 * m['unreached_fraction']:.1f} | {ue} | {m['convert_time']:.2f} |")
+              f"{int(m['seam_tears'])} | {int(m['open_seams'])} | {int(m['extra_boundary'])} | {100 * m['unreached_fraction']:.1f} | {ue} | {m['convert_time']:.2f} |")
     posed = [(c, m) for c, m in by.items() if "/posed/" in c]
     if posed:
         print()

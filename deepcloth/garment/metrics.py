@@ -76,3 +76,26 @@ def tear_edges(original, reconstructed, tolerance: float, seam_vertex: np.ndarra
 def seam_tears(original, reconstructed, tolerance: float, seam_vertex: np.ndarray | None = None) -> int:
     """Number of :func:`tear_edges` (goal 0)."""
     return int(len(tear_edges(original, reconstructed, tolerance, seam_vertex)))
+
+
+def open_seam_edges(reconstructed, seam_vertex: np.ndarray, spacing: float, reach: float = 6.0) -> int:
+    """Stitching failures proper: boundary edges with both ends on a body seam that lie farther than
+    ``reach`` texels (``spacing`` m each) from every mask-border vertex of the reconstruction, i.e.
+    a seam left open inside the garment rather than a notch where a hem crosses a seam."""
+    from scipy.spatial import cKDTree
+
+    f = np.asarray(reconstructed.faces, dtype=np.int64)
+    if len(f) == 0:
+        return 0
+    sv = np.asarray(seam_vertex, dtype=bool)
+    e = _boundary_edges(f)
+    bv = np.unique(e)
+    border = bv[~sv[bv]]
+    se = e[sv[e[:, 0]] & sv[e[:, 1]]]
+    if len(se) == 0:
+        return 0
+    v = np.asarray(reconstructed.vertices)
+    if len(border) == 0:
+        return int(len(se))
+    d, _ = cKDTree(v[border]).query(v[se].mean(1))
+    return int(np.sum(d > reach * spacing))
