@@ -176,6 +176,16 @@ def preview(
     typer.echo(str(picture))
 
 
+@app.command("gallery")
+def gallery(picture: Path = typer.Option(..., "--out", help="Contact sheet to write (.png)."),
+            vertices: int = typer.Option(2500, help="Target garment vertex count.")) -> None:
+    """Garments at the extremes of their style parameters (as built, before the drape)."""
+    from deepcloth.synth.report import style_gallery
+
+    style_gallery(picture, target_vertices=vertices)
+    typer.echo(str(picture))
+
+
 @app.command("video")
 def video(
     out: Path = typer.Argument(..., help="Dataset folder."),

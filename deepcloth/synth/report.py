@@ -156,3 +156,41 @@ def sequence_video(root: str | Path, name: str, out: str | Path, size: int = 480
 
 def stats_json(root: str | Path) -> str:
     return json.dumps(dataset_stats(root), indent=1)
+
+
+GALLERY: tuple[tuple[str, dict], ...] = (
+    ("upper", dict(sleeve=0.0, opening=0.0, hem=0.5, looseness=0.2)),
+    ("upper", dict(sleeve=0.35, opening=0.0, hem=0.6, looseness=0.4)),
+    ("upper", dict(sleeve=1.0, opening=0.0, hem=0.8, looseness=0.3)),
+    ("upper", dict(sleeve=1.0, opening=1.0, hem=1.0, looseness=0.9)),
+    ("upper", dict(sleeve=0.5, opening=0.5, hem=0.0, looseness=0.0, neck_depth=1.0)),
+    ("pants", dict(leg=0.0, waist=0.5, looseness=0.6, flare=0.0)),
+    ("pants", dict(leg=1.0, waist=1.0, looseness=0.0, flare=0.0)),
+    ("pants", dict(leg=1.0, waist=0.2, looseness=0.7, flare=1.0)),
+    ("skirt", dict(length=0.0, flare=0.2, waist=0.8)),
+    ("skirt", dict(length=1.0, flare=1.0, waist=0.5)),
+    ("dress", dict(sleeve=0.0, length=0.3, flare=0.6, looseness=0.2)),
+    ("dress", dict(sleeve=0.9, length=1.0, flare=0.1, looseness=0.5)),
+    ("jumpsuit", dict(sleeve=0.3, leg=0.2, looseness=0.3, opening=0.0)),
+    ("jumpsuit", dict(sleeve=1.0, leg=1.0, looseness=0.8, opening=0.6)),
+)
+"""Style extremes shown by ``style_gallery`` (unset parameters at 0.5)."""
+
+
+def style_gallery(picture: str | Path, target_vertices: int = 2500, shape: dict | None = None) -> Path:
+    """Contact sheet of garments as built (before the drape) at the style extremes of ``GALLERY``."""
+    from deepcloth.synth.garments import Landmarks, build_garment
+    from deepcloth.synth.preview import BODY_COLOR, GARMENT_COLORS, contact_sheet
+
+    body = _body()
+    s = body.shape_from_dict(shape or {})
+    bv = body.tpose_vertices(s)
+    lm = Landmarks.from_body(body, s)
+    items = []
+    for kind, part in GALLERY:
+        style = {p: 0.5 for p in STYLE_PARAMS[kind]}
+        style.update(part)
+        g = build_garment(kind, style, bv, body.faces, lm, target_vertices=target_vertices)
+        short = ",".join(f"{k[:4]}={v:g}" for k, v in part.items())
+        items.append((f"{g.label}: {short}", [(bv, body.faces, BODY_COLOR), (g.vertices, g.faces, GARMENT_COLORS[kind])]))
+    return contact_sheet(items, picture, cols=7, cell=280)
