@@ -255,3 +255,18 @@ def test_cylinder_layout_skirt_position_roundtrip(body):
     shift = encode_posed(maps, v + t, body, pose, None, t, garment_faces=skirt.faces)
     recp = decode(maps, body, pose=pose, translation=t, shift=shift)
     assert np.allclose(recp.vertices, rec.vertices + t, atol=1e-5)
+
+
+def test_decode_with_a_predicted_field_uses_field_above_zero(body, shell):
+    maps = encode_tpose(shell, body, resolution=64)
+    lay = BodyAtlasLayout(body)
+    ras = lay.rasterize(64)
+    pts, _ = lay.surface(body.tpose_vertices(), ras.face[ras.valid], ras.bary[ras.valid])
+    z = np.full((64, 64), np.nan)
+    z[ras.valid] = pts[:, 2]
+    shorter = maps.mask & (np.nan_to_num(z, nan=-9) > 0.0)  # cut the band at z = 0 (a shorter hem)
+    for variant in ("plain", "truncated", "cosine"):
+        rec = decode(maps, body, field=bidistance(shorter, variant))
+        zr = np.asarray(rec.vertices)[:, 2]
+        assert zr.min() > -0.03 and zr.max() > 0.28
+        assert rec.euler_number == 0
