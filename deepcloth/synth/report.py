@@ -18,6 +18,16 @@ def _records(root: Path, sub: str) -> list[dict]:
     return [r for r in (read_record(p) for p in sorted((root / sub).glob("*.json"))) if r is not None]
 
 
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def _pct(vals, q):
     return float(np.percentile(vals, q)) if len(vals) else float("nan")
 
@@ -51,7 +61,7 @@ def dataset_stats(root: str | Path) -> dict:
         return [r["checks"][key] for r in s_ok if key in r.get("checks", {})]
 
     return dict(
-        machine=dict(cpu=platform.processor() or platform.machine(), python=platform.python_version()),
+        machine=dict(cpu=_cpu_name(), python=platform.python_version()),
         plan=plan.to_json(),
         garments=dict(total=len(gar), accepted=len(g_ok),
                       rejected=dict(Counter(r.get("reason") for r in gar if r.get("status") != "accepted")),
@@ -82,6 +92,7 @@ def dataset_stats(root: str | Path) -> dict:
 def format_stats(st: dict) -> str:
     g, s = st["garments"], st["sequences"]
     lines = [
+        f"machine: {st['machine']['cpu']}, Python {st['machine']['python']}",
         f"garments: {g['accepted']}/{g['total']} accepted, rejected {g['rejected'] or 'none'}; kinds {g['kinds']}",
         f"  manifold {g['manifold']}/{g['total']}, median {g['vertices_median']:.0f} vertices, build {g['build_seconds_median']:.1f} s, "
         f"drape {g['drape_seconds_per_frame']:.2f} s/frame ({g['drape_wall_seconds_median']:.0f} s per garment)",
