@@ -17,7 +17,7 @@ continues where it stopped and gives the same shards as an uninterrupted one.
 
 Splits (by garment, body and motion): every garment has its own body; garment ``i`` is in ``test`` when
 ``i % 10 == 9``, ``val`` when ``i % 10 == 8``, else ``train``; the plan's ``test_motions`` are used by
-test garments only (unseen motions), test garments also get the training motions.
+test garments only (unseen motions), test garments also get the training motions (the k-th test garment starts with the k-th unseen motion).
 """
 from __future__ import annotations
 
@@ -154,7 +154,10 @@ def sequence_specs(plan: Plan, i: int) -> list[SequenceSpec]:
     rng = np.random.default_rng([plan.seed, i, 1])
     split = split_of(i)
     pool = list(plan.train_motions)
-    first = list(plan.test_motions) if split == "test" else []
+    first = []
+    if split == "test" and plan.test_motions:  # the k-th test garment starts at the k-th unseen motion
+        k = i // 10
+        first = [plan.test_motions[(k + n) % len(plan.test_motions)] for n in range(len(plan.test_motions))]
     out = []
     for j in range(plan.sequences_per_garment):
         motion = first[j] if j < len(first) else pool[int(rng.integers(len(pool)))]
