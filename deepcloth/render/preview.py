@@ -12,10 +12,10 @@ MESH_SUFFIXES = (".ply", ".obj", ".glb", ".off", ".stl")
 
 
 def preview_stage(mod: ModuleType, stage_dir: Path, out: Path) -> Path:
-    """The stage's own ``preview(stage_dir, out)`` if it has one; else its PNG output; else a
-    render of every mesh it wrote (front and side views)."""
+    """The stage's own ``show(stage_dir, out) -> Path`` if it has one; else its PNG output; else a
+    render of every mesh it wrote (front, side and back views)."""
     out = Path(out)
-    own = getattr(mod, "preview", None)
+    own = getattr(mod, "show", None)
     if callable(own):
         return Path(own(stage_dir, out))
     pngs = [f for f in mod.OUTPUTS.values() if f.endswith(".png")]
