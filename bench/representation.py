@@ -8,7 +8,7 @@ both directions pooled: original vertices to the reconstruction and back), ``to_
 the map lost), ``to_orig_mean`` (mm, what it invented), ``seam_tears`` (boundary edges on body seams
 farther than two texels from the garment's own boundary), ``extra_boundary`` (every boundary edge
 that far from the garment's own boundary: holes of any cause), ``open_seams`` (seam boundary edges
-more than 6 texels from the reconstruction's own mask border: seams left open inside the garment),
+running alongside the other side of their seam, unjoined: stitching failures proper),
 ``convert_time`` (s, encode + decode,
 median), ``unreached_fraction`` (garment vertices no body ray reaches) and ``unreached_to_rec_mean``
 (mm, their distance to the reconstruction: the cost of the nearest-point fallback).

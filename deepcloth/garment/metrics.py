@@ -78,10 +78,11 @@ def seam_tears(original, reconstructed, tolerance: float, seam_vertex: np.ndarra
     return int(len(tear_edges(original, reconstructed, tolerance, seam_vertex)))
 
 
-def open_seam_edges(reconstructed, seam_vertex: np.ndarray, spacing: float, reach: float = 6.0) -> int:
-    """Stitching failures proper: boundary edges with both ends on a body seam that lie farther than
-    ``reach`` texels (``spacing`` m each) from every mask-border vertex of the reconstruction, i.e.
-    a seam left open inside the garment rather than a notch where a hem crosses a seam."""
+def open_seam_edges(reconstructed, seam_vertex: np.ndarray, spacing: float, tolerance: float = 0.5) -> int:
+    """Stitching failures proper: boundary edges with both ends on a body seam that run alongside
+    the other side of the same seam, left unjoined (a seam vertex of another part of the boundary
+    lies within ``tolerance`` texels of ``spacing`` m of the edge). A garment boundary that merely
+    runs along a seam (a hem on the leg/foot island border) has no such partner and is not counted."""
     from scipy.spatial import cKDTree
 
     f = np.asarray(reconstructed.faces, dtype=np.int64)
@@ -89,13 +90,27 @@ def open_seam_edges(reconstructed, seam_vertex: np.ndarray, spacing: float, reac
         return 0
     sv = np.asarray(seam_vertex, dtype=bool)
     e = _boundary_edges(f)
-    bv = np.unique(e)
-    border = bv[~sv[bv]]
     se = e[sv[e[:, 0]] & sv[e[:, 1]]]
     if len(se) == 0:
         return 0
     v = np.asarray(reconstructed.vertices)
-    if len(border) == 0:
-        return int(len(se))
-    d, _ = cKDTree(v[border]).query(v[se].mean(1))
-    return int(np.sum(d > reach * spacing))
+    nb: dict[int, set] = {}
+    for a, b in e:
+        nb.setdefault(int(a), set()).add(int(b))
+        nb.setdefault(int(b), set()).add(int(a))
+    cand = np.unique(se)
+    tree = cKDTree(v[cand])
+    tol = tolerance * spacing
+    count = 0
+    for a, b in se:
+        p, q = v[a], v[b]
+        near = cand[tree.query_ball_point(0.5 * (p + q), 0.5 * np.linalg.norm(q - p) + tol)]
+        skip = {int(a), int(b)} | nb[int(a)] | nb[int(b)]
+        near = np.array([x for x in near if int(x) not in skip], dtype=np.int64)
+        if len(near) == 0:
+            continue
+        ab = q - p
+        t = np.clip((v[near] - p) @ ab / max(float(ab @ ab), 1e-18), 0.0, 1.0)
+        if (np.linalg.norm(v[near] - (p + t[:, None] * ab), axis=1) < tol).any():
+            count += 1
+    return count

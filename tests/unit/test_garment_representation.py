@@ -270,3 +270,20 @@ def test_decode_with_a_predicted_field_uses_field_above_zero(body, shell):
         zr = np.asarray(rec.vertices)[:, 2]
         assert zr.min() > -0.03 and zr.max() > 0.28
         assert rec.euler_number == 0
+
+
+def test_open_seam_metric_sees_an_unstitched_seam(body, shell, monkeypatch):
+    import deepcloth.garment.mesh_from_map as mfm
+    from deepcloth.garment.layout import texel_spacing
+    from deepcloth.garment.metrics import open_seam_edges
+
+    maps = encode_tpose(shell, body, resolution=64)
+    h = texel_spacing(BodyAtlasLayout(body), body.tpose_vertices(), 64)
+    rec = decode(maps, body)
+    assert open_seam_edges(rec, rec.vertex_attributes["seam"] > 0, h) == 0
+    monkeypatch.setattr(mfm, "_stitch", lambda faces, ref, seam, h: (faces, np.arange(len(ref))))
+    monkeypatch.setattr(mfm, "_MESH_CACHE", type(mfm._MESH_CACHE)())
+    torn = decode(maps, body)
+    assert torn.euler_number == 1  # the tube is cut open along the seam
+    assert open_seam_edges(torn, torn.vertex_attributes["seam"] > 0, h) > 20
+    assert seam_tears(shell, torn, 0.03, torn.vertex_attributes["seam"] > 0) > 20
