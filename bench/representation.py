@@ -39,6 +39,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="R = 128 only, three garments, one repeat (about a minute)")
     ap.add_argument("--json", default="", help="write the records to this file")
+    ap.add_argument("--fill-missed", type=int, default=None, help="passes of the texel nearest-point fallback (default: the library's)")
     args = ap.parse_args()
     import trimesh
 
@@ -51,6 +52,7 @@ def main() -> None:
     from deepcloth.garment.metrics import open_seam_edges, roundtrip_error, seam_tears, surface_distances
 
     records = []
+    fill = {} if args.fill_missed is None else {"fill_missed": args.fill_missed}
 
     def rec(case, metric, value, unit):
         records.append({"bench": "representation", "case": case, "metric": metric, "value": round(float(value), 4), "unit": unit})
@@ -81,7 +83,7 @@ def main() -> None:
     for name, mesh, kind, layout, g in cases:
         for r in resolutions:
             def convert():
-                maps = encode_tpose(mesh, body, kind=kind, resolution=r, layout=layout)
+                maps = encode_tpose(mesh, body, kind=kind, resolution=r, layout=layout, **fill)
                 from deepcloth.garment.mesh_from_map import _MESH_CACHE
 
                 _MESH_CACHE.clear()
@@ -110,7 +112,7 @@ def main() -> None:
             pose = rng.normal(0.0, 0.2, (len(body.bone_names), 3))
             o = body.forward(pose)
             posed = g.binding.apply(o.vertices)
-            maps = encode_tpose(mesh, body, kind=kind, resolution=128)
+            maps = encode_tpose(mesh, body, kind=kind, resolution=128, **fill)
             shift = encode_posed(maps, posed, body, pose, garment_faces=g.faces, body_output=o)
             f, v, _ = decode_arrays(maps, body, pose=pose, shift=shift)
             err = roundtrip_error(trimesh.Trimesh(posed, g.faces, process=False), trimesh.Trimesh(v, f, process=False))

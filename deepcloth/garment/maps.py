@@ -169,13 +169,16 @@ def encode_tpose(
     field_variant: FieldVariant | str = FieldVariant.PLAIN,
     body_vertices: np.ndarray | None = None,
     normal_smoothing: int | None = None,
+    fill_missed: int = 8,
 ) -> GarmentMaps:
     """Encode a T-posed garment mesh (trimesh-like: ``vertices``, ``faces``) on ``body``.
 
     ``kind`` picks the layout (its ``GarmentType.layout``) unless ``layout`` overrides it (e.g. a
     skirt on the body atlas, the paper's SMPL-UV ablation). Body-atlas rays start ``back_offset``
     behind the body surface (garments that sink slightly into the body are still found), run along
-    the normal up to ``max_distance`` and take the first hit, front or back face. Cylinder rays run
+    the normal up to ``max_distance`` and take the first hit, front or back face; then up to
+    ``fill_missed`` passes of the texel-side nearest-point fallback (``_fill_missed``) close the
+    gaps where rays miss a garment that is there (0 turns it off). Cylinder rays run
     horizontally outward from the body axis and take the outermost hit. ``body_vertices`` overrides
     the T-posed body of ``shape`` (tests use it for analytic bodies)."""
     gt = garment_type(kind)
@@ -221,6 +224,8 @@ def encode_tpose(
         tpose.reshape(-1, 3)[flat] = o[ray] + t[:, None] * dd[ray] - root
     texel_face.reshape(-1)[flat] = prim
     texel_bary.reshape(-1, 3)[flat] = np.stack([1.0 - bu - bvv, bu, bvv], axis=1)
+    if lay == "body_atlas" and fill_missed > 0:
+        _fill_missed(lo, ras, bv, gv, gf, mask, tpose, texel_face, texel_bary, dmax, int(fill_missed))
     # per-vertex sub-vertex
     if lay == "body_atlas":
         vf, vb, cp = _closest_body_points(bv, lo.faces, gv)
@@ -259,6 +264,50 @@ def encode_tpose(
         max_distance=dmax,
         normal_smoothing=ns if lay == "body_atlas" else 0,
     )
+
+
+def _fill_missed(lo, ras, bv, gv, gf, mask, tpose, texel_face, texel_bary, dmax, passes):
+    """Texel-side nearest-point fallback: grow the mask into texels whose ray missed, that are
+    mostly surrounded by the mask (at least 60 % of their valid neighbours), and whose closest
+    garment point is within range, outside the body and away from the garment's edges (a trouser
+    crotch, where body normals diverge and rays leave between the legs). The texel stores the
+    distance to that point and takes it as its garment correspondence."""
+    import cv2
+    import trimesh
+
+    g = trimesh.Trimesh(gv, gf, process=False)
+    e = np.sort(np.concatenate([gf[:, [0, 1]], gf[:, [1, 2]], gf[:, [2, 0]]]), axis=1)
+    _, inv, cnt = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    edge_face = np.tile(np.arange(len(gf)), 3)
+    rim_face = np.zeros(len(gf), dtype=bool)
+    rim_face[edge_face[cnt[inv.reshape(-1)] == 1]] = True
+    # faces touching a boundary vertex count as the garment's edge
+    rim_v = np.zeros(len(gv), dtype=bool)
+    rim_v[gf[rim_face].ravel()] = True
+    near_rim = rim_v[gf].any(1)
+    valid = ras.valid
+    kernel = np.ones((3, 3), np.float32)
+    kernel[1, 1] = 0.0
+    nvalid = cv2.filter2D(valid.astype(np.float32), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+    for _ in range(passes):
+        # only texels mostly surrounded by the mask: holes and notches fill, straight hems never grow
+        nmask = cv2.filter2D(mask.astype(np.float32), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        grown = (nmask >= 3) & (nmask >= 0.6 * nvalid)
+        cand = np.nonzero((grown & valid & ~mask).reshape(-1))[0]
+        if len(cand) == 0:
+            break
+        p, fr = lo.surface(bv, ras.face.reshape(-1)[cand], ras.bary.reshape(-1, 3)[cand])
+        q, dist, tri = trimesh.proximity.closest_point(g, p)
+        height = np.sum((q - p) * fr[..., 2], axis=1)
+        ok = (dist <= dmax) & (height > 0) & ~near_rim[tri]
+        if not ok.any():
+            break
+        c = cand[ok]
+        mask.reshape(-1)[c] = True
+        tpose.reshape(-1)[c] = dist[ok]
+        texel_face.reshape(-1)[c] = tri[ok]
+        bc = trimesh.triangles.points_to_barycentric(g.triangles[tri[ok]], q[ok])
+        texel_bary.reshape(-1, 3)[c] = bc
 
 
 def _root(body, shape) -> np.ndarray:

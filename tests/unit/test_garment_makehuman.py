@@ -118,3 +118,17 @@ def test_posed_makehuman_garment_shift_map_roundtrip(body, garments):
     for k in range(2):
         err = roundtrip_error(trimesh.Trimesh(posed[k], g.faces, process=False), trimesh.Trimesh(v1[k], f1, process=False))
         assert err["to_orig_mean"] < 1.0 and err["mean"] < 5.0, err
+
+
+def test_texel_fallback_closes_the_trouser_crotch(body, garments):
+    g = garments["male_casualsuit02/pants"]  # its crotch has a hole of a few cm without the fallback
+    tv = body.tpose_vertices()
+    mesh = g.on_body(tv)
+    h = texel_spacing(BodyAtlasLayout(body), tv, 128)
+    raw = encode_tpose(mesh, body, kind="pants", resolution=128, fill_missed=0)
+    filled = encode_tpose(mesh, body, kind="pants", resolution=128)
+    assert filled.mask.sum() > raw.mask.sum() and (filled.mask | raw.mask).sum() == filled.mask.sum()
+    r0, r1 = decode(raw, body), decode(filled, body)
+    assert seam_tears(mesh, r1, 2 * h) < seam_tears(mesh, r0, 2 * h) / 2
+    # the filled texels stay on the garment: what they invent is a few millimetres at most
+    assert roundtrip_error(mesh, r1)["to_orig_p99"] < roundtrip_error(mesh, r0)["to_orig_p99"] + 3.0
