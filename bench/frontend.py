@@ -192,8 +192,14 @@ def main(argv=None) -> int:
     if not args.quick:
         cases += body_cases()
     records: list[dict] = []
+    from deepcloth.errors import DeepclothError
+
     for case in cases:
-        run_case(body, case, records)
+        try:
+            run_case(body, case, records)
+        except DeepclothError as err:  # a refused scan is a result too
+            records.append({"bench": BENCH, "case": case["case"], "metric": "failed", "value": 1.0,
+                            "unit": str(err)})
         print(f"done {case['case']}", file=sys.stderr, flush=True)
     print(f"deepcloth bench {BENCH} on {platform.node()} ({platform.processor() or platform.machine()}), "
           f"{len(cases)} scans")

@@ -9,9 +9,12 @@ Method (torch on the CPU, float32 inside, float64 numpy outside):
    (a cube, a flat plane fail with an ``InputError``); after the fit, a scan that the body cannot
    explain (mean residual over ``max_residual_mm``) is refused the same way.
 2. **Initialisation by multi-start**: the facing direction from the horizontal principal axes of the
-   scan (four yaw hypotheses), the arms down / horizontal / up (three arm poses), each fitted
-   rigidly with a free scale for a few dozen steps; the hypothesis with the lowest robust loss wins
-   and its scale is turned into the height phenotype (or the first shape coefficient).
+   scan (four yaws, upright or upside down in case cleanup misread the up axis) times five arm
+   poses (down, A, horizontal, raised, up), sized to the scan's height and ranked by a robust
+   two-way distance; the best few are fitted rigidly; then the first coarse stage runs from the
+   best one and from it turned by 180 degrees (front/back is what a rigid fit cannot settle), and
+   from the best other arm poses at the winning orientation; the start that explains the scan best
+   goes on. The size becomes the height phenotype (Anny).
 3. **Coarse-to-fine**: bones on the kinematic paths to shoulders and hips first, then elbows, knees,
    head, then wrists and ankles; the shape is optimised throughout through a linearisation of the
    body's zero-pose vertices and joints (finite differences, refreshed at every stage), so each step
@@ -28,13 +31,14 @@ against ``body.forward`` once per fit and the full forward pass is used when it 
 """
 from __future__ import annotations
 
+import itertools
+import logging
 import time
 from dataclasses import dataclass, field
 
-import logging
-
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from deepcloth.body.base import vertex_normals
 from deepcloth.errors import InputError, ModelError
@@ -60,7 +64,7 @@ class FitConfig:
     steps: tuple[int, int, int] = (80, 80, 100)
     """Adam steps of the three coarse-to-fine stages (shoulders/hips, elbows/knees/head, all)."""
     init_steps: int = 30
-    """Rigid + scale steps for each of the 4 best initial hypotheses (of 4 yaws x 3 arm poses)."""
+    """Rigid steps for each refined initial hypothesis (of 8 orientations x 5 arm poses)."""
     outside_weight: float = 1.0
     """Weight of body points poking out of the scan (per metre squared, scaled by 1e4)."""
     inside_weight: float = 0.3
@@ -78,8 +82,9 @@ class FitConfig:
     """Weight of the squared distance of the shape from the default shape."""
     fit_scale: bool = False
     """Optimise a global scale too (written as ``scale``); otherwise the scale is only reported."""
-    max_residual_mm: float = 45.0
-    """A fit whose mean scan-to-body distance exceeds this is refused as 'not a person'."""
+    max_residual_mm: float = 20.0
+    """A fit whose 30th-percentile scan-to-body distance exceeds this is refused as 'not a
+    person' (the 30 % of the scan nearest the body: skin and tight clothes, not a skirt)."""
     seed: int = 0
     """Seed of the point sampling."""
 
@@ -166,6 +171,13 @@ def check_person(vertices: np.ndarray) -> dict:
     # a person is narrow at the ankles and the neck: the middle 60 % of the height must not be
     # covered as fully as a box's
     return {"height": height, "width": width, "depth": depth, "major_axis": major}
+
+
+def _facing_deg(rotvec) -> float:
+    """Compass direction (degrees from +X towards +Y) the body faces under a root rotation; the
+    zero pose faces -Y (270)."""
+    f = Rotation.from_rotvec(np.asarray(rotvec, np.float64)).apply([0.0, -1.0, 0.0])
+    return float(np.degrees(np.arctan2(f[1], f[0])) % 360.0)
 
 
 def _gm(r2, sigma):
@@ -346,7 +358,8 @@ def _fit(body, vertices, faces, cfg, progress):
     # ---- initial hypotheses: facing x arms ---------------------------------------------------
     major = info["major_axis"]
     yaw0 = float(np.arctan2(major[1], major[0]))  # the body's lateral axis is +X in the zero pose
-    arms = {"horizontal": 0.0, "A": np.radians(45), "down": np.radians(72), "up": np.radians(-65)}
+    arms = {"horizontal": 0.0, "A": np.radians(45), "down": np.radians(72), "raised": np.radians(-35),
+            "up": np.radians(-65)}
     base_height = float(np.ptp(np.asarray(zero.vertices)[:, 2]))
     t_init = time.perf_counter()
     sub = rng.choice(len(bi), size=min(1500, len(bi)), replace=False)
@@ -360,19 +373,26 @@ def _fit(body, vertices, faces, cfg, progress):
                            torch.tensor(shape0, dtype=torch.float32), torch.zeros(3))
             pts0 = pts0[sub]
             sc = float(info["height"] / float(pts0[:, 2].max() - pts0[:, 2].min()))
-            for k in range(4):
-                yaw = yaw0 + k * np.pi / 2
-                R = rotvec_to_rotmat_torch(torch.tensor([0.0, 0.0, yaw]))
+            # four facings about the scan's principal axes, upright or upside down (a scan whose
+            # up axis was misread by cleanup)
+            for k, upright in itertools.product(range(4), (True, False)):
+                rm = Rotation.from_rotvec([0.0, 0.0, yaw0 + k * np.pi / 2])
+                if not upright:
+                    rm = rm * Rotation.from_rotvec([np.pi, 0.0, 0.0])
+                R = torch.tensor(rm.as_matrix(), dtype=torch.float32)
                 pts = sc * pts0 @ R.T
                 tr = torch.tensor([0.0, 0.0, float(S[:, 2].min() - pts[:, 2].min())])
                 e, _ = energy(pts + tr, 0.1, 0.0, 0.5, S_small, S_small_t, SN_small_t)
-                hyps.append((float(e), arm_name, P0, yaw, sc, tr, pts0))
+                hyps.append((float(e), arm_name, P0, rm.as_rotvec(), sc, tr, pts0))
     hyps.sort(key=lambda h: h[0])
     for h in hyps:
-        log.debug("hypothesis arms=%s yaw=%.0f scale=%.3f loss=%.4f", h[1], np.degrees(h[3]), h[4], h[0])
+        log.debug("hypothesis arms=%s rot=%s scale=%.3f loss=%.4f", h[1], np.round(h[3], 2), h[4], h[0])
     refined = []
-    for val, arm_name, P0, yaw, sc0, tr0, pts0 in hyps[:4]:
-        rot = torch.tensor([0.0, 0.0, yaw], requires_grad=True)
+    # refine the best 3 hypotheses and the best one of every other arm pose
+    chosen = hyps[:3] + [next(h for h in hyps if h[1] == a) for a in arms
+                         if a not in {h[1] for h in hyps[:3]}]
+    for val, arm_name, P0, rv0, sc0, tr0, pts0 in chosen:
+        rot = torch.tensor(rv0, dtype=torch.float32, requires_grad=True)
         sc = torch.tensor(sc0)  # the size comes from the scan's height, not from this rigid fit
         tr = tr0.clone().requires_grad_(True)
         opt = torch.optim.Adam([{"params": [rot], "lr": 0.03}, {"params": [tr], "lr": 0.01}])
@@ -383,7 +403,7 @@ def _fit(body, vertices, faces, cfg, progress):
             e.backward()
             opt.step()
         val = float(e.detach())
-        log.debug("init arms=%s yaw=%.0f loss=%.4f scale=%.3f", arm_name, np.degrees(yaw), val,
+        log.debug("init arms=%s facing=%.0f loss=%.4f scale=%.3f", arm_name, _facing_deg(rv0), val,
                   float(sc.detach()))
         refined.append((val, arm_name, P0, rot.detach().numpy().copy(), float(sc.detach()),
                         tr.detach().numpy().copy()))
@@ -417,7 +437,7 @@ def _fit(body, vertices, faces, cfg, progress):
         P_init = P0.copy()
         P_init[0] = rot0
         st = {
-            "arms": arm_name, "yaw": float(rot0[2]), "skin": skin, "bones": {0},
+            "arms": arm_name, "rot": np.asarray(rot0, np.float64), "skin": skin, "bones": {0},
             "P": torch.tensor(P_init, dtype=torch.float32, requires_grad=True),
             "s": torch.tensor(shape_init, dtype=torch.float32, requires_grad=True),
             "t": torch.tensor(tr0, dtype=torch.float32, requires_grad=True),
@@ -479,8 +499,8 @@ def _fit(body, vertices, faces, cfg, progress):
                 progress(1)
         st["loss"] = float(e.detach())
         st["data"] = float(parts[1].detach() + parts[2].detach())
-        log.debug("stage %d arms=%s yaw=%.0f bones=%d loss=%.4f out=%.4f in=%.4f scan=%.4f shape=%s",
-                  stage, st["arms"], np.degrees(st["yaw"]), len(bones), st["loss"],
+        log.debug("stage %d arms=%s facing=%.0f bones=%d loss=%.4f out=%.4f in=%.4f scan=%.4f shape=%s",
+                  stage, st["arms"], _facing_deg(st["P"].detach().numpy()[0]), len(bones), st["loss"],
                   *(float(x.detach()) for x in parts), np.round(s_param.detach().numpy(), 2))
         return st
 
@@ -488,15 +508,24 @@ def _fit(body, vertices, faces, cfg, progress):
     # ambiguity a rigid fit cannot settle) and from the best hypothesis with other arms; the lowest
     # energy goes on
     best = refined[0]
-    flip = (best[0], best[1], best[2], best[3] + np.array([0.0, 0.0, np.pi], np.float32), best[4], best[5])
-    starts = [best, flip] + [h for h in refined[1:] if h[1] != best[1]][:1]
-    states = [run_stage(start(h), 0, cfg.steps[0]) for h in starts]
+    turned = (Rotation.from_rotvec([0.0, 0.0, np.pi]) * Rotation.from_rotvec(best[3])).as_rotvec()
+    flip = (best[0], best[1], best[2], turned, best[4], best[5])
+    # facing first (best hypothesis against its flip), then the other arm poses at that facing
+    states = [run_stage(start(h), 0, cfg.steps[0]) for h in (best, flip)]
+    facing = min(states, key=lambda x: x["data"])
+    others = []
+    for h in refined[1:]:
+        if h[1] != best[1] and h[1] not in {o[1] for o in others}:
+            others.append(h)
+    for h in others[:2]:  # same global orientation as the facing winner, other arms
+        states.append(run_stage(start((h[0], h[1], h[2], facing["rot"], h[4], h[5])), 0, cfg.steps[0]))
+    starts = states
     # choose by how well the scan is explained (the outside term is not comparable across poses
     # that put limbs in different garments)
     st = min(states, key=lambda x: x["data"])
     for stage in (1, 2):
         st = run_stage(st, stage, cfg.steps[stage])
-    arm_name, rot0 = st["arms"], np.array([0.0, 0.0, st["yaw"]])
+    arm_name = st["arms"]
     P, s_param, t, log_scale = st["P"], st["s"], st["t"], st["log_scale"]
     history = [st["loss"]]
 
@@ -518,20 +547,23 @@ def _fit(body, vertices, faces, cfg, progress):
         "residual_mean_mm": mean_res,
         "residual_p90_mm": float(np.percentile(np.abs(res), 90) * 1000),
         "outside_mm": float(np.clip(-res, 0, None).mean() * 1000),
-        "iterations": int(steps_done + 4 * cfg.init_steps),
+        "iterations": int(steps_done + len(chosen) * cfg.init_steps),
         "starts": len(starts),
         "init_time_s": float(t_init),
         "time_s": float(time.perf_counter() - t_start),
         "arms": arm_name,
-        "facing_deg": float(np.degrees(rot0[2])) % 360.0,
+        "facing_deg": _facing_deg(pose[0]),
+        "upside_down": int(Rotation.from_rotvec(pose[0]).apply([0.0, 0.0, 1.0])[2] < 0),
         "scale": float(scale_check),
         "height_m": float(info["height"]),
         "loss": history[-1],
     }
-    if mean_res > cfg.max_residual_mm:
+    near_res = float(np.percentile(np.abs(res), 30) * 1000)
+    metrics["residual_p30_mm"] = near_res
+    if near_res > cfg.max_residual_mm:
         raise InputError(
-            f"The scan does not look like a person: the best body fit stays {mean_res:.0f} mm from it "
-            f"on average (limit {cfg.max_residual_mm:.0f} mm).")
+            f"The scan does not look like a person: even its 30 % of points closest to the best body "
+            f"fit stay {near_res:.0f} mm from it (limit {cfg.max_residual_mm:.0f} mm).")
     return FitResult(pose, shape, translation, scale, verts, joints, metrics)
 
 

@@ -334,8 +334,8 @@ def scan_parts(parts: list[Part], cfg: ScanConfig, rng: np.random.Generator):
 
 def reconstruct(points: np.ndarray, normals: np.ndarray, depth: int = 8,
                 trim_quantile: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
-    """Screened Poisson surface of an oriented point cloud; low-density vertices trimmed and only
-    the largest connected piece kept. Returns (vertices, faces)."""
+    """Screened Poisson surface of an oriented point cloud; low-density vertices trimmed and pieces
+    under 2 % of the largest one dropped. Returns (vertices, faces)."""
     import open3d as o3d
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
@@ -345,8 +345,8 @@ def reconstruct(points: np.ndarray, normals: np.ndarray, depth: int = 8,
     mesh.remove_vertices_by_mask(dens < np.quantile(dens, trim_quantile))
     tri, counts, _ = mesh.cluster_connected_triangles()
     tri, counts = np.asarray(tri), np.asarray(counts)
-    if len(counts):
-        mesh.remove_triangles_by_mask(tri != counts.argmax())
+    if len(counts):  # drop floating specks, keep every sizeable piece (legs below a skirt)
+        mesh.remove_triangles_by_mask(counts[tri] < 0.02 * counts.max())
         mesh.remove_unreferenced_vertices()
     v = np.asarray(mesh.vertices).astype(np.float64)
     f = np.asarray(mesh.triangles).astype(np.int64)

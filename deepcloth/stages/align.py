@@ -44,8 +44,9 @@ class Config:
     """Weight of the shape prior (squared distance from the default shape)."""
     fit_scale: bool = False
     """Also fit a global scale (written to fit.json as ``scale``); otherwise it is only checked."""
-    max_residual_mm: float = 45.0
-    """Refuse the scan as 'not a person' when the fitted body stays farther than this on average."""
+    max_residual_mm: float = 20.0
+    """Refuse the scan as 'not a person' when the 30 % of its points nearest the fitted body stay
+    farther than this from it."""
     seed: int = 0
     """Seed of the point sampling."""
 

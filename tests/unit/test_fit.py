@@ -120,4 +120,4 @@ def test_refuses_a_person_sized_box_by_its_residual(body):
     v[:, 2] -= v[:, 2].min()
     check_person(v)
     with pytest.raises(InputError, match="does not look like a person"):
-        fit_body(body, v, f, FitConfig(max_residual_mm=25.0))
+        fit_body(body, v, f, FitConfig(max_residual_mm=15.0))

@@ -1,0 +1,106 @@
+"""Garment segmentation (deepcloth.garment.segment): an analytic shell over the torso is separated
+exactly, the MRF solver lowers the energy and removes speckle, non-persons are refused."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deepcloth.body import load_body
+from deepcloth.body.base import REGIONS, vertex_normals
+from deepcloth.errors import InputError
+from deepcloth.garment.segment import (
+    SKIN,
+    UPPER,
+    accuracy,
+    clean_components,
+    garment_meshes,
+    iou,
+    mesh_edges,
+    mrf_labels,
+    segment_scan,
+)
+
+
+@pytest.fixture(scope="module")
+def body():
+    return load_body("anny")
+
+
+def shell_scene(body, offset=0.02):
+    """A posed Anny body whose chest (torso above the spine joint) is covered by a shell 2 cm off
+    the skin: the scan is the shell plus the uncovered body; truth labels skin / upper."""
+    sj = body.semantic_joints()
+    pose = np.zeros((len(body.bone_names), 3))
+    pose[sj["l_shoulder"], 1], pose[sj["r_shoulder"], 1] = 1.0, -1.0
+    shape = body.default_shape()
+    out = body.forward(pose=pose, shape=shape)
+    v, f = out.vertices, body.faces
+    rest = body.tpose_vertices(shape)
+    covered = (body.regions == REGIONS.index("torso")) & (rest[:, 2] > body.tpose_joints(shape)[sj["spine"], 2])
+    fcov = covered[f].all(1)
+    n = vertex_normals(v, f)
+    shell_v = v + offset * n
+    # scan = uncovered body faces + shell faces, one vertex array
+    verts = np.concatenate([v, shell_v])
+    faces = np.concatenate([f[~fcov], f[fcov] + len(v)])
+    used = np.unique(faces)
+    remap = -np.ones(len(verts), np.int64)
+    remap[used] = np.arange(len(used))
+    labels = np.where(used >= len(v), UPPER, SKIN)
+    return verts[used], remap[faces], labels, out.vertices, shape
+
+
+def test_shell_over_torso_is_separated_exactly(body):
+    v, f, truth, body_v, shape = shell_scene(body)
+    seg = segment_scan(v, f, body_v, body, shape)
+    assert accuracy(seg.labels, truth) > 0.995
+    assert iou(seg.labels, truth, UPPER) > 0.99
+    assert set(np.unique(seg.labels)) == {SKIN, UPPER}
+    meshes = garment_meshes(v, f, seg.labels)
+    assert list(meshes) == ["upper"]
+    assert len(meshes["upper"][1]) > 0.99 * (truth[f].min(1) == UPPER).sum()
+
+
+def test_mrf_removes_speckle_and_lowers_energy():
+    # a strip mesh of 2 x 200 vertices, left half label 0, right half 1, with flipped noisy votes
+    n = 200
+    xs = np.arange(n, dtype=float)
+    v = np.concatenate([np.stack([xs, np.zeros(n), np.zeros(n)], 1), np.stack([xs, np.ones(n), np.zeros(n)], 1)])
+    f = np.array([(i, i + 1, n + i) for i in range(n - 1)] + [(i + 1, n + i + 1, n + i) for i in range(n - 1)])
+    truth = (v[:, 0] >= n / 2).astype(int)
+    rng = np.random.default_rng(0)
+    noisy = truth.copy()
+    flip = rng.random(len(v)) < 0.15
+    noisy[flip] = 1 - noisy[flip]
+    U = np.full((len(v), 6), 5.0)
+    U[np.arange(len(v)), noisy] = 0.0
+    U[np.arange(len(v)), 1 - noisy] = 1.0
+    edges = mesh_edges(f, len(v))
+    w = np.full(len(edges), 1.0)
+    lab = mrf_labels(U, edges, w)
+
+    def energy(x):
+        return U[np.arange(len(x)), x].sum() + (w * (x[edges[:, 0]] != x[edges[:, 1]])).sum()
+
+    assert energy(lab) < energy(noisy)
+    assert (lab == truth).mean() > 0.98
+    # clean_components merges a small island into its surroundings
+    island = truth.copy()
+    island[10:13] = 1
+    assert (clean_components(island, edges, 10) == truth).all()
+
+
+def test_refuses_a_cube(body):
+    import trimesh
+
+    m = trimesh.creation.box(extents=(1.7, 1.7, 1.7))
+    v, f = trimesh.remesh.subdivide_to_size(m.vertices, m.faces, 0.2)
+    v[:, 2] -= v[:, 2].min()
+    with pytest.raises(InputError):
+        segment_scan(v, f, body.forward().vertices, body)
+
+
+def test_refuses_a_scan_far_from_the_body(body):
+    v, f, _, body_v, shape = shell_scene(body)
+    with pytest.raises(InputError, match="not the person"):
+        segment_scan(v, f, body_v + np.array([0.5, 0.0, 0.0]), body, shape)

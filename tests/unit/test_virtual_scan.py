@@ -1,0 +1,118 @@
+"""Virtual scanner (deepcloth.scan.virtual): dressed bodies, depth cameras with noise and holes,
+Poisson reconstruction, truth labels, and the saved scan folder."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from deepcloth.body import load_body
+from deepcloth.scan import virtual as V
+
+FAST = V.ScanConfig(cameras_per_ring=6, resolution=(80, 130), poisson_depth=7)
+
+
+@pytest.fixture(scope="module")
+def body():
+    return load_body("anny")
+
+
+@pytest.fixture(scope="module")
+def scene(body):
+    rng = np.random.default_rng(3)
+    pose = V.random_pose(body, rng, arms="down")
+    return V.anny_scene(body, V.random_shape(body, rng), pose, V.OUTFITS["tshirt_pants"], seed=3, yaw=1.0)
+
+
+def test_dressed_parts_sit_off_the_body(body, scene):
+    parts, truth = scene
+    names = [p.name for p in parts]
+    assert names == ["body", "tshirt", "pants", "shoes", "hair"]
+    b = parts[0].vertices
+    tree = cKDTree(b)
+    for p in parts[1:]:
+        d, _ = tree.query(p.vertices)
+        assert np.median(d) > 0.005, p.name  # garments stand off the skin
+        assert p.label == V.LABELS.index({"tshirt": "upper", "pants": "lower", "shoes": "shoes",
+                                          "hair": "hair"}[p.name])
+    # the pipeline frame: feet on z=0, centred in XY; truth moved with the scene
+    allv = np.concatenate([p.vertices for p in parts])
+    assert abs(allv[:, 2].min()) < 1e-9
+    assert np.allclose(truth["body_vertices"], b)
+
+
+def test_skirt_bridges_the_legs(body):
+    rng = np.random.default_rng(0)
+    parts, _ = V.anny_scene(body, body.default_shape(), V.random_pose(body, rng, "down"),
+                            V.OUTFITS["tank_skirt"], seed=0)
+    skirt = [p for p in parts if p.name == "skirt"][0]
+    legs = parts[0].vertices[np.isin(body.regions, [4, 5])]
+    # the skirt's hem is wider than both legs together at that height
+    z = skirt.vertices[:, 2].min()
+    band = legs[np.abs(legs[:, 2] - z) < 0.03]
+    assert np.ptp(skirt.vertices[np.abs(skirt.vertices[:, 2] - z) < 1e-6, 0]) > np.ptp(band[:, 0])
+
+
+def test_scan_is_noisy_holed_and_labelled(scene, tmp_path):
+    parts, truth = scene
+    rng = np.random.default_rng(0)
+    points, normals, labels = V.scan_parts(parts, FAST, rng)
+    allv = np.concatenate([p.vertices for p in parts])
+    # every point lies on a part (within the noise), normals are unit length
+    d, _ = cKDTree(allv).query(points)
+    assert np.percentile(d, 50) < 0.01
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
+    assert set(np.unique(labels)) == {0, 1, 2, 4, 5}
+    # occlusion: part of the body is never seen (armpits, crotch, under clothes)
+    body_pts = points[labels == 0]
+    seen, _ = cKDTree(body_pts).query(parts[0].vertices)
+    assert (seen > 0.02).mean() > 0.2
+    scan = V.virtual_scan(parts, FAST, seed=0, truth=truth)
+    assert len(scan.faces) > 10000 and len(scan.labels) == len(scan.vertices)
+    # reconstructed surface lies on the scene; truth labels agree with the nearest part
+    d = _surface_distance(parts, scan.vertices)
+    assert np.percentile(d, 90) < 0.006
+    _, i = cKDTree(allv).query(scan.vertices)
+    part_of = np.concatenate([np.full(len(p.vertices), p.label) for p in parts])
+    assert (part_of[i] == scan.labels).mean() > 0.9
+    files = V.write_virtual_scan(scan, tmp_path / "s")
+    v, f, lab, t2 = V.read_virtual_scan(tmp_path / "s")
+    assert np.allclose(v, scan.vertices) and (lab == scan.labels).all()
+    assert np.allclose(t2["body_vertices"], truth["body_vertices"])
+    assert t2["outfit"] == "tshirt_pants" and files["scan"].is_file()
+    assert (tmp_path / "s" / "part_tshirt.ply").is_file()
+
+
+def _surface_distance(parts, points):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    for p in parts:
+        m = o3d.t.geometry.TriangleMesh()
+        m.vertex.positions = o3d.core.Tensor(p.vertices.astype(np.float32))
+        m.triangle.indices = o3d.core.Tensor(p.faces.astype(np.int32))
+        scene.add_triangles(m)
+    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+
+def test_splat_views_draws_the_scene(scene):
+    parts, _ = scene
+    img = V.splat_views([(p.vertices, V.LABEL_COLOURS[np.full(len(p.vertices), p.label)], None) for p in parts],
+                        size=120)
+    assert img.shape == (120, 360, 3) and img.dtype == np.uint8
+    assert (img < 250).any(axis=2).mean() > 0.05  # something drawn
+
+
+def test_composite_scene(shared_data):
+    obj = shared_data / "composites" / "mh_female_sportsuit01.obj"
+    parts, truth = V.composite_scene(obj, obj.with_name("mh_female_sportsuit01_labels.txt"))
+    allv = np.concatenate([p.vertices for p in parts])
+    assert 1.5 < np.ptp(allv[:, 2]) < 1.9  # Z up now
+    assert {p.name for p in parts} == {"body", "outfit", "shoes"}
+
+
+def test_make_scan_set_rejects_unknown_outfit(body, tmp_path):
+    from deepcloth.errors import InputError
+
+    with pytest.raises(InputError, match="Unknown outfit"):
+        V.make_scan_set(body, tmp_path, 1, outfits=("bikini",))
