@@ -48,7 +48,6 @@ def main() -> None:
     from deepcloth.garment import makehuman as mh
     from deepcloth.garment import procedural_simple as ps
     from deepcloth.garment.layout import BodyAtlasLayout, texel_spacing
-    from deepcloth.garment.maps import maps_layout
     from deepcloth.garment.metrics import open_seam_edges, roundtrip_error, seam_tears, surface_distances
 
     records = []

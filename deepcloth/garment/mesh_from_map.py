@@ -25,7 +25,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from deepcloth.errors import ConfigError, InputError
-from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout, texel_uv
+from deepcloth.garment.layout import BodyAtlasLayout, texel_uv
 from deepcloth.garment.maps import GarmentMaps, maps_layout
 from deepcloth.garment.masks import mask_from_field
 
