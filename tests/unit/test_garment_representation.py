@@ -287,3 +287,24 @@ def test_open_seam_metric_sees_an_unstitched_seam(body, shell, monkeypatch):
     assert torn.euler_number == 1  # the tube is cut open along the seam
     assert open_seam_edges(torn, torn.vertex_attributes["seam"] > 0, h) > 20
     assert seam_tears(shell, torn, 0.03, torn.vertex_attributes["seam"] > 0) > 20
+
+
+def test_dress_on_the_cylinder_reaches_above_the_waist(body):
+    # a dress from 0.45 m above the root (bodice) to 0.5 m below: inside the dress disk (y0 = 0.65)
+    th = np.linspace(0, 2 * np.pi, 96, endpoint=False)
+    z = np.linspace(0.45, -0.5, 40)
+    zz, tt = np.meshgrid(z, th, indexing="ij")
+    r = 0.18 + 0.15 * np.clip(-zz, 0, None)
+    v = np.stack([r * np.cos(tt), r * np.sin(tt), zz], -1).reshape(-1, 3)
+    f = []
+    for i in range(39):
+        for j in range(96):
+            a, b = i * 96 + j, i * 96 + (j + 1) % 96
+            f += [(a, b + 96, a + 96), (a, b, b + 96)]
+    dress = trimesh.Trimesh(v, np.asarray(f), process=False)
+    maps = encode_tpose(dress, body, kind=GarmentType.DRESS, resolution=128)
+    assert maps.layout == "cylinder" and maps.y0 == GarmentType.DRESS.y0
+    rec = decode(maps, body)
+    zr = np.asarray(rec.vertices)[:, 2]
+    assert zr.max() > 0.42 and zr.min() < -0.47 and rec.euler_number == 0
+    assert roundtrip_error(dress, rec)["mean"] < 3.0
