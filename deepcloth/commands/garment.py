@@ -1,0 +1,94 @@
+"""``deepcloth garment …``: encode a garment into its UV maps, and picture maps.
+
+    deepcloth garment encode --makehuman male_casualsuit02 --out maps/      # bundled CC0 outfits
+    deepcloth garment encode shirt.ply --type tshirt --out maps/            # your T-posed garment
+    deepcloth garment show maps/male_casualsuit02_upper.npz                 # PNGs of a map file
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from deepcloth.errors import InputError, MissingInputError
+
+app = typer.Typer(help="Garment maps: encode garments (paper sections 4, 5, 9) and picture them.",
+                  no_args_is_help=True)
+
+
+def _pictures(maps, body, stem: Path) -> list[Path]:
+    import trimesh
+
+    from deepcloth.garment import decode
+    from deepcloth.render.maps import save_garment_over_body_png, save_map_png
+
+    body_mesh = trimesh.Trimesh(body.tpose_vertices(maps.shape), body.faces, process=False)
+    rec = decode(maps, body, maps.shape)
+    return [save_map_png(maps, stem.with_name(stem.name + "_maps.png")),
+            save_garment_over_body_png(rec, body_mesh, stem.with_name(stem.name + "_garment.png"))]
+
+
+@app.command("encode")
+def encode(
+    mesh: Optional[Path] = typer.Argument(None, help="A garment mesh in the T-pose of the default Anny body (metres, Z up)."),
+    garment_type: str = typer.Option("upper", "--type", "-t", help="tshirt, shirt, long_sleeve, front_open, upper, pants, shorts, jumpsuit, skirt, dress."),
+    makehuman: List[str] = typer.Option([], "--makehuman", "-m", help="Encode the bundled CC0 MakeHuman outfit(s) instead (e.g. male_casualsuit02)."),
+    resolution: int = typer.Option(128, "--resolution", "-r", help="Map size R (64, 128 or 256)."),
+    out: Path = typer.Option(Path("maps"), "--out", "-o", help="Folder for the .npz maps and their pictures."),
+    pictures: bool = typer.Option(True, "--pictures/--no-pictures", help="Also write the map and garment PNGs."),
+) -> None:
+    """Encode garments into T-pose UV maps (mask, distance/position map, bi-distance field)."""
+    import trimesh
+
+    from deepcloth.body import load_body
+    from deepcloth.garment import encode_tpose, save_maps
+
+    body = load_body("anny")
+    items: list[tuple[str, object, str]] = []
+    if makehuman:
+        from deepcloth.garment.makehuman import OUTFITS, load_garments
+
+        unknown = [o for o in makehuman if o not in OUTFITS]
+        if unknown:
+            raise InputError(f"unknown MakeHuman outfit {unknown[0]!r}; the bundled ones are: {', '.join(OUTFITS)}.")
+        tpose = body.tpose_vertices()
+        for g in load_garments(body, outfits=tuple(makehuman)):
+            items.append((g.name.replace("/", "_"), g.on_body(tpose), g.kind))
+    elif mesh is not None:
+        if not mesh.exists():
+            raise MissingInputError(f"garment mesh {mesh} does not exist.")
+        from deepcloth.scan.io import read_scan
+
+        scan = read_scan(mesh)
+        if scan.kind != "mesh":
+            raise InputError(f"{mesh} has no faces; a garment must be a mesh.")
+        items.append((mesh.stem, trimesh.Trimesh(scan.vertices, scan.faces, process=False), garment_type))
+    else:
+        raise InputError("give a garment mesh or --makehuman OUTFIT.")
+    out.mkdir(parents=True, exist_ok=True)
+    for name, garment, kind in items:
+        maps = encode_tpose(garment, body, kind=kind, resolution=resolution)
+        path = out / f"{name}.npz"
+        save_maps(maps, path)
+        typer.echo(f"{path}  ({kind}, {maps.layout}, R={maps.resolution}, {int(maps.mask.sum())} texels)")
+        if pictures:
+            for p in _pictures(maps, body, out / name):
+                typer.echo(f"  {p}")
+
+
+@app.command("show")
+def show(
+    maps_file: Path = typer.Argument(..., help="A map file written by `deepcloth garment encode` (.npz)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Stem of the PNGs (default: next to the map file)."),
+) -> None:
+    """Picture a map file: mask, bi-distance field, distance map, and the garment over the body."""
+    from deepcloth.body import load_body
+    from deepcloth.garment import load_maps
+
+    if not maps_file.exists():
+        raise MissingInputError(f"map file {maps_file} does not exist.")
+    maps = load_maps(maps_file)
+    stem = out if out is not None else maps_file.with_suffix("")
+    for p in _pictures(maps, load_body("anny"), Path(stem)):
+        typer.echo(str(p))
