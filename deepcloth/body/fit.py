@@ -416,7 +416,7 @@ def _fit(body, vertices, faces, cfg, progress):
         ["l_wrist", "r_wrist", "l_ankle", "r_ankle"],
     ]
     sigmas = [(0.08, 0.04), (0.04, cfg.robust_sigma), (cfg.robust_sigma, cfg.robust_sigma)]
-    out_w = [0.1, 1.0, 1.0]
+    out_w = [0.03, 1.0, 1.0]
     shape_ref = torch.tensor(shape0, dtype=torch.float32)
     labels = getattr(body, "shape_labels", None)
 
@@ -517,14 +517,21 @@ def _fit(body, vertices, faces, cfg, progress):
     for h in refined[1:]:
         if h[1] != best[1] and h[1] not in {o[1] for o in others}:
             others.append(h)
-    for h in others[:2]:  # same global orientation as the facing winner, other arms
-        states.append(run_stage(start((h[0], h[1], h[2], facing["rot"], h[4], h[5])), 0, cfg.steps[0]))
+    w = Rotation.from_rotvec(facing["rot"])
+    for h in others[:2]:  # other arms, their own rigid fit turned to the winner's facing
+        r = Rotation.from_rotvec(h[3])
+        if r.apply([0.0, 0.0, 1.0]) @ w.apply([0.0, 0.0, 1.0]) < 0:
+            r = w
+        elif r.apply([0.0, -1.0, 0.0]) @ w.apply([0.0, -1.0, 0.0]) < 0:
+            r = Rotation.from_rotvec([0.0, 0.0, np.pi]) * r
+        states.append(run_stage(start((h[0], h[1], h[2], r.as_rotvec(), h[4], h[5])), 0, cfg.steps[0]))
     starts = states
     # choose by how well the scan is explained (the outside term is not comparable across poses
     # that put limbs in different garments)
-    st = min(states, key=lambda x: x["data"])
-    for stage in (1, 2):
-        st = run_stage(st, stage, cfg.steps[stage])
+    # the two best go through the second stage too (limbs settle into sleeves there)
+    finalists = sorted(states, key=lambda x: x["data"])[:2]
+    st = min((run_stage(x, 1, cfg.steps[1]) for x in finalists), key=lambda x: x["data"])
+    st = run_stage(st, 2, cfg.steps[2])
     arm_name = st["arms"]
     P, s_param, t, log_scale = st["P"], st["s"], st["t"], st["log_scale"]
     history = [st["loss"]]

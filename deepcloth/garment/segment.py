@@ -223,7 +223,7 @@ def _hem_prior(key: np.ndarray, evidence: np.ndarray, step: float) -> np.ndarray
     before = np.r_[0.0, np.cumsum(e)]
     score = before - (e.sum() - before)
     k = int(np.argmax(score))
-    return np.where(bins < k, 1.0, -1.0) * 0.004
+    return np.where(bins < k, 1.0, -1.0) * 0.006
 
 
 def _group_median(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
@@ -303,8 +303,9 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     # legwear reaches the hips: covered thighs tops mean covered hips
     if leg_chain.sum() > 50:
         top = leg_chain & (rest[vid, 2] > np.percentile(rest[vid[leg_chain], 2], 85))
+        # no legwear leaves the hips and buttocks bare: a strong prior there
         low_torso = torso_r & (u < 0.7)
-        chain_prior[low_torso] = 0.004 if np.mean(chain_prior[top] > 0) > 0.5 else 0.0
+        chain_prior[low_torso] = 0.012 if np.mean(chain_prior[top] > 0) > 0.5 else 0.0
     evidence = evidence + cfg.chain_weight * chain_prior
     p_cloth = _sigmoid((evidence - mid) / width)
     c_skin = -np.log(np.clip(1 - p_cloth, 0.02, 1))
