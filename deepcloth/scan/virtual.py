@@ -622,3 +622,26 @@ def make_scan_set(body, out: Path, count: int, seed: int = 0, outfits: tuple[str
         if progress is not None:
             progress(1)
     return folders
+
+
+def dense_layer(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray, n: int = 250_000,
+                seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A (points, colours, normals) layer for :func:`splat_views` sampled uniformly over a mesh's
+    surface (so a coarse mesh draws as a surface, not as dots); each sample takes the colour of the
+    nearest corner of its triangle and the triangle's normal."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    tri = v[f]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(fn, axis=1)
+    if len(f) == 0 or area.sum() <= 0:
+        return v, np.asarray(colours, np.float64), vertex_normals(v, f) if len(f) else None
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(f), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    pts = np.einsum("nk,nkd->nd", bary, tri[idx])
+    corner = f[idx, np.argmax(bary, 1)]
+    nrm = fn[idx] / np.maximum(np.linalg.norm(fn[idx], axis=1, keepdims=True), 1e-12)
+    return pts, np.asarray(colours, np.float64)[corner], nrm

@@ -10,12 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from deepcloth.body.base import vertex_normals
 from deepcloth.body.fit import FitConfig, fit_body, residuals
 from deepcloth.errors import StorageError
 from deepcloth.pipeline.stage import Context
 from deepcloth.scan import io
-from deepcloth.scan.virtual import splat_views, write_png
+from deepcloth.scan.virtual import dense_layer, splat_views, write_png
 
 NAME = "align"
 VERSION = 1
@@ -62,14 +61,13 @@ def preview(scan_v, scan_f, body_v, body_f, res) -> np.ndarray:
     """Top row: the scan coloured by its distance to the fitted body (white on the body, red 3 cm
     or more outside, blue where the body pokes out); bottom row: the scan in grey with the body in
     skin colour wherever it reaches the surface."""
-    sn = vertex_normals(scan_v, scan_f)
-    bn = vertex_normals(body_v, body_f)
     t = np.clip(res / 0.03, -1, 1)[:, None]
     colour = np.where(t >= 0, (1 - t) * np.ones(3) + t * np.array([0.85, 0.1, 0.1]),
                       (1 + t) * np.ones(3) - t * np.array([0.1, 0.2, 0.9]))
-    top = splat_views([(scan_v, colour, sn)])
-    bottom = splat_views([(scan_v, np.tile([[0.6, 0.65, 0.75]], (len(scan_v), 1)), sn),
-                          (body_v, np.tile([[0.93, 0.62, 0.5]], (len(body_v), 1)), bn)])
+    top = splat_views([dense_layer(scan_v, scan_f, colour)])
+    grey = np.tile([[0.6, 0.65, 0.75]], (len(scan_v), 1))
+    skin = np.tile([[0.93, 0.62, 0.5]], (len(body_v), 1))
+    bottom = splat_views([dense_layer(scan_v, scan_f, grey), dense_layer(body_v, body_f, skin, seed=1)])
     return np.concatenate([top, bottom], axis=0)
 
 

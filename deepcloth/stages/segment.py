@@ -12,12 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from deepcloth.body.base import vertex_normals
 from deepcloth.errors import InputError, StorageError
 from deepcloth.garment.segment import SegmentConfig, garment_meshes, segment_scan
 from deepcloth.pipeline.stage import Context
 from deepcloth.scan import io
-from deepcloth.scan.virtual import LABEL_COLOURS, LABELS, splat_views, write_png
+from deepcloth.scan.virtual import LABEL_COLOURS, LABELS, dense_layer, splat_views, write_png
 
 NAME = "segment"
 VERSION = 1
@@ -60,7 +59,7 @@ def segment_config(cfg: Config) -> SegmentConfig:
 
 
 def preview(v: np.ndarray, f: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    return splat_views([(v, LABEL_COLOURS[labels], vertex_normals(v, f))])
+    return splat_views([dense_layer(v, f, LABEL_COLOURS[labels])])
 
 
 def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[str, float | str]:
