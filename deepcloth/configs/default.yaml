@@ -64,7 +64,30 @@ align:
   shape_prior: 0.002
   # Also fit a global scale (written to fit.json as ``scale``); otherwise it is only checked.
   fit_scale: false
-  # Refuse the scan as 'not a person' when the fitted body stays farther than this on average.
-  max_residual_mm: 45.0
+  # Refuse the scan as 'not a person' when the 30 % of its points nearest the fitted body stay
+  # farther than this from it.
+  max_residual_mm: 20.0
   # Seed of the point sampling.
   seed: 0
+
+segment:
+  # Distance off the fitted body at which a scan point is as likely cloth as skin.
+  cloth_threshold_mm: 2.5
+  # Width of the logistic ramp from skin to cloth around that threshold.
+  cloth_ramp_mm: 1.0
+  # Potts weight of the MRF over the mesh graph (higher: larger, smoother regions).
+  smoothness: 1.5
+  # A step of this size in the body distance across an edge (a hem) halves its smoothness.
+  hem_step_mm: 4.0
+  # Fraction of thigh points far from the legs that marks a skirt or dress.
+  skirt_fraction: 0.12
+  # Distance from the legs beyond which a point over the thighs bridges them.
+  skirt_gap_mm: 40.0
+  # Weight of the limb hem prior (a garment runs from the trunk to one hem along a limb).
+  chain_weight: 1.0
+  # Label pieces with fewer vertices are merged into their surroundings.
+  min_component: 150
+  # Use the scan's vertex colours when it has them.
+  use_colour: true
+  # Garments with fewer faces are not written as meshes.
+  min_garment_faces: 50
