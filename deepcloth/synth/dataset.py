@@ -36,6 +36,8 @@ from deepcloth.errors import ConfigError, InputError, MissingInputError, Storage
 from deepcloth.synth.garments import KINDS, STYLE_PARAMS
 
 FORMAT_VERSION = 1
+CHECKS_VERSION = 2
+"""Bumped when the acceptance tests of sequences change (2: body self-contact folds exempt)."""
 
 PHENOTYPE_RANGES: dict[str, tuple[float, float]] = {
     "gender": (0.0, 1.0),
@@ -363,7 +365,8 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
     if g_rec is None:
         raise InputError(f"Garment g{i:05d} has not been made yet; run `deepcloth synth garments` first.")
     key = spec_hash(dict(spec=asdict(spec), garment=g_rec.get("sha256", g_rec.get("spec_hash")),
-                         plan=plan.to_json(), frames=frames, v=FORMAT_VERSION))
+                         plan=plan.to_json(), frames=frames, v=FORMAT_VERSION, checks=CHECKS_VERSION,
+                         sim=asdict(_sim_config(plan)), check_config=asdict(CheckConfig())))
     rec_path = root / "sequences" / f"{spec.name}.json"
     done = _done(rec_path, key)
     if done is not None:

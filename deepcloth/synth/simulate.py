@@ -51,8 +51,10 @@ class SimConfig:
     """Soft contact stiffness against the body."""
     contact_kd: float = 1.0e-3
     """Soft contact damping."""
-    contact_mu: float = 0.4
-    """Friction between cloth and body."""
+    contact_mu: float = 0.1
+    """Friction between cloth and body. Low on purpose: linear-blend skin stretches (shoulders when
+    the arms come down), and cloth held by friction stretches with it (μ 0.4: stretch p99 1.12 on a
+    tight dress over a walk, μ 0.1: 1.10)."""
     contact_gap: float = 0.008
     """Detection distance added to the contact radius, m."""
     gravity: float = 9.81
@@ -219,12 +221,37 @@ class CheckConfig:
     max_poke_count: int = 20
     """How many poking body vertices a frame may have (hands, face or feet at openings can graze a
     hem, so a handful is tolerated)."""
+    pinch_exempt: bool = True
+    """Leave garment vertices caught in the body's own self-contact folds (armpit, crotch, bent knee)
+    out of the depth and poke tests (they are counted as ``pinched``)."""
+
+
+def pinch_zones(body_v: np.ndarray, body_rest: np.ndarray, radius: float = 0.015, apart: float = 0.06) -> np.ndarray:
+    """(V,) bool: body vertices in self-contact — within ``radius`` of a body vertex that was more
+    than ``apart`` away in the rest pose (armpits with the arms down, the crotch, the back of a bent
+    knee). Linear-blend skinning interpenetrates there, so "inside the body" is ill-defined and cloth
+    caught in such a fold is pinched, not a simulation failure."""
+    from scipy.spatial import cKDTree
+
+    bv = np.asarray(body_v, dtype=np.float64)
+    pairs = cKDTree(bv).query_pairs(radius, output_type="ndarray")
+    out = np.zeros(len(bv), dtype=bool)
+    if len(pairs):
+        rest = np.asarray(body_rest, dtype=np.float64)
+        far = np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=1) > apart
+        out[pairs[far].ravel()] = True
+    return out
 
 
 def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body_f: np.ndarray,
-                 rest_edges: np.ndarray, rest_lengths: np.ndarray, boundary: np.ndarray | None = None) -> dict:
-    """Stretch, garment-in-body depth and body-through-garment counts of one frame."""
+                 rest_edges: np.ndarray, rest_lengths: np.ndarray, boundary: np.ndarray | None = None,
+                 body_rest: np.ndarray | None = None) -> dict:
+    """Stretch, garment-in-body depth and body-through-garment counts of one frame. With
+    ``body_rest`` (the T-posed body), garment vertices within 2 cm of a body self-contact zone
+    (``pinch_zones``) and body vertices in such a zone are left out of the depth and poke tests and
+    counted as ``pinched``."""
     import open3d as o3d
+    from scipy.spatial import cKDTree
 
     g = np.asarray(garment_v, dtype=np.float64)
     stretch = np.linalg.norm(g[rest_edges[:, 0]] - g[rest_edges[:, 1]], axis=1) / np.maximum(rest_lengths, 1e-9)
@@ -232,6 +259,14 @@ def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarra
     scene.add_triangles(o3d.core.Tensor(np.asarray(body_v, np.float32)), o3d.core.Tensor(np.asarray(body_f, np.uint32)))
     sd = scene.compute_signed_distance(o3d.core.Tensor(g.astype(np.float32))).numpy()
     inside = -sd
+    pinched_g = np.zeros(len(g), dtype=bool)
+    pinch = np.zeros(len(body_v), dtype=bool)
+    if body_rest is not None:
+        pinch = pinch_zones(body_v, body_rest)
+        if pinch.any():
+            d_pinch, _ = cKDTree(np.asarray(body_v, np.float64)[pinch]).query(g, distance_upper_bound=0.02)
+            pinched_g = np.isfinite(d_pinch)
+    depth = np.where(pinched_g, 0.0, inside)
     # body points poking through the garment: body vertices near the garment but on its outer side
     gscene = o3d.t.geometry.RaycastingScene()
     gscene.add_triangles(o3d.core.Tensor(g.astype(np.float32)), o3d.core.Tensor(np.asarray(garment_f, np.uint32)))
@@ -247,10 +282,12 @@ def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarra
     if boundary is not None and len(boundary):
         on_edge = np.isin(np.asarray(garment_f)[tri], boundary).any(axis=1)
         near &= ~on_edge
-    poke = near & (side > 0.002) & (side > 0.7 * dist)
+    poke = near & (side > 0.002) & (side > 0.7 * dist) & ~pinch
     return dict(stretch_p99=float(np.percentile(stretch, 99)), stretch_max=float(stretch.max()),
-                depth_max=float(max(inside.max(), 0.0)), inside_count=int((inside > 0.002).sum()),
-                poke_count=int(poke.sum()), poke_max=float(side[poke].max()) if poke.any() else 0.0)
+                depth_max=float(max(depth.max(), 0.0)), inside_count=int((depth > 0.002).sum()),
+                poke_count=int(poke.sum()), poke_max=float(side[poke].max()) if poke.any() else 0.0,
+                pinched=int((pinched_g & (inside > 0.002)).sum()),
+                pinched_depth_max=float(max(np.where(pinched_g, inside, 0.0).max(), 0.0)))
 
 
 def judge(stats_per_frame: list[dict], speeds: np.ndarray, positions_finite: bool, chk: CheckConfig) -> tuple[bool, str]:
@@ -350,7 +387,7 @@ def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.n
             break
         if f % check_every == 0 or f == len(body_frames) - 1:
             stats.append(frame_checks(q, garment_f, body_frames[f], body_f, sim.rest_edges, sim.rest_lengths,
-                                      boundary))
+                                      boundary, body_rest=body_frames[0] if chk.pinch_exempt else None))
         if progress is not None:
             progress(f)
     secs = time.perf_counter() - t0

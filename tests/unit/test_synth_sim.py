@@ -97,3 +97,16 @@ def test_resumed_run_matches_uninterrupted(tmp_path):
     (full / "sequences" / "g00000_s00.npz").write_bytes(b"corrupt")
     assert D.verify_manifest(full) == ["sequences/g00000_s00.npz"]
     assert json.loads((full / "plan.json").read_text())["seed"] == 5
+
+
+def test_pinch_zones_find_the_armpits_only_when_the_arms_are_down(body):
+    from deepcloth.body import REGIONS
+    from deepcloth.body.motion import load_motion
+
+    b, v, _ = body
+    assert not S.pinch_zones(v, v).any()  # T-pose: no self-contact
+    m = load_motion("cmu_131_01", b, fps=30, seconds=0.1, blend_seconds=0)  # arms hang down
+    posed = b.forward(m.pose[0], None, m.translation[0]).vertices
+    p = S.pinch_zones(posed, v)
+    regions = {REGIONS[r] for r in np.unique(b.regions[p])}
+    assert p.sum() > 10 and {"torso", "upper_arm"} <= regions
