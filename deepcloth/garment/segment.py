@@ -45,6 +45,8 @@ class SegmentConfig:
     """Potts weight of the MRF (per edge, before the hem/crease attenuation)."""
     hem_step_mm: float = 4.0
     """A change of body distance of this size across an edge halves its smoothness weight."""
+    hair_extra_mm: float = 4.0
+    """Extra distance off the body that hair needs beyond the cloth threshold."""
     skirt_fraction: float = 0.12
     """Fraction of thigh-region points farther than ``skirt_gap_mm`` from the body that marks a skirt."""
     skirt_gap_mm: float = 40.0
@@ -327,11 +329,15 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     U[leg, legwear] = c_cloth[leg]
     if skirt:  # a skirt's lower points are far from everything; a dress is not told apart here
         U[leg, SKIRT] = np.minimum(U[leg, SKIRT], c_cloth[leg])
-    U[hand, UPPER] = c_cloth[hand] + 2.0  # a long sleeve may reach the hand, rarely
+    U[hand, UPPER] = c_cloth[hand] + 4.0  # a long sleeve may reach the hand, rarely
     U[foot, SHOES] = c_cloth[foot]
     shin_low = (region == _R["shin"]) & (rest[vid, 2] < joints[sj["l_ankle"]][2] + 0.06)
     U[shin_low, SHOES] = c_cloth[shin_low] + 0.5
-    U[head, HAIR] = c_cloth[head]
+    # hair is thick (a centimetre or more) and the head's fit error is larger than the limbs':
+    # hair needs more distance than cloth
+    p_hair = _sigmoid((evidence - mid - cfg.hair_extra_mm / 1000) / width)
+    U[head, HAIR] = -np.log(np.clip(p_hair[head], 0.02, 1))
+    U[head, SKIN] = np.minimum(U[head, SKIN], -np.log(np.clip(1 - p_hair[head], 0.02, 1)))
     U[face, HAIR] += 6.0
     neck_low = head & (rest[vid, 2] < joints[sj["neck"]][2] + 0.03)
     U[neck_low, UPPER] = c_cloth[neck_low] + 0.5  # collars

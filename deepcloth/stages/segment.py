@@ -32,6 +32,8 @@ class Config:
     """Distance off the fitted body at which a scan point is as likely cloth as skin."""
     cloth_ramp_mm: float = 1.0
     """Width of the logistic ramp from skin to cloth around that threshold."""
+    hair_extra_mm: float = 4.0
+    """Extra distance off the body that hair needs beyond the cloth threshold (hair is thick)."""
     smoothness: float = 1.5
     """Potts weight of the MRF over the mesh graph (higher: larger, smoother regions)."""
     hem_step_mm: float = 4.0
@@ -52,7 +54,7 @@ class Config:
 
 def segment_config(cfg: Config) -> SegmentConfig:
     return SegmentConfig(cloth_threshold_mm=cfg.cloth_threshold_mm, cloth_ramp_mm=cfg.cloth_ramp_mm,
-                         smoothness=cfg.smoothness, hem_step_mm=cfg.hem_step_mm,
+                         hair_extra_mm=cfg.hair_extra_mm, smoothness=cfg.smoothness, hem_step_mm=cfg.hem_step_mm,
                          skirt_fraction=cfg.skirt_fraction, skirt_gap_mm=cfg.skirt_gap_mm,
                          chain_weight=cfg.chain_weight, min_component=cfg.min_component,
                          use_colour=cfg.use_colour)
