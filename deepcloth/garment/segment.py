@@ -3,13 +3,18 @@
 Per scan vertex: skin, upper garment, lower garment (pants, shorts), skirt or dress, shoes, hair
 (``LABELS``). The evidence, all measured against the fitted body:
 
-- the signed distance to the body (clothes stand off the skin, skin does not), with a noise floor
-  estimated from the scan itself (the residual of the vertices nearest the body);
+- the signed distance to the body (clothes stand off the skin, skin does not), and the median
+  distance of the vertex's *ring* (the scan points whose nearest body points lie in the same 2.5 cm
+  slice of the same limb: a garment goes all the way round, the fit's local errors do not);
 - the body region of the nearest body point (``REGIONS``) and where on the body it is (its T-pose
-  height between the pelvis and the spine joint, which places a waist band);
-- a skirt test over the whole scan: a skirt bridges the legs, so many scan points over the thighs
-  are far from any leg;
-- vertex colours when the scan has them (one Gaussian per class, re-estimated from the labelling).
+  height between the pelvis and the spine joint places a waist band);
+- a hem prior along each limb: a garment runs from the trunk to one hem, found as the change point
+  of the ring evidence from the hips down and from the shoulders out; covered thighs imply covered
+  hips;
+- a skirt test over the whole scan: a skirt bridges the legs, so many thigh points are far from
+  any leg; hair needs more distance than cloth, and the face is never hair;
+- vertex colours when the scan has them (edge weights, and one Gaussian per class re-estimated
+  from the first labelling).
 
 The unary costs of every class are smoothed over the mesh graph by a Potts Markov random field,
 solved with alpha-expansion moves (each one a minimum s-t cut with scipy's maximum flow); the
@@ -256,7 +261,7 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     from deepcloth.body.fit import check_person
 
     check_person(v)
-    d, vid, bn = nearest_body(v, body_vertices, body.faces)
+    d, vid, _ = nearest_body(v, body_vertices, body.faces)
     if np.median(np.abs(d)) * 1000 > cfg.max_body_distance_mm:
         raise InputError(
             f"The scan lies {np.median(np.abs(d)) * 1000:.0f} mm from the fitted body on median: "
@@ -269,12 +274,11 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     z_spine = joints[sj["spine"]][2]
     u = (rest[vid, 2] - z_pelvis) / max(z_spine - z_pelvis, 1e-3)  # 0 pelvis, 1 spine joint
     sn = vertex_normals(v, f)
-    # noise floor: the spread of the distance on the points closest to the body
+    # the face (front of the head below the crown): skin, not hair
     rest_n = vertex_normals(rest, body.faces)[vid]
     head_top = rest[np.asarray(body.regions) == _R["head_neck"], 2].max()
     face = (region == _R["head_neck"]) & (rest_n[:, 1] < -0.3) & (rest[vid, 2] < head_top - 0.08)
     floor = 0.0  # the fit passes through bare skin on average (its two-way energy)
-    dm = np.maximum(d, 0.0)
 
     # skirt test: points over the thighs that are far from the legs
     thighs = region == _R["thigh"]
@@ -295,17 +299,15 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     # (from the hips down) and of the arms (from the shoulders out) as the change point of the ring
     # evidence, and favour cloth above it, skin below it
     torso_r = region == _R["torso"]
-    hips = torso_r & (u < 0.3)
     leg_chain = np.isin(region, [_R["thigh"], _R["shin"]])
     arm_chain = np.isin(region, [_R["upper_arm"], _R["forearm"]])
     chain_prior = np.zeros(len(v))
     for sel, key in ((leg_chain, -rest[vid, 2]), (arm_chain, np.abs(rest[vid, 0]))):
         if sel.sum() > 50:
             chain_prior[sel] = _hem_prior(key[sel], ring_med[sel] - mid, cfg.chain_step)
-    # legwear reaches the hips: covered thighs tops mean covered hips
+    # legwear reaches the hips: covered thigh tops mean covered hips and buttocks (a strong prior)
     if leg_chain.sum() > 50:
         top = leg_chain & (rest[vid, 2] > np.percentile(rest[vid[leg_chain], 2], 85))
-        # no legwear leaves the hips and buttocks bare: a strong prior there
         low_torso = torso_r & (u < 0.7)
         chain_prior[low_torso] = 0.012 if np.mean(chain_prior[top] > 0) > 0.5 else 0.0
     evidence = evidence + cfg.chain_weight * chain_prior
