@@ -7,27 +7,32 @@ Method (torch on the CPU, float32 inside, float64 numpy outside):
 
 1. **Checks**: a person is between 0.5 m and 2.6 m tall, at least 8 cm deep and not as deep as tall
    (a cube, a flat plane fail with an ``InputError``); after the fit, a scan that the body cannot
-   explain (mean residual over ``max_residual_mm``) is refused the same way.
+   explain (the 30 % of its points nearest the body farther than ``max_residual_mm``) is refused
+   the same way.
 2. **Initialisation by multi-start**: the facing direction from the horizontal principal axes of the
    scan (four yaws, upright or upside down in case cleanup misread the up axis) times five arm
    poses (down, A, horizontal, raised, up), sized to the scan's height and ranked by a robust
    two-way distance; the best few are fitted rigidly; then the first coarse stage runs from the
    best one and from it turned by 180 degrees (front/back is what a rigid fit cannot settle), and
-   from the best other arm poses at the winning orientation; the start that explains the scan best
-   goes on. The size becomes the height phenotype (Anny).
+   from the best other arm poses at that orientation; the two starts that explain the scan best go
+   through the second stage, the better one through the third. The size becomes the height
+   phenotype (Anny).
 3. **Coarse-to-fine**: bones on the kinematic paths to shoulders and hips first, then elbows, knees,
    head, then wrists and ankles; the shape is optimised throughout through a linearisation of the
    body's zero-pose vertices and joints (finite differences, refreshed at every stage), so each step
-   only skins a few thousand area-sampled body points (no full forward pass per step).
+   only skins a few thousand area-sampled body points (no full forward pass per step). One Adam
+   optimiser runs through all stages (bones join as their gradients are unmasked).
 4. **Energy**: body-to-scan — a body point outside the scan surface (along the scan normal) is
-   penalised hard, a body point inside only weakly pulled outwards (clothes may be loose);
-   scan-to-body — a robust Geman-McClure distance (clothing, hair, noise are outliers); pose and
+   penalised hard, a body point inside only weakly pulled outwards (clothes may be loose), neither
+   where the nearest scan point lies on the rim of a hole; scan-to-body — a robust Geman-McClure
+   distance (clothing, hair, noise are outliers), scan points outside the body weighted by
+   ``clothes_weight``; pose and
    shape priors, and a box on Anny's [0, 1] phenotypes. Nearest neighbours come from KD-trees
    (scipy) on detached positions; the distances are differentiable.
 
 The skinning of the sampled points follows the protocol's convention (``G_c = G_parent @ R(pose_c)``
 in T-pose world axes, bones rotate about their heads, ``translation`` = root head); it is verified
-against ``body.forward`` once per fit and the full forward pass is used when it disagrees.
+against ``body.forward`` once per fit (a ``ModelError`` when a body model disagrees).
 """
 from __future__ import annotations
 
