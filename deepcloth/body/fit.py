@@ -238,6 +238,33 @@ class _Skinner:
         return lbs_torch(v[None], self.w, g[None], trans[None])[0], heads
 
 
+class _FullSkinner:
+    """The body's own differentiable forward pass, restricted to a vertex subset."""
+
+    def __init__(self, body, idx: np.ndarray, shape0: np.ndarray):
+        import torch
+
+        self.body = body
+        self.idx = torch.as_tensor(idx, dtype=torch.long)
+        self.shape0 = np.asarray(shape0, np.float64)
+        out = body.forward(shape=self.shape0)
+        v0 = np.asarray(out.vertices)[idx]
+        # the height derivative used for sizing: one finite difference per shape coefficient
+        dv = []
+        for k in range(len(self.shape0)):
+            s = self.shape0.copy()
+            s[k] += 0.05
+            dv.append((np.asarray(body.forward(shape=s).vertices)[idx] - v0) / 0.05)
+        self.dv = torch.tensor(np.stack(dv, -1), dtype=torch.float32)
+
+    def __call__(self, pose, shape, translation):
+        import torch
+
+        out = self.body.forward_torch(pose.to(torch.float64)[None], shape.to(torch.float64)[None],
+                                      translation.to(torch.float64)[None])
+        return out["vertices"][0, self.idx].to(torch.float32), out["joints"][0].to(torch.float32)
+
+
 def _boxed(body) -> bool:
     return getattr(body, "name", "") == "anny"
 
@@ -332,10 +359,19 @@ def _fit(body, vertices, faces, cfg, progress):
         fast, _ = skin(torch.tensor(test_pose, dtype=torch.float32),
                        torch.tensor(shape0, dtype=torch.float32), torch.zeros(3))
     ref = np.asarray(body.forward(pose=test_pose, shape=shape0).vertices)[bi]
+    skinner_cls = _Skinner
     if np.abs(fast.numpy() - ref).max() > 2e-3:
-        raise ModelError(
-            f"The body model {getattr(body, 'name', '?')} does not skin in the protocol's convention "
-            "(pose in T-pose world axes), so it cannot be fitted.")
+        # pose-dependent correctives (SMPL) or another convention: differentiate through the
+        # model's own forward pass instead (slower per step, exact)
+        skinner_cls = _FullSkinner
+        skin = _FullSkinner(body, bi, shape0)
+        with torch.no_grad():
+            full, _ = skin(torch.tensor(test_pose, dtype=torch.float32),
+                           torch.tensor(shape0, dtype=torch.float32), torch.zeros(3))
+        if np.abs(full.numpy() - ref).max() > 2e-3:
+            raise ModelError(
+                f"The body model {getattr(body, 'name', '?')}'s forward_torch disagrees with its "
+                "forward, so it cannot be fitted.")
 
     steps_done = 0
     small_idx = rng.choice(len(S), size=min(1500, len(S)), replace=False)
@@ -458,7 +494,7 @@ def _fit(body, vertices, faces, cfg, progress):
     def run_stage(st, stage, n_steps):
         nonlocal steps_done
         if stage > 0:  # re-linearise the shape where it now is (same tensor, same optimiser)
-            st["skin"] = _Skinner(body, bi, st["s"].detach().numpy().astype(np.float64))
+            st["skin"] = skinner_cls(body, bi, st["s"].detach().numpy().astype(np.float64))
         sk, P, s_param, t, log_scale = st["skin"], st["P"], st["s"], st["t"], st["log_scale"]
         st["bones"] |= _paths_to(parents, [sj[k] for k in stage_targets[stage] if k in sj])
         bones = np.array(sorted(st["bones"]))
@@ -561,6 +597,7 @@ def _fit(body, vertices, faces, cfg, progress):
         "outside_mm": float(np.clip(-res, 0, None).mean() * 1000),
         "iterations": int(steps_done + len(chosen) * cfg.init_steps),
         "starts": len(starts),
+        "skinning": "fast" if skinner_cls is _Skinner else "full",
         "init_time_s": float(t_init),
         "time_s": float(time.perf_counter() - t_start),
         "arms": arm_name,

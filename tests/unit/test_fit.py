@@ -121,3 +121,29 @@ def test_refuses_a_person_sized_box_by_its_residual(body):
     check_person(v)
     with pytest.raises(InputError, match="does not look like a person"):
         fit_body(body, v, f, FitConfig(max_residual_mm=15.0))
+
+
+def test_falls_back_to_the_models_own_forward(body, monkeypatch):
+    """A body model the fast subset skinning cannot reproduce (e.g. SMPL's pose correctives) is
+    fitted through its own differentiable forward pass."""
+    import torch
+
+    from deepcloth.body import fit as F
+
+    idx = np.arange(0, len(body.skin_weights), 7)
+    full = F._FullSkinner(body, idx, body.default_shape())
+    pose = np.random.default_rng(0).normal(0, 0.1, (len(body.bone_names), 3))
+    with torch.no_grad():
+        pts, joints = full(torch.tensor(pose, dtype=torch.float32),
+                           torch.tensor(body.default_shape(), dtype=torch.float32), torch.zeros(3))
+    ref = body.forward(pose=pose, shape=body.default_shape())
+    assert np.abs(pts.numpy() - ref.vertices[idx]).max() < 1e-4
+    assert np.abs(joints.numpy() - ref.joints).max() < 1e-4
+
+    fast_call = F._Skinner.__call__
+    monkeypatch.setattr(F._Skinner, "__call__", lambda self, *a: (fast_call(self, *a)[0] + 0.01,
+                                                                   fast_call(self, *a)[1]))
+    v, _ = _known(body, yaw=0.3)
+    fit = fit_body(body, v, body.faces, FitConfig(steps=(3, 3, 3), init_steps=3, max_residual_mm=1e3))
+    assert fit.metrics["skinning"] == "full"
+    assert np.isfinite(fit.vertices).all()
