@@ -75,6 +75,8 @@ segment:
   cloth_threshold_mm: 2.5
   # Width of the logistic ramp from skin to cloth around that threshold.
   cloth_ramp_mm: 1.0
+  # Extra distance off the body that hair needs beyond the cloth threshold (hair is thick).
+  hair_extra_mm: 4.0
   # Potts weight of the MRF over the mesh graph (higher: larger, smoother regions).
   smoothness: 1.5
   # A step of this size in the body distance across an edge (a hem) halves its smoothness.
