@@ -36,8 +36,9 @@ from deepcloth.errors import ConfigError, InputError, MissingInputError, Storage
 from deepcloth.synth.garments import KINDS, STYLE_PARAMS
 
 FORMAT_VERSION = 1
-CHECKS_VERSION = 2
-"""Bumped when the acceptance tests of sequences change (2: body self-contact folds exempt)."""
+CHECKS_VERSION = 4
+"""Bumped when the acceptance tests of sequences change (2: body self-contact folds exempt; 3: only
+body vertices covered at rest can poke through, 25 mm fold radius; 4: hands exempt like folds)."""
 
 PHENOTYPE_RANGES: dict[str, tuple[float, float]] = {
     "gender": (0.0, 1.0),
@@ -389,7 +390,7 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
     t0 = time.perf_counter()
     res = simulate_sequence(g["rest_vertices"].astype(np.float64), g["faces"].astype(np.int64),
                             g["pinned"].astype(np.int64), out.vertices, body.faces, pins, _sim_config(plan),
-                            CheckConfig(), progress=progress)
+                            CheckConfig(), progress=progress, body_regions=body.regions)
     record.update(frames=int(len(res.vertices)), sim_seconds=res.seconds, build_seconds=res.build_seconds,
                   wall_seconds=time.perf_counter() - t0, checks=res.stats, rest_frames=int(m.rest_frames))
     if not res.stable:

@@ -82,7 +82,10 @@ def dataset_stats(root: str | Path) -> dict:
                        stretch_p99_max=dict(median=_pct(seq_metric("stretch_p99_max"), 50), max=_pct(seq_metric("stretch_p99_max"), 100)),
                        depth_max_mm=dict(median=1000 * _pct(seq_metric("depth_max_max"), 50), max=1000 * _pct(seq_metric("depth_max_max"), 100)),
                        poke_count_max=dict(median=_pct(seq_metric("poke_count_max"), 50), max=_pct(seq_metric("poke_count_max"), 100)),
-                       max_speed=dict(median=_pct(seq_metric("max_speed"), 50), max=_pct(seq_metric("max_speed"), 100))),
+                       max_speed=dict(median=_pct(seq_metric("max_speed"), 50), max=_pct(seq_metric("max_speed"), 100)),
+                       pinched_max=dict(median=_pct(seq_metric("pinched_max"), 50), max=_pct(seq_metric("pinched_max"), 100)),
+                       pinched_depth_mm=dict(median=1000 * _pct(seq_metric("pinched_depth_max_max"), 50),
+                                             max=1000 * _pct(seq_metric("pinched_depth_max_max"), 100))),
         style_coverage=coverage,
         body_coverage=body,
         size_bytes=int(sum(p.stat().st_size for p in root.rglob("*.npz"))),
@@ -102,6 +105,9 @@ def format_stats(st: dict) -> str:
         f"  accepted: stretch p99 (worst frame) median {s['stretch_p99_max']['median']:.3f} max {s['stretch_p99_max']['max']:.3f}; "
         f"depth in body median {s['depth_max_mm']['median']:.2f} mm max {s['depth_max_mm']['max']:.2f} mm; "
         f"body pokes per frame median {s['poke_count_max']['median']:.0f} max {s['poke_count_max']['max']:.0f}",
+        f"  pinched in body folds (exempt): vertices per frame median {s['pinched_max']['median']:.0f} max {s['pinched_max']['max']:.0f}, "
+        f"depth median {s['pinched_depth_mm']['median']:.1f} mm max {s['pinched_depth_mm']['max']:.1f} mm; "
+        f"max vertex speed median {s['max_speed']['median']:.1f} m/s",
         f"  motions {s['motions']}; splits {s['splits']}; {s['frames_accepted']} posed frames",
         f"size on disk: {st['size_bytes'] / 1e6:.1f} MB",
     ]

@@ -224,9 +224,11 @@ class CheckConfig:
     pinch_exempt: bool = True
     """Leave garment vertices caught in the body's own self-contact folds (armpit, crotch, bent knee)
     out of the depth and poke tests (they are counted as ``pinched``)."""
+    exempt_regions: tuple[str, ...] = ("hand",)
+    """Body regions (``REGIONS``) treated like folds: fingers are thinner than the cloth's edges."""
 
 
-def pinch_zones(body_v: np.ndarray, body_rest: np.ndarray, radius: float = 0.015, apart: float = 0.06) -> np.ndarray:
+def pinch_zones(body_v: np.ndarray, body_rest: np.ndarray, radius: float = 0.025, apart: float = 0.06) -> np.ndarray:
     """(V,) bool: body vertices in self-contact — within ``radius`` of a body vertex that was more
     than ``apart`` away in the rest pose (armpits with the arms down, the crotch, the back of a bent
     knee). Linear-blend skinning interpenetrates there, so "inside the body" is ill-defined and cloth
@@ -243,13 +245,35 @@ def pinch_zones(body_v: np.ndarray, body_rest: np.ndarray, radius: float = 0.015
     return out
 
 
+def covered_vertices(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, reach: float = 0.06,
+                     boundary: np.ndarray | None = None) -> np.ndarray:
+    """(V,) bool: body vertices the garment covers in its rest pose — on the inner side of a garment
+    triangle within ``reach`` that is not on the garment's border. Only these can poke through."""
+    import open3d as o3d
+
+    g = np.asarray(garment_v, np.float32)
+    sc = o3d.t.geometry.RaycastingScene()
+    sc.add_triangles(o3d.core.Tensor(g), o3d.core.Tensor(np.asarray(garment_f, np.uint32)))
+    ans = sc.compute_closest_points(o3d.core.Tensor(np.asarray(body_v, np.float32)))
+    d = np.asarray(body_v, np.float32) - ans["points"].numpy()
+    side = np.einsum("ij,ij->i", d, ans["primitive_normals"].numpy())
+    out = (np.linalg.norm(d, axis=1) < reach) & (side < 0)
+    if boundary is not None and len(boundary):
+        out &= ~np.isin(np.asarray(garment_f)[ans["primitive_ids"].numpy()], boundary).any(axis=1)
+    return out
+
+
 def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body_f: np.ndarray,
                  rest_edges: np.ndarray, rest_lengths: np.ndarray, boundary: np.ndarray | None = None,
-                 body_rest: np.ndarray | None = None) -> dict:
+                 body_rest: np.ndarray | None = None, covered: np.ndarray | None = None,
+                 exempt: np.ndarray | None = None) -> dict:
     """Stretch, garment-in-body depth and body-through-garment counts of one frame. With
     ``body_rest`` (the T-posed body), garment vertices within 2 cm of a body self-contact zone
     (``pinch_zones``) and body vertices in such a zone are left out of the depth and poke tests and
-    counted as ``pinched``."""
+    counted as ``pinched``. With ``covered`` (``covered_vertices`` of the rest pose), only body
+    vertices the garment covers at rest are tested for poking through (a hand beside a skirt is not).
+    ``exempt`` (V,) bool marks further body vertices treated like folds (the hands: fingers are
+    thinner than the cloth's edges and slip between its vertices)."""
     import open3d as o3d
     from scipy.spatial import cKDTree
 
@@ -263,6 +287,8 @@ def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarra
     pinch = np.zeros(len(body_v), dtype=bool)
     if body_rest is not None:
         pinch = pinch_zones(body_v, body_rest)
+        if exempt is not None:
+            pinch = pinch | np.asarray(exempt, dtype=bool)
         if pinch.any():
             d_pinch, _ = cKDTree(np.asarray(body_v, np.float64)[pinch]).query(g, distance_upper_bound=0.02)
             pinched_g = np.isfinite(d_pinch)
@@ -283,6 +309,8 @@ def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarra
         on_edge = np.isin(np.asarray(garment_f)[tri], boundary).any(axis=1)
         near &= ~on_edge
     poke = near & (side > 0.002) & (side > 0.7 * dist) & ~pinch
+    if covered is not None:
+        poke &= covered
     return dict(stretch_p99=float(np.percentile(stretch, 99)), stretch_max=float(stretch.max()),
                 depth_max=float(max(depth.max(), 0.0)), inside_count=int((depth > 0.002).sum()),
                 poke_count=int(poke.sum()), poke_max=float(side[poke].max()) if poke.any() else 0.0,
@@ -349,10 +377,12 @@ def drape(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body
 
 def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.ndarray, body_frames: np.ndarray,
                       body_f: np.ndarray, pin_frames: np.ndarray | None, cfg: SimConfig,
-                      chk: CheckConfig | None = None, check_every: int = 1, progress=None) -> SimResult:
+                      chk: CheckConfig | None = None, check_every: int = 1, progress=None,
+                      body_regions: np.ndarray | None = None) -> SimResult:
     """Simulate a draped garment (T-pose rest) on the body moving through ``body_frames`` (T, V, 3)
     (frame 0 = the drape pose). ``pin_frames`` (T, 4, 4): body-attached frames of the pinned
-    vertices. Checks every ``check_every``-th frame; stops early at NaN or explosion."""
+    vertices. Checks every ``check_every``-th frame; stops early at NaN or explosion.
+    ``body_regions`` (V,) region index per body vertex, for ``CheckConfig.exempt_regions``."""
     chk = chk or CheckConfig()
     body_frames = np.asarray(body_frames, dtype=np.float64)
     lo = body_frames.reshape(-1, 3).min(0)
@@ -364,6 +394,12 @@ def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.n
     boundary = np.concatenate(loops) if loops else np.zeros(0, np.int64)
     pin_rest = np.asarray(garment_v, dtype=np.float64)[pinned] if len(pinned) else None
     inv0 = np.linalg.inv(pin_frames[0]) if pin_frames is not None else None
+    covered = covered_vertices(garment_v, garment_f, body_frames[0], boundary=boundary)
+    exempt = None
+    if body_regions is not None and chk.exempt_regions:
+        from deepcloth.body import REGIONS
+
+        exempt = np.isin(np.asarray(body_regions), [REGIONS.index(r) for r in chk.exempt_regions])
     out = [np.asarray(garment_v, dtype=np.float32)]
     stats, speeds = [], []
     t0 = time.perf_counter()
@@ -387,7 +423,8 @@ def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.n
             break
         if f % check_every == 0 or f == len(body_frames) - 1:
             stats.append(frame_checks(q, garment_f, body_frames[f], body_f, sim.rest_edges, sim.rest_lengths,
-                                      boundary, body_rest=body_frames[0] if chk.pinch_exempt else None))
+                                      boundary, body_rest=body_frames[0] if chk.pinch_exempt else None,
+                                      covered=covered, exempt=exempt))
         if progress is not None:
             progress(f)
     secs = time.perf_counter() - t0
