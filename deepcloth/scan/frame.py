@@ -281,6 +281,15 @@ def _hull_area(points2d: np.ndarray) -> float:
         return float(ext[0] * ext[1])
 
 
+def _occupied_area(points2d: np.ndarray, cell: float) -> float:
+    """Area of the grid cells (side ``cell``) that a slab's projected points fall in: the slab's
+    real cross-section, unlike its convex hull, which two raised hands far apart inflate."""
+    if len(points2d) == 0:
+        return 0.0
+    ij = np.floor((points2d - points2d.min(axis=0)) / cell).astype(np.int64)
+    return float(len(np.unique(ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1])) * cell * cell)
+
+
 def _sign_score(p: np.ndarray, axis: int) -> float:
     """Positive when +axis points from the feet to the head."""
     h = p[:, axis]
@@ -288,9 +297,11 @@ def _sign_score(p: np.ndarray, axis: int) -> float:
     t = (h - lo) / max(hi - lo, 1e-12)
     others = [i for i in range(3) if i != axis]
     q = p[:, others]
+    cell = 0.015 * (hi - lo)  # ~2.5 cm on a person
 
     def band(a: float, b: float) -> float:
-        return _hull_area(q[(t >= a) & (t <= b)])
+        sel = (t >= a) & (t <= b)
+        return _occupied_area(q[sel], cell)
 
     eps = 1e-12
     # cue 1: lowest slab (feet) vs highest slab (head)
