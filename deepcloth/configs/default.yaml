@@ -70,26 +70,31 @@ align:
   # Seed of the point sampling.
   seed: 0
 
+# The library's SegmentConfig (every segmentation knob) plus what only the stage uses.
 segment:
-  # Distance off the fitted body at which a scan point is as likely cloth as skin.
+  # Distance off the fitted body at which a point is as likely cloth as skin.
   cloth_threshold_mm: 2.5
   # Width of the logistic ramp from skin to cloth around that threshold.
   cloth_ramp_mm: 1.0
-  # Extra distance off the body that hair needs beyond the cloth threshold (hair is thick).
-  hair_extra_mm: 4.0
-  # Potts weight of the MRF over the mesh graph (higher: larger, smoother regions).
+  # Potts weight of the MRF (per edge, before the hem/crease attenuation).
   smoothness: 1.5
-  # A step of this size in the body distance across an edge (a hem) halves its smoothness.
+  # A change of body distance of this size across an edge halves its smoothness weight.
   hem_step_mm: 4.0
-  # Fraction of thigh points far from the legs that marks a skirt or dress.
+  # Extra distance off the body that hair needs beyond the cloth threshold.
+  hair_extra_mm: 4.0
+  # Fraction of thigh-region points farther than ``skirt_gap_mm`` from the body that marks a skirt.
   skirt_fraction: 0.12
-  # Distance from the legs beyond which a point over the thighs bridges them.
+  # Distance from the legs beyond which a point over the thighs bridges them (a skirt).
   skirt_gap_mm: 40.0
-  # Weight of the limb hem prior (a garment runs from the trunk to one hem along a limb).
+  # Weight of the limb hem prior (garments run from the trunk to one hem along a limb).
   chain_weight: 1.0
-  # Label pieces with fewer vertices are merged into their surroundings.
+  # Bin size (m) of the hem search along a limb.
+  chain_step: 0.02
+  # Smaller connected pieces of a label are merged into their surroundings.
   min_component: 150
-  # Use the scan's vertex colours when it has them.
+  # Use vertex colours when the scan has them.
   use_colour: true
+  # Refuse a scan whose median distance to the fitted body exceeds this (not a fitted person).
+  max_body_distance_mm: 150.0
   # Garments with fewer faces are not written as meshes.
   min_garment_faces: 50

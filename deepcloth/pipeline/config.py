@@ -25,7 +25,16 @@ _SCALARS = (bool, int, float, str)
 
 
 def field_docs(cls: type) -> dict[str, str]:
-    """The docstring string-literal written under each field of a dataclass."""
+    """The docstring string-literal written under each field of a dataclass (and of the
+    dataclasses it derives from; the most derived one wins)."""
+    docs: dict[str, str] = {}
+    for base in reversed(cls.__mro__):
+        if base is not object and dataclasses.is_dataclass(base):
+            docs.update(_own_field_docs(base))
+    return docs
+
+
+def _own_field_docs(cls: type) -> dict[str, str]:
     try:
         src = textwrap.dedent(inspect.getsource(cls))
     except (OSError, TypeError):

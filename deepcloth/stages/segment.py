@@ -6,6 +6,7 @@ alpha-expansion). Labels: ``deepcloth.scan.virtual.LABELS`` (skin, upper, lower,
 and all of them together in ``garments.npz`` (``<label>_vertices``, ``<label>_faces``)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,37 +28,15 @@ OUTPUTS = {"labels": "labels.npy", "garments": "garments.json", "meshes": "garme
 
 
 @dataclass(frozen=True)
-class Config:
-    cloth_threshold_mm: float = 2.5
-    """Distance off the fitted body at which a scan point is as likely cloth as skin."""
-    cloth_ramp_mm: float = 1.0
-    """Width of the logistic ramp from skin to cloth around that threshold."""
-    hair_extra_mm: float = 4.0
-    """Extra distance off the body that hair needs beyond the cloth threshold (hair is thick)."""
-    smoothness: float = 1.5
-    """Potts weight of the MRF over the mesh graph (higher: larger, smoother regions)."""
-    hem_step_mm: float = 4.0
-    """A step of this size in the body distance across an edge (a hem) halves its smoothness."""
-    skirt_fraction: float = 0.12
-    """Fraction of thigh points far from the legs that marks a skirt or dress."""
-    skirt_gap_mm: float = 40.0
-    """Distance from the legs beyond which a point over the thighs bridges them."""
-    chain_weight: float = 1.0
-    """Weight of the limb hem prior (a garment runs from the trunk to one hem along a limb)."""
-    min_component: int = 150
-    """Label pieces with fewer vertices are merged into their surroundings."""
-    use_colour: bool = True
-    """Use the scan's vertex colours when it has them."""
+class Config(SegmentConfig):
+    """The library's SegmentConfig (every segmentation knob) plus what only the stage uses."""
+
     min_garment_faces: int = 50
     """Garments with fewer faces are not written as meshes."""
 
 
 def segment_config(cfg: Config) -> SegmentConfig:
-    return SegmentConfig(cloth_threshold_mm=cfg.cloth_threshold_mm, cloth_ramp_mm=cfg.cloth_ramp_mm,
-                         hair_extra_mm=cfg.hair_extra_mm, smoothness=cfg.smoothness, hem_step_mm=cfg.hem_step_mm,
-                         skirt_fraction=cfg.skirt_fraction, skirt_gap_mm=cfg.skirt_gap_mm,
-                         chain_weight=cfg.chain_weight, min_component=cfg.min_component,
-                         use_colour=cfg.use_colour)
+    return SegmentConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(SegmentConfig)})
 
 
 def preview(v: np.ndarray, f: np.ndarray, labels: np.ndarray) -> np.ndarray:
