@@ -43,6 +43,8 @@ def _plan(out: Path, **overrides):
     from deepcloth.synth.dataset import Plan, init_dataset, load_plan
 
     given = {k: v for k, v in overrides.items() if v is not None}
+    if "kinds" in given:
+        given["kinds"] = tuple(k.strip() for k in given["kinds"].split(","))
     if (out / "plan.json").is_file():
         plan = load_plan(out)
         if given:
@@ -52,8 +54,6 @@ def _plan(out: Path, **overrides):
             if new != plan:
                 raise UsageError(f"{out} already holds a plan with other settings; drop the plan options or use a new folder.")
         return plan
-    if "kinds" in given:
-        given["kinds"] = tuple(given["kinds"].split(","))
     plan = Plan(**given)
     init_dataset(out, plan)
     return plan

@@ -118,3 +118,32 @@ def test_shards_round_trip(tmp_path):
     with pytest.raises(StorageError):
         D.write_shard(tmp_path / "bad.npz", dict(o=np.array([{"a": 1}], dtype=object)))
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_synth_init_cli_writes_and_guards_the_plan(tmp_path):
+    from typer.testing import CliRunner
+
+    from deepcloth.commands.synth import app
+    from deepcloth.errors import UsageError
+
+    runner = CliRunner()
+    out = tmp_path / "ds"
+    r = runner.invoke(app, ["init", str(out), "--garments", "3", "--kinds", "upper,skirt", "--seed", "4"])
+    assert r.exit_code == 0, r.output
+    plan = D.load_plan(out)
+    assert plan.garments == 3 and plan.kinds == ("upper", "skirt") and plan.seed == 4
+    assert runner.invoke(app, ["init", str(out), "--garments", "3", "--kinds", "upper,skirt"]).exit_code == 0
+    r = runner.invoke(app, ["init", str(out), "--garments", "5"])
+    assert isinstance(r.exception, UsageError)
+
+
+def test_covered_vertices_mark_what_the_garment_hides(body):
+    from deepcloth.synth.simulate import covered_vertices
+
+    b, v, _ = body
+    g = _build(body, "pants", MID["pants"])
+    cov = covered_vertices(g.vertices, g.faces, v)
+    z = v[:, 2]
+    legs = (z < g.vertices[:, 2].max() - 0.05) & (z > g.vertices[:, 2].min() + 0.05) & (np.abs(v[:, 0]) < 0.3)
+    assert cov[legs].mean() > 0.8
+    assert not cov[z > 0.3].any()  # chest, arms, head are not under the pants
