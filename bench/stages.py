@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -37,16 +36,6 @@ def run_child(args: list[str]) -> tuple[float, float, int]:
     return wall, usage.ru_maxrss / 1024.0, rc
 
 
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scan", type=Path, default=REPO / "examples" / "scan_casualsuit.obj")
@@ -56,6 +45,7 @@ def main() -> None:
     args = ap.parse_args()
     repeats = 1 if args.quick else max(1, args.repeats)
 
+    from deepcloth.doctor import cpu_name
     from deepcloth.pipeline import registry
 
     stages = list(registry.stages())

@@ -11,6 +11,19 @@ PACKAGES = ("numpy", "scipy", "torch", "anny", "open3d", "pymeshlab", "trimesh",
 DIST = {"cv2": "opencv-contrib-python-headless", "warp": "warp-lang"}
 
 
+def cpu_name() -> str:
+    """The processor's model name (benchmarks print it with their tables)."""
+    from pathlib import Path
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def _version(name: str) -> str:
     try:
         return importlib.metadata.version(DIST.get(name, name))

@@ -290,7 +290,6 @@ def fit_body(body, vertices: np.ndarray, faces: np.ndarray | None = None, cfg: F
     the scan is not a person."""
     import torch
 
-    from deepcloth.body.base import rotvec_to_rotmat_torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small tensors: one thread is several times faster on a busy CPU

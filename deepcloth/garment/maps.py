@@ -14,7 +14,7 @@ in ``vertex_reached`` and the round-trip bench reports their share and their err
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np

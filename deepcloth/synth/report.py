@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deepcloth.doctor import cpu_name
 from deepcloth.errors import InputError, MissingInputError
 from deepcloth.synth.dataset import load_plan, read_record, read_shard
 from deepcloth.synth.garments import STYLE_PARAMS
@@ -16,16 +17,6 @@ from deepcloth.synth.garments import STYLE_PARAMS
 
 def _records(root: Path, sub: str) -> list[dict]:
     return [r for r in (read_record(p) for p in sorted((root / sub).glob("*.json"))) if r is not None]
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _pct(vals, q):
@@ -61,7 +52,7 @@ def dataset_stats(root: str | Path) -> dict:
         return [r["checks"][key] for r in s_ok if key in r.get("checks", {})]
 
     return dict(
-        machine=dict(cpu=_cpu_name(), python=platform.python_version()),
+        machine=dict(cpu=cpu_name(), python=platform.python_version()),
         plan=plan.to_json(),
         garments=dict(total=len(gar), accepted=len(g_ok),
                       rejected=dict(Counter(r.get("reason") for r in gar if r.get("status") != "accepted")),

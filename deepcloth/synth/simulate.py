@@ -18,7 +18,6 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from deepcloth.errors import StageError
 
 os.environ.setdefault("WARP_QUIET", "1")
 
@@ -83,8 +82,9 @@ class SimResult:
 def _wp():
     import warp as wp
 
-    wp.config.quiet = True
-    wp.config.verbose = False
+    from deepcloth._warp import quiet_warp
+
+    quiet_warp()
     return wp
 
 
@@ -164,7 +164,7 @@ class ClothSim:
     def step(self, body_next: np.ndarray, pin_next: np.ndarray | None = None) -> None:
         """Advance one output frame, moving the body from its current to ``body_next`` (V, 3) and
         the pinned vertices to ``pin_next`` (P, 3)."""
-        wp, cfg = self.wp, self.cfg
+        cfg = self.cfg
         n = cfg.substeps
         dt = 1.0 / cfg.fps / n
         b0, b1 = self.body_now, np.asarray(body_next, dtype=np.float32)
