@@ -1,12 +1,13 @@
 """Benchmark of the scan front end: body alignment (align) and garment segmentation (segment).
 
-Cases: virtual scans with ground truth (random Anny shapes and poses, several outfits; made by
-``deepcloth.scan.virtual`` into runs/frontend/virtual), the two shared MakeHuman composites (outfits
-this code was never tuned on) and the unclothed GarmentCode bodies (another body model and
-topology). Every scan goes through cleanup's library (``deepcloth.scan.repair.clean``) first, as in
-the pipeline.
+Cases: virtual scans with ground truth (random Anny shapes and poses, the procedural outfits; made by
+``deepcloth.scan.virtual`` into runs/frontend/virtual), virtual scans of Anny bodies in the bundled
+MakeHuman outfits (``mh_*``, artist garments segment was never tuned on; runs/frontend/virtual_mh),
+the two shared MakeHuman composites (outfits this code was never tuned on) and the unclothed
+GarmentCode bodies (another body model and topology). Every scan goes through cleanup's library
+(``deepcloth.scan.repair.clean``) first, as in the pipeline.
 
-    python bench/frontend.py [--quick] [--json FILE] [--count N]
+    python bench/frontend.py [--quick] [--json FILE] [--count N] [--mh-count N] [--groups G,...]
 """
 from __future__ import annotations
 
@@ -39,17 +40,17 @@ def _transfer(src_points, src_labels, dst_points):
     return src_labels[i]
 
 
-def virtual_cases(body, count: int, out: Path):
+def virtual_cases(body, count: int, out: Path, outfits=None, group: str = "virtual"):
     from deepcloth.scan.virtual import make_scan_set, read_virtual_scan
 
     cases = []
-    for folder in make_scan_set(body, out, count, seed=0):
+    for folder in make_scan_set(body, out, count, seed=0, outfits=outfits):
         v, f, lab, truth = read_virtual_scan(folder)
         c = _clean(v, f, folder.name)
         # the virtual scans are already in the pipeline frame; cleanup re-anchors them
         moved = c.frame.apply(v)
         shift = c.frame.apply(np.zeros((1, 3)))[0] - np.zeros(3)
-        cases.append(dict(case=f"virtual/{folder.name}/{truth['outfit']}", kind="virtual",
+        cases.append(dict(case=f"{group}/{folder.name}/{truth['outfit']}", kind=group,
                           v=c.vertices, f=c.faces, colours=c.colors,
                           labels=_transfer(moved, lab, c.vertices),
                           body_vertices=c.frame.apply(truth["body_vertices"]),
@@ -159,8 +160,8 @@ def table(records):
         row.append(" ".join(f"{k}={v:.2f}" for k, v in ious))
         rows.append(row)
     # means per kind
-    for kind in ("virtual", "composite", "garmentcode"):
-        sel = [c for c in cases if c.startswith(kind)]
+    for kind in ("virtual", "makehuman", "composite", "garmentcode"):
+        sel = [c for c in cases if c.startswith(kind + "/")]
         if len(sel) > 1:
             row = [f"mean {kind} ({len(sel)})"]
             for m in metrics:
@@ -177,19 +178,36 @@ def table(records):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="2 virtual scans and one composite (about a minute)")
+    ap.add_argument("--quick", action="store_true", help="2 virtual scans, 1 in a MakeHuman outfit and one composite (about a minute)")
     ap.add_argument("--count", type=int, default=8, help="virtual scans in the full run")
+    ap.add_argument("--mh-count", type=int, default=10,
+                    help="virtual scans in MakeHuman outfits in the full run (cycling the 5 outfits)")
+    ap.add_argument("--groups", default="virtual,makehuman,composite,garmentcode",
+                    help="comma-separated case groups to run")
     ap.add_argument("--json", type=Path, help="write the records here")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "frontend" / "virtual",
                     help="folder of the virtual scan set (made on first use)")
+    ap.add_argument("--mh-out", type=Path, default=ROOT / "runs" / "frontend" / "virtual_mh",
+                    help="folder of the MakeHuman-outfit virtual scan set (made on first use)")
     args = ap.parse_args(argv)
+    groups = {g.strip() for g in args.groups.split(",") if g.strip()}
+    known = {"virtual", "makehuman", "composite", "garmentcode"}
+    if not groups <= known:
+        ap.error(f"unknown group(s) {sorted(groups - known)}; known: {', '.join(sorted(known))}")
     from deepcloth.body import load_body
+    from deepcloth.scan.virtual import MAKEHUMAN_OUTFITS
 
     body = load_body("anny")
-    cases = virtual_cases(body, 2 if args.quick else args.count, args.out)
-    comp = composite_cases(body)
-    cases += comp[:1] if args.quick else comp
-    if not args.quick:
+    cases = []
+    if "virtual" in groups:
+        cases += virtual_cases(body, 2 if args.quick else args.count, args.out)
+    if "makehuman" in groups:
+        cases += virtual_cases(body, 1 if args.quick else args.mh_count, args.mh_out,
+                               outfits=tuple(MAKEHUMAN_OUTFITS), group="makehuman")
+    if "composite" in groups:
+        comp = composite_cases(body)
+        cases += comp[:1] if args.quick else comp
+    if "garmentcode" in groups and not args.quick:
         cases += body_cases()
     records: list[dict] = []
     from deepcloth.errors import DeepclothError

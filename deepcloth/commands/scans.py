@@ -14,8 +14,10 @@ def scans(
     count: int = typer.Option(8, "--count", "-n", help="How many scans."),
     seed: int = typer.Option(0, help="Seed of shapes, poses, yaw and sensor noise."),
     outfits: Optional[str] = typer.Option(
-        None, help="Comma-separated outfits to cycle through (default: all): tshirt_pants, "
-                   "longsleeve_shorts, tank_skirt, dress, loose_tshirt_shorts."),
+        None, help="Comma-separated outfits to cycle through (default: the procedural ones): "
+                   "tshirt_pants, longsleeve_shorts, tank_skirt, dress, loose_tshirt_shorts; or the "
+                   "bundled MakeHuman outfits: mh_male_casualsuit01, mh_male_casualsuit02, "
+                   "mh_male_casualsuit03, mh_female_casualsuit01, mh_female_sportsuit01."),
     cameras: int = typer.Option(8, help="Virtual depth cameras per ring (3 rings)."),
     noise_mm: float = typer.Option(1.5, help="Depth noise (standard deviation, mm)."),
     poisson_depth: int = typer.Option(8, help="Octree depth of the Poisson reconstruction."),

@@ -14,6 +14,16 @@ Garments (:func:`dress_body`) are built on the body itself: an offset shell over
 body vertices (T-shirt, long sleeves, tank top, pants, shorts, shoes, hair cap) or a swept hull
 around hips and legs (skirt, the lower half of a dress). They follow any shape and pose because
 they are made after posing.
+
+Artist garments: the five bundled CC0 MakeHuman outfits (``deepcloth/data/makehuman``, through
+:func:`deepcloth.garment.makehuman.load_garments`) are outfits too, named ``mh_<outfit>``
+(:data:`MAKEHUMAN_OUTFITS`). Each piece is bound once to Anny's default body and dressed on the
+posed body of the scene (``MakeHumanGarment.on_body``); procedural shoes and hair are added as for
+the other outfits. Truth labels: an ``upper`` piece is ``upper``, ``pants``/``shorts`` are
+``lower``; a ``jumpsuit`` (shirt sewn to trousers) is split per vertex: ``upper`` where the nearest
+vertex of the default body (where the piece was bound) lies in the torso, upper-arm or forearm
+region, else ``lower`` (so the trouser top over the hips, nearest the torso, counts as ``upper``);
+each face takes the label most of its corners have.
 """
 from __future__ import annotations
 
@@ -26,6 +36,7 @@ from scipy.spatial import cKDTree
 
 from deepcloth.body.base import REGIONS, vertex_normals
 from deepcloth.errors import InputError, StorageError
+from deepcloth.garment import makehuman as _mh
 
 LABELS: tuple[str, ...] = ("skin", "upper", "lower", "skirt", "shoes", "hair")
 """Segmentation classes, shared with ``deepcloth.garment.segment``: skin (and the bare head), upper
@@ -60,6 +71,9 @@ class Outfit:
     hair: bool = True
     looseness: float = 0.015
     """Extra offset (m) that garments gain away from the body, on top of a 6 mm base."""
+    makehuman: str | None = None
+    """A bundled MakeHuman outfit (``deepcloth.garment.makehuman.OUTFITS``) worn instead of the
+    procedural upper/lower/skirt pieces, or None."""
 
 
 OUTFITS: dict[str, Outfit] = {
@@ -72,6 +86,21 @@ OUTFITS: dict[str, Outfit] = {
         Outfit("loose_tshirt_shorts", "tshirt", "shorts", looseness=0.03, hair=False),
     )
 }
+"""The procedural outfits (the default set of :func:`make_scan_set`)."""
+
+MAKEHUMAN_OUTFITS: dict[str, Outfit] = {
+    f"mh_{o}": Outfit(f"mh_{o}", upper=None, lower=None, makehuman=o) for o in _mh.OUTFITS
+}
+"""The bundled MakeHuman outfits as outfits of the virtual scanner (``mh_<outfit>``), with
+procedural shoes and hair."""
+
+
+def outfit_named(name: str) -> Outfit:
+    """The procedural or MakeHuman outfit called ``name``."""
+    found = OUTFITS.get(name) or MAKEHUMAN_OUTFITS.get(name)
+    if found is None:
+        raise InputError(f"Unknown outfit {name!r}; known: {', '.join([*OUTFITS, *MAKEHUMAN_OUTFITS])}.")
+    return found
 
 
 @dataclass(frozen=True)
@@ -253,6 +282,55 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
     return parts
 
 
+_UPPER_REGIONS = (_R["torso"], _R["upper_arm"], _R["forearm"])
+_MH_CACHE: dict[tuple[int, str], tuple[object, list]] = {}
+
+
+def makehuman_pieces(body, outfit: str) -> list[tuple[object, np.ndarray]]:
+    """The pieces of a bundled MakeHuman outfit bound to ``body`` (Anny) and the truth label
+    (index into ``LABELS``) of each piece vertex; bound once per body and outfit, then cached."""
+    key = (id(body), outfit)
+    hit = _MH_CACHE.get(key)
+    if hit is not None and hit[0] is body:
+        return hit[1]
+    default = _mh.anny_default_vertices(body)
+    regions = np.asarray(body.regions)
+    tree = cKDTree(default)
+    pieces = []
+    for g in _mh.load_garments(body, (outfit,)):
+        if g.kind == "upper":
+            lab = np.full(len(g.rest_vertices), LABELS.index("upper"))
+        elif g.kind in ("pants", "shorts"):
+            lab = np.full(len(g.rest_vertices), LABELS.index("lower"))
+        else:  # a jumpsuit: by the body region under each vertex on the default body
+            _, near = tree.query(g.rest_vertices)
+            lab = np.where(np.isin(regions[near], _UPPER_REGIONS), LABELS.index("upper"),
+                           LABELS.index("lower"))
+        pieces.append((g, lab.astype(np.int64)))
+    _MH_CACHE[key] = (body, pieces)
+    return pieces
+
+
+def makehuman_parts(body, outfit: str, posed: np.ndarray) -> list[Part]:
+    """The pieces of a bundled MakeHuman outfit dressed on ``posed`` vertices of ``body`` as
+    labelled parts (a piece with two labels, a jumpsuit, becomes two parts)."""
+    parts = []
+    for g, lab in makehuman_pieces(body, outfit):
+        verts = g.binding.apply(np.asarray(posed, np.float64))
+        piece = g.name.split("/")[-1]
+        face_lab = np.where((lab[g.faces] == LABELS.index("upper")).sum(1) >= 2,
+                            LABELS.index("upper"), LABELS.index("lower"))
+        present = np.unique(face_lab)
+        for k in present:
+            sub = g.faces[face_lab == k]
+            used = np.unique(sub)
+            remap = -np.ones(len(verts), np.int64)
+            remap[used] = np.arange(len(used))
+            name = f"mh_{piece}" if len(present) == 1 else f"mh_{piece}_{LABELS[k]}"
+            parts.append(Part(name, int(k), verts[used], remap[sub]))
+    return parts
+
+
 # ------------------------------------------------------------------------------------------------
 # Scanning
 
@@ -402,7 +480,8 @@ def to_pipeline_frame(parts: list[Part], truth_points: dict[str, np.ndarray] | N
 
 def anny_scene(body, shape: np.ndarray, pose: np.ndarray, outfit: Outfit, seed: int = 0,
                yaw: float = 0.0):
-    """Pose ``body`` (a BodyModel), dress it in ``outfit`` and move it into the pipeline frame.
+    """Pose ``body`` (a BodyModel), dress it in ``outfit`` (procedural, or MakeHuman garments when
+    ``outfit.makehuman`` is set; those need Anny) and move it into the pipeline frame.
 
     Returns (parts, truth) where truth holds the parameters and the truth body vertices and joints
     in the scene frame."""
@@ -410,6 +489,8 @@ def anny_scene(body, shape: np.ndarray, pose: np.ndarray, outfit: Outfit, seed: 
     out = body.forward(pose=pose, shape=shape)
     rest = body.tpose_vertices(shape)
     parts = dress_body(out.vertices, body.faces, body.regions, rest, outfit, rng)
+    if outfit.makehuman:  # artist garments between the body and the procedural shoes and hair
+        parts[1:1] = makehuman_parts(body, outfit.makehuman, out.vertices)
     parts, moved, R, shift = to_pipeline_frame(
         parts, {"body_vertices": out.vertices, "joints": out.joints}, yaw)
     truth = {
@@ -597,12 +678,14 @@ def random_shape(body, rng: np.random.Generator) -> np.ndarray:
 def make_scan_set(body, out: Path, count: int, seed: int = 0, outfits: tuple[str, ...] | None = None,
                   cfg: ScanConfig = ScanConfig(), progress=None) -> list[Path]:
     """Write ``count`` virtual scans of random Anny shapes and poses, cycling through ``outfits``
-    (default: all of ``OUTFITS``), into ``out/scan_XXX/``. Existing complete folders are kept."""
+    (names of ``OUTFITS`` or ``MAKEHUMAN_OUTFITS``; default: all of ``OUTFITS``), into
+    ``out/scan_XXX/``. Existing complete folders are kept."""
     out = Path(out)
     names = list(outfits or OUTFITS)
-    unknown = [n for n in names if n not in OUTFITS]
+    unknown = [n for n in names if n not in OUTFITS and n not in MAKEHUMAN_OUTFITS]
     if unknown:
-        raise InputError(f"Unknown outfit(s) {unknown}; known: {', '.join(OUTFITS)}.")
+        raise InputError(f"Unknown outfit(s) {unknown}; known: "
+                         f"{', '.join([*OUTFITS, *MAKEHUMAN_OUTFITS])}.")
     folders = []
     for i in range(count):
         folder = out / f"scan_{i:03d}"
@@ -612,7 +695,7 @@ def make_scan_set(body, out: Path, count: int, seed: int = 0, outfits: tuple[str
                 progress(1)
             continue
         rng = np.random.default_rng([seed, i])
-        outfit = OUTFITS[names[i % len(names)]]
+        outfit = outfit_named(names[i % len(names)])
         shape = random_shape(body, rng)
         pose = random_pose(body, rng)
         parts, truth = anny_scene(body, shape, pose, outfit, seed=seed * 1000 + i,

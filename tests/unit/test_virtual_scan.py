@@ -116,3 +116,44 @@ def test_make_scan_set_rejects_unknown_outfit(body, tmp_path):
 
     with pytest.raises(InputError, match="Unknown outfit"):
         V.make_scan_set(body, tmp_path, 1, outfits=("bikini",))
+
+
+def test_makehuman_outfit_parts_are_labelled_and_off_the_body(body):
+    rng = np.random.default_rng(5)
+    outfit = V.outfit_named("mh_male_casualsuit01")  # the jumpsuit: split into upper and lower
+    assert outfit.makehuman == "male_casualsuit01" and set(V.MAKEHUMAN_OUTFITS) >= {"mh_male_casualsuit02"}
+    parts, truth = V.anny_scene(body, V.random_shape(body, rng), V.random_pose(body, rng, "out"),
+                                outfit, seed=5, yaw=2.0)
+    assert truth["outfit"] == "mh_male_casualsuit01"
+    names = [p.name for p in parts]
+    assert names == ["body", "mh_jumpsuit_upper", "mh_jumpsuit_lower", "shoes", "hair"]
+    b = parts[0].vertices
+    tree = cKDTree(b)
+    z_body = b[:, 2]
+    for p in parts[1:3]:
+        assert p.label == V.LABELS.index(p.name.rsplit("_", 1)[1])
+        d, near = tree.query(p.vertices)
+        assert 0.004 < np.median(d) < 0.05, p.name  # artist clothes stand off the skin, but follow it
+        assert len(p.faces) > 1000 and p.faces.max() < len(p.vertices)
+    up, low = parts[1].vertices, parts[2].vertices
+    # upper over the chest and arms, lower over the legs (pelvis ~ half the body height)
+    mid = z_body.min() + 0.5 * np.ptp(z_body)
+    assert np.median(up[:, 2]) > mid > np.median(low[:, 2])
+    # a top and trousers: one label each; the ray caster sees both garments
+    parts2, _ = V.anny_scene(body, body.default_shape(), V.random_pose(body, rng, "down"),
+                             V.outfit_named("mh_female_sportsuit01"), seed=1)
+    assert [(p.name, V.LABELS[p.label]) for p in parts2[1:3]] == [("mh_upper", "upper"), ("mh_pants", "lower")]
+    _, _, labels = V.scan_parts(parts2, V.ScanConfig(cameras_per_ring=4, resolution=(60, 100)),
+                                np.random.default_rng(0))
+    seen = np.bincount(labels, minlength=len(V.LABELS)) / len(labels)
+    assert seen[V.LABELS.index("upper")] > 0.1 and seen[V.LABELS.index("lower")] > 0.1
+
+
+def test_cli_help_names_every_outfit():
+    from deepcloth.commands.scans import scans
+
+    import inspect
+
+    help_text = inspect.signature(scans).parameters["outfits"].default.help
+    for name in [*V.OUTFITS, *V.MAKEHUMAN_OUTFITS]:
+        assert name in help_text, name
