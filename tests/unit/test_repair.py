@@ -3,9 +3,7 @@ edges, decimation, point-cloud reconstruction, the report; and the cleanup stage
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,13 +17,9 @@ from deepcloth.scan.io import Scan, read_scan
 from deepcloth.scan.repair import clean, reconstruct_points, repair_mesh, small_components
 from deepcloth.stages import cleanup
 
-_spec = importlib.util.spec_from_file_location(
-    "deepcloth_test_corpus", Path(__file__).resolve().parents[1] / "robustness" / "corpus.py")
-corpus = importlib.util.module_from_spec(_spec)
-sys.modules.setdefault("deepcloth_test_corpus", corpus)
-_spec.loader.exec_module(corpus)
+from tests.robustness import corpus  # noqa: E402
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+from tests.conftest import SHARED_DATA as SHARED  # noqa: E402
 
 
 @pytest.fixture(scope="module")

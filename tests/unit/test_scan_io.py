@@ -2,10 +2,8 @@
 scan.frame (units, up axis on rotated bodies, transform round trip, frame.json)."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import struct
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,13 +14,9 @@ from deepcloth.errors import ConfigError, InputError
 from deepcloth.scan.frame import UP_AXES, Frame, detect_frame, detect_units
 from deepcloth.scan.io import read_scan, write_mesh
 
-_spec = importlib.util.spec_from_file_location(
-    "deepcloth_test_corpus", Path(__file__).resolve().parents[1] / "robustness" / "corpus.py")
-corpus = importlib.util.module_from_spec(_spec)
-sys.modules.setdefault("deepcloth_test_corpus", corpus)
-_spec.loader.exec_module(corpus)
+from tests.robustness import corpus  # noqa: E402
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+from tests.conftest import SHARED_DATA as SHARED  # noqa: E402
 
 
 @pytest.fixture(scope="module")
