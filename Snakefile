@@ -11,6 +11,9 @@
 # `deepcloth run` uses.
 import glob
 import json
+import shlex
+import shutil
+import sys
 from pathlib import Path
 
 from deepcloth.pipeline import config as dc_config
@@ -29,6 +32,8 @@ if Path(SCANS_GLOB).is_dir():
 SCANS = {Path(p).stem: p for p in _paths}
 STAGES = runner.select(None, UNTIL)
 RESOLVED = dc_config.to_plain(runner.resolve_config(None, Path(DC_FILE) if DC_FILE else None, DC_SETS, reuse_saved=False))
+# the deepcloth of this environment: on PATH, else the interpreter running Snakemake
+DEEPCLOTH = config.get("deepcloth") or shutil.which("deepcloth") or f"{shlex.quote(sys.executable)} -m deepcloth.cli"
 CFG_ARGS = " ".join([f"--config {DC_FILE}" if DC_FILE else ""] + [f"--set '{s}'" for s in DC_SETS])
 
 
@@ -64,7 +69,7 @@ rule cleanup:
     conda:
         "workflow/envs/deepcloth.yaml"
     shell:
-        "deepcloth -q stage cleanup --run {params.run} --scan {input.scan} "
+        f"{DEEPCLOTH} -q stage cleanup --run {{params.run}} --scan {{input.scan}} "
         "--no-saved-config {params.cfg} > {log} 2>&1"
 
 
@@ -84,7 +89,7 @@ if "align" in STAGES:
         conda:
             "workflow/envs/deepcloth.yaml"
         shell:
-            "deepcloth -q stage align --run {params.run} --no-saved-config {params.cfg} > {log} 2>&1"
+            f"{DEEPCLOTH} -q stage align --run {{params.run}} --no-saved-config {{params.cfg}} > {{log}} 2>&1"
 
 
 if "segment" in STAGES:
@@ -103,4 +108,4 @@ if "segment" in STAGES:
         conda:
             "workflow/envs/deepcloth.yaml"
         shell:
-            "deepcloth -q stage segment --run {params.run} --no-saved-config {params.cfg} > {log} 2>&1"
+            f"{DEEPCLOTH} -q stage segment --run {{params.run}} --no-saved-config {{params.cfg}} > {{log}} 2>&1"
