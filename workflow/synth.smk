@@ -8,6 +8,12 @@
 # Every output is a record JSON written atomically after its shard, so an interrupted run resumes
 # (snakemake re-runs only missing outputs; the commands themselves also skip finished items).
 
+import shlex
+import shutil
+import sys
+
+# the deepcloth of this environment: on PATH, else the interpreter running Snakemake
+DEEPCLOTH = config.get("deepcloth") or shutil.which("deepcloth") or f"{shlex.quote(sys.executable)} -m deepcloth.cli"
 OUT = config.get("out", "runs/synth")
 N = int(config.get("garments", 20))
 SEQ = int(config.get("sequences_per_garment", 1))
@@ -29,7 +35,7 @@ rule plan:
     output:
         f"{OUT}/plan.json",
     shell:
-        "deepcloth synth init {OUT} " + PLAN_OPTS
+        f"{DEEPCLOTH} synth init {{OUT}} {PLAN_OPTS}"
 
 
 rule garment:
@@ -40,7 +46,7 @@ rule garment:
     log:
         f"{OUT}/logs/garment_{{i}}.log",
     shell:
-        "nice deepcloth synth garments {OUT} --only {wildcards.i} > {log} 2>&1"
+        f"nice {DEEPCLOTH} synth garments {{OUT}} --only {{wildcards.i}} > {{log}} 2>&1"
 
 
 rule sequences:
@@ -51,7 +57,7 @@ rule sequences:
     log:
         f"{OUT}/logs/sequences_{{i}}.log",
     shell:
-        "nice deepcloth synth sequences {OUT} --only {wildcards.i} > {log} 2>&1"
+        f"nice {DEEPCLOTH} synth sequences {{OUT}} --only {{wildcards.i}} > {{log}} 2>&1"
 
 
 rule manifest:
@@ -60,4 +66,4 @@ rule manifest:
     output:
         f"{OUT}/manifest.json",
     shell:
-        "deepcloth synth manifest {OUT}"
+        f"{DEEPCLOTH} synth manifest {{OUT}}"
