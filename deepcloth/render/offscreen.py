@@ -124,3 +124,19 @@ def render_array(meshes, direction, size=480, points=(), background=1.0) -> np.n
         front = z <= depth[iw, iu] + radius * 0.01
         img[iw[front], iu[front]] = np.asarray(color, dtype=np.float64)[:3]
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+class MeshView:
+    """A bare vertices/faces pair for ``render_array`` (no trimesh processing, no copies)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        self.vertices = vertices
+        self.faces = faces
+
+
+def render_rows(rows: Sequence[Sequence[tuple[object, object]]], views: Sequence[str] = ("front", "side", "back"),
+                size: int = 360) -> np.ndarray:
+    """One (rows × views) picture: each row a list of (mesh, colour) rendered together from every
+    view (colours as in ``render_views``); returns an RGB uint8 array."""
+    return np.concatenate([np.concatenate([render_array(row, VIEWS[v], size) for v in views], axis=1)
+                           for row in rows], axis=0)

@@ -14,7 +14,8 @@ from deepcloth.body.fit import FitConfig, fit_body, residuals
 from deepcloth.errors import StorageError
 from deepcloth.pipeline.stage import Context
 from deepcloth.scan import io
-from deepcloth.scan.virtual import dense_layer, splat_views, write_png
+from deepcloth.render.offscreen import MeshView, render_rows
+from deepcloth.scan.virtual import write_png
 
 NAME = "align"
 VERSION = 1
@@ -64,11 +65,9 @@ def preview(scan_v, scan_f, body_v, body_f, res) -> np.ndarray:
     t = np.clip(res / 0.03, -1, 1)[:, None]
     colour = np.where(t >= 0, (1 - t) * np.ones(3) + t * np.array([0.85, 0.1, 0.1]),
                       (1 + t) * np.ones(3) - t * np.array([0.1, 0.2, 0.9]))
-    top = splat_views([dense_layer(scan_v, scan_f, colour)])
-    grey = np.tile([[0.6, 0.65, 0.75]], (len(scan_v), 1))
-    skin = np.tile([[0.93, 0.62, 0.5]], (len(body_v), 1))
-    bottom = splat_views([dense_layer(scan_v, scan_f, grey), dense_layer(body_v, body_f, skin, seed=1)])
-    return np.concatenate([top, bottom], axis=0)
+    scan = MeshView(scan_v, scan_f)
+    return render_rows([[(scan, colour)],
+                        [(scan, (0.6, 0.65, 0.75)), (MeshView(body_v, body_f), (0.93, 0.62, 0.5))]])
 
 
 def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[str, float | str]:

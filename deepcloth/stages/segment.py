@@ -17,7 +17,8 @@ from deepcloth.errors import InputError, StorageError
 from deepcloth.garment.segment import SegmentConfig, garment_meshes, segment_scan
 from deepcloth.pipeline.stage import Context
 from deepcloth.scan import io
-from deepcloth.scan.virtual import LABEL_COLOURS, LABELS, dense_layer, splat_views, write_png
+from deepcloth.render.offscreen import MeshView, render_rows
+from deepcloth.scan.virtual import LABEL_COLOURS, LABELS, write_png
 
 NAME = "segment"
 VERSION = 1
@@ -40,7 +41,8 @@ def segment_config(cfg: Config) -> SegmentConfig:
 
 
 def preview(v: np.ndarray, f: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    return splat_views([dense_layer(v, f, LABEL_COLOURS[labels])])
+    """The scan, each vertex in the colour of its label, from the front, side and back."""
+    return render_rows([[(MeshView(v, f), LABEL_COLOURS[labels])]])
 
 
 def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[str, float | str]:
