@@ -598,44 +598,6 @@ def read_virtual_scan(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray,
             np.load(folder / "labels.npy", allow_pickle=False), truth)
 
 
-def splat_views(layers: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]], size: int = 360,
-                views: tuple[float, ...] = (0.0, 90.0, 180.0)) -> np.ndarray:
-    """An RGB picture (H, W*len(views), 3) uint8 of coloured point sets seen orthographically from
-    the side at each yaw in ``views`` (degrees, 0 = looking along +Y at the front of a body facing
-    -Y). ``layers``: (points (N, 3), colours (N, 3) in [0, 1], normals (N, 3) or None); later layers
-    are drawn over earlier ones at equal depth. Points are splatted into a z-buffer (no GPU, no
-    display needed)."""
-    allp = np.concatenate([p for p, _, _ in layers])
-    lo, hi = allp.min(0), allp.max(0)
-    centre = 0.5 * (lo + hi)
-    extent = float(max(hi[2] - lo[2], np.linalg.norm(hi[:2] - lo[:2]))) * 1.05 + 1e-6
-    px = size / extent
-    tiles = []
-    for yaw in views:
-        a = np.radians(yaw)
-        right = np.array([np.cos(a), np.sin(a), 0.0])
-        view = np.array([-np.sin(a), np.cos(a), 0.0])  # direction the camera looks along
-        img = np.full((size, size, 3), 255, np.uint8)
-        zbuf = np.full((size, size), np.inf)
-        for layer, (p, c, n) in enumerate(layers):
-            q = p - centre
-            u = np.clip(((q @ right) * px + size / 2).astype(int), 0, size - 1)
-            v = np.clip((size / 2 - q[:, 2] * px).astype(int), 0, size - 1)
-            d = q @ view - 1e-3 * layer
-            shade = np.ones(len(p)) if n is None else 0.45 + 0.55 * np.abs(n @ view)
-            col = np.clip(c * shade[:, None], 0, 1)
-            order = np.argsort(-d)  # far first, near last wins
-            for du in (0, 1):
-                for dv in (0, 1):
-                    uu, vv = np.clip(u[order] + du, 0, size - 1), np.clip(v[order] + dv, 0, size - 1)
-                    dd = d[order]
-                    closer = dd <= zbuf[vv, uu] + 0.01
-                    img[vv[closer], uu[closer]] = (col[order][closer] * 255).astype(np.uint8)
-                    np.minimum.at(zbuf, (vv, uu), dd)
-        tiles.append(img)
-    return np.concatenate(tiles, axis=1)
-
-
 LABEL_COLOURS = np.array([[0.93, 0.75, 0.62], [0.20, 0.40, 0.90], [0.20, 0.65, 0.30],
                           [0.85, 0.25, 0.60], [0.25, 0.25, 0.25], [0.55, 0.35, 0.10]])
 """RGB in [0, 1] of each of ``LABELS`` in previews."""
@@ -705,26 +667,3 @@ def make_scan_set(body, out: Path, count: int, seed: int = 0, outfits: tuple[str
         if progress is not None:
             progress(1)
     return folders
-
-
-def dense_layer(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray, n: int = 250_000,
-                seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A (points, colours, normals) layer for :func:`splat_views` sampled uniformly over a mesh's
-    surface (so a coarse mesh draws as a surface, not as dots); each sample takes the colour of the
-    nearest corner of its triangle and the triangle's normal."""
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
-    tri = v[f]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area = 0.5 * np.linalg.norm(fn, axis=1)
-    if len(f) == 0 or area.sum() <= 0:
-        return v, np.asarray(colours, np.float64), vertex_normals(v, f) if len(f) else None
-    rng = np.random.default_rng(seed)
-    idx = rng.choice(len(f), size=n, p=area / area.sum())
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)
-    bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
-    pts = np.einsum("nk,nkd->nd", bary, tri[idx])
-    corner = f[idx, np.argmax(bary, 1)]
-    nrm = fn[idx] / np.maximum(np.linalg.norm(fn[idx], axis=1, keepdims=True), 1e-12)
-    return pts, np.asarray(colours, np.float64)[corner], nrm

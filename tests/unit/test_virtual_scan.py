@@ -95,14 +95,6 @@ def _surface_distance(parts, points):
     return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
 
 
-def test_splat_views_draws_the_scene(scene):
-    parts, _ = scene
-    img = V.splat_views([(p.vertices, V.LABEL_COLOURS[np.full(len(p.vertices), p.label)], None) for p in parts],
-                        size=120)
-    assert img.shape == (120, 360, 3) and img.dtype == np.uint8
-    assert (img < 250).any(axis=2).mean() > 0.05  # something drawn
-
-
 def test_composite_scene(shared_data):
     obj = shared_data / "composites" / "mh_female_sportsuit01.obj"
     parts, truth = V.composite_scene(obj, obj.with_name("mh_female_sportsuit01_labels.txt"))
