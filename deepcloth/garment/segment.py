@@ -6,6 +6,9 @@ Per scan vertex: skin, upper garment, lower garment (pants, shorts), skirt or dr
 - the signed distance to the body (clothes stand off the skin, skin does not), and the median
   distance of the vertex's *ring* (the scan points whose nearest body points lie in the same 2.5 cm
   slice of the same limb: a garment goes all the way round, the fit's local errors do not);
+- the roughness of the surface against the body: the spread of the body distance over a
+  vertex's two-ring (median over its ring), which is larger on folded cloth than on skin, also
+  where the fit sits a few millimetres inside or outside the skin;
 - the body region of the nearest body point (``REGIONS``) and where on the body it is (its T-pose
   height between the pelvis and the spine joint places a waist band);
 - a hem prior along each limb: a garment runs from the trunk to one hem, found as the change point
@@ -44,6 +47,11 @@ class SegmentConfig:
 
     cloth_threshold_mm: float = 2.5
     """Distance off the fitted body at which a point is as likely cloth as skin."""
+    roughness_weight: float = 2.0
+    """Weight (m of evidence per m) of the local spread of the body distance, less ``roughness_mm``
+    (cloth wrinkles, skin follows the body): it separates tight cloth from skin the fit misses."""
+    roughness_mm: float = 0.9
+    """Spread of the body distance over a two-ring at which the roughness cue is neutral."""
     cloth_ramp_mm: float = 1.0
     """Width of the logistic ramp from skin to cloth around that threshold."""
     smoothness: float = 1.5
@@ -245,6 +253,18 @@ def _group_median(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
     return out
 
 
+def _ring_spread(d: np.ndarray, edges: np.ndarray, n: int) -> np.ndarray:
+    """Standard deviation of ``d`` over each vertex's two-ring on the mesh graph."""
+    a = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    a = (a + a.T + sparse.identity(n)).tocsr()
+    a2 = a @ a
+    a2.data[:] = 1.0
+    deg = np.asarray(a2.sum(1)).ravel()
+    m1 = a2 @ d / deg
+    m2 = a2 @ (d * d) / deg
+    return np.sqrt(np.maximum(m2 - m1 * m1, 0.0))
+
+
 def _sigmoid(x):
     return 1.0 / (1.0 + np.exp(-np.clip(x, -40, 40)))
 
@@ -293,6 +313,14 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     ring = _ring_ids(rest[vid], region)
     ring_med = _group_median(np.clip(d, -0.02, 0.08), ring)
     evidence = 0.5 * np.clip(d, -0.02, 0.08) + 0.5 * ring_med
+    edges = mesh_edges(f, len(v))
+    if cfg.roughness_weight > 0:
+        # skin runs parallel to the fitted body even where the fit is off it; cloth folds and
+        # wrinkles: the spread of the body distance over a vertex's two-ring
+        rough = _ring_spread(d, edges, len(v))
+        rough = _group_median(rough, ring)
+        evidence = evidence + cfg.roughness_weight * np.clip(
+            rough - cfg.roughness_mm / 1000, -0.002, 0.002)
     mid = floor + cfg.cloth_threshold_mm / 1000
     width = cfg.cloth_ramp_mm / 1000
     # garments run continuously along a limb from the trunk to a hem: find the hem of the legs
@@ -345,7 +373,6 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     U[neck_low, UPPER] = c_cloth[neck_low] + 0.5  # collars
     U[neck_low, HAIR] += 1.0
 
-    edges = mesh_edges(f, len(v))
     dd = np.abs(d[edges[:, 0]] - d[edges[:, 1]])
     crease = 1.0 - np.einsum("ij,ij->i", sn[edges[:, 0]], sn[edges[:, 1]])
     w = cfg.smoothness / (1.0 + (dd / (cfg.hem_step_mm / 1000)) ** 2) * np.exp(-crease / 0.3)

@@ -104,3 +104,21 @@ def test_refuses_a_scan_far_from_the_body(body):
     v, f, _, body_v, shape = shell_scene(body)
     with pytest.raises(InputError, match="not the person"):
         segment_scan(v, f, body_v + np.array([0.5, 0.0, 0.0]), body, shape)
+
+
+def test_ring_spread_is_zero_on_a_smooth_offset_and_grows_with_wrinkles():
+    from deepcloth.garment.segment import _ring_spread
+
+    # a 20 x 20 grid of vertices, two triangles per cell
+    n = 20
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d4 = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([b, d4, c], 1)])
+    edges = mesh_edges(faces, n * n)
+    offset = np.full(n * n, 0.004)  # skin 4 mm off a badly fitted body: smooth
+    assert np.allclose(_ring_spread(offset, edges, n * n), 0.0, atol=1e-9)
+    xs = np.tile(np.arange(n), n)
+    wrinkled = 0.004 + 0.002 * np.sin(xs * 1.5)  # cloth folds of 2 mm amplitude
+    spread = _ring_spread(wrinkled, edges, n * n)
+    inner = (xs > 2) & (xs < n - 3)
+    assert np.all(spread[inner] > 0.0008)
