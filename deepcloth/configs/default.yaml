@@ -74,6 +74,11 @@ align:
 segment:
   # Distance off the fitted body at which a point is as likely cloth as skin.
   cloth_threshold_mm: 2.5
+  # Weight (m of evidence per m) of the local spread of the body distance, less ``roughness_mm``
+  # (cloth wrinkles, skin follows the body): it separates tight cloth from skin the fit misses.
+  roughness_weight: 2.0
+  # Spread of the body distance over a two-ring at which the roughness cue is neutral.
+  roughness_mm: 0.9
   # Width of the logistic ramp from skin to cloth around that threshold.
   cloth_ramp_mm: 1.0
   # Potts weight of the MRF (per edge, before the hem/crease attenuation).
