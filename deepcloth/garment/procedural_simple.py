@@ -13,6 +13,18 @@ from deepcloth.body.base import REGIONS, BodyOutput, vertex_normals
 from deepcloth.errors import ConfigError
 
 
+
+def tube_faces(rings: int, segments: int, flip: bool = False) -> np.ndarray:
+    """Triangles of a (rings + 1) × segments grid of vertices closed around its second axis
+    (ring-major order); ``flip`` reverses the winding."""
+    i, j = np.meshgrid(np.arange(rings), np.arange(segments), indexing="ij")
+    a = i * segments + j
+    b = i * segments + (j + 1) % segments
+    c = (i + 1) * segments + (j + 1) % segments
+    d = (i + 1) * segments + j
+    tri = np.stack([np.stack([a, b, c], -1), np.stack([a, c, d], -1)], axis=2).reshape(-1, 3)
+    return tri[:, ::-1].copy() if flip else tri
+
 def _rodrigues(aa: np.ndarray) -> np.ndarray:
     aa = np.asarray(aa, dtype=np.float64)
     th = np.linalg.norm(aa)
@@ -107,13 +119,7 @@ def cylinder_shell(radius: float, z0: float, z1: float, segments: int = 192, rin
     z = np.linspace(z0, z1, rings + 1)
     zz, tt = np.meshgrid(z, th, indexing="ij")
     v = np.stack([radius * np.cos(tt), radius * np.sin(tt), zz], -1).reshape(-1, 3)
-    f = []
-    for i in range(rings):
-        for j in range(segments):
-            a, b = i * segments + j, i * segments + (j + 1) % segments
-            c, d = (i + 1) * segments + (j + 1) % segments, (i + 1) * segments + j
-            f += [(a, b, c), (a, c, d)]
-    return trimesh.Trimesh(v, np.asarray(f), process=False)
+    return trimesh.Trimesh(v, tube_faces(rings, segments), process=False)
 
 
 def _largest_component(mesh):
@@ -197,10 +203,4 @@ def skirt_cone(body, shape=None, top: float = 0.05, length: float = 0.55, flare:
         base = np.maximum(base, r - flare * (top - zi) / length)
         out[i] = np.stack([r * np.cos(th), r * np.sin(th), np.full(segments, zi)], -1)
     vv = out.reshape(-1, 3)
-    f = []
-    for i in range(rings):
-        for j in range(segments):
-            a, b = i * segments + j, i * segments + (j + 1) % segments
-            c, d = (i + 1) * segments + (j + 1) % segments, (i + 1) * segments + j
-            f += [(a, d, c), (a, c, b)]
-    return trimesh.Trimesh(vv, np.asarray(f), process=False)
+    return trimesh.Trimesh(vv, tube_faces(rings, segments, flip=True), process=False)
