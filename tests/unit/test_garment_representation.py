@@ -20,7 +20,7 @@ from deepcloth.garment import (
 from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout, rasterize_atlas, texel_uv
 from deepcloth.garment.mesh_from_map import boundary_edge_count
 from deepcloth.garment.metrics import roundtrip_error, seam_tears
-from deepcloth.garment.procedural_simple import CylinderBody, _rodrigues, cylinder_shell
+from deepcloth.garment.procedural_simple import CylinderBody, _rodrigues, cylinder_shell, tube_faces
 
 
 @pytest.fixture(scope="module")
@@ -230,12 +230,8 @@ def test_cylinder_layout_skirt_position_roundtrip(body):
     zz, tt = np.meshgrid(z, th, indexing="ij")
     r = 0.2 + 0.2 * (0.05 - zz)
     v = np.stack([r * np.cos(tt), r * np.sin(tt), zz], -1).reshape(-1, 3)
-    f = []
-    for i in range(29):
-        for j in range(128):
-            a, b = i * 128 + j, i * 128 + (j + 1) % 128
-            f += [(a, b + 128, a + 128), (a, b, b + 128)]
-    skirt = trimesh.Trimesh(v, np.asarray(f), process=False)
+    f = tube_faces(29, 128)
+    skirt = trimesh.Trimesh(v, f, process=False)
     maps = encode_tpose(skirt, body, kind=GarmentType.SKIRT, resolution=128)
     assert maps.layout == "cylinder" and maps.tpose.shape == (128, 128, 3)
     lay = CylinderLayout(y0=maps.y0, drop_max=maps.drop_max)
@@ -296,12 +292,8 @@ def test_dress_on_the_cylinder_reaches_above_the_waist(body):
     zz, tt = np.meshgrid(z, th, indexing="ij")
     r = 0.18 + 0.15 * np.clip(-zz, 0, None)
     v = np.stack([r * np.cos(tt), r * np.sin(tt), zz], -1).reshape(-1, 3)
-    f = []
-    for i in range(39):
-        for j in range(96):
-            a, b = i * 96 + j, i * 96 + (j + 1) % 96
-            f += [(a, b + 96, a + 96), (a, b, b + 96)]
-    dress = trimesh.Trimesh(v, np.asarray(f), process=False)
+    f = tube_faces(39, 96)
+    dress = trimesh.Trimesh(v, f, process=False)
     maps = encode_tpose(dress, body, kind=GarmentType.DRESS, resolution=128)
     assert maps.layout == "cylinder" and maps.y0 == GarmentType.DRESS.y0
     rec = decode(maps, body)
