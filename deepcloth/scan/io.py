@@ -1311,15 +1311,19 @@ def _colmap_cameras_bin(data: bytes, path: Path) -> dict[int, int]:
         cid, model, w, h = r.take("<IiQQ")
         if model not in counts:
             raise InputError(f"Scan {path} has camera {cid} with the unknown model id {model}.")
-        if not (0 < w < 1 << 20 and 0 < h < 1 << 20):
-            raise InputError(f"Scan {path} has camera {cid} with the bad size {w}x{h}.")
-        params = r.take(f"<{counts[model]}d")
-        if not np.isfinite(params).all():
-            raise InputError(f"Scan {path} has camera {cid} with non-finite parameters.")
-        if cid in cams:
-            raise InputError(f"Scan {path} lists camera {cid} twice.")
-        cams[cid] = model
+        _add_camera(cams, cid, model, w, h, r.take(f"<{counts[model]}d"), path)
     return cams
+
+
+def _add_camera(cams: dict[int, int], cid: int, model: int, w: int, h: int, params, path: Path) -> None:
+    """The checks every COLMAP camera entry passes (binary or text), then record it."""
+    if not (0 < w < 1 << 20 and 0 < h < 1 << 20):
+        raise InputError(f"Scan {path} has camera {cid} with the bad size {w}x{h}.")
+    if not np.isfinite(params).all():
+        raise InputError(f"Scan {path} has camera {cid} with non-finite parameters.")
+    if cid in cams:
+        raise InputError(f"Scan {path} lists camera {cid} twice.")
+    cams[cid] = model
 
 
 def _colmap_images_bin(data: bytes, path: Path) -> tuple[dict[int, tuple[int, int]], set[int]]:
@@ -1394,11 +1398,7 @@ def _colmap_cameras_txt(data: bytes, path: Path) -> dict[int, int]:
             raise InputError(f"Scan {path} has a malformed camera line.") from None
         if model not in counts or len(params) != counts[model]:
             raise InputError(f"Scan {path} has camera {cid} with an unknown model or wrong parameter count.")
-        if not (0 < w < 1 << 20 and 0 < h < 1 << 20) or not np.isfinite(params).all():
-            raise InputError(f"Scan {path} has camera {cid} with a bad size or non-finite parameters.")
-        if cid in cams:
-            raise InputError(f"Scan {path} lists camera {cid} twice.")
-        cams[cid] = model
+        _add_camera(cams, cid, model, w, h, params, path)
     return cams
 
 
