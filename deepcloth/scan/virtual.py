@@ -66,7 +66,10 @@ class Outfit:
     lower: str | None = "pants"
     """'pants', 'shorts' or None."""
     skirt: str | None = None
-    """'skirt', 'dress' (a sleeveless top and a skirt, both labelled skirt) or None."""
+    """'skirt' (worn with ``upper``), 'dress' (one garment, a sleeveless bodice flowing into a
+    skirt, labelled skirt) or None."""
+    tucked: bool = False
+    """A top worn with a skirt is tucked in under the skirt's waistband (else it hangs over it)."""
     shoes: bool = True
     hair: bool = True
     looseness: float = 0.015
@@ -202,15 +205,15 @@ def _offset_part(name, label, mask, posed, normals, faces, offset) -> Part:
     return Part(name, label, verts, remap[sub])
 
 
-def _skirt_hull(posed: np.ndarray, regions: np.ndarray, top_z: float, bottom_z: float,
-                margin: float, flare: float, n_theta: int = 48, n_z: int = 24) -> Part:
-    """A closed-around, open-ended tube enclosing hips and legs between two heights (a skirt)."""
+def _hull_grid(posed: np.ndarray, regions: np.ndarray, top_z: float, bottom_z: float,
+               margin: float, flare: float, n_theta: int = 48, n_z: int = 24):
+    """Radii of a closed-around, open-ended A-line tube enclosing hips and legs between two
+    heights (a skirt): (centre (2,), heights (n_z,), radii (n_z, n_theta))."""
     legs = np.isin(regions, [_R["torso"], _R["thigh"], _R["shin"]])
     pts = posed[legs]
     band = (pts[:, 2] < top_z + 0.03) & (pts[:, 2] > bottom_z - 0.05)
     pts = pts[band]
     centre = np.median(pts[:, :2], axis=0)
-    theta = np.linspace(0, 2 * np.pi, n_theta, endpoint=False)
     zs = np.linspace(top_z, bottom_z, n_z)
     ang = np.arctan2(pts[:, 1] - centre[1], pts[:, 0] - centre[0]) % (2 * np.pi)
     rad = np.linalg.norm(pts[:, :2] - centre, axis=1)
@@ -224,6 +227,36 @@ def _skirt_hull(posed: np.ndarray, regions: np.ndarray, top_z: float, bottom_z: 
     r = np.maximum.accumulate(r, axis=0)  # A-line: never narrower lower down
     r = (r + np.roll(r, 1, 1) + np.roll(r, -1, 1)) / 3.0
     r += margin + flare * np.linspace(0, 1, n_z)[:, None] ** 1.5
+    return centre, zs, r
+
+
+def _hull_radius(centre: np.ndarray, zs: np.ndarray, r: np.ndarray, points: np.ndarray):
+    """The tube's radius at each point's height (clamped to the tube's span) and angle about its
+    axis, and the point's own distance from the axis."""
+    n_z, n_theta = r.shape
+    rel = points[:, :2] - centre
+    ang = np.arctan2(rel[:, 1], rel[:, 0]) % (2 * np.pi) / (2 * np.pi) * n_theta
+    zi = np.clip((zs[0] - points[:, 2]) / max(zs[0] - zs[-1], 1e-9) * (n_z - 1), 0, n_z - 1)
+    i0 = np.minimum(np.floor(zi).astype(int), n_z - 2)
+    s0 = np.floor(ang).astype(int) % n_theta
+    s1 = (s0 + 1) % n_theta
+    ti, ts = zi - i0, ang - np.floor(ang)
+    rr = ((1 - ti) * ((1 - ts) * r[i0, s0] + ts * r[i0, s1])
+          + ti * ((1 - ts) * r[i0 + 1, s0] + ts * r[i0 + 1, s1]))
+    return rr, np.linalg.norm(rel, axis=1)
+
+
+def _set_radius(points: np.ndarray, centre: np.ndarray, rad: np.ndarray, new_rad: np.ndarray):
+    """Move points horizontally from the tube's axis to the distances ``new_rad``."""
+    rel = points[:, :2] - centre
+    out = points.copy()
+    out[:, :2] = centre + rel * (new_rad / np.maximum(rad, 1e-9))[:, None]
+    return out
+
+
+def _hull_part(name: str, centre: np.ndarray, zs: np.ndarray, r: np.ndarray) -> Part:
+    n_z, n_theta = r.shape
+    theta = np.linspace(0, 2 * np.pi, n_theta, endpoint=False)
     x = centre[0] + r * np.cos(theta)[None]
     y = centre[1] + r * np.sin(theta)[None]
     verts = np.stack([x, y, np.repeat(zs[:, None], n_theta, 1)], -1).reshape(-1, 3)
@@ -233,13 +266,26 @@ def _skirt_hull(posed: np.ndarray, regions: np.ndarray, top_z: float, bottom_z: 
             a, b = i * n_theta + s, i * n_theta + (s + 1) % n_theta
             c, d = a + n_theta, b + n_theta
             faces += [(a, c, b), (b, c, d)]
-    return Part("skirt", LABELS.index("skirt"), verts, np.asarray(faces, dtype=np.int64))
+    return Part(name, LABELS.index("skirt"), verts, np.asarray(faces, dtype=np.int64))
+
+
+def _skirt_hull(posed: np.ndarray, regions: np.ndarray, top_z: float, bottom_z: float,
+                margin: float, flare: float, n_theta: int = 48, n_z: int = 24) -> Part:
+    """A closed-around, open-ended tube enclosing hips and legs between two heights (a skirt)."""
+    return _hull_part("skirt", *_hull_grid(posed, regions, top_z, bottom_z, margin, flare,
+                                           n_theta, n_z))
 
 
 def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: np.ndarray,
                outfit: Outfit, rng: np.random.Generator) -> list[Part]:
     """The body and its garments as labelled parts. ``posed``/``rest``: (V, 3) posed and rest-pose
-    vertices of the same body; ``regions``: (V,) index into ``REGIONS``."""
+    vertices of the same body; ``regions``: (V,) index into ``REGIONS``.
+
+    Skirts and dresses: a dress is one garment, its fitted bodice flowing into the A-line skirt at
+    the waist without a hem there (the bodice's lowest 8 cm are drawn onto the skirt's top ring); a
+    top worn with a skirt is a separate garment that hangs over the skirt's waistband, its hem a
+    free edge 4-10 cm below the waist standing 8-14 mm off the skirt, or (``Outfit.tucked``) is
+    tucked in under the waistband, which then stands 5 mm off the top."""
     posed = np.asarray(posed, np.float64)
     normals = vertex_normals(posed, faces)
     masks = _selections(rest, regions)
@@ -248,27 +294,71 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
     parts = [Part("body", LABELS.index("skin"), posed, np.asarray(faces, np.int64))]
     waist_rest = masks["_waist"][0]
     hem = np.clip((waist_rest + 0.25 - rest[:, 2]) / 0.25, 0, 1)  # looser towards a top's hem
-
-    if outfit.upper:
-        off = base + outfit.looseness * (0.6 * field_ + 0.8 * hem) + 0.004
-        parts.append(_offset_part(outfit.upper, LABELS.index("upper"), masks[outfit.upper],
-                                  posed, normals, faces, off))
-    if outfit.lower:
-        off = base + outfit.looseness * 0.6 * field_
-        parts.append(_offset_part(outfit.lower, LABELS.index("lower"), masks[outfit.lower],
-                                  posed, normals, faces, off))
+    torso = regions == _R["torso"]
+    hull = None
     if outfit.skirt:
-        lab = LABELS.index("skirt")
-        if outfit.skirt == "dress":
-            off = base + outfit.looseness * (0.6 * field_ + 0.8 * hem)
-            parts.append(_offset_part("dress_top", lab, masks["tank"], posed, normals, faces, off))
-        waist_idx = np.flatnonzero((regions == _R["torso"]) & (np.abs(rest[:, 2] - waist_rest) < 0.015))
+        waist_idx = np.flatnonzero(torso & (np.abs(rest[:, 2] - waist_rest) < 0.015))
         top_z = float(posed[waist_idx, 2].mean()) if len(waist_idx) else float(posed[:, 2].mean())
         knee = np.flatnonzero(regions == _R["shin"])
         knee_z = float(posed[knee, 2].max()) if len(knee) else top_z - 0.5
         length = rng.uniform(0.75, 1.05) * (top_z - knee_z)
-        parts.append(_skirt_hull(posed, regions, top_z, top_z - length, margin=base + 0.004,
-                                 flare=rng.uniform(0.02, 0.08)))
+        hull = _hull_grid(posed, regions, top_z, top_z - length, margin=base + 0.004,
+                          flare=rng.uniform(0.02, 0.08))
+
+    if outfit.upper:
+        off = base + outfit.looseness * (0.6 * field_ + 0.8 * hem) + 0.004
+        mask = masks[outfit.upper]
+        if hull is not None:
+            # worn with a skirt: the top reaches 4-10 cm below the waist
+            drop = rng.uniform(0.04, 0.10)
+            mask = mask | (torso & (rest[:, 2] >= waist_rest - drop) & (rest[:, 2] < waist_rest))
+        top = _offset_part(outfit.upper, LABELS.index("upper"), mask, posed, normals, faces, off)
+        if hull is not None:
+            centre, zs, r = hull
+            rr, rad = _hull_radius(centre, zs, r, top.vertices)
+            if outfit.tucked:  # inside the skirt below its waistband, which stands 5 mm off it
+                inside = top.vertices[:, 2] < zs[0]
+                top.vertices = _set_radius(top.vertices, centre, rad,
+                                           np.where(inside, np.minimum(rad, rr - 0.004), rad))
+                rt, radt = _hull_radius(centre, zs, r, top.vertices[inside])
+                n_z, n_theta = r.shape
+                s = np.floor(np.arctan2(*(top.vertices[inside, :2] - centre).T[::-1]) % (2 * np.pi)
+                             / (2 * np.pi) * n_theta).astype(int) % n_theta
+                need = np.zeros(n_theta)
+                np.maximum.at(need, s, radt + 0.005)
+                need = np.maximum(need, np.roll(need, 1))
+                need = np.maximum(need, np.roll(need, -1))
+                band = (zs[0] - zs) < 0.06
+                r = r.copy()
+                r[band] = np.maximum(r[band], need[None])
+                hull = (centre, zs, np.maximum.accumulate(r, axis=0))
+            else:  # over the waistband: 8-14 mm outside the skirt, blending in 5 cm above it
+                gap = rng.uniform(0.008, 0.014)
+                w = np.clip(1 - (top.vertices[:, 2] - zs[0]) / 0.05, 0, 1)
+                top.vertices = _set_radius(top.vertices, centre, rad,
+                                           rad + w * np.maximum(rr + gap - rad, 0))
+        parts.append(top)
+    if outfit.lower:
+        off = base + outfit.looseness * 0.6 * field_
+        parts.append(_offset_part(outfit.lower, LABELS.index("lower"), masks[outfit.lower],
+                                  posed, normals, faces, off))
+    if hull is not None:
+        centre, zs, r = hull
+        if outfit.skirt == "dress":
+            # one garment: a bodice fitted at the waist (10 mm off the body there, looser above)
+            # whose lowest 8 cm are drawn onto the skirt's top ring, so it flows into the skirt
+            off = base + 0.004 + outfit.looseness * 0.6 * field_ * (1 - hem)
+            mask = masks["tank"] | (torso & (rest[:, 2] >= waist_rest - 0.03))
+            mask &= ~(torso & (rest[:, 2] > rest[torso, 2].max() - 0.07 * np.ptp(rest[torso, 2])))
+            bodice = _offset_part("dress_bodice", LABELS.index("skirt"), mask, posed, normals,
+                                  faces, off)
+            rr, rad = _hull_radius(centre, zs, r, bodice.vertices)
+            w = np.clip(1 - (bodice.vertices[:, 2] - zs[0]) / 0.08, 0, 1) ** 2
+            bodice.vertices = _set_radius(bodice.vertices, centre, rad, rad + w * (rr - rad))
+            parts.append(bodice)
+            parts.append(_hull_part("dress_skirt", centre, zs, r))
+        else:
+            parts.append(_hull_part("skirt", centre, zs, r))
     if outfit.shoes:
         off = np.full(len(posed), 0.008)
         sole = masks["shoes"] & (normals[:, 2] < -0.5)

@@ -149,3 +149,64 @@ def test_cli_help_names_every_outfit():
     help_text = inspect.signature(scans).parameters["outfits"].default.help
     for name in [*V.OUTFITS, *V.MAKEHUMAN_OUTFITS]:
         assert name in help_text, name
+
+
+def _skirt_scene(body, outfit, seed=0):
+    rng = np.random.default_rng(seed)
+    return V.anny_scene(body, V.random_shape(body, rng), V.random_pose(body, rng, "down"), outfit,
+                        seed=seed)[0]
+
+
+def _radius(points, centre):
+    return np.linalg.norm(points[:, :2] - centre, axis=1)
+
+
+def test_dress_is_one_garment_without_a_hem_at_the_waist(body):
+    parts = _skirt_scene(body, V.OUTFITS["dress"])
+    named = {p.name: p for p in parts}
+    assert {"dress_bodice", "dress_skirt"} <= set(named) and "upper" not in [V.LABELS[p.label] for p in parts]
+    bodice, skirt = named["dress_bodice"], named["dress_skirt"]
+    assert bodice.label == skirt.label == V.LABELS.index("skirt")
+    top_z = skirt.vertices[:, 2].max()
+    ring = skirt.vertices[np.abs(skirt.vertices[:, 2] - top_z) < 1e-9]
+    centre = ring[:, :2].mean(0)
+    # the bodice reaches the skirt's top ring on the same radius all round: no step, no gap
+    near = np.abs(bodice.vertices[:, 2] - top_z) < 0.01
+    assert near.sum() > 20
+    d, _ = cKDTree(ring).query(bodice.vertices[near])
+    assert np.percentile(d, 90) < 0.02
+    _, i = cKDTree(ring[:, :2]).query(bodice.vertices[near, :2])
+    step = _radius(bodice.vertices[near], centre) - _radius(ring[i], centre)
+    assert np.abs(np.median(step)) < 0.002
+
+
+def test_top_over_a_skirt_hangs_over_its_waistband(body):
+    parts = _skirt_scene(body, V.OUTFITS["tank_skirt"])
+    named = {p.name: p for p in parts}
+    top, skirt = named["tank"], named["skirt"]
+    assert top.label == V.LABELS.index("upper") and skirt.label == V.LABELS.index("skirt")
+    top_z = skirt.vertices[:, 2].max()
+    over = top.vertices[top.vertices[:, 2] < top_z - 0.005]
+    assert len(over) > 30  # the top reaches below the skirt's waistband
+    assert top_z - top.vertices[:, 2].min() > 0.03
+    import trimesh
+
+    m = trimesh.Trimesh(skirt.vertices, skirt.faces, process=False)
+    _, dist, _ = trimesh.proximity.closest_point(m, over)
+    assert np.percentile(dist, 10) > 0.005  # its hem a free edge standing off the skirt
+    # tucked in: below the waistband the top lies inside the skirt, which stands off it
+    from dataclasses import replace
+
+    tucked = {p.name: p for p in _skirt_scene(body, replace(V.OUTFITS["tank_skirt"], tucked=True))}
+    top, skirt = tucked["tank"], tucked["skirt"]
+    top_z = skirt.vertices[:, 2].max()
+    under = top.vertices[top.vertices[:, 2] < top_z - 0.005]
+    assert len(under) > 30
+    centre = skirt.vertices[:, :2].mean(0)
+
+    def cyl(p):  # height and direction about the skirt's axis
+        a = np.arctan2(p[:, 1] - centre[1], p[:, 0] - centre[0])
+        return np.stack([p[:, 2], 0.3 * np.cos(a), 0.3 * np.sin(a)], 1)
+
+    _, i = cKDTree(cyl(skirt.vertices)).query(cyl(under))
+    assert np.all(_radius(under, centre) < _radius(skirt.vertices[i], centre) + 0.002)
