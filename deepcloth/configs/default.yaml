@@ -95,6 +95,12 @@ segment:
   chain_weight: 1.0
   # Bin size (m) of the hem search along a limb.
   chain_step: 0.02
+  # A scan point is on the underside of a hem where its normal points down along the body by this
+  # much more (cosine) than the body's normal under it.
+  hem_lip_tilt: 0.35
+  # Fraction of the cloth points in a 2 cm band of the trunk that must be hem undersides for a hem
+  # running round the trunk (the top / legwear border; a top and a skirt without one are a dress).
+  hem_min_fraction: 0.1
   # Smaller connected pieces of a label are merged into their surroundings.
   min_component: 150
   # Use vertex colours when the scan has them.

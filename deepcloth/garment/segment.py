@@ -15,7 +15,14 @@ Per scan vertex: skin, upper garment, lower garment (pants, shorts), skirt or dr
   of the ring evidence from the hips down and from the shoulders out; covered thighs imply covered
   hips;
 - a skirt test over the whole scan: a skirt bridges the legs, so many thigh points are far from
-  any leg; hair needs more distance than cloth, and the face is never hair;
+  any leg (under a skirt, a leg's ring and hem count only the points on the leg); hair needs more
+  distance than cloth, and the face is never hair;
+- a hem test round the trunk: the free edge of a top that hangs over trousers or a skirt has an
+  underside whose normal points down along the body (the body's own normal there does not); a
+  narrow band of heights with many such points is a hem and becomes the top / legwear border.
+  With a skirt, the top edge of a waistband over a tucked-in top (facing up) counts too; a top and
+  a skirt with neither between them are one garment, a dress (labelled ``skirt``, with any skin
+  the first labelling left enclosed in it on the trunk);
 - vertex colours when the scan has them (edge weights, and one Gaussian per class re-estimated
   from the first labelling).
 
@@ -68,6 +75,13 @@ class SegmentConfig:
     """Weight of the limb hem prior (garments run from the trunk to one hem along a limb)."""
     chain_step: float = 0.02
     """Bin size (m) of the hem search along a limb."""
+    hem_lip_tilt: float = 0.35
+    """A scan point is on the underside of a hem where its normal points down along the body by
+    this much more (cosine) than the body's normal under it."""
+    hem_min_fraction: float = 0.10
+    """Fraction of the cloth points in a 2 cm band of the trunk that must be hem undersides for a
+    hem running round the trunk (the top / legwear border; a top and a skirt without one are a
+    dress)."""
     min_component: int = 150
     """Smaller connected pieces of a label are merged into their surroundings."""
     use_colour: bool = True
@@ -86,11 +100,15 @@ class Segmentation:
     """(V,) body region of the nearest body point."""
     skirt: bool
     metrics: dict
+    dress: bool = False
+    """The top and the skirt were found to be one garment (labelled ``skirt``)."""
 
 
-def nearest_body(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray):
+def nearest_body(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
+                 barycentric: bool = False):
     """For each point: signed distance to the body surface (+ outside), the nearest body vertex
-    (largest barycentric weight of the closest triangle), and the body normal there."""
+    (largest barycentric weight of the closest triangle), and the body normal there; with
+    ``barycentric`` also the closest triangle and the point's barycentric weights in it."""
     import open3d as o3d
 
     m = o3d.t.geometry.TriangleMesh()
@@ -108,6 +126,8 @@ def nearest_body(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.n
     d = points - p
     dist = np.linalg.norm(d, axis=1)
     sign = np.where(np.einsum("ij,ij->i", d, n) >= 0, 1.0, -1.0)
+    if barycentric:
+        return dist * sign, vid, n, tri, bary
     return dist * sign, vid, n
 
 
@@ -265,6 +285,72 @@ def _ring_spread(d: np.ndarray, edges: np.ndarray, n: int) -> np.ndarray:
     return np.sqrt(np.maximum(m2 - m1 * m1, 0.0))
 
 
+def body_axis(rest: np.ndarray, posed: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """The rest pose's up axis (+Z) as the posed body carries it: the rotation that best maps the
+    rest-pose vertices ``sel`` onto the posed ones (Kabsch), applied to +Z."""
+    p = posed[sel] - posed[sel].mean(0)
+    q = rest[sel] - rest[sel].mean(0)
+    u, _, vt = np.linalg.svd(q.T @ p)
+    d = np.sign(np.linalg.det(u @ vt))
+    rot = (u @ np.diag([1.0, 1.0, d]) @ vt).T
+    return rot @ np.array([0.0, 0.0, 1.0])
+
+
+def find_hem(height: np.ndarray, lip: np.ndarray, lo: float, hi: float, step: float = 0.01,
+             min_fraction: float = 0.10, contrast: float = 0.5) -> float | None:
+    """Height of a hem that runs round the trunk, or None.
+
+    ``height``: rest-pose height of the body point under each candidate scan point (cloth over
+    the trunk and thighs); ``lip``: whether the scan surface there faces down along the body while
+    the body does not (the underside of a free edge that stands off what is under it: a top's hem
+    over trousers or a skirt). A hem is a narrow band of heights (two bins) where at least
+    ``min_fraction`` of the points are lips, more than ``1/contrast`` times the lip fraction 3-6 cm
+    above and below it (long folds of blousing cloth are broad, not a hem). Returns the lower edge
+    of that band, the border between the garment above and the one under it."""
+    nb = int(np.ceil((hi - lo) / step))
+    if nb < 12:
+        return None
+    b = np.floor((height - lo) / step).astype(np.int64)
+    ok = (b >= 0) & (b < nb)
+    tot = np.bincount(b[ok], minlength=nb).astype(float)
+    hit = np.bincount(b[ok], weights=lip[ok].astype(float), minlength=nb)
+    frac = np.where(tot >= 5, hit / np.maximum(tot, 1), 0.0)
+    pair = 0.5 * (frac[:-1] + frac[1:])
+    best, where = 0.0, None
+    for i in np.argsort(-pair):
+        if pair[i] < min_fraction:
+            break
+        around = np.r_[frac[max(i - 5, 0):max(i - 2, 0)], frac[i + 4:i + 7]]
+        if len(around) and around.max() < contrast * pair[i]:
+            best, where = pair[i], i
+            break
+    if where is None or best < min_fraction:
+        return None
+    return lo + where * step
+
+
+def _fill_enclosed(labels: np.ndarray, edges: np.ndarray, inside: np.ndarray, hole: int,
+                   fill: int, share: float = 0.8) -> np.ndarray:
+    """Pieces of label ``hole`` within ``inside`` (connected over edges inside it) whose border is
+    mostly (``share``) label ``fill`` take label ``fill``: a garment has no hole in its middle."""
+    n = len(labels)
+    h = (labels == hole) & inside
+    same = h[edges[:, 0]] & h[edges[:, 1]]
+    g = sparse.coo_matrix((np.ones(same.sum()), (edges[same, 0], edges[same, 1])), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    out = labels.copy()
+    cross = h[edges[:, 0]] != h[edges[:, 1]]
+    ea, eb = edges[cross, 0], edges[cross, 1]
+    own = np.where(h[ea], ea, eb)
+    other = np.where(h[ea], eb, ea)
+    nc = comp.max() + 1
+    tot = np.bincount(comp[own], minlength=nc)
+    hit = np.bincount(comp[own], weights=(labels[other] == fill).astype(float), minlength=nc)
+    good = (tot > 0) & (hit >= share * np.maximum(tot, 1))
+    out[h & good[comp]] = fill
+    return out
+
+
 def _sigmoid(x):
     return 1.0 / (1.0 + np.exp(-np.clip(x, -40, 40)))
 
@@ -281,7 +367,7 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     from deepcloth.body.fit import check_person
 
     check_person(v)
-    d, vid, _ = nearest_body(v, body_vertices, body.faces)
+    d, vid, _, tri, bary = nearest_body(v, body_vertices, body.faces, barycentric=True)
     if np.median(np.abs(d)) * 1000 > cfg.max_body_distance_mm:
         raise InputError(
             f"The scan lies {np.median(np.abs(d)) * 1000:.0f} mm from the fitted body on median: "
@@ -293,16 +379,38 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     z_pelvis = joints[sj["pelvis"]][2]
     z_spine = joints[sj["spine"]][2]
     u = (rest[vid, 2] - z_pelvis) / max(z_spine - z_pelvis, 1e-3)  # 0 pelvis, 1 spine joint
+    # skirt test: points over the thighs that are far from the legs
+    thighs = region == _R["thigh"]
+    skirt = bool(thighs.sum() > 50 and (d[thighs] > cfg.skirt_gap_mm / 1000).mean() > cfg.skirt_fraction)
     sn = vertex_normals(v, f)
+    # hems round the trunk: where the scan surface faces down along the body (against the body's
+    # own normal there), over cloth on the trunk and thighs, in a band of rest heights
+    rest_closest = np.einsum("ij,ijk->ik", bary, rest[np.asarray(body.faces)[tri]])
+    trunk_legs = np.isin(region, [_R["torso"], _R["thigh"]])
+    axis = body_axis(rest, np.asarray(body_vertices, np.float64),
+                     np.asarray(body.regions) == _R["torso"])
+    bn = vertex_normals(np.asarray(body_vertices, np.float64), body.faces)[vid]
+    lip = (sn @ axis - bn @ axis) < -cfg.hem_lip_tilt
+    cand = trunk_legs & (d > 0.0)
+    hem_z = find_hem(rest_closest[cand, 2], lip[cand], z_pelvis - 0.10, z_spine + 0.05,
+                     min_fraction=cfg.hem_min_fraction) if cand.sum() > 200 else None
+    # the top edge of a skirt's waistband that stands over a top tucked into it faces up along
+    # the body; on the trunk above the hip joints (looked for with skirts only: the blousing of a
+    # shirt sewn to trousers, or bunched at a belt, looks the same)
+    band_up = None
+    up = cand & (region == _R["torso"]) & (rest_closest[:, 2] > z_pelvis)
+    if skirt and hem_z is None and up.sum() > 200:
+        lip_up = (sn @ axis - bn @ axis) > cfg.hem_lip_tilt
+        band_up = find_hem(rest_closest[up, 2], lip_up[up], z_pelvis, z_spine + 0.05,
+                           min_fraction=cfg.hem_min_fraction)
+        if band_up is not None:
+            hem_z = band_up + 0.02  # the waistband's edge belongs to the garment below
     # the face (front of the head below the crown): skin, not hair
     rest_n = vertex_normals(rest, body.faces)[vid]
     head_top = rest[np.asarray(body.regions) == _R["head_neck"], 2].max()
     face = (region == _R["head_neck"]) & (rest_n[:, 1] < -0.3) & (rest[vid, 2] < head_top - 0.08)
     floor = 0.0  # the fit passes through bare skin on average (its two-way energy)
 
-    # skirt test: points over the thighs that are far from the legs
-    thighs = region == _R["thigh"]
-    skirt = bool(thighs.sum() > 50 and (d[thighs] > cfg.skirt_gap_mm / 1000).mean() > cfg.skirt_fraction)
 
     K = len(LABELS)
     big = 8.0
@@ -312,6 +420,11 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     # covers a limb all the way round, the fit's local errors do not)
     ring = _ring_ids(rest[vid], region)
     ring_med = _group_median(np.clip(d, -0.02, 0.08), ring)
+    if skirt:
+        # a skirt bridges the legs rather than wrapping one: on the legs, the ring of a point that
+        # lies on the leg counts only the points on the leg (not the skirt that hangs round it)
+        on_leg = np.isin(region, [_R["thigh"], _R["shin"]]) & (d < cfg.skirt_gap_mm / 1000)
+        ring_med[on_leg] = _group_median(np.clip(d[on_leg], -0.02, 0.08), ring[on_leg])
     evidence = 0.5 * np.clip(d, -0.02, 0.08) + 0.5 * ring_med
     edges = mesh_edges(f, len(v))
     if cfg.roughness_weight > 0:
@@ -330,7 +443,9 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     leg_chain = np.isin(region, [_R["thigh"], _R["shin"]])
     arm_chain = np.isin(region, [_R["upper_arm"], _R["forearm"]])
     chain_prior = np.zeros(len(v))
-    for sel, key in ((leg_chain, -rest[vid, 2]), (arm_chain, np.abs(rest[vid, 0]))):
+    # (under a skirt, only the points on the legs: the skirt hanging round them is no legwear)
+    leg_hem = leg_chain & (d < cfg.skirt_gap_mm / 1000) if skirt else leg_chain
+    for sel, key in ((leg_hem, -rest[vid, 2]), (arm_chain, np.abs(rest[vid, 0]))):
         if sel.sum() > 50:
             chain_prior[sel] = _hem_prior(key[sel], ring_med[sel] - mid, cfg.chain_step)
     # legwear reaches the hips: covered thigh tops mean covered hips and buttocks (a strong prior)
@@ -353,10 +468,15 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     band = 0.35
     above = _sigmoid((u - 0.7) / band)  # towards the chest
     legwear = SKIRT if skirt else LOWER
-    U[torso, UPPER] = c_cloth[torso] - np.log(np.clip(above[torso], 1e-3, 1)) * 0.8
-    U[torso, legwear] = c_cloth[torso] - np.log(np.clip(1 - above[torso], 1e-3, 1)) * 0.8
+    trunk = torso
+    if hem_z is not None:
+        # a hem round the trunk is the border between the top and what it hangs over
+        above = _sigmoid((rest_closest[:, 2] - hem_z) / 0.015)
+        trunk = torso | (leg & (rest_closest[:, 2] > hem_z - 0.03))
+    U[trunk, UPPER] = c_cloth[trunk] - np.log(np.clip(above[trunk], 1e-3, 1)) * 0.8
+    U[trunk, legwear] = c_cloth[trunk] - np.log(np.clip(1 - above[trunk], 1e-3, 1)) * 0.8
     U[arm, UPPER] = c_cloth[arm]
-    U[leg, legwear] = c_cloth[leg]
+    U[leg & ~trunk, legwear] = c_cloth[leg & ~trunk]
     if skirt:  # a skirt's lower points are far from everything; a dress is not told apart here
         U[leg, SKIRT] = np.minimum(U[leg, SKIRT], c_cloth[leg])
     U[hand, UPPER] = c_cloth[hand] + 4.0  # a long sleeve may reach the hand, rarely
@@ -393,10 +513,21 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
                 Uc[:, k] += 0.3 * (((c - mu) ** 2) / var).sum(1) / 3
         labels = mrf_labels(Uc, edges, w)
     labels = clean_components(labels, edges, cfg.min_component)
+    dress = False
+    if skirt and hem_z is None and (labels == UPPER).any():
+        # a top and a skirt without a hem round the trunk between them are one garment, a dress;
+        # skin that the first labelling left between them on the trunk (where the dress is
+        # fitted the body fit swells into it) is enclosed by the dress
+        labels[labels == UPPER] = SKIRT
+        dress = True
+        labels = _fill_enclosed(labels, edges, region == _R["torso"], SKIN, SKIRT)
     frac = np.bincount(labels, minlength=K) / len(labels)
     metrics = {f"fraction_{LABELS[k]}": float(frac[k]) for k in range(K)}
-    metrics.update({"skirt": int(skirt), "colour": int(has_colour)})
-    return Segmentation(labels, d, region, skirt, metrics)
+    metrics.update({"skirt": int(skirt), "dress": int(dress), "colour": int(has_colour),
+                    "hem": int(hem_z is not None)})
+    if hem_z is not None:  # rest-pose height of the top / legwear border above the pelvis joint
+        metrics["hem_height"] = float(hem_z - z_pelvis)
+    return Segmentation(labels, d, region, skirt, metrics, dress)
 
 
 def garment_meshes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray,

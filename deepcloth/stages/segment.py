@@ -74,7 +74,8 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
         listing.append({"label": name, "file": f"{name}.ply", "vertices": int(len(gv)),
                         "faces": int(len(gf))})
     np.savez_compressed(out / OUTPUTS["meshes"], **arrays)
-    doc = {"labels": list(LABELS), "garments": listing, "skirt": bool(seg.skirt)}
+    doc = {"labels": list(LABELS), "garments": listing, "skirt": bool(seg.skirt),
+           "dress": bool(seg.dress)}
     try:
         (out / OUTPUTS["garments"]).write_text(json.dumps(doc, indent=1) + "\n")
     except OSError as err:

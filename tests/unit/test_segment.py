@@ -122,3 +122,61 @@ def test_ring_spread_is_zero_on_a_smooth_offset_and_grows_with_wrinkles():
     spread = _ring_spread(wrinkled, edges, n * n)
     inner = (xs > 2) & (xs < n - 3)
     assert np.all(spread[inner] > 0.0008)
+
+
+def test_find_hem_takes_a_narrow_band_and_refuses_broad_folds():
+    from deepcloth.garment.segment import find_hem
+
+    rng = np.random.default_rng(0)
+    h = rng.uniform(0.0, 0.4, 20000)
+    lip = rng.random(len(h)) < 0.02  # scattered noise
+    assert find_hem(h, lip, 0.0, 0.4) is None
+    hem = lip | ((h > 0.150) & (h < 0.170) & (rng.random(len(h)) < 0.5))
+    z = find_hem(h, hem, 0.0, 0.4)
+    assert z is not None and abs(z - 0.15) < 0.011
+    folds = lip | ((h > 0.10) & (h < 0.22) & (rng.random(len(h)) < 0.4))  # blousing: broad
+    assert find_hem(h, folds, 0.0, 0.4) is None
+
+
+def test_body_axis_follows_the_trunk(body):
+    from deepcloth.garment.segment import body_axis
+
+    rest = body.tpose_vertices(body.default_shape())
+    a = 0.4
+    rot = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    torso = body.regions == REGIONS.index("torso")
+    ax = body_axis(rest, rest @ rot.T + 0.3, torso)
+    assert np.allclose(ax, rot @ [0, 0, 1.0], atol=1e-6)
+    flip = rest * np.array([1.0, -1.0, -1.0])  # upside down (half a turn about X)
+    assert np.allclose(body_axis(rest, flip, torso), [0, 0, -1.0], atol=1e-6)
+
+
+def _skirt_scan(body, outfit, seed):
+    from deepcloth.scan import virtual as V
+
+    rng = np.random.default_rng(seed)
+    parts, truth = V.anny_scene(body, V.random_shape(body, rng), V.random_pose(body, rng, "down"),
+                                outfit, seed=seed, yaw=0.5)
+    cfg = V.ScanConfig(cameras_per_ring=6, resolution=(80, 130), poisson_depth=7)
+    scan = V.virtual_scan(parts, cfg, seed=seed, truth=truth)
+    seg = segment_scan(scan.vertices, scan.faces, truth["body_vertices"], body,
+                       np.asarray(truth["shape"]))
+    return seg, scan.labels
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_dress_is_one_garment_and_a_top_over_a_skirt_is_not(body, seed):
+    from dataclasses import replace
+
+    from deepcloth.garment.segment import SKIRT
+    from deepcloth.scan import virtual as V
+
+    seg, truth = _skirt_scan(body, V.OUTFITS["dress"], seed)
+    assert seg.skirt and seg.dress and seg.metrics["hem"] == 0
+    assert not (seg.labels == UPPER).any()  # bodice and skirt: one garment, labelled skirt
+    assert iou(seg.labels, truth, SKIRT) > 0.88 and accuracy(seg.labels, truth) > 0.93
+    for outfit in (V.OUTFITS["tank_skirt"], replace(V.OUTFITS["tank_skirt"], tucked=True)):
+        seg, truth = _skirt_scan(body, outfit, seed)
+        assert seg.skirt and not seg.dress, outfit
+        assert seg.metrics["hem"] == 1  # the hem (or the waistband's edge) was found
+        assert iou(seg.labels, truth, UPPER) > 0.7 and iou(seg.labels, truth, SKIRT) > 0.8
