@@ -312,7 +312,8 @@ def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None 
 
     root = Path(root)
     spec = garment_spec(plan, i)
-    key = spec_hash(dict(spec=asdict(spec), plan=plan.to_json(), drape_frames=drape_frames, v=FORMAT_VERSION))
+    key = spec_hash(dict(spec=asdict(spec), plan=plan.to_json(), drape_frames=drape_frames, v=FORMAT_VERSION,
+                         sim=asdict(_sim_config(plan))))
     rec_path = root / "garments" / f"{spec.name}.json"
     done = _done(rec_path, key)
     if done is not None:

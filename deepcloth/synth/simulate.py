@@ -228,20 +228,32 @@ class CheckConfig:
     """Body regions (``REGIONS``) treated like folds: fingers are thinner than the cloth's edges."""
 
 
-def pinch_zones(body_v: np.ndarray, body_rest: np.ndarray, radius: float = 0.025, apart: float = 0.06) -> np.ndarray:
+def pinch_zones(body_v: np.ndarray, body_rest: np.ndarray, radius: float = 0.025, apart: float = 0.06,
+                which: np.ndarray | None = None, tree=None) -> np.ndarray:
     """(V,) bool: body vertices in self-contact — within ``radius`` of a body vertex that was more
     than ``apart`` away in the rest pose (armpits with the arms down, the crotch, the back of a bent
     knee). Linear-blend skinning interpenetrates there, so "inside the body" is ill-defined and cloth
-    caught in such a fold is pinched, not a simulation failure."""
+    caught in such a fold is pinched, not a simulation failure. With ``which`` (indices) only those
+    vertices are tested (the rest are False): the checks ask only about the few candidates of a
+    frame, which is exact and several times cheaper than all pairs of a 14k-vertex body."""
     from scipy.spatial import cKDTree
 
     bv = np.asarray(body_v, dtype=np.float64)
-    pairs = cKDTree(bv).query_pairs(radius, output_type="ndarray")
+    rest = np.asarray(body_rest, dtype=np.float64)
     out = np.zeros(len(bv), dtype=bool)
-    if len(pairs):
-        rest = np.asarray(body_rest, dtype=np.float64)
-        far = np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=1) > apart
-        out[pairs[far].ravel()] = True
+    if which is None:
+        pairs = cKDTree(bv).query_pairs(radius, output_type="ndarray")
+        if len(pairs):
+            far = np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=1) > apart
+            out[pairs[far].ravel()] = True
+        return out
+    which = np.unique(np.asarray(which, dtype=np.int64))
+    if not len(which):
+        return out
+    tree = tree if tree is not None else cKDTree(bv)
+    for i, nb in zip(which, tree.query_ball_point(bv[which], radius)):
+        nb = np.asarray(nb, dtype=np.int64)
+        out[i] = bool(np.any(np.linalg.norm(rest[nb] - rest[i], axis=1) > apart))
     return out
 
 
@@ -283,20 +295,27 @@ def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarra
     scene.add_triangles(o3d.core.Tensor(np.asarray(body_v, np.float32)), o3d.core.Tensor(np.asarray(body_f, np.uint32)))
     sd = scene.compute_signed_distance(o3d.core.Tensor(g.astype(np.float32))).numpy()
     inside = -sd
+    bv = np.asarray(body_v, np.float64)
     pinched_g = np.zeros(len(g), dtype=bool)
-    pinch = np.zeros(len(body_v), dtype=bool)
+    exempt_b = np.zeros(len(bv), dtype=bool) if exempt is None else np.asarray(exempt, dtype=bool)
+    tree = cKDTree(bv) if body_rest is not None else None
+
+    def in_fold(idx: np.ndarray) -> np.ndarray:  # body vertices idx: in a self-contact fold or exempt
+        return pinch_zones(bv, body_rest, which=idx, tree=tree)[idx] | exempt_b[idx]
+
     if body_rest is not None:
-        pinch = pinch_zones(body_v, body_rest)
-        if exempt is not None:
-            pinch = pinch | np.asarray(exempt, dtype=bool)
-        if pinch.any():
-            d_pinch, _ = cKDTree(np.asarray(body_v, np.float64)[pinch]).query(g, distance_upper_bound=0.02)
-            pinched_g = np.isfinite(d_pinch)
+        cand = np.flatnonzero(inside > 0.0)  # only garment vertices inside the body can be pinched
+        if len(cand):
+            near_b = tree.query_ball_point(g[cand], 0.02)
+            flat = np.unique(np.concatenate([np.asarray(n, np.int64) for n in near_b] + [np.zeros(0, np.int64)]))
+            fold = np.zeros(len(bv), dtype=bool)
+            fold[flat] = in_fold(flat)
+            pinched_g[cand] = [bool(fold[np.asarray(n, np.int64)].any()) for n in near_b]
     depth = np.where(pinched_g, 0.0, inside)
     # body points poking through the garment: body vertices near the garment but on its outer side
     gscene = o3d.t.geometry.RaycastingScene()
     gscene.add_triangles(o3d.core.Tensor(g.astype(np.float32)), o3d.core.Tensor(np.asarray(garment_f, np.uint32)))
-    bv = np.asarray(body_v, np.float32)
+    bv = bv.astype(np.float32)
     ans = gscene.compute_closest_points(o3d.core.Tensor(bv))
     cp = ans["points"].numpy()
     nrm = ans["primitive_normals"].numpy()
@@ -308,9 +327,12 @@ def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarra
     if boundary is not None and len(boundary):
         on_edge = np.isin(np.asarray(garment_f)[tri], boundary).any(axis=1)
         near &= ~on_edge
-    poke = near & (side > 0.002) & (side > 0.7 * dist) & ~pinch
+    poke = near & (side > 0.002) & (side > 0.7 * dist)
     if covered is not None:
         poke &= covered
+    if body_rest is not None and poke.any():
+        idx = np.flatnonzero(poke)
+        poke[idx[in_fold(idx)]] = False
     return dict(stretch_p99=float(np.percentile(stretch, 99)), stretch_max=float(stretch.max()),
                 depth_max=float(max(depth.max(), 0.0)), inside_count=int((depth > 0.002).sum()),
                 poke_count=int(poke.sum()), poke_max=float(side[poke].max()) if poke.any() else 0.0,
