@@ -95,8 +95,8 @@ segment:
   chain_weight: 1.0
   # Bin size (m) of the hem search along a limb.
   chain_step: 0.02
-  # A scan point is on the underside of a hem where its normal points down along the body by this
-  # much more (cosine) than the body's normal under it.
+  # A scan point is on the underside of a hem where its normal points down along the trunk (out
+  # along a limb) by this much more (cosine) than the body's normal under it.
   hem_lip_tilt: 0.35
   # Fraction of the cloth points in a 2 cm band of the trunk that must be hem undersides for a hem
   # running round the trunk (the top / legwear border; a top and a skirt without one are a dress).

@@ -12,8 +12,9 @@ Per scan vertex: skin, upper garment, lower garment (pants, shorts), skirt or dr
 - the body region of the nearest body point (``REGIONS``) and where on the body it is (its T-pose
   height between the pelvis and the spine joint places a waist band);
 - a hem prior along each limb: a garment runs from the trunk to one hem, found as the change point
-  of the ring evidence from the hips down and from the shoulders out; covered thighs imply covered
-  hips;
+  of the ring evidence from the hips down and from the shoulders out, refined by the band where
+  the surface's normal faces out along the limb (a sleeve's or a trouser leg's free edge);
+  covered thighs imply covered hips;
 - a skirt test over the whole scan: a skirt bridges the legs, so many thigh points are far from
   any leg (under a skirt, a leg's ring and hem count only the points on the leg); hair needs more
   distance than cloth, and the face is never hair;
@@ -23,6 +24,7 @@ Per scan vertex: skin, upper garment, lower garment (pants, shorts), skirt or dr
   With a skirt, the top edge of a waistband over a tucked-in top (facing up) counts too; a top and
   a skirt with neither between them are one garment, a dress (labelled ``skirt``, with any skin
   the first labelling left enclosed in it on the trunk);
+- a shoe covers the whole foot: a foot mostly labelled shoes is labelled shoes throughout;
 - vertex colours when the scan has them (edge weights, and one Gaussian per class re-estimated
   from the first labelling).
 
@@ -76,8 +78,8 @@ class SegmentConfig:
     chain_step: float = 0.02
     """Bin size (m) of the hem search along a limb."""
     hem_lip_tilt: float = 0.35
-    """A scan point is on the underside of a hem where its normal points down along the body by
-    this much more (cosine) than the body's normal under it."""
+    """A scan point is on the underside of a hem where its normal points down along the trunk (out
+    along a limb) by this much more (cosine) than the body's normal under it."""
     hem_min_fraction: float = 0.10
     """Fraction of the cloth points in a 2 cm band of the trunk that must be hem undersides for a
     hem running round the trunk (the top / legwear border; a top and a skirt without one are a
@@ -245,20 +247,40 @@ def _ring_ids(rest_points: np.ndarray, region: np.ndarray, step: float = 0.025) 
     return np.unique(key, return_inverse=True)[1]
 
 
-def _hem_prior(key: np.ndarray, evidence: np.ndarray, step: float) -> np.ndarray:
+def _hem_prior(key: np.ndarray, evidence: np.ndarray, step: float,
+               lip: np.ndarray | None = None, min_fraction: float = 0.10,
+               beyond: np.ndarray | None = None, near: float = 0.05) -> np.ndarray:
     """Signed prior (m of body distance) per point of a limb chain: + before the hem, - after it.
 
     ``key`` orders the points from the trunk outwards; ``evidence`` > 0 means cloth-like. The hem
     is the cut that maximises the evidence for cloth before it and for skin after it (a limb may
-    also be fully bare or fully covered)."""
+    also be fully bare or fully covered). Where ``lip`` marks the undersides of a free edge facing
+    out along the limb and they form a hem band (:func:`find_hem`) short of the limb's end, with
+    cloth-like evidence before it and skin-like evidence after it (not counting the points
+    ``beyond`` the limb's garment, where shoes go), the outer end of that band replaces the cut
+    when it lies within ``near`` of it or when the evidence ran to the limb's end."""
     bins = np.floor((key - key.min()) / step).astype(np.int64)
     nb = bins.max() + 1
     e = np.bincount(bins, weights=np.clip(evidence, -0.01, 0.01), minlength=nb)
     # score(k) = sum_{b<k} e_b - sum_{b>=k} e_b
     before = np.r_[0.0, np.cumsum(e)]
     score = before - (e.sum() - before)
-    k = int(np.argmax(score))
-    return np.where(bins < k, 1.0, -1.0) * 0.006
+    cut = key.min() + int(np.argmax(score)) * step
+    if lip is not None:
+        band = find_hem(key, lip, key.min(), key.max(), min_fraction=min_fraction)
+        # (not at the limb's end: the wrist and the ankle step where the fit misses hand or foot)
+        if band is not None and band + 0.02 < key.max() - 0.03:
+            # a hem of this limb's garment only if cloth-like before it and skin-like after it
+            # (the hem of a long top over trousers lies over the thighs too)
+            inner = key < band + 0.02
+            after = ~inner if beyond is None else ~inner & ~beyond
+            ok = ((after.sum() < 20 or np.median(evidence[after]) < 0)
+                  and (inner.sum() < 20 or np.median(evidence[inner]) > 0))
+            # it refines the evidence's cut nearby, or ends a garment the evidence ran to the
+            # limb's end (trousers over shoes)
+            if ok and (abs(band + 0.02 - cut) <= near or cut >= key.max()):
+                cut = band + 0.02
+    return np.where(key < cut, 1.0, -1.0) * 0.006
 
 
 def _group_median(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
@@ -285,15 +307,35 @@ def _ring_spread(d: np.ndarray, edges: np.ndarray, n: int) -> np.ndarray:
     return np.sqrt(np.maximum(m2 - m1 * m1, 0.0))
 
 
-def body_axis(rest: np.ndarray, posed: np.ndarray, sel: np.ndarray) -> np.ndarray:
-    """The rest pose's up axis (+Z) as the posed body carries it: the rotation that best maps the
-    rest-pose vertices ``sel`` onto the posed ones (Kabsch), applied to +Z."""
+def _rotation(rest: np.ndarray, posed: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """The rotation that best maps the rest-pose vertices ``sel`` onto the posed ones (Kabsch)."""
     p = posed[sel] - posed[sel].mean(0)
     q = rest[sel] - rest[sel].mean(0)
     u, _, vt = np.linalg.svd(q.T @ p)
     d = np.sign(np.linalg.det(u @ vt))
-    rot = (u @ np.diag([1.0, 1.0, d]) @ vt).T
-    return rot @ np.array([0.0, 0.0, 1.0])
+    return (u @ np.diag([1.0, 1.0, d]) @ vt).T
+
+
+def body_axis(rest: np.ndarray, posed: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """The rest pose's up axis (+Z) as the posed body carries it: the rotation that best maps the
+    rest-pose vertices ``sel`` onto the posed ones (Kabsch), applied to +Z."""
+    return _rotation(rest, posed, sel) @ np.array([0.0, 0.0, 1.0])
+
+
+def limb_axes(rest: np.ndarray, posed: np.ndarray, regions: np.ndarray) -> np.ndarray:
+    """(V, 3) per body vertex: the direction out along its limb in the posed body (arms: away from
+    the trunk along the T-pose's X; legs: down), from one rotation per limb segment and side;
+    zero off the limbs."""
+    out = np.zeros((len(rest), 3))
+    side = np.sign(rest[:, 0])
+    for name in ("upper_arm", "forearm", "thigh", "shin"):
+        for s in (-1.0, 1.0):
+            sel = (regions == _R[name]) & (side == s)
+            if sel.sum() < 10:
+                continue
+            out_rest = np.array([s, 0.0, 0.0]) if "arm" in name else np.array([0.0, 0.0, -1.0])
+            out[sel] = _rotation(rest, posed, sel) @ out_rest
+    return out
 
 
 def find_hem(height: np.ndarray, lip: np.ndarray, lo: float, hi: float, step: float = 0.01,
@@ -445,9 +487,14 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     chain_prior = np.zeros(len(v))
     # (under a skirt, only the points on the legs: the skirt hanging round them is no legwear)
     leg_hem = leg_chain & (d < cfg.skirt_gap_mm / 1000) if skirt else leg_chain
+    shoe_zone = (region == _R["shin"]) & (rest[vid, 2] < joints[sj["l_ankle"]][2] + 0.06)
+    # a sleeve's or a trouser leg's hem: a free edge whose underside faces out along the limb
+    out_axis = limb_axes(rest, np.asarray(body_vertices, np.float64), np.asarray(body.regions))[vid]
+    lip_out = (np.einsum("ij,ij->i", sn - bn, out_axis) > cfg.hem_lip_tilt) & (d > 0.0)
     for sel, key in ((leg_hem, -rest[vid, 2]), (arm_chain, np.abs(rest[vid, 0]))):
         if sel.sum() > 50:
-            chain_prior[sel] = _hem_prior(key[sel], ring_med[sel] - mid, cfg.chain_step)
+            chain_prior[sel] = _hem_prior(key[sel], ring_med[sel] - mid, cfg.chain_step,
+                                          lip_out[sel], cfg.hem_min_fraction, shoe_zone[sel])
     # legwear reaches the hips: covered thigh tops mean covered hips and buttocks (a strong prior)
     if leg_chain.sum() > 50:
         top = leg_chain & (rest[vid, 2] > np.percentile(rest[vid[leg_chain], 2], 85))
@@ -481,7 +528,7 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
         U[leg, SKIRT] = np.minimum(U[leg, SKIRT], c_cloth[leg])
     U[hand, UPPER] = c_cloth[hand] + 4.0  # a long sleeve may reach the hand, rarely
     U[foot, SHOES] = c_cloth[foot]
-    shin_low = (region == _R["shin"]) & (rest[vid, 2] < joints[sj["l_ankle"]][2] + 0.06)
+    shin_low = shoe_zone
     U[shin_low, SHOES] = c_cloth[shin_low] + 0.5
     # hair is thick (a centimetre or more) and the head's fit error is larger than the limbs':
     # hair needs more distance than cloth
@@ -513,6 +560,12 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
                 Uc[:, k] += 0.3 * (((c - mu) ** 2) / var).sum(1) / 3
         labels = mrf_labels(Uc, edges, w)
     labels = clean_components(labels, edges, cfg.min_component)
+    # a shoe covers the whole foot: a foot mostly labelled shoes is a shoe
+    side = np.sign(rest[vid, 0])
+    for sd in (-1.0, 1.0):
+        ft = foot & (side == sd)
+        if ft.sum() > 50 and np.mean(labels[ft] == SHOES) > 0.5:
+            labels[ft & (labels == SKIN)] = SHOES
     dress = False
     if skirt and hem_z is None and (labels == UPPER).any():
         # a top and a skirt without a hem round the trunk between them are one garment, a dress;

@@ -151,6 +151,43 @@ def test_body_axis_follows_the_trunk(body):
     assert np.allclose(body_axis(rest, flip, torso), [0, 0, -1.0], atol=1e-6)
 
 
+def test_limb_axes_point_out_along_the_posed_limbs(body):
+    from deepcloth.garment.segment import limb_axes
+
+    sj = body.semantic_joints()
+    pose = np.zeros((len(body.bone_names), 3))
+    pose[sj["l_shoulder"], 1], pose[sj["r_shoulder"], 1] = 1.2, -1.2  # arms down
+    shape = body.default_shape()
+    rest = body.tpose_vertices(shape)
+    ax = limb_axes(rest, body.forward(pose=pose, shape=shape).vertices, body.regions)
+    for name in ("upper_arm", "forearm", "thigh", "shin"):
+        sel = body.regions == REGIONS.index(name)
+        assert np.allclose(np.linalg.norm(ax[sel], axis=1), 1.0)
+        assert np.median(ax[sel, 2]) < -0.8, name  # arms hang down, legs stand
+    assert not ax[body.regions == REGIONS.index("torso")].any()
+
+
+def test_hem_prior_takes_a_sleeve_hem_from_its_edge():
+    from deepcloth.garment.segment import _hem_prior
+
+    rng = np.random.default_rng(1)
+    key = rng.uniform(0.0, 0.5, 5000)  # from the shoulder out
+    evidence = np.where(key < 0.20, 0.004, -0.004) + rng.normal(0, 0.003, len(key))
+    lip = (key > 0.17) & (key < 0.19) & (rng.random(len(key)) < 0.6)
+    plain = _hem_prior(key, evidence, 0.02)
+    edged = _hem_prior(key, evidence, 0.02, lip)
+    assert np.mean((plain > 0) == (key < 0.20)) > 0.95
+    assert np.all((edged > 0) == (key < 0.19 + 1e-9)) or np.all((edged > 0) == (key < 0.19))
+    # the evidence says "covered to the end" (trousers over shoes): the hem band ends them
+    shoes = key > 0.45
+    evidence2 = np.where(key < 0.40, 0.004, -0.004)
+    evidence2[shoes] = 0.006
+    lip2 = (key > 0.37) & (key < 0.39)
+    assert np.all(_hem_prior(key, evidence2, 0.02) > 0)
+    cut = _hem_prior(key, evidence2, 0.02, lip2, beyond=shoes)
+    assert np.all((cut > 0) == (key < 0.39)) or np.all((cut > 0) == (key < 0.39 + 1e-9))
+
+
 def _skirt_scan(body, outfit, seed):
     from deepcloth.scan import virtual as V
 
@@ -168,13 +205,14 @@ def _skirt_scan(body, outfit, seed):
 def test_a_dress_is_one_garment_and_a_top_over_a_skirt_is_not(body, seed):
     from dataclasses import replace
 
-    from deepcloth.garment.segment import SKIRT
+    from deepcloth.garment.segment import SHOES, SKIRT
     from deepcloth.scan import virtual as V
 
     seg, truth = _skirt_scan(body, V.OUTFITS["dress"], seed)
     assert seg.skirt and seg.dress and seg.metrics["hem"] == 0
     assert not (seg.labels == UPPER).any()  # bodice and skirt: one garment, labelled skirt
     assert iou(seg.labels, truth, SKIRT) > 0.88 and accuracy(seg.labels, truth) > 0.93
+    assert iou(seg.labels, truth, SHOES) > 0.85  # a shoe covers the whole foot
     for outfit in (V.OUTFITS["tank_skirt"], replace(V.OUTFITS["tank_skirt"], tucked=True)):
         seg, truth = _skirt_scan(body, outfit, seed)
         assert seg.skirt and not seg.dress, outfit
