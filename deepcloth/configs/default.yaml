@@ -87,6 +87,9 @@ segment:
   hem_step_mm: 4.0
   # Extra distance off the body that hair needs beyond the cloth threshold.
   hair_extra_mm: 4.0
+  # Re-centre the fitted head on the bare face (a least-squares translation) before hair is told
+  # from skin: hair pulls the fitted head into itself.
+  head_shift: true
   # Fraction of thigh-region points farther than ``skirt_gap_mm`` from the body that marks a skirt.
   skirt_fraction: 0.12
   # Distance from the legs beyond which a point over the thighs bridges them (a skirt).

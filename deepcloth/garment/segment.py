@@ -17,7 +17,8 @@ Per scan vertex: skin, upper garment, lower garment (pants, shorts), skirt or dr
   covered thighs imply covered hips;
 - a skirt test over the whole scan: a skirt bridges the legs, so many thigh points are far from
   any leg (under a skirt, a leg's ring and hem count only the points on the leg); hair needs more
-  distance than cloth, and the face is never hair;
+  distance than cloth (measured after the fitted head is re-centred on the bare face, which the
+  hair pulls it away from), and the face is never hair;
 - a hem test round the trunk: the free edge of a top that hangs over trousers or a skirt has an
   underside whose normal points down along the body (the body's own normal there does not); a
   narrow band of heights with many such points is a hem and becomes the top / legwear border.
@@ -69,6 +70,9 @@ class SegmentConfig:
     """A change of body distance of this size across an edge halves its smoothness weight."""
     hair_extra_mm: float = 4.0
     """Extra distance off the body that hair needs beyond the cloth threshold."""
+    head_shift: bool = True
+    """Re-centre the fitted head on the bare face (a least-squares translation) before hair is told
+    from skin: hair pulls the fitted head into itself."""
     skirt_fraction: float = 0.12
     """Fraction of thigh-region points farther than ``skirt_gap_mm`` from the body that marks a skirt."""
     skirt_gap_mm: float = 40.0
@@ -393,6 +397,15 @@ def _fill_enclosed(labels: np.ndarray, edges: np.ndarray, inside: np.ndarray, ho
     return out
 
 
+def head_shift(d: np.ndarray, normals: np.ndarray, damping: float = 0.05) -> np.ndarray:
+    """Translation of the fitted head that best explains the signed distances ``d`` of bare-face
+    scan points along the body normals there (least squares, damped towards no motion in the
+    directions the face does not pin down)."""
+    n = np.asarray(normals, np.float64)
+    a = n.T @ n + damping * len(n) * np.eye(3)
+    return np.linalg.solve(a, n.T @ np.asarray(d, np.float64))
+
+
 def _sigmoid(x):
     return 1.0 / (1.0 + np.exp(-np.clip(x, -40, 40)))
 
@@ -409,7 +422,7 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     from deepcloth.body.fit import check_person
 
     check_person(v)
-    d, vid, _, tri, bary = nearest_body(v, body_vertices, body.faces, barycentric=True)
+    d, vid, body_n, tri, bary = nearest_body(v, body_vertices, body.faces, barycentric=True)
     if np.median(np.abs(d)) * 1000 > cfg.max_body_distance_mm:
         raise InputError(
             f"The scan lies {np.median(np.abs(d)) * 1000:.0f} mm from the fitted body on median: "
@@ -451,6 +464,16 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     rest_n = vertex_normals(rest, body.faces)[vid]
     head_top = rest[np.asarray(body.regions) == _R["head_neck"], 2].max()
     face = (region == _R["head_neck"]) & (rest_n[:, 1] < -0.3) & (rest[vid, 2] < head_top - 0.08)
+    if cfg.head_shift:
+        # the fitted head slides into the hair (hair pulls it): re-centre it on the bare face, the
+        # one part of the head that is never covered, before hair is told from skin (the neck,
+        # where collars are told from skin, keeps the fit)
+        bare = face & (np.abs(d) < 0.02)
+        skull = (region == _R["head_neck"]) & (rest[vid, 2] > joints[sj["neck"]][2] + 0.03)
+        if bare.sum() > 50:
+            shift = head_shift(d[bare], body_n[bare])
+            d = d.copy()
+            d[skull] -= body_n[skull] @ shift
     floor = 0.0  # the fit passes through bare skin on average (its two-way energy)
 
 

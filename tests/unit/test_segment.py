@@ -218,3 +218,17 @@ def test_a_dress_is_one_garment_and_a_top_over_a_skirt_is_not(body, seed):
         assert seg.skirt and not seg.dress, outfit
         assert seg.metrics["hem"] == 1  # the hem (or the waistband's edge) was found
         assert iou(seg.labels, truth, UPPER) > 0.7 and iou(seg.labels, truth, SKIRT) > 0.8
+
+
+def test_head_shift_recovers_the_fitted_heads_slide_from_the_face():
+    from deepcloth.garment.segment import head_shift
+
+    rng = np.random.default_rng(2)
+    # face normals: a forward-facing (-Y) cap, spread to the sides and down
+    n = np.stack([rng.uniform(-0.7, 0.7, 800), -np.ones(800), rng.uniform(-0.6, 0.4, 800)], 1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    slide = np.array([0.002, 0.008, -0.004])  # the fit sits 8 mm behind the face, 4 mm too high
+    d = n @ -slide + rng.normal(0, 0.001, len(n))  # bare face points: their distance to the fit
+    est = head_shift(d, n)
+    assert np.linalg.norm(est + slide) < 0.003
+    assert np.allclose(head_shift(np.zeros(50), n[:50]), 0.0)
