@@ -226,6 +226,9 @@ class CheckConfig:
     out of the depth and poke tests (they are counted as ``pinched``)."""
     exempt_regions: tuple[str, ...] = ("hand",)
     """Body regions (``REGIONS``) treated like folds: fingers are thinner than the cloth's edges."""
+    stop_early: bool = True
+    """Stop simulating a sequence at the first frame that fails a check (it is rejected anyway;
+    the record keeps the checks up to there and the frame it stopped at)."""
 
 
 def pinch_zones(body_v: np.ndarray, body_rest: np.ndarray, radius: float = 0.025, apart: float = 0.06,
@@ -447,6 +450,11 @@ def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.n
             stats.append(frame_checks(q, garment_f, body_frames[f], body_f, sim.rest_edges, sim.rest_lengths,
                                       boundary, body_rest=body_frames[0] if chk.pinch_exempt else None,
                                       covered=covered, exempt=exempt))
+            if chk.stop_early:
+                ok, why = judge(stats[-1:], np.array(speeds[-1:]), True, chk)
+                if not ok:
+                    reason = why
+                    break
         if progress is not None:
             progress(f)
     secs = time.perf_counter() - t0
@@ -456,7 +464,8 @@ def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.n
     else:
         ok, reason = judge(stats, np.array(speeds), bool(np.all(np.isfinite(traj))), chk)
     st = summarize(stats)
-    st.update(frames=len(traj) - 1, seconds_per_frame=secs / max(1, len(traj) - 1),
+    st.update(frames=len(traj) - 1, stopped_at=len(traj) - 1 if reason else None,
+              seconds_per_frame=secs / max(1, len(traj) - 1),
               max_speed=float(max(speeds)) if speeds else 0.0, vertices=int(len(garment_v)))
     return SimResult(vertices=traj, seconds=secs, build_seconds=sim.build_seconds, stable=ok, reason=reason, stats=st)
 

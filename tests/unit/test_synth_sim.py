@@ -110,3 +110,23 @@ def test_pinch_zones_find_the_armpits_only_when_the_arms_are_down(body):
     p = S.pinch_zones(posed, v)
     regions = {REGIONS[r] for r in np.unique(b.regions[p])}
     assert p.sum() > 10 and {"torso", "upper_arm"} <= regions
+    # asked about a few vertices only, the fold test gives the same answer as over all pairs
+    idx = np.flatnonzero(p)[:5].tolist() + np.flatnonzero(~p)[:5].tolist()
+    assert np.array_equal(S.pinch_zones(posed, v, which=np.array(idx))[idx], p[idx])
+
+
+def test_failed_sequence_stops_at_the_first_failing_frame(body):
+    b, v, lm = body
+    g = G.build_garment("upper", {p: 0.5 for p in G.STYLE_PARAMS["upper"]}, v, b.faces, lm,
+                        target_vertices=350, voxel=0.016)
+    from deepcloth.body.motion import load_motion
+
+    m = load_motion("procedural:arm_raise", b, fps=30, seconds=0.2, blend_seconds=0)
+    frames = b.forward(m.pose[:5], None, m.translation[:5]).vertices
+    strict = S.CheckConfig(max_stretch_p99=0.5)  # every frame fails
+    res = S.simulate_sequence(g.vertices, g.faces, np.zeros(0, np.int64), frames, b.faces, None, S.SimConfig(), strict)
+    assert not res.stable and res.reason == "stretch"
+    assert len(res.vertices) == 2 and res.stats["stopped_at"] == 1
+    full = S.simulate_sequence(g.vertices, g.faces, np.zeros(0, np.int64), frames, b.faces, None, S.SimConfig(),
+                               S.CheckConfig(max_stretch_p99=0.5, stop_early=False))
+    assert not full.stable and full.reason == "stretch" and len(full.vertices) == 5
