@@ -23,6 +23,23 @@ def _pct(vals, q):
     return float(np.percentile(vals, q)) if len(vals) else float("nan")
 
 
+def _by_motion(plan, seq: list[dict]) -> dict:
+    """Per motion: simulated, accepted, rejection reasons, and whether it is unseen in training."""
+    out: dict[str, dict] = {}
+    for r in seq:
+        if r.get("reason") == "garment_rejected":
+            continue
+        m = out.setdefault(r["motion"], dict(simulated=0, accepted=0, rejected={}, accepted_splits={},
+                                             unseen=r["motion"] in plan.test_motions))
+        m["simulated"] += 1
+        if r.get("status") == "accepted":
+            m["accepted"] += 1
+            m["accepted_splits"][r["split"]] = m["accepted_splits"].get(r["split"], 0) + 1
+        else:
+            m["rejected"][r.get("reason")] = m["rejected"].get(r.get("reason"), 0) + 1
+    return dict(sorted(out.items()))
+
+
 def dataset_stats(root: str | Path) -> dict:
     """Every figure docs/data.md reports, from the records of a dataset folder."""
     root = Path(root)
@@ -77,6 +94,7 @@ def dataset_stats(root: str | Path) -> dict:
                        pinched_max=dict(median=_pct(seq_metric("pinched_max"), 50), max=_pct(seq_metric("pinched_max"), 100)),
                        pinched_depth_mm=dict(median=1000 * _pct(seq_metric("pinched_depth_max_max"), 50),
                                              max=1000 * _pct(seq_metric("pinched_depth_max_max"), 100))),
+        by_motion=_by_motion(plan, seq),
         style_coverage=coverage,
         body_coverage=body,
         size_bytes=int(sum(p.stat().st_size for p in root.rglob("*.npz"))),
@@ -102,6 +120,11 @@ def format_stats(st: dict) -> str:
         f"  motions {s['motions']}; splits {s['splits']}; {s['frames_accepted']} posed frames",
         f"size on disk: {st['size_bytes'] / 1e6:.1f} MB",
     ]
+    lines.append("  by motion (accepted / simulated; * = unseen, test garments only):")
+    for name, m in st.get("by_motion", {}).items():
+        rej = ", ".join(f"{k} {v}" for k, v in m["rejected"].items()) or "-"
+        lines.append(f"    {name}{'*' if m['unseen'] else ''}: {m['accepted']}/{m['simulated']}, rejected: {rej}; "
+                     f"accepted splits {m['accepted_splits'] or '-'}")
     for kind, cov in st["style_coverage"].items():
         lines.append(f"  {kind}: " + ", ".join(f"{n} [{c['min']:.2f}, {c['max']:.2f}]" for n, c in cov.items()))
     return "\n".join(lines)

@@ -97,6 +97,12 @@ def test_resumed_run_matches_uninterrupted(tmp_path):
     (full / "sequences" / "g00000_s00.npz").write_bytes(b"corrupt")
     assert D.verify_manifest(full) == ["sequences/g00000_s00.npz"]
     assert json.loads((full / "plan.json").read_text())["seed"] == 5
+    from deepcloth.synth.report import dataset_stats, format_stats
+
+    st = dataset_stats(full)
+    assert st["by_motion"] == {"procedural:leg_raise": dict(simulated=1, accepted=1, rejected={},
+                                                             accepted_splits={"train": 1}, unseen=False)}
+    assert "procedural:leg_raise: 1/1" in format_stats(st)
 
 
 def test_pinch_zones_find_the_armpits_only_when_the_arms_are_down(body):
