@@ -164,7 +164,9 @@ def _region_upper(p, lm: Landmarks, st: dict, hem_z: float, phys: dict):
     # neckline: remove a hole of radius r_n around the neck axis above a cut height deeper in front
     nz, ny = lm.neck[2], lm.neck[1]
     rho = np.hypot(x - lm.neck[0], y - ny)
-    r_n = 0.075 + phys.get("offset", 0.01) + 0.05 * st.get("neck_width", 0.5)
+    # the neck hole stays well inside the shoulders at any looseness (a hole reaching them lets the
+    # top slide off once the arms come down from the T-pose: the ring then stretches round the chest)
+    r_n = 0.068 + 0.3 * phys.get("offset", 0.01) + 0.035 * st.get("neck_width", 0.5)
     w_front = np.clip(-(y - ny) / np.maximum(rho, 1e-6), 0, 1) ** 1.5
     depth = 0.02 + (0.03 + 0.17 * st.get("neck_depth", 0.3)) * w_front
     z_cut = nz - depth

@@ -226,6 +226,9 @@ class CheckConfig:
     out of the depth and poke tests (they are counted as ``pinched``)."""
     exempt_regions: tuple[str, ...] = ("hand",)
     """Body regions (``REGIONS``) treated like folds: fingers are thinner than the cloth's edges."""
+    fold_radius: float = 0.025
+    """m: body vertices closer than this to a body vertex that was more than 6 cm away in the rest
+    pose are in a self-contact fold (``pinch_zones``)."""
     stop_early: bool = True
     """Stop simulating a sequence at the first frame that fails a check (it is rejected anyway;
     the record keeps the checks up to there and the frame it stopped at)."""
@@ -281,7 +284,7 @@ def covered_vertices(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.nd
 def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body_f: np.ndarray,
                  rest_edges: np.ndarray, rest_lengths: np.ndarray, boundary: np.ndarray | None = None,
                  body_rest: np.ndarray | None = None, covered: np.ndarray | None = None,
-                 exempt: np.ndarray | None = None) -> dict:
+                 exempt: np.ndarray | None = None, fold_radius: float = 0.025) -> dict:
     """Stretch, garment-in-body depth and body-through-garment counts of one frame. With
     ``body_rest`` (the T-posed body), garment vertices within 2 cm of a body self-contact zone
     (``pinch_zones``) and body vertices in such a zone are left out of the depth and poke tests and
@@ -304,7 +307,7 @@ def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarra
     tree = cKDTree(bv) if body_rest is not None else None
 
     def in_fold(idx: np.ndarray) -> np.ndarray:  # body vertices idx: in a self-contact fold or exempt
-        return pinch_zones(bv, body_rest, which=idx, tree=tree)[idx] | exempt_b[idx]
+        return pinch_zones(bv, body_rest, radius=fold_radius, which=idx, tree=tree)[idx] | exempt_b[idx]
 
     if body_rest is not None:
         cand = np.flatnonzero(inside > 0.0)  # only garment vertices inside the body can be pinched
@@ -449,7 +452,7 @@ def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.n
         if f % check_every == 0 or f == len(body_frames) - 1:
             stats.append(frame_checks(q, garment_f, body_frames[f], body_f, sim.rest_edges, sim.rest_lengths,
                                       boundary, body_rest=body_frames[0] if chk.pinch_exempt else None,
-                                      covered=covered, exempt=exempt))
+                                      covered=covered, exempt=exempt, fold_radius=chk.fold_radius))
             if chk.stop_early:
                 ok, why = judge(stats[-1:], np.array(speeds[-1:]), True, chk)
                 if not ok:

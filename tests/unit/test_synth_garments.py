@@ -147,3 +147,14 @@ def test_covered_vertices_mark_what_the_garment_hides(body):
     legs = (z < g.vertices[:, 2].max() - 0.05) & (z > g.vertices[:, 2].min() + 0.05) & (np.abs(v[:, 0]) < 0.3)
     assert cov[legs].mean() > 0.8
     assert not cov[z > 0.3].any()  # chest, arms, head are not under the pants
+
+
+def test_neck_hole_stays_inside_the_shoulders(body):
+    # a hole reaching the shoulders lets a top slide off once the arms come down
+    _, _, lm = body
+    widest = dict(MID["upper"], looseness=1.0, neck_width=1.0)
+    g = _build(body, "upper", widest)
+    to_shoulder = min(abs(lm.shoulder[s][0] - lm.neck[0]) for s in ("l", "r"))
+    assert g.physical["neck_radius"] < to_shoulder - 0.04
+    narrow = _build(body, "upper", dict(widest, neck_width=0.0))
+    assert narrow.physical["neck_radius"] < g.physical["neck_radius"]
