@@ -50,9 +50,15 @@ def _plan(out: Path, **overrides):
         if given:
             import dataclasses
 
+            from deepcloth.synth.dataset import item_plan
+
             new = dataclasses.replace(plan, **given)
             if new != plan:
-                raise UsageError(f"{out} already holds a plan with other settings; drop the plan options or use a new folder.")
+                if item_plan(new) == item_plan(plan) and new.garments > plan.garments:
+                    init_dataset(out, new)  # the same plan with more garments: the dataset grows
+                    return new
+                raise UsageError(f"{out} already holds a plan with other settings; drop the plan options or use "
+                                 f"a new folder (only --garments may grow, from {plan.garments}).")
         return plan
     plan = Plan(**given)
     init_dataset(out, plan)

@@ -263,16 +263,29 @@ def _log_rejected(root: Path, rec: dict) -> None:
 # Plan file
 
 
+def item_plan(plan: Plan) -> dict:
+    """The plan without its garment count: what one garment or sequence depends on, so a plan that
+    only grows keeps every finished item."""
+    d = plan.to_json()
+    d.pop("garments")
+    return d
+
+
 def init_dataset(root: str | Path, plan: Plan) -> Path:
-    """Create (or reopen) a dataset folder with its plan; a different existing plan is an error."""
+    """Create (or reopen) a dataset folder with its plan. The same plan with more garments grows the
+    dataset (finished items are kept); any other difference is an error."""
     root = Path(root)
     plan.validate()
     root.mkdir(parents=True, exist_ok=True)
     p = root / "plan.json"
     if p.is_file():
-        old = read_record(p)
-        if old is not None and Plan.from_json(old) != plan:
-            raise ConfigError(f"{str(root)!r} holds a different plan; use another folder or the same settings.")
+        rec = read_record(p)
+        old = Plan.from_json(rec) if rec is not None else None
+        if old is not None and old != plan:
+            if item_plan(old) != item_plan(plan) or plan.garments < old.garments:
+                raise ConfigError(f"{str(root)!r} holds a different plan; use another folder or the same settings "
+                                  f"(only the garment count may grow, from {old.garments}).")
+            write_record(p, plan.to_json())
     else:
         write_record(p, plan.to_json())
     return root
@@ -312,7 +325,7 @@ def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None 
 
     root = Path(root)
     spec = garment_spec(plan, i)
-    key = spec_hash(dict(spec=asdict(spec), plan=plan.to_json(), drape_frames=drape_frames, v=FORMAT_VERSION,
+    key = spec_hash(dict(spec=asdict(spec), plan=item_plan(plan), drape_frames=drape_frames, v=FORMAT_VERSION,
                          sim=asdict(_sim_config(plan))))
     rec_path = root / "garments" / f"{spec.name}.json"
     done = _done(rec_path, key)
@@ -367,7 +380,7 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
     if g_rec is None:
         raise InputError(f"Garment g{i:05d} has not been made yet; run `deepcloth synth garments` first.")
     key = spec_hash(dict(spec=asdict(spec), garment=g_rec.get("sha256", g_rec.get("spec_hash")),
-                         plan=plan.to_json(), frames=frames, v=FORMAT_VERSION, checks=CHECKS_VERSION,
+                         plan=item_plan(plan), frames=frames, v=FORMAT_VERSION, checks=CHECKS_VERSION,
                          sim=asdict(_sim_config(plan)), check_config=asdict(CheckConfig())))
     rec_path = root / "sequences" / f"{spec.name}.json"
     done = _done(rec_path, key)

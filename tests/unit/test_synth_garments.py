@@ -133,8 +133,13 @@ def test_synth_init_cli_writes_and_guards_the_plan(tmp_path):
     plan = D.load_plan(out)
     assert plan.garments == 3 and plan.kinds == ("upper", "skirt") and plan.seed == 4
     assert runner.invoke(app, ["init", str(out), "--garments", "3", "--kinds", "upper,skirt"]).exit_code == 0
-    r = runner.invoke(app, ["init", str(out), "--garments", "5"])
-    assert isinstance(r.exception, UsageError)
+    r = runner.invoke(app, ["init", str(out), "--garments", "5"])  # the same plan with more garments grows
+    assert r.exit_code == 0, r.output
+    assert D.load_plan(out).garments == 5 and D.load_plan(out).seed == 4
+    for other in (["--garments", "2"], ["--seed", "9"]):  # shrinking or changing anything else is refused
+        r = runner.invoke(app, ["init", str(out), *other])
+        assert isinstance(r.exception, UsageError)
+    assert D.load_plan(out).garments == 5
 
 
 def test_covered_vertices_mark_what_the_garment_hides(body):

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from deepcloth.errors import ConfigError
 from deepcloth.synth import dataset as D
 from deepcloth.synth import garments as G
 from deepcloth.synth import simulate as S
@@ -84,6 +85,12 @@ def test_resumed_run_matches_uninterrupted(tmp_path):
     mtime = (resumed / "garments" / "g00000.npz").stat().st_mtime_ns
     rec = D.make_garment(resumed, plan, 0)  # finished work is skipped, not redone
     assert (resumed / "garments" / "g00000.npz").stat().st_mtime_ns == mtime
+    grown = D.Plan(**dict(TINY, garments=3))  # growing the plan keeps the finished items too
+    D.init_dataset(resumed, grown)
+    assert D.make_garment(resumed, grown, 0)["spec_hash"] == rec["spec_hash"]
+    assert (resumed / "garments" / "g00000.npz").stat().st_mtime_ns == mtime
+    with pytest.raises(ConfigError):
+        D.init_dataset(resumed, D.Plan(**dict(TINY, garments=3, seconds=0.2)))
     D.make_sequence(resumed, plan, 0, 0)
     a, b = _hashes(full), _hashes(resumed)
     assert a == b and len(a) == 2
