@@ -574,6 +574,74 @@ def retarget(clip: SourceClip, body, shape: np.ndarray | None = None) -> Motion:
     return _finish(body, shape, clip.name, clip.fps, deltas, root, meta)
 
 
+def _subtree(parents: np.ndarray, root: int) -> np.ndarray:
+    out = [root]
+    for k in range(len(parents)):
+        a = parents[k]
+        while a >= 0 and k not in out:
+            if a == root:
+                out.append(k)
+                break
+            a = parents[a]
+    return np.array(sorted(out))
+
+
+def arm_clearance(motion: Motion, body, shape: np.ndarray | None = None, clearance: float = 0.02,
+                  max_degrees: float = 30.0, step: float = 3.0) -> Motion:
+    """Lift the arms away from the torso where a clip presses them into it (another subject's
+    proportions: a heavier body's hanging arms go through its hips and waist). Per frame and side,
+    the smallest abduction about the chest's forward axis (``step`` degrees at a time, at most
+    ``max_degrees``) that leaves ``clearance`` metres between the arm (its vertices more than 8 cm
+    from the shoulder joint in the T-pose) and the torso, widened and smoothed over time so the arm
+    does not jitter. Cloth needs that room: two layers of it lie between arm and torso."""
+    from scipy.ndimage import gaussian_filter1d, maximum_filter1d
+    from scipy.spatial import cKDTree
+
+    from deepcloth.body.base import REGIONS
+
+    parents = np.asarray(body.bone_parents)
+    deltas = pose_to_world_deltas(motion.pose, parents)
+    reg = np.asarray(body.regions)
+    tv = body.tpose_vertices(shape)
+    tj = body.tpose_joints(shape) if hasattr(body, "tpose_joints") else body.forward(None, shape).joints
+    torso = reg == REGIONS.index("torso")
+    limb = np.isin(reg, [REGIONS.index(r) for r in ("upper_arm", "forearm", "hand")])
+    chest = _bone_index(body, "Spine1")
+    sides = []
+    for name in ("LeftArm", "RightArm"):
+        k = _bone_index(body, name)
+        verts = limb & (np.sign(tv[:, 0]) == np.sign(tj[k, 0])) & (np.linalg.norm(tv - tj[k], axis=1) > 0.08)
+        # a rotation about -Y lifts the +X arm in the T-pose frame (see `procedural`)
+        sides.append((_subtree(parents, k), verts, -1.0 if tj[k, 0] > 0 else 1.0))
+    axis = deltas[:, chest] @ np.array([0.0, 1.0, 0.0])  # the chest's Y axis per frame
+
+    def posed(angles):  # angles (2, T) degrees → pose
+        d = deltas.copy()
+        for (bones, _, sign), a in zip(sides, angles):
+            r = Rotation.from_rotvec(axis * (sign * np.radians(a))[:, None]).as_matrix()
+            d[:, bones] = np.einsum("tab,tjbc->tjac", r, d[:, bones])
+        return world_deltas_to_pose(d, parents)
+
+    t = motion.num_frames
+    base = body.forward(motion.pose, shape, motion.translation).vertices
+    trees = [cKDTree(base[f, torso]) for f in range(t)]
+    need = np.full((2, t), np.nan)
+    for a in np.arange(0.0, max_degrees + 1e-9, step):
+        v = body.forward(posed(np.full((2, t), a)), shape, motion.translation).vertices
+        for s, (_, verts, _) in enumerate(sides):
+            gap = np.array([trees[f].query(v[f, verts])[0].min() for f in range(t)])
+            need[s] = np.where(np.isnan(need[s]) & (gap >= clearance), a, need[s])
+        if not np.isnan(need).any():
+            break
+    need = np.nan_to_num(need, nan=max_degrees)
+    if not need.any():
+        return motion
+    need = gaussian_filter1d(maximum_filter1d(need, size=5, axis=1, mode="nearest"), 1.5, axis=1, mode="nearest")
+    meta = dict(motion.meta or {}, arm_clearance=dict(clearance=clearance, max_degrees=float(need.max()),
+                                                      mean_degrees=float(need.mean())))
+    return replace(motion, pose=posed(need), meta=meta)
+
+
 # ------------------------------------------------------------------------------------------------
 # Procedural clips (world-axis rotations in the T-pose frame, applied bone by bone)
 
@@ -759,7 +827,8 @@ def read_clip(path: str | Path) -> SourceClip:
 
 def load_motion(spec: str, body, shape: np.ndarray | None = None, fps: float = 30.0,
                 seconds: float | None = None, start_seconds: float = 0.0,
-                blend_seconds: float = 0.5, hold_seconds: float = 0.0, amplitude: float = 1.0) -> Motion:
+                blend_seconds: float = 0.5, hold_seconds: float = 0.0, amplitude: float = 1.0,
+                clearance: float | None = None) -> Motion:
     """A ready-to-simulate clip: a built-in name, ``procedural:NAME`` or a file path; retargeted,
     resampled to ``fps``, trimmed and blended from the rest pose (``blend_seconds`` 0: no blend)."""
     if spec.startswith("procedural:"):
@@ -782,6 +851,8 @@ def load_motion(spec: str, body, shape: np.ndarray | None = None, fps: float = 3
             start = max(0.0, min(start_seconds, m.duration - (seconds or 0.0)))
             m = trim(m, seconds, start)
         m.name = spec
+    if clearance:
+        m = arm_clearance(m, body, shape, clearance)
     if blend_seconds > 0 or hold_seconds > 0:
         m = blend_from_rest(m, max(blend_seconds, 1.0 / fps), hold_seconds)
     return m

@@ -40,6 +40,11 @@ CHECKS_VERSION = 4
 """Bumped when the acceptance tests of sequences change (2: body self-contact folds exempt; 3: only
 body vertices covered at rest can poke through, 25 mm fold radius; 4: hands exempt like folds)."""
 
+ARM_CLEARANCE = 0.02
+"""m of room the sequences keep between arm and torso (``deepcloth.body.motion.arm_clearance``):
+retargeted clips press a heavier body's hanging arms into its sides, and the two layers of cloth
+between them then have nowhere to go (a shirt over the CMU walk: rejected → stretch p99 1.055)."""
+
 PHENOTYPE_RANGES: dict[str, tuple[float, float]] = {
     "gender": (0.0, 1.0),
     "age": (0.45, 0.95),
@@ -381,7 +386,8 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
         raise InputError(f"Garment g{i:05d} has not been made yet; run `deepcloth synth garments` first.")
     key = spec_hash(dict(spec=asdict(spec), garment=g_rec.get("sha256", g_rec.get("spec_hash")),
                          plan=item_plan(plan), frames=frames, v=FORMAT_VERSION, checks=CHECKS_VERSION,
-                         sim=asdict(_sim_config(plan)), check_config=asdict(CheckConfig())))
+                         sim=asdict(_sim_config(plan)), check_config=asdict(CheckConfig()),
+                         motion=dict(arm_clearance=ARM_CLEARANCE)))
     rec_path = root / "sequences" / f"{spec.name}.json"
     done = _done(rec_path, key)
     if done is not None:
@@ -396,7 +402,7 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
     body = _body()
     shape = g["body_shape"].astype(np.float64)
     m = load_motion(spec.motion, body, shape, fps=plan.fps, seconds=plan.seconds, start_seconds=spec.start_seconds,
-                    blend_seconds=plan.blend_seconds, hold_seconds=2.0 / plan.fps)
+                    blend_seconds=plan.blend_seconds, hold_seconds=2.0 / plan.fps, clearance=ARM_CLEARANCE)
     if frames is not None:
         m = m.slice(0, min(frames + 1, m.num_frames))
     out = body.forward(m.pose, shape, m.translation)
@@ -405,6 +411,7 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
     res = simulate_sequence(g["rest_vertices"].astype(np.float64), g["faces"].astype(np.int64),
                             g["pinned"].astype(np.int64), out.vertices, body.faces, pins, _sim_config(plan),
                             CheckConfig(), progress=progress, body_regions=body.regions)
+    record.update(arm_clearance=m.meta.get("arm_clearance"))
     record.update(frames=int(len(res.vertices)), sim_seconds=res.seconds, build_seconds=res.build_seconds,
                   wall_seconds=time.perf_counter() - t0, checks=res.stats, rest_frames=int(m.rest_frames))
     if not res.stable:

@@ -169,3 +169,35 @@ def test_motion_show_writes_a_contact_sheet_and_a_video(tmp_path):
     assert r.exit_code == 0, r.output
     cap = cv2.VideoCapture(str(mp4))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 10
+
+
+def test_arm_clearance_lifts_arms_pressed_into_the_torso(body):
+    from scipy.spatial import cKDTree
+
+    from deepcloth.body import REGIONS
+    from deepcloth.body.motion import _bone_index, arm_clearance, load_motion
+
+    heavy = body.shape_from_dict(dict(weight=0.9, muscle=0.5))
+    m = load_motion("cmu_131_01", body, heavy, fps=30, seconds=0.3, blend_seconds=0)
+    lifted = arm_clearance(m, body, heavy, clearance=0.02)
+    reg = np.asarray(body.regions)
+    tv, tj = body.tpose_vertices(heavy), body.tpose_joints(heavy)
+    arm = np.isin(reg, [REGIONS.index("upper_arm"), REGIONS.index("forearm"), REGIONS.index("hand")])
+    arm &= np.minimum(*(np.linalg.norm(tv - tj[_bone_index(body, n)], axis=1) for n in ("LeftArm", "RightArm"))) > 0.08
+    torso = reg == REGIONS.index("torso")
+
+    def gap(motion):
+        v = body.forward(motion.pose, heavy, motion.translation).vertices
+        return np.array([cKDTree(f[torso]).query(f[arm])[0].min() for f in v])
+
+    before, after = gap(m), gap(lifted)
+    # a heavy body's hanging arms sit in its sides; lifted (by at most 30°) they clear it by centimetres
+    assert np.median(before) < 0.005 and np.median(after) > np.median(before) + 0.008
+    assert 0 < lifted.meta["arm_clearance"]["mean_degrees"] <= 30
+    slim = load_motion("cmu_131_01", body, None, fps=30, seconds=0.3, blend_seconds=0)
+    assert arm_clearance(slim, body, None).meta["arm_clearance"]["mean_degrees"] > 0
+    legs = [_bone_index(body, n) for n in ("LeftUpLeg", "RightLeg", "Hips", "Spine")]
+    assert np.allclose(lifted.pose[:, legs], m.pose[:, legs]) and np.array_equal(lifted.translation, m.translation)
+    # arms held up in the T-pose are already clear: nothing changes
+    still = load_motion("procedural:arm_raise", body, None, fps=30, seconds=0.1, blend_seconds=0)
+    assert np.allclose(arm_clearance(still, body, None).pose, still.pose)
