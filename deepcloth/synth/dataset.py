@@ -323,6 +323,24 @@ def _sim_config(plan: Plan, **kw):
                      drape_seconds=plan.drape_seconds, **kw)
 
 
+def garment_key(plan: Plan, i: int, drape_frames: int | None = None) -> str:
+    """The cache key of garment i: its spec, the plan without the garment count, the sim settings."""
+    return spec_hash(dict(spec=asdict(garment_spec(plan, i)), plan=item_plan(plan), drape_frames=drape_frames,
+                          v=FORMAT_VERSION, sim=asdict(_sim_config(plan))))
+
+
+def sequence_key(plan: Plan, i: int, j: int, garment_record: dict, frames: int | None = None) -> str:
+    """The cache key of sequence j of garment i: its spec, the garment's content, the settings and
+    checks (a record under another key is stale: made by other settings or code)."""
+    from deepcloth.synth.simulate import CheckConfig
+
+    g = garment_record
+    return spec_hash(dict(spec=asdict(sequence_specs(plan, i)[j]), garment=g.get("sha256", g.get("spec_hash")),
+                          plan=item_plan(plan), frames=frames, v=FORMAT_VERSION, checks=CHECKS_VERSION,
+                          sim=asdict(_sim_config(plan)), check_config=asdict(CheckConfig()),
+                          motion=dict(arm_clearance=ARM_CLEARANCE)))
+
+
 def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None = None) -> dict:
     """Build and drape garment i; writes garments/gNNNNN.npz (+ .json); skips it when done."""
     from deepcloth.synth.garments import Landmarks, build_garment, manifold_report
@@ -330,8 +348,7 @@ def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None 
 
     root = Path(root)
     spec = garment_spec(plan, i)
-    key = spec_hash(dict(spec=asdict(spec), plan=item_plan(plan), drape_frames=drape_frames, v=FORMAT_VERSION,
-                         sim=asdict(_sim_config(plan))))
+    key = garment_key(plan, i, drape_frames)
     rec_path = root / "garments" / f"{spec.name}.json"
     done = _done(rec_path, key)
     if done is not None:
@@ -384,10 +401,7 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
     g_rec = read_record(root / "garments" / f"g{i:05d}.json")
     if g_rec is None:
         raise InputError(f"Garment g{i:05d} has not been made yet; run `deepcloth synth garments` first.")
-    key = spec_hash(dict(spec=asdict(spec), garment=g_rec.get("sha256", g_rec.get("spec_hash")),
-                         plan=item_plan(plan), frames=frames, v=FORMAT_VERSION, checks=CHECKS_VERSION,
-                         sim=asdict(_sim_config(plan)), check_config=asdict(CheckConfig()),
-                         motion=dict(arm_clearance=ARM_CLEARANCE)))
+    key = sequence_key(plan, i, j, g_rec, frames)
     rec_path = root / "sequences" / f"{spec.name}.json"
     done = _done(rec_path, key)
     if done is not None:
@@ -437,23 +451,52 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
 # Manifest
 
 
-def build_manifest(root: str | Path) -> dict:
-    """Scan the records, write manifest.json (accepted shards with sha256) and return it."""
+def current_records(root: str | Path, plan: Plan | None = None) -> tuple[dict[str, list[dict]], list[str]]:
+    """The garment and sequence records of a dataset folder made under the current plan, settings and
+    code (``{"garments": [...], "sequences": [...]}``), and the names of the stale ones (another key:
+    made by other settings or code; they are redone by the next run and left out until then)."""
     root = Path(root)
-    plan = load_plan(root)
-    shards, rejected = [], []
+    plan = plan or load_plan(root)
+    out: dict[str, list[dict]] = {"garments": [], "sequences": []}
+    stale: list[str] = []
+    garments: dict[int, dict | None] = {}
     for sub in ("garments", "sequences"):
         for rp in sorted((root / sub).glob("*.json")):
             rec = read_record(rp)
             if rec is None:
                 continue
+            try:
+                if sub == "garments":
+                    current = rec.get("spec_hash") == garment_key(plan, int(rec["index"]))
+                    garments[int(rec["index"])] = rec if current else None
+                else:
+                    g = garments.get(int(rec["garment"]))
+                    current = g is not None and rec.get("spec_hash") == sequence_key(
+                        plan, int(rec["garment"]), int(rec["index"]), g)
+            except (KeyError, ValueError, IndexError, TypeError):
+                current = False
+            if current:
+                out[sub].append(rec)
+            else:
+                stale.append(str(rec.get("name", rp.stem)))
+    return out, stale
+
+
+def build_manifest(root: str | Path) -> dict:
+    """Scan the current records, write manifest.json (accepted shards with sha256) and return it."""
+    root = Path(root)
+    plan = load_plan(root)
+    records, stale = current_records(root, plan)
+    shards, rejected = [], []
+    for sub, recs in records.items():
+        for rec in recs:
             if rec.get("status") == "accepted":
-                shards.append(dict(path=f"{sub}/{rp.stem}.npz", sha256=rec["sha256"], type=sub[:-1],
+                shards.append(dict(path=f"{sub}/{rec['name']}.npz", sha256=rec["sha256"], type=sub[:-1],
                                    kind=rec.get("kind"), split=rec.get("split"), motion=rec.get("motion"),
                                    frames=rec.get("frames", rec.get("drape_frames")), garment=rec.get("garment", rec.get("index"))))
             else:
                 rejected.append(dict(name=rec.get("name"), reason=rec.get("reason")))
-    man = dict(format_version=FORMAT_VERSION, plan=plan.to_json(), shards=shards, rejected=rejected,
+    man = dict(format_version=FORMAT_VERSION, plan=plan.to_json(), shards=shards, rejected=rejected, stale=stale,
                totals=dict(garments=sum(s["type"] == "garment" for s in shards),
                            sequences=sum(s["type"] == "sequence" for s in shards),
                            frames=int(sum((s["frames"] or 0) for s in shards if s["type"] == "sequence"))))

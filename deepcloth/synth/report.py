@@ -11,12 +11,8 @@ import numpy as np
 
 from deepcloth.doctor import cpu_name
 from deepcloth.errors import InputError, MissingInputError
-from deepcloth.synth.dataset import load_plan, read_record, read_shard
+from deepcloth.synth.dataset import current_records, load_plan, read_shard
 from deepcloth.synth.garments import STYLE_PARAMS
-
-
-def _records(root: Path, sub: str) -> list[dict]:
-    return [r for r in (read_record(p) for p in sorted((root / sub).glob("*.json"))) if r is not None]
 
 
 def _pct(vals, q):
@@ -44,8 +40,8 @@ def dataset_stats(root: str | Path) -> dict:
     """Every figure docs/data.md reports, from the records of a dataset folder."""
     root = Path(root)
     plan = load_plan(root)
-    gar = _records(root, "garments")
-    seq = _records(root, "sequences")
+    current, stale = current_records(root, plan)
+    gar, seq = current["garments"], current["sequences"]
     g_ok = [r for r in gar if r.get("status") == "accepted"]
     s_ok = [r for r in seq if r.get("status") == "accepted"]
     s_sim = [r for r in seq if "sim_seconds" in r]
@@ -94,6 +90,7 @@ def dataset_stats(root: str | Path) -> dict:
                        pinched_max=dict(median=_pct(seq_metric("pinched_max"), 50), max=_pct(seq_metric("pinched_max"), 100)),
                        pinched_depth_mm=dict(median=1000 * _pct(seq_metric("pinched_depth_max_max"), 50),
                                              max=1000 * _pct(seq_metric("pinched_depth_max_max"), 100))),
+        stale=len(stale),
         by_motion=_by_motion(plan, seq),
         style_coverage=coverage,
         body_coverage=body,
@@ -118,7 +115,8 @@ def format_stats(st: dict) -> str:
         f"depth median {s['pinched_depth_mm']['median']:.1f} mm max {s['pinched_depth_mm']['max']:.1f} mm; "
         f"max vertex speed median {s['max_speed']['median']:.1f} m/s",
         f"  motions {s['motions']}; splits {s['splits']}; {s['frames_accepted']} posed frames",
-        f"size on disk: {st['size_bytes'] / 1e6:.1f} MB",
+        f"size on disk: {st['size_bytes'] / 1e6:.1f} MB"
+        + (f"; {st['stale']} stale records (other settings or code) left out until redone" if st.get("stale") else ""),
     ]
     lines.append("  by motion (accepted / simulated; * = unseen, test garments only):")
     for name, m in st.get("by_motion", {}).items():
@@ -143,7 +141,7 @@ def garment_sheet(root: str | Path, picture: str | Path, which: str = "rest", co
     root = Path(root)
     body = _body()
     items = []
-    for rec in _records(root, "garments"):
+    for rec in current_records(root)[0]["garments"]:
         if rec.get("status") != "accepted":
             continue
         g = read_shard(root / "garments" / f"{rec['name']}.npz")

@@ -110,6 +110,13 @@ def test_resumed_run_matches_uninterrupted(tmp_path):
     assert st["by_motion"] == {"procedural:leg_raise": dict(simulated=1, accepted=1, rejected={},
                                                              accepted_splits={"train": 1}, unseen=False)}
     assert "procedural:leg_raise: 1/1" in format_stats(st)
+    # a record made under other settings or code is stale: left out of the manifest and the stats
+    rec_path = full / "sequences" / "g00000_s00.json"
+    rec = json.loads(rec_path.read_text())
+    rec_path.write_text(json.dumps(dict(rec, spec_hash="0" * 16)))
+    man = D.build_manifest(full)
+    assert man["stale"] == ["g00000_s00"] and man["totals"]["sequences"] == 0 and man["totals"]["garments"] == 1
+    assert dataset_stats(full)["sequences"]["total"] == 0
 
 
 def test_pinch_zones_find_the_armpits_only_when_the_arms_are_down(body):
