@@ -157,7 +157,7 @@ def test_show_of_a_stage_that_has_not_run(tmp_path, small_scan):
     r = dc("show", run_dir, "--stage", list_stages()[-1]) if len(list_stages()) > 1 else None
     if r is None:
         pytest.skip("only one stage is registered")
-    assert r.returncode == 66 and "run it first" in r.stderr
+    assert r.returncode == 66 and "run it first" in " ".join(r.stderr.split())  # rich wraps long paths
 
 
 def list_stages():
