@@ -114,6 +114,14 @@ class ArticulatedBodyModel(BodyModel, Protocol):
         """(V, 3) or (T, V, 3) unit normals of posed vertices."""
 
 
+def tpose_joints(body, shape=None) -> np.ndarray:
+    """(J, 3) joint heads of ``body`` in its T-pose for ``shape`` (the model's own method when it
+    has one, else a forward pass at the zero pose)."""
+    if hasattr(body, "tpose_joints"):
+        return body.tpose_joints(shape)
+    return body.forward(None, shape).joints
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals of a triangle mesh; (V, 3) or (T, V, 3) vertices (a batch
     is one sparse product, no loop over frames)."""

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from deepcloth.body.base import tpose_joints
 from deepcloth.errors import InputError, MissingInputError, ModelError
 
 # ------------------------------------------------------------------------------------------------
@@ -479,7 +480,7 @@ def _finish(body, shape, name, fps, deltas, root, meta, ground: str = "clip") ->
     """Heading to -Y at frame 0, root over the origin at frame 0, feet on the floor ('clip': the
     lowest foot joint over the whole clip at its T-pose height; 'frame': in every frame); to pose."""
     parents = np.asarray(body.bone_parents)
-    tj = body.tpose_joints(shape) if hasattr(body, "tpose_joints") else body.forward(None, shape).joints
+    tj = tpose_joints(body, shape)
     fwd = deltas[0, 0] @ np.array([0.0, -1.0, 0.0])
     yaw = np.arctan2(fwd[0], -fwd[1])  # angle of the heading away from -Y, about +Z
     rz = Rotation.from_rotvec([0, 0, -yaw]).as_matrix()
@@ -513,7 +514,7 @@ def retarget(clip: SourceClip, body, shape: np.ndarray | None = None) -> Motion:
         if _bone_index(body, need) not in pairs:
             raise InputError(f"The motion {clip.name!r} has no joint for the body's {need} bone.")
     parents = np.asarray(body.bone_parents)
-    tj = body.tpose_joints(shape) if hasattr(body, "tpose_joints") else body.forward(None, shape).joints
+    tj = tpose_joints(body, shape)
     c = clip.to_world
     src_rot, src_pos = clip.world()
     rest = clip.rest_positions()
@@ -603,7 +604,7 @@ def arm_clearance(motion: Motion, body, shape: np.ndarray | None = None, clearan
     deltas = pose_to_world_deltas(motion.pose, parents)
     reg = np.asarray(body.regions)
     tv = body.tpose_vertices(shape)
-    tj = body.tpose_joints(shape) if hasattr(body, "tpose_joints") else body.forward(None, shape).joints
+    tj = tpose_joints(body, shape)
     torso = reg == REGIONS.index("torso")
     limb = np.isin(reg, [REGIONS.index(r) for r in ("upper_arm", "forearm", "hand")])
     chest = _bone_index(body, "Spine1")

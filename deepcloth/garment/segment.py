@@ -43,7 +43,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components, maximum_flow
 
-from deepcloth.body.base import REGIONS, vertex_normals
+from deepcloth.body.base import REGIONS, tpose_joints, vertex_normals
 from deepcloth.errors import InputError
 from deepcloth.scan.virtual import LABELS
 
@@ -430,7 +430,7 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     region = np.asarray(body.regions)[vid]
     rest = body.tpose_vertices(shape)
     sj = body.semantic_joints()
-    joints = body.tpose_joints(shape) if hasattr(body, "tpose_joints") else body.forward(shape=shape).joints
+    joints = tpose_joints(body, shape)
     z_pelvis = joints[sj["pelvis"]][2]
     z_spine = joints[sj["spine"]][2]
     u = (rest[vid, 2] - z_pelvis) / max(z_spine - z_pelvis, 1e-3)  # 0 pelvis, 1 spine joint

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from deepcloth.body.base import tpose_joints
 from deepcloth.errors import InputError, StageError
 
 KINDS = ("upper", "pants", "skirt", "dress", "jumpsuit")
@@ -66,7 +67,7 @@ class Landmarks:
     @staticmethod
     def from_body(body, shape=None) -> "Landmarks":
         sj = body.semantic_joints()
-        tj = body.tpose_joints(shape) if hasattr(body, "tpose_joints") else body.forward(None, shape).joints
+        tj = tpose_joints(body, shape)
         g = lambda k: np.asarray(tj[sj[k]], dtype=np.float64)  # noqa: E731
         side = lambda k: {"l": g("l_" + k), "r": g("r_" + k)}  # noqa: E731
         return Landmarks(pelvis=g("pelvis"), neck=g("neck"), head=g("head"), shoulder=side("shoulder"),

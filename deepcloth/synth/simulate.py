@@ -304,15 +304,20 @@ def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarra
     bv = np.asarray(body_v, np.float64)
     pinched_g = np.zeros(len(g), dtype=bool)
     exempt_b = np.zeros(len(bv), dtype=bool) if exempt is None else np.asarray(exempt, dtype=bool)
-    tree = cKDTree(bv) if body_rest is not None else None
+    trees: list = []  # the body's k-d tree, built the first time a frame has a candidate
+
+    def body_tree():
+        if not trees:
+            trees.append(cKDTree(bv))
+        return trees[0]
 
     def in_fold(idx: np.ndarray) -> np.ndarray:  # body vertices idx: in a self-contact fold or exempt
-        return pinch_zones(bv, body_rest, radius=fold_radius, which=idx, tree=tree)[idx] | exempt_b[idx]
+        return pinch_zones(bv, body_rest, radius=fold_radius, which=idx, tree=body_tree())[idx] | exempt_b[idx]
 
     if body_rest is not None:
         cand = np.flatnonzero(inside > 0.0)  # only garment vertices inside the body can be pinched
         if len(cand):
-            near_b = tree.query_ball_point(g[cand], 0.02)
+            near_b = body_tree().query_ball_point(g[cand], 0.02)
             flat = np.unique(np.concatenate([np.asarray(n, np.int64) for n in near_b] + [np.zeros(0, np.int64)]))
             fold = np.zeros(len(bv), dtype=bool)
             fold[flat] = in_fold(flat)
