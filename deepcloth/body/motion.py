@@ -759,24 +759,50 @@ def trim(motion: Motion, seconds: float | None = None, start_seconds: float = 0.
     return m
 
 
+def sample_frames(motion: Motion, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pose (len(u), J, 3) and root translation (len(u), 3) of a clip at fractional frame indices
+    ``u`` (per-joint slerp and a lerp between neighbouring frames; clamped to the clip)."""
+    u = np.clip(np.asarray(u, dtype=np.float64), 0.0, motion.num_frames - 1)
+    i0 = np.minimum(np.floor(u).astype(np.int64), motion.num_frames - 2) if motion.num_frames > 1 else np.zeros(len(u), np.int64)
+    i1 = np.minimum(i0 + 1, motion.num_frames - 1)
+    a = (u - i0)[:, None]
+    j = motion.pose.shape[1]
+    pose = np.zeros((len(u), j, 3))
+    for k in range(j):
+        r0 = Rotation.from_rotvec(motion.pose[i0, k])
+        r1 = Rotation.from_rotvec(motion.pose[i1, k])
+        pose[:, k] = (r0 * Rotation.from_rotvec((r0.inv() * r1).as_rotvec() * a)).as_rotvec()
+    trans = motion.translation[i0] * (1 - a) + motion.translation[i1] * a
+    return pose, trans
+
+
 def blend_from_rest(motion: Motion, seconds: float = 0.5, hold_seconds: float = 0.0) -> Motion:
-    """Prepend frames that start at the rest (T-)pose with the root at the origin, hold it for
-    ``hold_seconds`` and ease (smoothstep slerp) into the clip's first frame over ``seconds``."""
+    """Ease from the rest (T-)pose into a clip: prepend ``hold_seconds`` of rest (root at the
+    origin), then over ``seconds`` blend (smoothstep) every joint's slerp and the root's lerp from
+    rest to the clip while the clip starts playing — its playback rate ramps from 0 to 1 (smoothstep)
+    over the blend, so the body leaves rest, ends the blend at the clip's own pose and velocity, and
+    accelerates smoothly on the way. (Holding the clip's first frame until the blend ends started a
+    run at 5 m/s in one frame: a jolt that tore every garment over a run.) The blend uses the clip's
+    first ``seconds / 2``; the rest of the clip follows at normal speed, resampled half a frame off
+    when that is fractional."""
     n_hold = int(round(hold_seconds * motion.fps))
     n_blend = max(1, int(round(seconds * motion.fps)))
-    j = motion.pose.shape[1]
-    w = np.concatenate([np.zeros(n_hold), (np.arange(n_blend) / n_blend)])
-    w = w * w * (3 - 2 * w)
-    first = Rotation.from_rotvec(motion.pose[0])
-    pose = np.zeros((len(w), j, 3))
-    for k in range(j):
-        r0 = Rotation.identity()
-        sl = Slerp([0.0, 1.0], Rotation.concatenate([r0, first[k]]))
-        pose[:, k] = sl(w).as_rotvec()
-    trans = w[:, None] * motion.translation[0][None]
-    return replace(motion, pose=np.concatenate([pose, motion.pose]),
-                   translation=np.concatenate([trans, motion.translation]),
-                   rest_frames=len(w) + motion.rest_frames)
+    t = np.arange(n_blend + 1) / n_blend
+    rate = t * t * (3 - 2 * t)  # playback rate at each blend frame
+    u_blend = np.concatenate([[0.0], np.cumsum((rate[1:] + rate[:-1]) / 2)])  # clip frame under each
+    n_after = int(np.floor(motion.num_frames - 1 - u_blend[-1]))
+    u = np.concatenate([u_blend[:-1], u_blend[-1] + np.arange(max(n_after, 0) + 1)])
+    pose, trans = sample_frames(motion, u)
+    w = np.zeros(len(u))
+    w[:n_blend] = rate[:n_blend]
+    w[n_blend:] = 1.0
+    # slerp from identity by w: exp(w · log(pose))
+    pose = pose * w[:, None, None]
+    trans = trans * w[:, None]
+    pose = np.concatenate([np.zeros((n_hold,) + pose.shape[1:]), pose])
+    trans = np.concatenate([np.zeros((n_hold, 3)), trans])
+    return replace(motion, pose=pose, translation=trans,
+                   rest_frames=n_hold + n_blend + max(0, motion.rest_frames - int(u_blend[-1])))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -831,13 +857,18 @@ def load_motion(spec: str, body, shape: np.ndarray | None = None, fps: float = 3
                 blend_seconds: float = 0.5, hold_seconds: float = 0.0, amplitude: float = 1.0,
                 clearance: float | None = None) -> Motion:
     """A ready-to-simulate clip: a built-in name, ``procedural:NAME`` or a file path; retargeted,
-    resampled to ``fps``, trimmed and blended from the rest pose (``blend_seconds`` 0: no blend)."""
+    resampled to ``fps``, trimmed and blended from the rest pose (``blend_seconds`` 0: no blend).
+    The excerpt is ``blend_seconds / 2 + seconds`` of the clip from ``start_seconds``: the blend
+    plays its first half-blend while easing in (``blend_from_rest``), ``seconds`` follow at speed."""
+    blend = max(blend_seconds, 1.0 / fps) if (blend_seconds > 0 or hold_seconds > 0) else 0.0
+    lead = blend / 2  # the blend plays the clip's first half-blend (``blend_from_rest``)
     if spec.startswith("procedural:"):
         # generated at their natural pace (one 4 s cycle), then cut like a real clip
         m = procedural(spec.split(":", 1)[1], body, shape, fps=fps, seconds=PROCEDURAL_SECONDS, amplitude=amplitude)
         if seconds is not None or start_seconds:
-            start = max(0.0, min(start_seconds, m.duration - (seconds or 0.0)))
-            m = trim(m, seconds, start)
+            span = None if seconds is None else seconds + lead
+            start = max(0.0, min(start_seconds, m.duration - (span or 0.0)))
+            m = trim(m, span, start)
         m.name = spec
     else:
         clips = builtin_clips()
@@ -845,15 +876,16 @@ def load_motion(spec: str, body, shape: np.ndarray | None = None, fps: float = 3
         if spec not in clips and not Path(spec).is_file():
             raise MissingInputError(
                 f"No motion {spec!r}: give a .bvh / DeepMimic file or one of {', '.join(motion_names())}.")
-        clip = loop_clip(read_clip(path), start_seconds + (seconds or 0.0))
+        clip = loop_clip(read_clip(path), start_seconds + (seconds or 0.0) + lead)
         m = resample(retarget(clip, body, shape), fps)
         if seconds is not None or start_seconds:
             # a clip too short for the excerpt starts earlier (never before its first frame)
-            start = max(0.0, min(start_seconds, m.duration - (seconds or 0.0)))
-            m = trim(m, seconds, start)
+            span = None if seconds is None else seconds + lead
+            start = max(0.0, min(start_seconds, m.duration - (span or 0.0)))
+            m = trim(m, span, start)
         m.name = spec
     if clearance:
         m = arm_clearance(m, body, shape, clearance)
     if blend_seconds > 0 or hold_seconds > 0:
-        m = blend_from_rest(m, max(blend_seconds, 1.0 / fps), hold_seconds)
+        m = blend_from_rest(m, blend, hold_seconds)
     return m

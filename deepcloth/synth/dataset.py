@@ -40,6 +40,13 @@ CHECKS_VERSION = 4
 """Bumped when the acceptance tests of sequences change (2: body self-contact folds exempt; 3: only
 body vertices covered at rest can poke through, 25 mm fold radius; 4: hands exempt like folds)."""
 
+GARMENT_VERSION = 2
+"""Bumped when garment building changes (2: short border edges collapsed after the remesh)."""
+
+MOTION_VERSION = 2
+"""Bumped when the motions fed to the simulator change (2: the blend from rest eases into a
+playing clip instead of holding its first frame, so a run no longer starts at full speed)."""
+
 ARM_CLEARANCE = 0.02
 """m of room the sequences keep between arm and torso (``deepcloth.body.motion.arm_clearance``):
 retargeted clips press a heavier body's hanging arms into its sides, and the two layers of cloth
@@ -326,7 +333,7 @@ def _sim_config(plan: Plan, **kw):
 def garment_key(plan: Plan, i: int, drape_frames: int | None = None) -> str:
     """The cache key of garment i: its spec, the plan without the garment count, the sim settings."""
     return spec_hash(dict(spec=asdict(garment_spec(plan, i)), plan=item_plan(plan), drape_frames=drape_frames,
-                          v=FORMAT_VERSION, sim=asdict(_sim_config(plan))))
+                          v=FORMAT_VERSION, build=GARMENT_VERSION, sim=asdict(_sim_config(plan))))
 
 
 def sequence_key(plan: Plan, i: int, j: int, garment_record: dict, frames: int | None = None) -> str:
@@ -338,7 +345,7 @@ def sequence_key(plan: Plan, i: int, j: int, garment_record: dict, frames: int |
     return spec_hash(dict(spec=asdict(sequence_specs(plan, i)[j]), garment=g.get("sha256", g.get("spec_hash")),
                           plan=item_plan(plan), frames=frames, v=FORMAT_VERSION, checks=CHECKS_VERSION,
                           sim=asdict(_sim_config(plan)), check_config=asdict(CheckConfig()),
-                          motion=dict(arm_clearance=ARM_CLEARANCE)))
+                          motion=dict(arm_clearance=ARM_CLEARANCE, version=MOTION_VERSION)))
 
 
 def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None = None) -> dict:

@@ -322,6 +322,50 @@ def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     return vertices[used], remap[f]
 
 
+def collapse_short_edges(vertices: np.ndarray, faces: np.ndarray, min_length: float,
+                         passes: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Collapse edges shorter than ``min_length`` (the slivers the level-set cut leaves where it
+    passes close to a vertex: edges of 0–1 mm on a 15 mm mesh, which the remesher keeps because it
+    does not move border vertices). An edge is collapsed only when the link condition holds (its
+    endpoints share exactly the neighbours of its one or two triangles, so the surface stays a
+    manifold) and it does not join two border vertices across the interior; a border vertex keeps
+    its place, so the garment's openings keep their shape."""
+    v = np.asarray(vertices, dtype=np.float64).copy()
+    f = np.asarray(faces, dtype=np.int64).copy()
+    for _ in range(passes):
+        e_all = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        e, count = np.unique(e_all, axis=0, return_counts=True)
+        length = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+        short = np.flatnonzero(length < min_length)
+        if not len(short):
+            break
+        border = np.zeros(len(v), dtype=bool)
+        border[e[count == 1].ravel()] = True
+        nbrs: list[set] = [set() for _ in range(len(v))]
+        for a, b in e:
+            nbrs[a].add(b)
+            nbrs[b].add(a)
+        target = np.arange(len(v))
+        touched = np.zeros(len(v), dtype=bool)
+        for k in short[np.argsort(length[short])]:
+            a, b = e[k]
+            if touched[a] or touched[b] or len(nbrs[a] & nbrs[b]) != count[k]:
+                continue
+            if count[k] == 2 and border[a] and border[b]:
+                continue  # an interior edge between two border vertices: collapsing pinches the surface
+            if border[b] and not border[a]:
+                a, b = b, a
+            v[a] = v[a] if border[a] and not border[b] else (v[a] + v[b]) / 2
+            target[b] = a
+            touched[list(nbrs[a] | nbrs[b] | {a, b})] = True  # one collapse per neighbourhood per pass
+        f = target[f]
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+    used = np.unique(f)
+    remap = -np.ones(len(v), np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[f]
+
+
 def manifold_report(vertices: np.ndarray, faces: np.ndarray) -> dict:
     """Edge- and vertex-manifoldness of an open triangle mesh: counts of edges with more than two
     faces, vertices whose face fan is not one disc or half-disc, degenerate faces, boundary loops."""
@@ -500,6 +544,9 @@ def build_garment(kind: str, style: dict, body_vertices: np.ndarray, body_faces:
     edge = float(np.sqrt(area / (max(target_vertices, 50) * 0.866)))
     verts, faces = remesh(verts, faces, edge)
     verts, faces = largest_component(verts, faces)
+    collapsed = collapse_short_edges(verts, faces, 0.3 * edge)
+    if manifold_report(*collapsed)["manifold"]:
+        verts, faces = collapsed
     verts = push_out(verts, body, clearance)
     # outward orientation: normals away from the body
     cp, _ = body.closest(verts)

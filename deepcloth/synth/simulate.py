@@ -60,6 +60,18 @@ class SimConfig:
     """m/s², along -Z."""
     drape_seconds: float = 1.5
     """Settling time of the T-posed drape under gravity."""
+    strain_limit: float = 1.05
+    """Strain limiting (Provot 1995; Bridson et al. 2002): after every substep, edges longer than
+    this × their rest length are shortened by Jacobi projection and the velocities follow the
+    correction. Woven and knitted fabric barely stretches, while VBD with a few passes per substep
+    lets fast motion stretch the cloth elastically. 0 turns it off."""
+    strain_iterations: int = 10
+    """Jacobi passes of the strain limit per substep."""
+    push_out: float = 0.002
+    """Collision projection after every substep (Bridson et al. 2002): garment vertices closer to
+    the body than this (m; inside it counts negative) are moved out along its normal to this
+    distance, and their velocity into the body (relative to the skin) is removed. The soft contacts
+    stay; this catches what they let through — above all what the strain limit pulls in. 0: off."""
     device: str = "cpu"
     """Warp device ("cpu" or "cuda")."""
 
@@ -153,6 +165,11 @@ class ClothSim:
         self.pin_now = gv[self.pinned].astype(np.float32) if len(self.pinned) else None
         self.rest_edges = _edges(np.asarray(garment_faces))
         self.rest_lengths = np.linalg.norm(gv[self.rest_edges[:, 0]] - gv[self.rest_edges[:, 1]], axis=1)
+        w = np.ones(len(gv), dtype=np.float32)  # inverse masses of the strain limit (pins do not move)
+        w[self.pinned] = 0.0
+        self.strain = StrainLimit(self.rest_edges, self.rest_lengths, w, cfg.strain_limit) if cfg.strain_limit > 0 else None
+        # every vertex, pins too: a waistband held in the pelvis frame rides on a belly that bends
+        self.active = wp.array(np.ones(len(gv), np.int32), dtype=wp.int32, device=self.device)
         self.build_seconds = time.perf_counter() - t0
 
     def positions(self) -> np.ndarray:
@@ -191,9 +208,108 @@ class ClothSim:
                 q = self.state0.particle_q.numpy()
                 q[self.pinned] = p0 + (p1 - p0) * a
                 self.state0.particle_q.assign(q)
+            if self.strain is not None:
+                q = self.state0.particle_q.numpy()
+                dq = self.strain.project(q, cfg.strain_iterations)
+                if dq is not None:
+                    self.state0.particle_q.assign(q + dq)
+                    self.state0.particle_qd.assign(self.state0.particle_qd.numpy() + dq / dt)
+            if cfg.push_out > 0:
+                self.wp.launch(_push_out_kernel(), dim=len(self.active), device=self.device,
+                          inputs=[self.wmesh.id, self.state0.particle_q, self.state0.particle_qd, self.active,
+                                  float(cfg.push_out), 0.05])
         self.body_now = b1
         if p1 is not None:
             self.pin_now = p1
+
+
+_KERNELS: dict = {}
+
+
+def _push_out_kernel():
+    """The warp kernel of ``SimConfig.push_out`` (built on first use: warp compiles it once)."""
+    if "push_out" in _KERNELS:
+        return _KERNELS["push_out"]
+    wp = _wp()
+
+    @wp.kernel
+    def push_out(mesh: wp.uint64, q: wp.array(dtype=wp.vec3), qd: wp.array(dtype=wp.vec3),
+                 active: wp.array(dtype=wp.int32), margin: float, max_dist: float):
+        i = wp.tid()
+        if active[i] == 0:
+            return
+        p = q[i]
+        hit = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
+        if hit.result:
+            cp = wp.mesh_eval_position(mesh, hit.face, hit.u, hit.v)
+            d = p - cp
+            dist = wp.length(d) * hit.sign
+            if dist < margin:
+                n = wp.mesh_eval_face_normal(mesh, hit.face)
+                if wp.length(d) > 1.0e-6:
+                    n = wp.normalize(d) * hit.sign
+                q[i] = cp + n * margin
+                vb = wp.mesh_eval_velocity(mesh, hit.face, hit.u, hit.v)
+                v = qd[i]
+                vn = wp.dot(v - vb, n)
+                if vn < 0.0:
+                    qd[i] = v - vn * n
+
+    _KERNELS["push_out"] = push_out
+    return push_out
+
+
+class StrainLimit:
+    """Projection of over-stretched edges back to ``limit`` × their rest length (stretch only;
+    compression is left to the membrane and bending), Gauss–Seidel over an edge colouring: the edges
+    of one colour share no vertex, so each colour is projected exactly and at once, and a colour
+    sees the corrections of the ones before it (averaged Jacobi needed ~1,000 passes to pull a
+    10-edge strip back from 30 % stretch). ``inv_mass`` 0 keeps a vertex (pins) fixed."""
+
+    def __init__(self, edges: np.ndarray, rest_lengths: np.ndarray, inv_mass: np.ndarray, limit: float):
+        e = np.asarray(edges, dtype=np.int64)
+        w = np.asarray(inv_mass, np.float64)
+        keep = (w[e[:, 0]] + w[e[:, 1]]) > 0  # an edge between two pins cannot move
+        e, rl = e[keep], np.asarray(rest_lengths, np.float64)[keep]
+        color = np.full(len(e), -1, np.int64)
+        used: list[set] = [set() for _ in range(len(w))]  # colours at each vertex (greedy edge colouring)
+        for k, (a, b) in enumerate(e):
+            c = 0
+            while c in used[a] or c in used[b]:
+                c += 1
+            color[k] = c
+            used[a].add(c)
+            used[b].add(c)
+        self.groups = []
+        for c in range(int(color.max()) + 1 if len(e) else 0):
+            sel = np.flatnonzero(color == c)
+            i, j = e[sel, 0], e[sel, 1]
+            ws = w[i] + w[j]
+            self.groups.append((i, j, (rl[sel] * limit), (w[i] / ws)[:, None], (w[j] / ws)[:, None]))
+
+    def project(self, q: np.ndarray, iterations: int) -> np.ndarray | None:
+        """The displacement (N, 3) that limits the stretch of positions ``q``; None when no edge is
+        over the limit."""
+        x = np.asarray(q, dtype=np.float64).copy()
+        x0 = x.copy()
+        moved = False
+        for _ in range(iterations):
+            any_over = False
+            for i, j, max_len, fi, fj in self.groups:
+                d = x[j] - x[i]
+                ln = np.sqrt(np.einsum("ij,ij->i", d, d))
+                over = ln > max_len
+                if not over.any():
+                    continue
+                any_over = True
+                o = np.flatnonzero(over)
+                c = ((ln[o] - max_len[o]) / ln[o])[:, None] * d[o]
+                x[i[o]] += fi[o] * c
+                x[j[o]] -= fj[o] * c
+            if not any_over:
+                break
+            moved = True
+        return (x - x0).astype(np.float32) if moved else None
 
 
 def _edges(faces: np.ndarray) -> np.ndarray:

@@ -128,11 +128,23 @@ def test_resample_and_blend(body):
     assert r.fps == 60.0 and r.duration == pytest.approx(m.duration, abs=1 / 60)
     assert r.num_frames == pytest.approx(2 * m.num_frames, abs=2)
     b = M.blend_from_rest(r, 0.5, hold_seconds=0.1)
-    assert b.rest_frames == 36 and b.num_frames == r.num_frames + 36
+    # the clip starts playing during the blend (rate 0 → 1): 6 rest frames, 30 blend frames over
+    # the clip's first 15, then the clip at normal speed
+    assert b.rest_frames == 36 and b.num_frames == r.num_frames + 21
     assert np.allclose(b.pose[:6], 0) and np.allclose(b.translation[:6], 0)
-    assert np.allclose(b.pose[b.rest_frames], r.pose[0])
+    assert np.allclose(b.pose[b.rest_frames:], r.pose[15:], atol=1e-6)
     step = np.abs(np.diff(b.pose[: b.rest_frames + 1], axis=0)).max()
     assert step < 0.2  # smooth blend, no jump into the clip
+
+
+def test_blend_reaches_a_run_at_speed_without_a_jolt(body):
+    """The body accelerates into a run during the blend; it must not start at full speed in one frame."""
+    m = M.load_motion("deepmimic_run", body, fps=30, seconds=1.0, blend_seconds=0.5, hold_seconds=2 / 30)
+    assert m.num_frames == 2 + 46 and m.rest_frames == 17
+    speed = np.linalg.norm(np.diff(m.translation[:, :2], axis=0), axis=1) * 30  # horizontal root speed, m/s
+    assert speed[:2].max() < 1e-9 and speed[-10:].mean() > 2.5  # from standstill to a run
+    accel = np.abs(np.diff(speed)) * 30
+    assert accel.max() < 25.0  # m/s² (the old blend: ~150, 0 to 5 m/s in one frame)
 
 
 @pytest.mark.parametrize("name", M.PROCEDURAL)

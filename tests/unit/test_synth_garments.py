@@ -163,3 +163,24 @@ def test_neck_hole_stays_inside_the_shoulders(body):
     assert g.physical["neck_radius"] < to_shoulder - 0.04
     narrow = _build(body, "upper", dict(widest, neck_width=0.0))
     assert narrow.physical["neck_radius"] < g.physical["neck_radius"]
+
+
+def test_collapse_short_edges_keeps_a_manifold_and_its_border():
+    # a 6 x 6 grid whose border vertex 1 sits 0.5 mm from vertex 0 (the sliver a level-set cut leaves)
+    n = 6
+    v = np.array([[x, y, 0.0] for y in range(n) for x in range(n)], dtype=np.float64) * 0.01
+    f = np.array([[y * n + x, y * n + x + 1, (y + 1) * n + x + 1] for y in range(n - 1) for x in range(n - 1)]
+                 + [[y * n + x, (y + 1) * n + x + 1, (y + 1) * n + x] for y in range(n - 1) for x in range(n - 1)])
+    v[1] = [0.0005, 0.0, 0.0]
+    v2, f2 = G.collapse_short_edges(v, f, 0.003)
+    from deepcloth.synth.simulate import _edges
+
+    e = _edges(f2)
+    assert np.linalg.norm(v2[e[:, 0]] - v2[e[:, 1]], axis=1).min() > 0.003
+    assert len(v2) == len(v) - 1 and G.manifold_report(v2, f2)["manifold"]
+    assert G.manifold_report(v2, f2)["boundary_loops"] == 1
+    # the corner stays where it was (border vertices keep their place)
+    assert np.linalg.norm(v2, axis=1).min() < 0.0003
+    # nothing short: unchanged
+    v3, f3 = G.collapse_short_edges(v2, f2, 0.003)
+    assert len(v3) == len(v2) and len(f3) == len(f2)

@@ -150,3 +150,42 @@ def test_failed_sequence_stops_at_the_first_failing_frame(body):
     full = S.simulate_sequence(g.vertices, g.faces, np.zeros(0, np.int64), frames, b.faces, None, S.SimConfig(),
                                S.CheckConfig(max_stretch_p99=0.5, stop_early=False))
     assert not full.stable and full.reason == "stretch" and len(full.vertices) == 5
+
+
+def test_strain_limit_shortens_overstretched_edges_only():
+    # a strip of 2 x 11 vertices (1 cm cells) torn 40 % open in its middle cell, its left end pinned
+    xs = np.linspace(0.0, 0.1, 11)
+    rest = np.array([[x, 0.0, z] for z in (0.0, 0.01) for x in xs])
+    faces = np.array([[i, i + 1, i + 12] for i in range(10)] + [[i, i + 12, i + 11] for i in range(10)])
+    e = S._edges(faces)
+    rl = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
+    q = rest + (rest[:, :1] > 0.055) * [0.004, 0.0, 0.0]
+    w = np.ones(len(rest), np.float32)
+    w[[0, 11]] = 0.0
+    lim = S.StrainLimit(e, rl, w, 1.05)
+
+    def worst(x):
+        return (np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1) / rl).max()
+
+    assert worst(q) > 1.35
+    assert worst(q + lim.project(q, 3)) < 1.11 and worst(q + lim.project(q, 20)) < 1.055
+    assert np.allclose(lim.project(q, 20)[[0, 11]], 0)  # pins stay
+    # edges at or under the limit are left alone: nothing to do for the rest shape or a compressed one
+    assert lim.project(rest, 10) is None and lim.project(rest * [0.9, 1, 1], 10) is None
+
+
+def test_push_out_moves_cloth_out_of_the_body(body):
+    b, v, _ = body
+    # a patch of cloth half inside the belly: the collision projection puts it back outside
+    front = v[np.argmin(v[:, 1] + 10 * np.abs(v[:, 2] - 0.1) + 10 * np.abs(v[:, 0]))]
+    grid = np.array([[x, 0.0, z] for z in (-0.02, 0.0, 0.02) for x in (-0.02, 0.0, 0.02)]) + front + [0, 0.006, 0]
+    faces = np.array([[0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [3, 4, 7], [3, 7, 6], [4, 5, 8], [4, 8, 7]])
+    field = G.BodyField(v, b.faces)
+    assert field.signed_distance(grid).min() < -0.003
+    out = {}
+    for push in (0.0, 0.002):
+        cfg = S.SimConfig(gravity=0.0, contact_ke=1.0, push_out=push, substeps=2)
+        sim = S.ClothSim(grid, faces, v, b.faces, cfg)
+        sim.step(v)
+        out[push] = field.signed_distance(sim.positions()).min()
+    assert out[0.002] > 0.0015 and out[0.0] < 0.0
