@@ -117,9 +117,14 @@ def test_sigkill_while_writing_never_leaves_a_readable_partial_entry(point, tmp_
 @pytest.fixture(scope="module")
 def example_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("example") / "run"
+    t = time.perf_counter()
     r = dc("-q", "run", EXAMPLE_SCAN, "--out", run_dir)
     assert r.returncode == 0, r.stderr
+    FIRST_RUN["wall"] = time.perf_counter() - t
     return run_dir
+
+
+FIRST_RUN: dict = {}
 
 
 def test_rerun_is_cached_and_fast(example_run):
@@ -128,7 +133,9 @@ def test_rerun_is_cached_and_fast(example_run):
     wall = time.perf_counter() - t
     assert r.returncode == 0, r.stderr
     assert "computed" not in r.stderr and "cached" in r.stderr
-    assert wall < 2.0 + 1.5, wall  # < 2 s of work; the interpreter start is counted too
+    # a fraction of the first run (both measured on the same, possibly busy, machine; the
+    # interpreter start and the imports are counted too)
+    assert wall < 0.25 * FIRST_RUN["wall"], (wall, FIRST_RUN["wall"])
     rows = json.loads(dc("status", example_run, "--json").stdout)
     assert rows and all(row["state"] == "done" for row in rows)
     assert all(len(row["key"]) == 64 for row in rows)
