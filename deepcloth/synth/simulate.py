@@ -62,11 +62,11 @@ class SimConfig:
     """Settling time of the T-posed drape under gravity."""
     strain_limit: float = 1.05
     """Strain limiting (Provot 1995; Bridson et al. 2002): after every substep, edges longer than
-    this × their rest length are shortened by Jacobi projection and the velocities follow the
-    correction. Woven and knitted fabric barely stretches, while VBD with a few passes per substep
+    this × their rest length are shortened by Gauss–Seidel projection over an edge colouring
+    (``StrainLimit``) and the velocities follow the correction. Woven and knitted fabric barely stretches, while VBD with a few passes per substep
     lets fast motion stretch the cloth elastically. 0 turns it off."""
     strain_iterations: int = 10
-    """Jacobi passes of the strain limit per substep."""
+    """Passes of the strain limit per substep (each pass visits every edge colour once)."""
     push_out: float = 0.002
     """Collision projection after every substep (Bridson et al. 2002): garment vertices closer to
     the body than this (m; inside it counts negative) are moved out along its normal to this
@@ -168,8 +168,6 @@ class ClothSim:
         w = np.ones(len(gv), dtype=np.float32)  # inverse masses of the strain limit (pins do not move)
         w[self.pinned] = 0.0
         self.strain = StrainLimit(self.rest_edges, self.rest_lengths, w, cfg.strain_limit) if cfg.strain_limit > 0 else None
-        # every vertex, pins too: a waistband held in the pelvis frame rides on a belly that bends
-        self.active = wp.array(np.ones(len(gv), np.int32), dtype=wp.int32, device=self.device)
         self.build_seconds = time.perf_counter() - t0
 
     def positions(self) -> np.ndarray:
@@ -214,10 +212,10 @@ class ClothSim:
                 if dq is not None:
                     self.state0.particle_q.assign(q + dq)
                     self.state0.particle_qd.assign(self.state0.particle_qd.numpy() + dq / dt)
-            if cfg.push_out > 0:
-                self.wp.launch(_push_out_kernel(), dim=len(self.active), device=self.device,
-                          inputs=[self.wmesh.id, self.state0.particle_q, self.state0.particle_qd, self.active,
-                                  float(cfg.push_out), 0.05])
+            if cfg.push_out > 0:  # every vertex, pins too: a waistband held in the pelvis frame rides on the belly
+                self.wp.launch(_push_out_kernel(), dim=self.model.particle_count, device=self.device,
+                               inputs=[self.wmesh.id, self.state0.particle_q, self.state0.particle_qd,
+                                       float(cfg.push_out), 0.05])
         self.body_now = b1
         if p1 is not None:
             self.pin_now = p1
@@ -233,11 +231,9 @@ def _push_out_kernel():
     wp = _wp()
 
     @wp.kernel
-    def push_out(mesh: wp.uint64, q: wp.array(dtype=wp.vec3), qd: wp.array(dtype=wp.vec3),
-                 active: wp.array(dtype=wp.int32), margin: float, max_dist: float):
+    def push_out(mesh: wp.uint64, q: wp.array(dtype=wp.vec3), qd: wp.array(dtype=wp.vec3), margin: float,
+                 max_dist: float):
         i = wp.tid()
-        if active[i] == 0:
-            return
         p = q[i]
         hit = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
         if hit.result:
