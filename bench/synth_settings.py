@@ -21,8 +21,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -37,9 +35,8 @@ SETTINGS = {
 
 
 def run(data: Path, names: list[str], overrides: dict, stop_early: bool = True) -> list[dict]:
-    from deepcloth.body.motion import load_motion
     from deepcloth.synth import dataset as D
-    from deepcloth.synth.simulate import CheckConfig, simulate_sequence
+    from deepcloth.synth.simulate import CheckConfig
 
     plan = D.load_plan(data)
     body = D._body()
@@ -48,15 +45,9 @@ def run(data: Path, names: list[str], overrides: dict, stop_early: bool = True) 
         i, j = int(name[1:6]), int(name[8:10])
         spec = D.sequence_specs(plan, i)[j]
         g = D.read_shard(data / "garments" / f"g{i:05d}.npz")
-        shape = g["body_shape"].astype(np.float64)
-        m = load_motion(spec.motion, body, shape, fps=plan.fps, seconds=plan.seconds, start_seconds=spec.start_seconds,
-                        blend_seconds=plan.blend_seconds, hold_seconds=2.0 / plan.fps, clearance=D.ARM_CLEARANCE)
-        posed = body.forward(m.pose, shape, m.translation)
         cfg = dataclasses.replace(D._sim_config(plan), **overrides)
         t0 = time.perf_counter()
-        res = simulate_sequence(g["rest_vertices"].astype(np.float64), g["faces"].astype(np.int64),
-                                g["pinned"].astype(np.int64), posed.vertices, body.faces, posed.skinning[:, 0], cfg,
-                                CheckConfig(stop_early=stop_early), body_regions=body.regions)
+        _, res = D.simulate_spec(plan, spec, g, body, sim=cfg, checks=CheckConfig(stop_early=stop_early))
         st = res.stats
         row = dict(sequence=name, motion=spec.motion, kind=str(g["kind"]), accepted=bool(res.stable), reason=res.reason,
                    frames=int(st["frames"]), stretch_p99=st.get("stretch_p99_max", 0.0),

@@ -886,6 +886,6 @@ def load_motion(spec: str, body, shape: np.ndarray | None = None, fps: float = 3
         m.name = spec
     if clearance:
         m = arm_clearance(m, body, shape, clearance)
-    if blend_seconds > 0 or hold_seconds > 0:
+    if blend:
         m = blend_from_rest(m, blend, hold_seconds)
     return m

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from deepcloth.errors import InputError, UsageError
+from deepcloth.errors import ConfigError, InputError, UsageError
 
 app = typer.Typer(no_args_is_help=True, help="Make training data: procedural garments simulated with newton.")
 
@@ -50,15 +50,14 @@ def _plan(out: Path, **overrides):
         if given:
             import dataclasses
 
-            from deepcloth.synth.dataset import item_plan
-
             new = dataclasses.replace(plan, **given)
             if new != plan:
-                if item_plan(new) == item_plan(plan) and new.garments > plan.garments:
-                    init_dataset(out, new)  # the same plan with more garments: the dataset grows
-                    return new
-                raise UsageError(f"{out} already holds a plan with other settings; drop the plan options or use "
-                                 f"a new folder (only --garments may grow, from {plan.garments}).")
+                try:
+                    init_dataset(out, new)  # the same plan with more garments grows the dataset
+                except ConfigError:
+                    raise UsageError(f"{out} already holds a plan with other settings; drop the plan options or use "
+                                     f"a new folder (only --garments may grow, from {plan.garments}).") from None
+                return new
         return plan
     plan = Plan(**given)
     init_dataset(out, plan)

@@ -398,11 +398,30 @@ def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None 
     return record
 
 
-def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | None = None, progress=None) -> dict:
-    """Simulate sequence j of garment i (which must be done); writes sequences/gNNNNN_sJJ.npz."""
+def simulate_spec(plan: Plan, spec: SequenceSpec, garment: dict, body, sim=None, checks=None,
+                  frames: int | None = None, progress=None):
+    """Simulate one sequence spec on a garment shard (``read_shard`` of garments/gNNNNN.npz): the
+    plan's motion excerpt on the garment's body, retargeted, arm-cleared and blended from rest, then
+    the garment over it. ``sim`` / ``checks`` default to the plan's settings; ``frames`` cuts the
+    clip. Returns (motion, ``SimResult``)."""
     from deepcloth.body.motion import load_motion
     from deepcloth.synth.simulate import CheckConfig, simulate_sequence
 
+    shape = garment["body_shape"].astype(np.float64)
+    m = load_motion(spec.motion, body, shape, fps=plan.fps, seconds=plan.seconds, start_seconds=spec.start_seconds,
+                    blend_seconds=plan.blend_seconds, hold_seconds=2.0 / plan.fps, clearance=ARM_CLEARANCE)
+    if frames is not None:
+        m = m.slice(0, min(frames + 1, m.num_frames))
+    out = body.forward(m.pose, shape, m.translation)
+    res = simulate_sequence(garment["rest_vertices"].astype(np.float64), garment["faces"].astype(np.int64),
+                            garment["pinned"].astype(np.int64), out.vertices, body.faces, out.skinning[:, 0],
+                            sim or _sim_config(plan), checks or CheckConfig(), progress=progress,
+                            body_regions=body.regions)
+    return m, res
+
+
+def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | None = None, progress=None) -> dict:
+    """Simulate sequence j of garment i (which must be done); writes sequences/gNNNNN_sJJ.npz."""
     root = Path(root)
     spec = sequence_specs(plan, i)[j]
     g_rec = read_record(root / "garments" / f"g{i:05d}.json")
@@ -421,17 +440,8 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
         return record
     g = read_shard(root / "garments" / f"g{i:05d}.npz")
     body = _body()
-    shape = g["body_shape"].astype(np.float64)
-    m = load_motion(spec.motion, body, shape, fps=plan.fps, seconds=plan.seconds, start_seconds=spec.start_seconds,
-                    blend_seconds=plan.blend_seconds, hold_seconds=2.0 / plan.fps, clearance=ARM_CLEARANCE)
-    if frames is not None:
-        m = m.slice(0, min(frames + 1, m.num_frames))
-    out = body.forward(m.pose, shape, m.translation)
-    pins = out.skinning[:, 0]
     t0 = time.perf_counter()
-    res = simulate_sequence(g["rest_vertices"].astype(np.float64), g["faces"].astype(np.int64),
-                            g["pinned"].astype(np.int64), out.vertices, body.faces, pins, _sim_config(plan),
-                            CheckConfig(), progress=progress, body_regions=body.regions)
+    m, res = simulate_spec(plan, spec, g, body, frames=frames, progress=progress)
     record.update(arm_clearance=m.meta.get("arm_clearance"))
     record.update(frames=int(len(res.vertices)), sim_seconds=res.seconds, build_seconds=res.build_seconds,
                   wall_seconds=time.perf_counter() - t0, checks=res.stats, rest_frames=int(m.rest_frames))

@@ -63,8 +63,9 @@ class SimConfig:
     strain_limit: float = 1.05
     """Strain limiting (Provot 1995; Bridson et al. 2002): after every substep, edges longer than
     this × their rest length are shortened by Gauss–Seidel projection over an edge colouring
-    (``StrainLimit``) and the velocities follow the correction. Woven and knitted fabric barely stretches, while VBD with a few passes per substep
-    lets fast motion stretch the cloth elastically. 0 turns it off."""
+    (``StrainLimit``) and the velocities follow the correction. Woven and knitted fabric barely
+    stretches, while VBD with a few passes per substep lets fast motion stretch the cloth
+    elastically. 0 turns it off."""
     strain_iterations: int = 10
     """Passes of the strain limit per substep (each pass visits every edge colour once)."""
     push_out: float = 0.002
