@@ -1,7 +1,7 @@
 """Benchmark of the scan front end: body alignment (align) and garment segmentation (segment).
 
 Cases: virtual scans with ground truth (random Anny shapes and poses, the procedural outfits; made by
-``deepcloth.scan.virtual`` into runs/frontend/virtual), virtual scans of Anny bodies in the bundled
+``deepcloth.synth.virtual_scan`` into runs/frontend/virtual), virtual scans of Anny bodies in the bundled
 MakeHuman outfits (``mh_*``, artist garments segment was never tuned on; runs/frontend/virtual_mh),
 the two shared MakeHuman composites (outfits this code was never tuned on) and the unclothed
 GarmentCode bodies (another body model and topology). Every scan goes through cleanup's library
@@ -41,7 +41,7 @@ def _transfer(src_points, src_labels, dst_points):
 
 
 def virtual_cases(body, count: int, out: Path, outfits=None, group: str = "virtual"):
-    from deepcloth.scan.virtual import make_scan_set, read_virtual_scan
+    from deepcloth.synth.virtual_scan import make_scan_set, read_virtual_scan
 
     cases = []
     for folder in make_scan_set(body, out, count, seed=0, outfits=outfits):
@@ -60,7 +60,7 @@ def virtual_cases(body, count: int, out: Path, outfits=None, group: str = "virtu
 
 def composite_cases(body):
     from deepcloth.body.fit import fit_to_vertices
-    from deepcloth.scan.virtual import load_obj_labelled
+    from deepcloth.synth.virtual_scan import load_obj_labelled
 
     base = SHARED / "makehuman" / "base_hm08.obj"
     cases = []
@@ -84,7 +84,7 @@ def composite_cases(body):
 
 
 def body_cases():
-    from deepcloth.scan.virtual import load_obj_labelled
+    from deepcloth.synth.virtual_scan import load_obj_labelled
 
     cases = []
     for name in ("mean_all", "mean_all_tpose", "mean_female"):
@@ -100,18 +100,18 @@ def body_cases():
 
 def _merge_composite(labels):
     """Our classes -> the composites' (0 body, 1 outfit, 2 shoes)."""
-    from deepcloth.scan.virtual import LABELS
+    from deepcloth.garment.types import SCAN_LABELS
 
-    m = np.zeros(len(LABELS), np.int64)
-    for k, name in enumerate(LABELS):
+    m = np.zeros(len(SCAN_LABELS), np.int64)
+    for k, name in enumerate(SCAN_LABELS):
         m[k] = {"skin": 0, "hair": 0, "upper": 1, "lower": 1, "skirt": 1, "shoes": 2}[name]
     return m[labels]
 
 
 def run_case(body, case, records):
     from deepcloth.body.fit import FitConfig, chamfer_mm, fit_body, vertex_error_mm
-    from deepcloth.garment.segment import SegmentConfig, accuracy, iou, segment_scan
-    from deepcloth.scan.virtual import LABELS
+    from deepcloth.segment.labels import SegmentConfig, accuracy, iou, segment_scan
+    from deepcloth.garment.types import SCAN_LABELS
 
     name = case["case"]
 
@@ -138,7 +138,7 @@ def run_case(body, case, records):
         pred = _merge_composite(pred)
         classes = {"skin": 0, "outfit": 1, "shoes": 2}
     else:
-        classes = {n: k for k, n in enumerate(LABELS)}
+        classes = {n: k for k, n in enumerate(SCAN_LABELS)}
     rec("segment_accuracy", accuracy(pred, truth), "fraction")
     for cname, k in classes.items():
         rec(f"segment_iou_{cname}", iou(pred, truth, k), "fraction")
@@ -195,7 +195,7 @@ def main(argv=None) -> int:
     if not groups <= known:
         ap.error(f"unknown group(s) {sorted(groups - known)}; known: {', '.join(sorted(known))}")
     from deepcloth.body import load_body
-    from deepcloth.scan.virtual import MAKEHUMAN_OUTFITS
+    from deepcloth.synth.virtual_scan import MAKEHUMAN_OUTFITS
 
     body = load_body("anny")
     cases = []

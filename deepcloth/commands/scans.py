@@ -28,7 +28,7 @@ def scans(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from deepcloth.body import load_body
-    from deepcloth.scan.virtual import ScanConfig, make_scan_set
+    from deepcloth.synth.virtual_scan import ScanConfig, make_scan_set
 
     if count < 1:
         raise UsageError("--count must be at least 1.")

@@ -15,7 +15,7 @@ from deepcloth.errors import StorageError
 from deepcloth.pipeline.stage import Context
 from deepcloth.scan import io
 from deepcloth.render.offscreen import MeshView, render_rows
-from deepcloth.scan.virtual import write_png
+from deepcloth.synth.virtual_scan import write_png
 
 NAME = "align"
 VERSION = 1

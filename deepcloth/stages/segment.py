@@ -1,7 +1,7 @@
 """segment: per-vertex garment labels of the cleaned scan, and one mesh per garment.
 
-Library code: ``deepcloth.garment.segment`` (evidence from the fitted body, Potts MRF solved by
-alpha-expansion). Labels: ``deepcloth.scan.virtual.LABELS`` (skin, upper, lower, skirt, shoes, hair).
+Library code: ``deepcloth.segment.labels`` (evidence from the fitted body, Potts MRF solved by
+alpha-expansion). Labels: ``deepcloth.garment.types.SCAN_LABELS`` (skin, upper, lower, skirt, shoes, hair).
 ``garments.json`` lists the garment meshes; each is also written as ``<label>.ply`` in this folder
 and all of them together in ``garments.npz`` (``<label>_vertices``, ``<label>_faces``)."""
 from __future__ import annotations
@@ -14,11 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.errors import InputError, StorageError
-from deepcloth.garment.segment import SegmentConfig, garment_meshes, segment_scan
+from deepcloth.segment.labels import SegmentConfig, garment_meshes, segment_scan
 from deepcloth.pipeline.stage import Context
 from deepcloth.scan import io
 from deepcloth.render.offscreen import MeshView, render_rows
-from deepcloth.scan.virtual import LABEL_COLOURS, LABELS, write_png
+from deepcloth.garment.types import SCAN_LABELS
+from deepcloth.synth.virtual_scan import LABEL_COLOURS, write_png
 
 NAME = "segment"
 VERSION = 1
@@ -74,7 +75,7 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
         listing.append({"label": name, "file": f"{name}.ply", "vertices": int(len(gv)),
                         "faces": int(len(gf))})
     np.savez_compressed(out / OUTPUTS["meshes"], **arrays)
-    doc = {"labels": list(LABELS), "garments": listing, "skirt": bool(seg.skirt),
+    doc = {"labels": list(SCAN_LABELS), "garments": listing, "skirt": bool(seg.skirt),
            "dress": bool(seg.dress)}
     try:
         (out / OUTPUTS["garments"]).write_text(json.dumps(doc, indent=1) + "\n")

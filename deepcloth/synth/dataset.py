@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.errors import ConfigError, InputError, MissingInputError, StorageError
-from deepcloth.synth.garments import KINDS, STYLE_PARAMS
+from deepcloth.garment.types import SYNTH_KINDS
+from deepcloth.synth.garments import STYLE_PARAMS
 
 FORMAT_VERSION = 1
 CHECKS_VERSION = 4
@@ -71,7 +72,7 @@ class Plan:
     """Master seed; item i uses the seed sequence [seed, i]."""
     garments: int = 20
     """Number of garments (each on its own sampled body)."""
-    kinds: tuple[str, ...] = KINDS
+    kinds: tuple[str, ...] = SYNTH_KINDS
     """Garment kinds, assigned round-robin."""
     sequences_per_garment: int = 1
     """Simulated sequences per garment."""
@@ -114,9 +115,9 @@ class Plan:
         return plan
 
     def validate(self) -> None:
-        bad = [k for k in self.kinds if k not in KINDS]
+        bad = [k for k in self.kinds if k not in SYNTH_KINDS]
         if bad:
-            raise ConfigError(f"Unknown garment kinds {bad}; choose from {', '.join(KINDS)}.")
+            raise ConfigError(f"Unknown garment kinds {bad}; choose from {', '.join(SYNTH_KINDS)}.")
         if self.garments < 1 or self.sequences_per_garment < 0:
             raise ConfigError("A plan needs at least one garment and a non-negative sequence count.")
         if not self.fps > 0 or not self.seconds > 0:

@@ -33,10 +33,7 @@ import numpy as np
 
 from deepcloth.body.base import tpose_joints
 from deepcloth.errors import InputError, StageError
-
-KINDS = ("upper", "pants", "skirt", "dress", "jumpsuit")
-"""Garment kinds (the representation's layout: body UV for upper/pants/jumpsuit, cylinder for
-skirt/dress)."""
+from deepcloth.garment.types import SYNTH_KINDS
 
 STYLE_PARAMS: dict[str, tuple[str, ...]] = {
     "upper": ("sleeve", "neck_depth", "neck_width", "hem", "opening", "looseness"),
@@ -97,8 +94,8 @@ class Garment:
 def sample_style(kind: str, rng: np.random.Generator) -> dict:
     """Uniformly sampled style parameters of ``kind`` (with a share of the discrete-looking
     extremes: sleeveless, closed / open fronts), rounded to 4 digits."""
-    if kind not in KINDS:
-        raise InputError(f"Unknown garment kind {kind!r}; choose one of {', '.join(KINDS)}.")
+    if kind not in SYNTH_KINDS:
+        raise InputError(f"Unknown garment kind {kind!r}; choose one of {', '.join(SYNTH_KINDS)}.")
     s = {p: float(rng.uniform()) for p in STYLE_PARAMS[kind]}
     if "opening" in s:  # half of the tops are closed
         s["opening"] = 0.0 if rng.uniform() < 0.5 else float(rng.uniform(0.2, 1.0))
@@ -459,8 +456,8 @@ def build_garment(kind: str, style: dict, body_vertices: np.ndarray, body_faces:
     from scipy.ndimage import gaussian_filter
     from skimage.measure import marching_cubes
 
-    if kind not in KINDS:
-        raise InputError(f"Unknown garment kind {kind!r}; choose one of {', '.join(KINDS)}.")
+    if kind not in SYNTH_KINDS:
+        raise InputError(f"Unknown garment kind {kind!r}; choose one of {', '.join(SYNTH_KINDS)}.")
     missing = set(STYLE_PARAMS[kind]) - set(style)
     if missing:
         raise InputError(f"The {kind} style lacks {sorted(missing)}.")

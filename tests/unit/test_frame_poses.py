@@ -19,7 +19,7 @@ def anny():
 @pytest.mark.parametrize("arms", ["up", "down", "out"])
 @pytest.mark.parametrize("up", ["+z", "-y", "+x"])
 def test_up_axis_of_posed_bodies(anny, arms, up):
-    from deepcloth.scan.virtual import random_pose
+    from deepcloth.synth.virtual_scan import random_pose
 
     rng = np.random.default_rng(7)
     pose = random_pose(anny, rng, arms=arms)
@@ -34,7 +34,7 @@ def test_up_axis_of_posed_bodies(anny, arms, up):
 @pytest.mark.parametrize("seed", range(4))
 def test_up_axis_of_a_person_in_a_skirt_with_raised_arms(anny, seed):
     """The case that used to come out upside down (5 of 6 seeds read -z before occupied-area cues)."""
-    from deepcloth.scan.virtual import OUTFITS, anny_scene, random_pose, random_shape
+    from deepcloth.synth.virtual_scan import OUTFITS, anny_scene, random_pose, random_shape
 
     rng = np.random.default_rng(seed)
     parts, _ = anny_scene(anny, random_shape(anny, rng), random_pose(anny, rng, arms="up"),

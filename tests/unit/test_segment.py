@@ -1,4 +1,4 @@
-"""Garment segmentation (deepcloth.garment.segment): an analytic shell over the torso is separated
+"""Garment segmentation (deepcloth.segment.labels): an analytic shell over the torso is separated
 exactly, the MRF solver lowers the energy and removes speckle, non-persons are refused."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from deepcloth.body import load_body
 from deepcloth.body.base import REGIONS, vertex_normals
 from deepcloth.errors import InputError
-from deepcloth.garment.segment import (
+from deepcloth.segment.labels import (
     SKIN,
     UPPER,
     accuracy,
@@ -107,7 +107,7 @@ def test_refuses_a_scan_far_from_the_body(body):
 
 
 def test_ring_spread_is_zero_on_a_smooth_offset_and_grows_with_wrinkles():
-    from deepcloth.garment.segment import _ring_spread
+    from deepcloth.segment.labels import _ring_spread
 
     # a 20 x 20 grid of vertices, two triangles per cell
     n = 20
@@ -125,7 +125,7 @@ def test_ring_spread_is_zero_on_a_smooth_offset_and_grows_with_wrinkles():
 
 
 def test_find_hem_takes_a_narrow_band_and_refuses_broad_folds():
-    from deepcloth.garment.segment import find_hem
+    from deepcloth.segment.labels import find_hem
 
     rng = np.random.default_rng(0)
     h = rng.uniform(0.0, 0.4, 20000)
@@ -139,7 +139,7 @@ def test_find_hem_takes_a_narrow_band_and_refuses_broad_folds():
 
 
 def test_body_axis_follows_the_trunk(body):
-    from deepcloth.garment.segment import body_axis
+    from deepcloth.segment.labels import body_axis
 
     rest = body.tpose_vertices(body.default_shape())
     a = 0.4
@@ -152,7 +152,7 @@ def test_body_axis_follows_the_trunk(body):
 
 
 def test_limb_axes_point_out_along_the_posed_limbs(body):
-    from deepcloth.garment.segment import limb_axes
+    from deepcloth.segment.labels import limb_axes
 
     sj = body.semantic_joints()
     pose = np.zeros((len(body.bone_names), 3))
@@ -168,7 +168,7 @@ def test_limb_axes_point_out_along_the_posed_limbs(body):
 
 
 def test_hem_prior_takes_a_sleeve_hem_from_its_edge():
-    from deepcloth.garment.segment import _hem_prior
+    from deepcloth.segment.labels import _hem_prior
 
     rng = np.random.default_rng(1)
     key = rng.uniform(0.0, 0.5, 5000)  # from the shoulder out
@@ -189,7 +189,7 @@ def test_hem_prior_takes_a_sleeve_hem_from_its_edge():
 
 
 def _skirt_scan(body, outfit, seed):
-    from deepcloth.scan import virtual as V
+    from deepcloth.synth import virtual_scan as V
 
     rng = np.random.default_rng(seed)
     parts, truth = V.anny_scene(body, V.random_shape(body, rng), V.random_pose(body, rng, "down"),
@@ -205,8 +205,8 @@ def _skirt_scan(body, outfit, seed):
 def test_a_dress_is_one_garment_and_a_top_over_a_skirt_is_not(body, seed):
     from dataclasses import replace
 
-    from deepcloth.garment.segment import SHOES, SKIRT
-    from deepcloth.scan import virtual as V
+    from deepcloth.garment.types import SHOES, SKIRT
+    from deepcloth.synth import virtual_scan as V
 
     seg, truth = _skirt_scan(body, V.OUTFITS["dress"], seed)
     assert seg.skirt and seg.dress and seg.metrics["hem"] == 0
@@ -221,7 +221,7 @@ def test_a_dress_is_one_garment_and_a_top_over_a_skirt_is_not(body, seed):
 
 
 def test_head_shift_recovers_the_fitted_heads_slide_from_the_face():
-    from deepcloth.garment.segment import head_shift
+    from deepcloth.segment.labels import head_shift
 
     rng = np.random.default_rng(2)
     # face normals: a forward-facing (-Y) cap, spread to the sides and down

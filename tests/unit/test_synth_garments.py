@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from deepcloth.errors import InputError, StorageError
+from deepcloth.garment.types import SYNTH_KINDS
 from deepcloth.synth import dataset as D
 from deepcloth.synth import garments as G
 
@@ -26,7 +27,7 @@ def _build(body, kind, style, n=500):
 MID = {k: {p: 0.5 for p in names} for k, names in G.STYLE_PARAMS.items()}
 
 
-@pytest.mark.parametrize("kind", G.KINDS)
+@pytest.mark.parametrize("kind", SYNTH_KINDS)
 def test_each_kind_is_manifold_and_outside_the_body(body, kind):
     b, v, _ = body
     g = _build(body, kind, MID[kind])

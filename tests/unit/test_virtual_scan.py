@@ -1,4 +1,4 @@
-"""Virtual scanner (deepcloth.scan.virtual): dressed bodies, depth cameras with noise and holes,
+"""Virtual scanner (deepcloth.synth.virtual_scan): dressed bodies, depth cameras with noise and holes,
 Poisson reconstruction, truth labels, and the saved scan folder."""
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from deepcloth.body import load_body
-from deepcloth.scan import virtual as V
+from deepcloth.garment.types import SCAN_LABELS
+from deepcloth.synth import virtual_scan as V
 
 FAST = V.ScanConfig(cameras_per_ring=6, resolution=(80, 130), poisson_depth=7)
 
@@ -33,7 +34,7 @@ def test_dressed_parts_sit_off_the_body(body, scene):
     for p in parts[1:]:
         d, _ = tree.query(p.vertices)
         assert np.median(d) > 0.005, p.name  # garments stand off the skin
-        assert p.label == V.LABELS.index({"tshirt": "upper", "pants": "lower", "shoes": "shoes",
+        assert p.label == SCAN_LABELS.index({"tshirt": "upper", "pants": "lower", "shoes": "shoes",
                                           "hair": "hair"}[p.name])
     # the pipeline frame: feet on z=0, centred in XY; truth moved with the scene
     allv = np.concatenate([p.vertices for p in parts])
@@ -123,7 +124,7 @@ def test_makehuman_outfit_parts_are_labelled_and_off_the_body(body):
     tree = cKDTree(b)
     z_body = b[:, 2]
     for p in parts[1:3]:
-        assert p.label == V.LABELS.index(p.name.rsplit("_", 1)[1])
+        assert p.label == SCAN_LABELS.index(p.name.rsplit("_", 1)[1])
         d, near = tree.query(p.vertices)
         assert 0.004 < np.median(d) < 0.05, p.name  # artist clothes stand off the skin, but follow it
         assert len(p.faces) > 1000 and p.faces.max() < len(p.vertices)
@@ -134,11 +135,11 @@ def test_makehuman_outfit_parts_are_labelled_and_off_the_body(body):
     # a top and trousers: one label each; the ray caster sees both garments
     parts2, _ = V.anny_scene(body, body.default_shape(), V.random_pose(body, rng, "down"),
                              V.outfit_named("mh_female_sportsuit01"), seed=1)
-    assert [(p.name, V.LABELS[p.label]) for p in parts2[1:3]] == [("mh_upper", "upper"), ("mh_pants", "lower")]
+    assert [(p.name, SCAN_LABELS[p.label]) for p in parts2[1:3]] == [("mh_upper", "upper"), ("mh_pants", "lower")]
     _, _, labels = V.scan_parts(parts2, V.ScanConfig(cameras_per_ring=4, resolution=(60, 100)),
                                 np.random.default_rng(0))
-    seen = np.bincount(labels, minlength=len(V.LABELS)) / len(labels)
-    assert seen[V.LABELS.index("upper")] > 0.1 and seen[V.LABELS.index("lower")] > 0.1
+    seen = np.bincount(labels, minlength=len(SCAN_LABELS)) / len(labels)
+    assert seen[SCAN_LABELS.index("upper")] > 0.1 and seen[SCAN_LABELS.index("lower")] > 0.1
 
 
 def test_cli_help_names_every_outfit():
@@ -164,9 +165,9 @@ def _radius(points, centre):
 def test_dress_is_one_garment_without_a_hem_at_the_waist(body):
     parts = _skirt_scene(body, V.OUTFITS["dress"])
     named = {p.name: p for p in parts}
-    assert {"dress_bodice", "dress_skirt"} <= set(named) and "upper" not in [V.LABELS[p.label] for p in parts]
+    assert {"dress_bodice", "dress_skirt"} <= set(named) and "upper" not in [SCAN_LABELS[p.label] for p in parts]
     bodice, skirt = named["dress_bodice"], named["dress_skirt"]
-    assert bodice.label == skirt.label == V.LABELS.index("skirt")
+    assert bodice.label == skirt.label == SCAN_LABELS.index("skirt")
     top_z = skirt.vertices[:, 2].max()
     ring = skirt.vertices[np.abs(skirt.vertices[:, 2] - top_z) < 1e-9]
     centre = ring[:, :2].mean(0)
@@ -184,7 +185,7 @@ def test_top_over_a_skirt_hangs_over_its_waistband(body):
     parts = _skirt_scene(body, V.OUTFITS["tank_skirt"])
     named = {p.name: p for p in parts}
     top, skirt = named["tank"], named["skirt"]
-    assert top.label == V.LABELS.index("upper") and skirt.label == V.LABELS.index("skirt")
+    assert top.label == SCAN_LABELS.index("upper") and skirt.label == SCAN_LABELS.index("skirt")
     top_z = skirt.vertices[:, 2].max()
     over = top.vertices[top.vertices[:, 2] < top_z - 0.005]
     assert len(over) > 30  # the top reaches below the skirt's waistband

@@ -1,7 +1,7 @@
 """Garment segmentation of a clothed scan given a fitted body.
 
 Per scan vertex: skin, upper garment, lower garment (pants, shorts), skirt or dress, shoes, hair
-(``LABELS``). The evidence, all measured against the fitted body:
+(``SCAN_LABELS``). The evidence, all measured against the fitted body:
 
 - the signed distance to the body (clothes stand off the skin, skin does not), and the median
   distance of the vertex's *ring* (the scan points whose nearest body points lie in the same 2.5 cm
@@ -45,9 +45,9 @@ from scipy.sparse.csgraph import connected_components, maximum_flow
 
 from deepcloth.body.base import REGIONS, tpose_joints, vertex_normals
 from deepcloth.errors import InputError
-from deepcloth.scan.virtual import LABELS
+from deepcloth.garment.types import HAIR, LOWER, SHOES, SKIN, SKIRT, UPPER
+from deepcloth.garment.types import SCAN_LABELS
 
-SKIN, UPPER, LOWER, SKIRT, SHOES, HAIR = range(len(LABELS))
 _R = {name: i for i, name in enumerate(REGIONS)}
 
 
@@ -99,7 +99,7 @@ class SegmentConfig:
 @dataclass
 class Segmentation:
     labels: np.ndarray
-    """(V,) index into ``LABELS``."""
+    """(V,) index into ``SCAN_LABELS``."""
     distance: np.ndarray
     """(V,) signed distance to the body (m, + outside)."""
     region: np.ndarray
@@ -231,7 +231,7 @@ def clean_components(labels: np.ndarray, edges: np.ndarray, min_size: int) -> np
         for a, b in ((ei, ej), (ej, ei)):
             sel = small[a]
             for c, lab in zip(comp[a[sel]], out[b[sel]]):
-                votes.setdefault(int(c), np.zeros(len(LABELS)))[lab] += 1
+                votes.setdefault(int(c), np.zeros(len(SCAN_LABELS)))[lab] += 1
         for c, v in votes.items():
             if sizes[c] < min_size and v.sum() > 0:
                 out[comp == c] = int(np.argmax(v))
@@ -413,7 +413,7 @@ def _sigmoid(x):
 def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray, body,
                  shape: np.ndarray | None = None, colours: np.ndarray | None = None,
                  cfg: SegmentConfig = SegmentConfig()) -> Segmentation:
-    """Label every scan vertex with one of ``LABELS``, given the fitted, posed body
+    """Label every scan vertex with one of ``SCAN_LABELS``, given the fitted, posed body
     (``body_vertices`` in the scan's frame, the topology of ``body``) and its ``shape``."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
@@ -477,7 +477,7 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     floor = 0.0  # the fit passes through bare skin on average (its two-way energy)
 
 
-    K = len(LABELS)
+    K = len(SCAN_LABELS)
     big = 8.0
     U = np.full((len(v), K), big)
     # cloth-vs-skin evidence: the point's own distance and the median distance of its "ring" (the
@@ -598,7 +598,7 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
         dress = True
         labels = _fill_enclosed(labels, edges, region == _R["torso"], SKIN, SKIRT)
     frac = np.bincount(labels, minlength=K) / len(labels)
-    metrics = {f"fraction_{LABELS[k]}": float(frac[k]) for k in range(K)}
+    metrics = {f"fraction_{SCAN_LABELS[k]}": float(frac[k]) for k in range(K)}
     metrics.update({"skirt": int(skirt), "dress": int(dress), "colour": int(has_colour),
                     "hem": int(hem_z is not None)})
     if hem_z is not None:  # rest-pose height of the top / legwear border above the pelvis joint
@@ -611,7 +611,7 @@ def garment_meshes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray,
     """One (vertices, faces) mesh per label present, skin excepted: the faces whose three vertices
     carry the label."""
     out = {}
-    for k, name in enumerate(LABELS):
+    for k, name in enumerate(SCAN_LABELS):
         if k == SKIN:
             continue
         fm = (labels[faces] == k).all(1)

@@ -37,10 +37,8 @@ from scipy.spatial import cKDTree
 from deepcloth.body.base import REGIONS, vertex_normals
 from deepcloth.errors import InputError, StorageError
 from deepcloth.garment import makehuman as _mh
+from deepcloth.garment.types import SCAN_LABELS
 
-LABELS: tuple[str, ...] = ("skin", "upper", "lower", "skirt", "shoes", "hair")
-"""Segmentation classes, shared with ``deepcloth.garment.segment``: skin (and the bare head), upper
-garment, lower garment (pants, shorts), skirt or dress, shoes, hair."""
 
 _R = {name: i for i, name in enumerate(REGIONS)}
 
@@ -51,7 +49,7 @@ class Part:
 
     name: str
     label: int
-    """Index into ``LABELS``."""
+    """Index into ``SCAN_LABELS``."""
     vertices: np.ndarray
     faces: np.ndarray
 
@@ -266,7 +264,7 @@ def _hull_part(name: str, centre: np.ndarray, zs: np.ndarray, r: np.ndarray) -> 
             a, b = i * n_theta + s, i * n_theta + (s + 1) % n_theta
             c, d = a + n_theta, b + n_theta
             faces += [(a, c, b), (b, c, d)]
-    return Part(name, LABELS.index("skirt"), verts, np.asarray(faces, dtype=np.int64))
+    return Part(name, SCAN_LABELS.index("skirt"), verts, np.asarray(faces, dtype=np.int64))
 
 
 def _skirt_hull(posed: np.ndarray, regions: np.ndarray, top_z: float, bottom_z: float,
@@ -291,7 +289,7 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
     masks = _selections(rest, regions)
     field_ = _smooth_field(rest, rng)
     base = 0.006
-    parts = [Part("body", LABELS.index("skin"), posed, np.asarray(faces, np.int64))]
+    parts = [Part("body", SCAN_LABELS.index("skin"), posed, np.asarray(faces, np.int64))]
     waist_rest = masks["_waist"][0]
     hem = np.clip((waist_rest + 0.25 - rest[:, 2]) / 0.25, 0, 1)  # looser towards a top's hem
     torso = regions == _R["torso"]
@@ -312,7 +310,7 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
             # worn with a skirt: the top reaches 4-10 cm below the waist
             drop = rng.uniform(0.04, 0.10)
             mask = mask | (torso & (rest[:, 2] >= waist_rest - drop) & (rest[:, 2] < waist_rest))
-        top = _offset_part(outfit.upper, LABELS.index("upper"), mask, posed, normals, faces, off)
+        top = _offset_part(outfit.upper, SCAN_LABELS.index("upper"), mask, posed, normals, faces, off)
         if hull is not None:
             centre, zs, r = hull
             rr, rad = _hull_radius(centre, zs, r, top.vertices)
@@ -340,7 +338,7 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
         parts.append(top)
     if outfit.lower:
         off = base + outfit.looseness * 0.6 * field_
-        parts.append(_offset_part(outfit.lower, LABELS.index("lower"), masks[outfit.lower],
+        parts.append(_offset_part(outfit.lower, SCAN_LABELS.index("lower"), masks[outfit.lower],
                                   posed, normals, faces, off))
     if hull is not None:
         centre, zs, r = hull
@@ -350,7 +348,7 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
             off = base + 0.004 + outfit.looseness * 0.6 * field_ * (1 - hem)
             mask = masks["tank"] | (torso & (rest[:, 2] >= waist_rest - 0.03))
             mask &= ~(torso & (rest[:, 2] > rest[torso, 2].max() - 0.07 * np.ptp(rest[torso, 2])))
-            bodice = _offset_part("dress_bodice", LABELS.index("skirt"), mask, posed, normals,
+            bodice = _offset_part("dress_bodice", SCAN_LABELS.index("skirt"), mask, posed, normals,
                                   faces, off)
             rr, rad = _hull_radius(centre, zs, r, bodice.vertices)
             w = np.clip(1 - (bodice.vertices[:, 2] - zs[0]) / 0.08, 0, 1) ** 2
@@ -363,11 +361,11 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
         off = np.full(len(posed), 0.008)
         sole = masks["shoes"] & (normals[:, 2] < -0.5)
         off[sole] = 0.018
-        parts.append(_offset_part("shoes", LABELS.index("shoes"), masks["shoes"], posed, normals,
+        parts.append(_offset_part("shoes", SCAN_LABELS.index("shoes"), masks["shoes"], posed, normals,
                                   faces, off))
     if outfit.hair:
         off = 0.012 + 0.01 * field_
-        parts.append(_offset_part("hair", LABELS.index("hair"), masks["hair"], posed, normals, faces,
+        parts.append(_offset_part("hair", SCAN_LABELS.index("hair"), masks["hair"], posed, normals, faces,
                                   off))
     return parts
 
@@ -378,7 +376,7 @@ _MH_CACHE: dict[tuple[int, str], tuple[object, list]] = {}
 
 def makehuman_pieces(body, outfit: str) -> list[tuple[object, np.ndarray]]:
     """The pieces of a bundled MakeHuman outfit bound to ``body`` (Anny) and the truth label
-    (index into ``LABELS``) of each piece vertex; bound once per body and outfit, then cached."""
+    (index into ``SCAN_LABELS``) of each piece vertex; bound once per body and outfit, then cached."""
     key = (id(body), outfit)
     hit = _MH_CACHE.get(key)
     if hit is not None and hit[0] is body:
@@ -389,13 +387,13 @@ def makehuman_pieces(body, outfit: str) -> list[tuple[object, np.ndarray]]:
     pieces = []
     for g in _mh.load_garments(body, (outfit,)):
         if g.kind == "upper":
-            lab = np.full(len(g.rest_vertices), LABELS.index("upper"))
+            lab = np.full(len(g.rest_vertices), SCAN_LABELS.index("upper"))
         elif g.kind in ("pants", "shorts"):
-            lab = np.full(len(g.rest_vertices), LABELS.index("lower"))
+            lab = np.full(len(g.rest_vertices), SCAN_LABELS.index("lower"))
         else:  # a jumpsuit: by the body region under each vertex on the default body
             _, near = tree.query(g.rest_vertices)
-            lab = np.where(np.isin(regions[near], _UPPER_REGIONS), LABELS.index("upper"),
-                           LABELS.index("lower"))
+            lab = np.where(np.isin(regions[near], _UPPER_REGIONS), SCAN_LABELS.index("upper"),
+                           SCAN_LABELS.index("lower"))
         pieces.append((g, lab.astype(np.int64)))
     _MH_CACHE[key] = (body, pieces)
     return pieces
@@ -408,15 +406,15 @@ def makehuman_parts(body, outfit: str, posed: np.ndarray) -> list[Part]:
     for g, lab in makehuman_pieces(body, outfit):
         verts = g.binding.apply(np.asarray(posed, np.float64))
         piece = g.name.split("/")[-1]
-        face_lab = np.where((lab[g.faces] == LABELS.index("upper")).sum(1) >= 2,
-                            LABELS.index("upper"), LABELS.index("lower"))
+        face_lab = np.where((lab[g.faces] == SCAN_LABELS.index("upper")).sum(1) >= 2,
+                            SCAN_LABELS.index("upper"), SCAN_LABELS.index("lower"))
         present = np.unique(face_lab)
         for k in present:
             sub = g.faces[face_lab == k]
             used = np.unique(sub)
             remap = -np.ones(len(verts), np.int64)
             remap[used] = np.arange(len(used))
-            name = f"mh_{piece}" if len(present) == 1 else f"mh_{piece}_{LABELS[k]}"
+            name = f"mh_{piece}" if len(present) == 1 else f"mh_{piece}_{SCAN_LABELS[k]}"
             parts.append(Part(name, int(k), verts[used], remap[sub]))
     return parts
 
@@ -530,7 +528,7 @@ class VirtualScan:
     vertices: np.ndarray
     faces: np.ndarray
     labels: np.ndarray
-    """(V,) index into ``LABELS`` of the part each scan vertex came from."""
+    """(V,) index into ``SCAN_LABELS`` of the part each scan vertex came from."""
     parts: list[Part]
     truth: dict = field(default_factory=dict)
     """Body parameters and truth arrays (``body_vertices``, ``joints``), JSON-able except arrays."""
@@ -546,7 +544,7 @@ def virtual_scan(parts: list[Part], cfg: ScanConfig = ScanConfig(), seed: int = 
     v, f = reconstruct(points, normals, cfg.poisson_depth, cfg.trim_quantile)
     _, idx = cKDTree(points).query(v, k=5)
     votes = labels[idx]
-    lab = np.array([np.bincount(r, minlength=len(LABELS)).argmax() for r in votes], dtype=np.int64)
+    lab = np.array([np.bincount(r, minlength=len(SCAN_LABELS)).argmax() for r in votes], dtype=np.int64)
     return VirtualScan(v, f, lab, parts, dict(truth or {}))
 
 
@@ -626,8 +624,8 @@ def load_obj_labelled(path: Path, labels_path: Path | None = None) -> tuple[np.n
     return v, f, lab
 
 
-COMPOSITE_LABELS = {0: LABELS.index("skin"), 1: LABELS.index("upper"), 2: LABELS.index("shoes")}
-"""Composite labels (0 body, 1 outfit, 2 shoes) as ``LABELS``; the outfit is one mesh (top and
+COMPOSITE_LABELS = {0: SCAN_LABELS.index("skin"), 1: SCAN_LABELS.index("upper"), 2: SCAN_LABELS.index("shoes")}
+"""Composite labels (0 body, 1 outfit, 2 shoes) as ``SCAN_LABELS``; the outfit is one mesh (top and
 bottom together), so evaluation on composites merges upper, lower and skirt into one class."""
 
 
@@ -663,12 +661,12 @@ def write_virtual_scan(scan: VirtualScan, folder: Path) -> dict[str, Path]:
     np.save(files["labels"], scan.labels)
     arrays = {k: np.asarray(v) for k, v in scan.truth.items() if isinstance(v, np.ndarray)}
     meta = {k: v for k, v in scan.truth.items() if not isinstance(v, np.ndarray)}
-    meta["labels"] = list(LABELS)
+    meta["labels"] = list(SCAN_LABELS)
     meta["parts"] = []
     for p in scan.parts:
         pf = folder / f"part_{p.name}.ply"
         trimesh.Trimesh(p.vertices, p.faces, process=False).export(pf)
-        meta["parts"].append({"name": p.name, "label": LABELS[p.label], "file": pf.name})
+        meta["parts"].append({"name": p.name, "label": SCAN_LABELS[p.label], "file": pf.name})
     np.savez_compressed(files["arrays"], **arrays)
     files["truth"].write_text(json.dumps(meta, indent=1))
     return files
@@ -690,7 +688,7 @@ def read_virtual_scan(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray,
 
 LABEL_COLOURS = np.array([[0.93, 0.75, 0.62], [0.20, 0.40, 0.90], [0.20, 0.65, 0.30],
                           [0.85, 0.25, 0.60], [0.25, 0.25, 0.25], [0.55, 0.35, 0.10]])
-"""RGB in [0, 1] of each of ``LABELS`` in previews."""
+"""RGB in [0, 1] of each of ``SCAN_LABELS`` in previews."""
 
 
 def write_png(path: Path, image: np.ndarray) -> None:

@@ -1,0 +1,220 @@
+"""Topology and per-vertex quantities of triangle meshes (numpy / scipy only).
+
+Faces are ``(F, 3)`` integer arrays; vertices ``(V, 3)`` or a batch ``(T, V, 3)`` where a function
+says so. Every helper here is the one the rest of deepcloth uses."""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+
+def _faces(faces) -> np.ndarray:
+    return np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+
+
+def _half_edges(faces: np.ndarray) -> np.ndarray:
+    """(3F, 2) directed edges in face order: all first edges (0,1), then (1,2), then (2,0)."""
+    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+
+
+def edges(faces, *, counts: bool = False):
+    """(E, 2) unique undirected edges, ``i < j``, sorted; degenerate (i == i) edges are dropped.
+    With ``counts`` also (E,) how many triangles use each edge (1 on a boundary, 2 inside a
+    manifold, more at a non-manifold edge)."""
+    f = _faces(faces)
+    e = np.sort(_half_edges(f), axis=1)
+    e = e[e[:, 0] != e[:, 1]]
+    if len(e) == 0:
+        out = np.zeros((0, 2), dtype=np.int64)
+        return (out, np.zeros(0, dtype=np.int64)) if counts else out
+    uniq, cnt = np.unique(e, axis=0, return_counts=True)
+    return (uniq, cnt) if counts else uniq
+
+
+def edge_lengths(vertices: np.ndarray, edge_index: np.ndarray) -> np.ndarray:
+    """(E,) or (T, E) lengths of ``edge_index`` (E, 2) on (V, 3) or (T, V, 3) vertices."""
+    v = np.asarray(vertices, dtype=np.float64)
+    e = np.asarray(edge_index, dtype=np.int64)
+    return np.linalg.norm(v[..., e[:, 0], :] - v[..., e[:, 1], :], axis=-1)
+
+
+def boundary_edges(faces) -> np.ndarray:
+    """(B, 2) edges used by exactly one triangle, directed as in that triangle (so a loop can be
+    followed, and the garment side is on the left)."""
+    f = _faces(faces)
+    if len(f) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    e = _half_edges(f)
+    _, inv, cnt = np.unique(np.sort(e, axis=1), axis=0, return_inverse=True, return_counts=True)
+    return e[cnt[inv.reshape(-1)] == 1]
+
+
+def boundary_vertices(faces, n: int | None = None) -> np.ndarray:
+    """(V,) bool: vertices on a boundary edge (``n`` vertices; default ``faces.max() + 1``)."""
+    f = _faces(faces)
+    nv = int(f.max()) + 1 if n is None else int(n)
+    out = np.zeros(nv, dtype=bool)
+    out[boundary_edges(f).ravel()] = True
+    return out
+
+
+def boundary_loops(faces) -> list[np.ndarray]:
+    """Boundary loops as ordered vertex arrays, following the boundary edges' direction. Vertices
+    where two loops touch (more than one outgoing boundary edge) end a walk; such loops and open
+    chains are returned only when they close (manifold boundaries always do)."""
+    be = boundary_edges(faces)
+    nxt: dict[int, int] = {}
+    bad = set()
+    for a, b in be.tolist():
+        if a in nxt:
+            bad.add(a)
+        nxt[a] = b
+    loops, seen = [], set()
+    for start in list(nxt):
+        if start in seen or start in bad:
+            continue
+        loop, v = [], start
+        while v not in seen and v in nxt and v not in bad:
+            seen.add(v)
+            loop.append(v)
+            v = nxt[v]
+        if v == start and len(loop) >= 3:
+            loops.append(np.asarray(loop, dtype=np.int64))
+    return loops
+
+
+def vertex_adjacency(faces, n: int, *, edge_index: np.ndarray | None = None) -> sp.csr_matrix:
+    """(n, n) symmetric 0/1 adjacency of the mesh's vertices (from ``faces`` or ``edge_index``)."""
+    e = edges(faces) if edge_index is None else np.asarray(edge_index, dtype=np.int64)
+    if len(e) == 0:
+        return sp.csr_matrix((n, n))
+    e = np.concatenate([e, e[:, ::-1]])
+    adj = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    adj.data[:] = 1.0
+    return adj
+
+
+def components(n: int, faces=None, *, edge_index: np.ndarray | None = None, mask: np.ndarray | None = None) -> tuple[int, np.ndarray]:
+    """Connected components of ``n`` vertices joined by the mesh's edges (or ``edge_index``),
+    optionally only through edges whose both ends are in ``mask``: (count, (n,) labels).
+    Isolated vertices are components of their own."""
+    e = edges(faces) if edge_index is None else np.asarray(edge_index, dtype=np.int64).reshape(-1, 2)
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)
+        e = e[m[e[:, 0]] & m[e[:, 1]]]
+    g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    count, lab = connected_components(g, directed=False)
+    return int(count), lab
+
+
+def remove_unused(vertices: np.ndarray, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Drop the vertices no face uses; faces re-indexed."""
+    f = _faces(faces)
+    used = np.unique(f)
+    remap = -np.ones(len(vertices), np.int64)
+    remap[used] = np.arange(len(used))
+    return np.asarray(vertices)[used], remap[f]
+
+
+def largest_component(vertices: np.ndarray, faces) -> tuple[np.ndarray, np.ndarray]:
+    """The connected component (vertices joined by edges) with the most faces, unused vertices
+    dropped."""
+    f = _faces(faces)
+    if len(f) == 0:
+        return np.asarray(vertices)[:0], f
+    _, lab = components(len(vertices), f)
+    face_lab = lab[f[:, 0]]
+    best = np.bincount(face_lab).argmax()
+    return remove_unused(vertices, f[face_lab == best])
+
+
+def one_ring_average(values: np.ndarray, faces=None, iterations: int = 1, *, adjacency: sp.spmatrix | None = None,
+                     lam: float = 1.0, keep: np.ndarray | None = None) -> np.ndarray:
+    """``iterations`` rounds of x ← x + lam·(mean of the one-ring − x) on per-vertex ``values``
+    (V,) or (V, C) (lam = 1: plain one-ring averaging, i.e. umbrella Laplacian smoothing).
+    Vertices without neighbours, and those where ``keep`` is True, keep their value."""
+    x = np.array(values, dtype=np.float64)
+    n = x.shape[0]
+    adj = vertex_adjacency(faces, n) if adjacency is None else sp.csr_matrix(adjacency)
+    deg = np.asarray(adj.sum(1)).ravel()
+    w = sp.diags(1.0 / np.maximum(deg, 1)) @ adj
+    fixed = deg == 0
+    if keep is not None:
+        fixed = fixed | np.asarray(keep, dtype=bool)
+    move = ~fixed
+    for _ in range(int(iterations)):
+        nb = w @ x
+        x[move] = x[move] + lam * (nb[move] - x[move])
+    return x
+
+
+def taubin_smooth(faces, positions: np.ndarray, iterations: int = 0, lam: float = 0.5, mu: float = -0.53) -> np.ndarray:
+    """Taubin smoothing (a shrink-free λ|μ pair of one-ring steps per iteration) of (…, N, 3)
+    positions on a fixed triangulation."""
+    f = _faces(faces)
+    if iterations <= 0 or len(f) == 0:
+        return positions
+    n = positions.shape[-2]
+    adj = vertex_adjacency(f, n)
+    deg = np.asarray(adj.sum(1)).ravel()
+    w = sp.diags(1.0 / np.maximum(deg, 1)) @ adj
+    p = np.array(positions, dtype=np.float64)
+    flat = p.reshape(-1, n, 3)
+    for i in range(flat.shape[0]):
+        x = flat[i]
+        for _ in range(int(iterations)):
+            x = x + lam * (w @ x - x)
+            x = x + mu * (w @ x - x)
+        flat[i] = x
+    return flat.reshape(p.shape)
+
+
+def face_normals(vertices: np.ndarray, faces, *, unit: bool = True) -> np.ndarray:
+    """(…, F, 3) triangle normals of (V, 3) or (T, V, 3) vertices (unit, or area-scaled ×2)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = _faces(faces)
+    tri = v[..., f, :]
+    fn = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    if unit:
+        fn = fn / np.maximum(np.linalg.norm(fn, axis=-1, keepdims=True), 1e-12)
+    return fn
+
+
+def vertex_normals(vertices: np.ndarray, faces) -> np.ndarray:
+    """Area-weighted unit vertex normals; (V, 3) or (T, V, 3) vertices (a batch is one sparse
+    product, no loop over frames)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = _faces(faces)
+    fn = face_normals(v, f, unit=False)  # (..., F, 3)
+    n_v, n_f = v.shape[-2], len(f)
+    incidence = sp.csr_matrix((np.ones(3 * n_f), (f.ravel(), np.repeat(np.arange(n_f), 3))), shape=(n_v, n_f))
+    if v.ndim == 2:
+        n = incidence @ fn
+    else:
+        n = (incidence @ np.moveaxis(fn, 0, 1).reshape(n_f, -1)).reshape(n_v, v.shape[0], 3)
+        n = np.moveaxis(n, 1, 0)
+    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def face_areas(vertices: np.ndarray, faces) -> np.ndarray:
+    """(F,) triangle areas."""
+    return 0.5 * np.linalg.norm(face_normals(vertices, faces, unit=False), axis=-1)
+
+
+def vertex_areas(vertices: np.ndarray, faces) -> np.ndarray:
+    """(V,) a third of the area of each vertex's triangles (the barycentric dual area)."""
+    f = _faces(faces)
+    a = face_areas(vertices, f)
+    return np.bincount(f.ravel(), weights=np.repeat(a / 3.0, 3), minlength=len(vertices))
+
+
+def area_sample(vertices: np.ndarray, faces, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of ``n`` vertices drawn without replacement with probability ∝ vertex area (all
+    vertices equally likely without faces)."""
+    if faces is None or len(faces) == 0:
+        w = np.ones(len(vertices))
+    else:
+        w = vertex_areas(vertices, faces) + 1e-12
+    n = min(n, int((w > 1e-10).sum()), len(vertices))
+    return np.sort(rng.choice(len(vertices), size=n, replace=False, p=w / w.sum()))
