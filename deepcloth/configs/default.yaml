@@ -20,6 +20,7 @@ body:
   # SMPL / SMPL-X only: how many shape coefficients (betas) to use.
   num_betas: 10
 
+# Scan cleanup: units and up axis, mesh repair, point-cloud reconstruction.
 cleanup:
   # Units of the scan file; auto picks the unit that makes the person 0.5-2.5 m tall.
   units: auto

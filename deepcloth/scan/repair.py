@@ -7,24 +7,76 @@ connected-component filter (floating pieces below a fraction of the largest piec
 Point clouds go through open3d (statistical outlier removal, normal estimation and consistent
 orientation, screened Poisson reconstruction with trimming of low-density vertices) and then the
 same mesh repair. Every input reaching these libraries has been validated by ``scan.io``.
+
+Every option is a field of :class:`CleanConfig` (the ``cleanup`` section of the pipeline config).
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
-from deepcloth.errors import InputError, StageError
+from deepcloth.errors import ConfigError, InputError, StageError
+from deepcloth.geometry import mesh as geom
 from deepcloth.scan.frame import Frame, detect_frame
 from deepcloth.scan.io import Scan
 
 MIN_POINTS = 100
 """A point cloud with fewer points (after outlier removal) cannot be reconstructed."""
+
+
+@dataclass(frozen=True)
+class CleanConfig:
+    """Scan cleanup: units and up axis, mesh repair, point-cloud reconstruction."""
+
+    units: Literal["auto", "m", "dm", "cm", "mm"] = "auto"
+    """Units of the scan file; auto picks the unit that makes the person 0.5-2.5 m tall."""
+    up: Literal["auto", "+x", "-x", "+y", "-y", "+z", "-z"] = "auto"
+    """Up axis of the scan file; auto detects it from the body's shape (feet wider than the head)."""
+    target_faces: int = 200_000
+    """Decimate meshes with more faces than this (quadric edge collapse); 0 keeps every face."""
+    merge_distance_mm: float = 0.1
+    """Vertices closer than this (millimetres) are merged into one."""
+    min_component_fraction: float = 0.01
+    """Floating pieces whose surface area is below this fraction of the largest piece are removed."""
+    outlier_nb_neighbors: int = 20
+    """Point clouds: neighbours used by statistical outlier removal (0 disables it)."""
+    outlier_std_ratio: float = 2.0
+    """Point clouds: points farther than this many standard deviations of the mean neighbour
+    distance are outliers."""
+    normal_neighbors: int = 30
+    """Point clouds without normals: neighbours used to estimate and orient normals."""
+    poisson_depth: int = 9
+    """Point clouds: octree depth of the Poisson reconstruction (9 resolves about 4 mm on a person)."""
+    poisson_density_quantile: float = 0.02
+    """Point clouds: Poisson vertices below this quantile of the sample density are trimmed away."""
+    max_points: int = 300_000
+    """Point clouds with more points are evenly thinned to about this many before reconstruction."""
+
+    def validate(self) -> None:
+        """Raise ConfigError naming the ``cleanup`` key of the first out-of-range option."""
+        if self.target_faces < 0 or (0 < self.target_faces < 100):
+            raise ConfigError(f"cleanup.target_faces must be 0 (keep all) or at least 100; got {self.target_faces}.")
+        if not 0 <= self.merge_distance_mm <= 100:
+            raise ConfigError(f"cleanup.merge_distance_mm must be in [0, 100]; got {self.merge_distance_mm}.")
+        if not 0 <= self.min_component_fraction < 1:
+            raise ConfigError(
+                f"cleanup.min_component_fraction must be in [0, 1); got {self.min_component_fraction}.")
+        if self.outlier_nb_neighbors < 0 or self.outlier_std_ratio <= 0:
+            raise ConfigError("cleanup.outlier_nb_neighbors must be >= 0 and cleanup.outlier_std_ratio > 0.")
+        if self.normal_neighbors < 3:
+            raise ConfigError(f"cleanup.normal_neighbors must be at least 3; got {self.normal_neighbors}.")
+        if not 5 <= self.poisson_depth <= 12:
+            raise ConfigError(f"cleanup.poisson_depth must be in [5, 12]; got {self.poisson_depth}.")
+        if not 0 <= self.poisson_density_quantile < 0.5:
+            raise ConfigError(
+                f"cleanup.poisson_density_quantile must be in [0, 0.5); got {self.poisson_density_quantile}.")
+        if self.max_points < 1000:
+            raise ConfigError(f"cleanup.max_points must be at least 1000; got {self.max_points}.")
 
 
 @dataclass
@@ -52,19 +104,18 @@ def _step(progress: ProgressFactory | None, name: str):
     return progress(name, None) if progress is not None else nullcontext()
 
 
-def clean(scan: Scan, *, units: str = "auto", up: str = "auto", target_faces: int = 200_000,
-          merge_distance_mm: float = 0.1, min_component_fraction: float = 0.01,
-          outlier_nb_neighbors: int = 20, outlier_std_ratio: float = 2.0, normal_neighbors: int = 30,
-          poisson_depth: int = 9, poisson_density_quantile: float = 0.02, max_points: int = 300_000,
-          progress: ProgressFactory | None = None) -> Cleaned:
+def clean(scan: Scan, config: CleanConfig | None = None, *, progress: ProgressFactory | None = None,
+          **overrides: Any) -> Cleaned:
     """Frame detection + repair (meshes) or reconstruction + repair (point clouds).
 
+    ``config`` defaults to ``CleanConfig()``; keyword ``overrides`` replace single fields of it
+    (``clean(scan, poisson_depth=7)``), and the result is validated (ConfigError).
     ``progress(description, total)`` is an optional context-manager factory (the stage passes
     ``ctx.progress``). The report holds, per step, counts of what was removed and wall seconds,
     plus input/output vertex and face counts, the bounding box, units and up axis.
     """
-    check_options(target_faces, merge_distance_mm, min_component_fraction, outlier_nb_neighbors,
-                  outlier_std_ratio, normal_neighbors, poisson_depth, poisson_density_quantile, max_points)
+    cfg = dataclasses.replace(config or CleanConfig(), **overrides)
+    cfg.validate()
     t_all = time.perf_counter()
     report: dict[str, Any] = {
         "source": str(scan.source), "format": scan.format, "kind": scan.kind,
@@ -75,11 +126,12 @@ def clean(scan: Scan, *, units: str = "auto", up: str = "auto", target_faces: in
     v, faces, normals_in, colors = scan.vertices, scan.faces, scan.normals, scan.colors
     if scan.kind == "points":
         with _step(progress, "removing outlier points"):
-            v, normals_in, colors = filter_points(v, normals_in, colors, steps, outlier_nb_neighbors=outlier_nb_neighbors,
-                                                  outlier_std_ratio=outlier_std_ratio, max_points=max_points)
+            v, normals_in, colors = filter_points(
+                v, normals_in, colors, steps, outlier_nb_neighbors=cfg.outlier_nb_neighbors,
+                outlier_std_ratio=cfg.outlier_std_ratio, max_points=cfg.max_points)
     t = time.perf_counter()
     with _step(progress, "detecting units and up axis"):
-        frame = detect_frame(v, faces if scan.kind == "mesh" else None, units=units, up=up)
+        frame = detect_frame(v, faces if scan.kind == "mesh" else None, units=cfg.units, up=cfg.up)
     steps["frame"] = {"seconds": round(time.perf_counter() - t, 4)}
     v = frame.apply(v)
     normals_in = frame.rotate_normals(normals_in) if normals_in is not None else None
@@ -87,12 +139,13 @@ def clean(scan: Scan, *, units: str = "auto", up: str = "auto", target_faces: in
         with _step(progress, "reconstructing a surface from points"):
             # thinning and outlier removal are done: only normals and Poisson remain
             v, faces, colors = reconstruct_points(
-                v, normals_in, colors, steps, normal_neighbors=normal_neighbors, poisson_depth=poisson_depth,
-                poisson_density_quantile=poisson_density_quantile, prefiltered=True)
+                v, normals_in, colors, steps, normal_neighbors=cfg.normal_neighbors,
+                poisson_depth=cfg.poisson_depth, poisson_density_quantile=cfg.poisson_density_quantile,
+                prefiltered=True)
     with _step(progress, "repairing the mesh"):
         v, faces, normals, colors = repair_mesh(
-            v, faces, colors, steps, merge_distance=merge_distance_mm * 1e-3,
-            min_component_fraction=min_component_fraction, target_faces=target_faces)
+            v, faces, colors, steps, merge_distance=cfg.merge_distance_mm * 1e-3,
+            min_component_fraction=cfg.min_component_fraction, target_faces=cfg.target_faces)
     anchored = frame.anchored(v)
     v = v + (np.asarray(anchored.translation) - np.asarray(frame.translation))
     frame = anchored
@@ -106,29 +159,6 @@ def clean(scan: Scan, *, units: str = "auto", up: str = "auto", target_faces: in
         "seconds": round(time.perf_counter() - t_all, 4),
     })
     return Cleaned(v, faces, normals, colors, frame, report)
-
-
-def check_options(target_faces, merge_distance_mm, min_component_fraction, outlier_nb_neighbors,
-                  outlier_std_ratio, normal_neighbors, poisson_depth, poisson_density_quantile, max_points) -> None:
-    """Raise ConfigError naming the ``cleanup`` key of the first out-of-range option."""
-    from deepcloth.errors import ConfigError
-
-    if target_faces < 0 or (0 < target_faces < 100):
-        raise ConfigError(f"cleanup.target_faces must be 0 (keep all) or at least 100; got {target_faces}.")
-    if not 0 <= merge_distance_mm <= 100:
-        raise ConfigError(f"cleanup.merge_distance_mm must be in [0, 100]; got {merge_distance_mm}.")
-    if not 0 <= min_component_fraction < 1:
-        raise ConfigError(f"cleanup.min_component_fraction must be in [0, 1); got {min_component_fraction}.")
-    if outlier_nb_neighbors < 0 or outlier_std_ratio <= 0:
-        raise ConfigError("cleanup.outlier_nb_neighbors must be >= 0 and cleanup.outlier_std_ratio > 0.")
-    if normal_neighbors < 3:
-        raise ConfigError(f"cleanup.normal_neighbors must be at least 3; got {normal_neighbors}.")
-    if not 5 <= poisson_depth <= 12:
-        raise ConfigError(f"cleanup.poisson_depth must be in [5, 12]; got {poisson_depth}.")
-    if not 0 <= poisson_density_quantile < 0.5:
-        raise ConfigError(f"cleanup.poisson_density_quantile must be in [0, 0.5); got {poisson_density_quantile}.")
-    if max_points < 1000:
-        raise ConfigError(f"cleanup.max_points must be at least 1000; got {max_points}.")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -182,17 +212,11 @@ def small_components(v: np.ndarray, f: np.ndarray, min_fraction: float) -> tuple
     ``min_fraction`` of the largest component's area; and the number of such components."""
     if len(f) == 0:
         return np.zeros(0, bool), 0
-    nf = len(f)
-    rows = np.repeat(np.arange(nf), 3)
-    graph = coo_matrix((np.ones(3 * nf, np.int8), (rows, f.reshape(-1))), shape=(nf, len(v))).tocsr()
-    # faces and vertices as one bipartite graph: components of faces via shared vertices
-    from scipy.sparse import bmat
-
-    big = bmat([[None, graph], [graph.T, None]], format="csr")
-    _, labels = connected_components(big, directed=False)
-    flabels = labels[:nf]
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    # faces sharing a vertex share all their vertices' component (vertices joined by edges); two
+    # edges per face connect its corners, unsorted and repeated (cheaper than the unique edges)
+    _, labels = geom.components(len(v), edge_index=np.concatenate([f[:, [0, 1]], f[:, [1, 2]]]))
+    flabels = labels[f[:, 0]]
+    area = geom.face_areas(v, f)
     uniq, inv = np.unique(flabels, return_inverse=True)
     comp_area = np.bincount(inv, weights=area)
     small = comp_area < min_fraction * comp_area.max()
@@ -267,17 +291,11 @@ def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
 
 
 def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (zero-length normals become +Z)."""
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    fn = np.cross(b - a, c - a)
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    ln = np.linalg.norm(n, axis=1)
-    bad = ln < 1e-20
-    n[bad] = (0.0, 0.0, 1.0)
-    ln[bad] = 1.0
-    return n / ln[:, None]
+    """Area-weighted unit vertex normals (:func:`deepcloth.geometry.mesh.vertex_normals`); a vertex
+    whose triangles have no area (no usable normal) gets +Z."""
+    n = geom.vertex_normals(v, f)
+    n[np.einsum("ij,ij->i", n, n) < 0.25] = (0.0, 0.0, 1.0)
+    return n
 
 
 # ----------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ from deepcloth.errors import ConfigError, InputError
 from deepcloth.pipeline.config import build_section, field_docs
 from deepcloth.pipeline.stage import Context, check_stage_module
 from deepcloth.scan.io import Scan, read_scan
-from deepcloth.scan.repair import clean, reconstruct_points, repair_mesh, small_components
+from deepcloth.scan.repair import CleanConfig, clean, reconstruct_points, repair_mesh, small_components
 from deepcloth.stages import cleanup
 
 from tests.robustness import corpus  # noqa: E402
@@ -151,6 +151,8 @@ def test_clean_report_fields(person):
 def test_bad_options_are_config_errors(person):
     with pytest.raises(ConfigError, match="poisson_depth"):
         clean(_scan(person.vertices, person.faces), poisson_depth=40)
+    with pytest.raises(ConfigError, match="max_points"):
+        clean(_scan(person.vertices, person.faces), CleanConfig(max_points=10))
     with pytest.raises(ConfigError, match="target_faces"):
         build_section(cleanup.Config, {"target_faces": 10}, "cleanup")
 
@@ -166,6 +168,7 @@ def test_stage_contract():
     assert cleanup.OUTPUTS == {"mesh": "mesh.ply", "frame": "frame.json", "report": "report.json"}
     docs = field_docs(cleanup.Config)
     assert set(docs) == {f.name for f in dataclasses.fields(cleanup.Config)}
+    assert cleanup.Config is CleanConfig       # the stage reuses the library's config
 
 
 def test_stage_run_writes_outputs(tmp_path):
@@ -214,7 +217,7 @@ def test_clean_point_cloud_with_room_clutter_in_mm_y_up(person):
     pts, _ = trimesh.sample.sample_surface_even(person, 12000, seed=2)
     clutter = np.random.default_rng(0).uniform([-2, -2, -0.5], [2, 2, 3], size=(200, 3))
     user = corpus.to_user_frame(trimesh.PointCloud(np.concatenate([pts, clutter])), "+y", 1000.0)
-    out = clean(_scan(user.vertices, np.zeros((0, 3)), kind="points"), poisson_depth=7)
+    out = clean(_scan(user.vertices, np.zeros((0, 3)), kind="points"), CleanConfig(poisson_depth=7))
     assert (out.frame.units, out.frame.up) == ("mm", "+y")
     assert out.report["steps"]["outliers"]["points_removed"] >= 190
     assert abs(out.report["height_m"] - 1.75) < 0.03
