@@ -117,6 +117,7 @@ class Frame:
                      self.units_source, self.up_source, float(hi[2] - lo[2]))
 
     def to_dict(self) -> dict:
+        """The JSON form written to cleanup's ``frame.json`` (both 4x4 matrices included)."""
         return {
             "units": self.units,
             "up": self.up,
@@ -134,6 +135,7 @@ class Frame:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Frame":
+        """Inverse of :meth:`to_dict` (the matrices are recomputed, not read); InputError if malformed."""
         try:
             units, up = d["units"], d["up"]
             if units not in UNITS or up not in UP_AXES:
@@ -147,6 +149,7 @@ class Frame:
             raise InputError("The frame description is malformed (needs units, up and a finite translation).") from None
 
     def save(self, path: str | Path) -> Path:
+        """Write :meth:`to_dict` as JSON (cleanup's ``frame.json``); StorageError on failure."""
         path = Path(path)
         try:
             path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
@@ -156,6 +159,8 @@ class Frame:
 
     @classmethod
     def load(cls, path: str | Path) -> "Frame":
+        """The typed reader of a ``frame.json`` (cleanup's ``frame`` output): stages read it with this,
+        not by parsing the JSON. InputError if it is missing, not JSON or malformed."""
         path = Path(path)
         try:
             return cls.from_dict(json.loads(path.read_text()))
