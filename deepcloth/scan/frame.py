@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.errors import ConfigError, InputError, StorageError
+from deepcloth.geometry.mesh import face_areas
 
 UNITS: dict[str, float] = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}
 """Meters per unit."""
@@ -245,7 +246,7 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray | None, n: int, seed
         return v[rng.choice(len(v), n, replace=False)]
     f = np.asarray(faces, dtype=np.int64)
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    area = face_areas(v, f)
     total = area.sum()
     if not np.isfinite(total) or total <= 0:
         return surface_samples(v[np.unique(f)], None, n, seed)
