@@ -187,7 +187,7 @@ def test_arm_clearance_lifts_arms_pressed_into_the_torso(body):
     from scipy.spatial import cKDTree
 
     from deepcloth.body import REGIONS
-    from deepcloth.body.motion import _bone_index, arm_clearance, load_motion
+    from deepcloth.body.motion import arm_clearance, bone_index, load_motion
 
     heavy = body.shape_from_dict(dict(weight=0.9, muscle=0.5))
     m = load_motion("cmu_131_01", body, heavy, fps=30, seconds=0.3, blend_seconds=0)
@@ -195,7 +195,7 @@ def test_arm_clearance_lifts_arms_pressed_into_the_torso(body):
     reg = np.asarray(body.regions)
     tv, tj = body.tpose_vertices(heavy), body.tpose_joints(heavy)
     arm = np.isin(reg, [REGIONS.index("upper_arm"), REGIONS.index("forearm"), REGIONS.index("hand")])
-    arm &= np.minimum(*(np.linalg.norm(tv - tj[_bone_index(body, n)], axis=1) for n in ("LeftArm", "RightArm"))) > 0.08
+    arm &= np.minimum(*(np.linalg.norm(tv - tj[bone_index(body, n)], axis=1) for n in ("LeftArm", "RightArm"))) > 0.08
     torso = reg == REGIONS.index("torso")
 
     def gap(motion):
@@ -208,7 +208,7 @@ def test_arm_clearance_lifts_arms_pressed_into_the_torso(body):
     assert 0 < lifted.meta["arm_clearance"]["mean_degrees"] <= 30
     slim = load_motion("cmu_131_01", body, None, fps=30, seconds=0.3, blend_seconds=0)
     assert arm_clearance(slim, body, None).meta["arm_clearance"]["mean_degrees"] > 0
-    legs = [_bone_index(body, n) for n in ("LeftUpLeg", "RightLeg", "Hips", "Spine")]
+    legs = [bone_index(body, n) for n in ("LeftUpLeg", "RightLeg", "Hips", "Spine")]
     assert np.allclose(lifted.pose[:, legs], m.pose[:, legs]) and np.array_equal(lifted.translation, m.translation)
     # arms held up in the T-pose are already clear: nothing changes
     still = load_motion("procedural:arm_raise", body, None, fps=30, seconds=0.1, blend_seconds=0)

@@ -1,0 +1,163 @@
+"""The built-in motion library: procedural clips (coverage of poses real clips rarely reach), the
+real clips committed under ``deepcloth/data/motions`` by name, and ``load_motion``, which turns a
+name or a file into a ready-to-simulate clip (retargeted, resampled, trimmed, blended from rest).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from deepcloth.body.motion.clips import (
+    Motion,
+    arm_clearance,
+    blend_from_rest,
+    bone_index,
+    loop_clip,
+    resample,
+    trim,
+)
+from deepcloth.body.motion.readers import read_clip
+from deepcloth.body.motion.retargeting import finish_motion, retarget
+from deepcloth.errors import InputError, MissingInputError
+
+# ------------------------------------------------------------------------------------------------
+# Procedural clips (world-axis rotations in the T-pose frame, applied bone by bone)
+
+
+PROCEDURAL_SECONDS = 4.0
+"""Length of one cycle of a procedural clip."""
+
+PROCEDURAL = ("arm_raise", "arms_forward", "squat", "torso_twist", "leg_raise")
+"""Names of the procedural clips (coverage of poses real clips rarely reach)."""
+
+
+def procedural(name: str, body, shape: np.ndarray | None = None, fps: float = 30.0,
+               seconds: float = 4.0, amplitude: float = 1.0) -> Motion:
+    """A procedural clip on ``body``'s CMU-named rig: 'arm_raise' (arms down to the sides then up),
+    'arms_forward' (arms swing to the front), 'squat', 'torso_twist', 'leg_raise' (alternating
+    forward leg raises). ``amplitude`` scales the joint angles."""
+    if name not in PROCEDURAL:
+        raise InputError(f"Unknown procedural clip {name!r}; choose one of {', '.join(PROCEDURAL)}.")
+    n = max(2, int(round(seconds * fps)) + 1)
+    t = np.arange(n) / fps
+    j = len(body.bone_names)
+    a = float(amplitude)
+    local = {}  # bone → (T, 3) world-axis rotation vector applied at that bone
+
+    def rot(axis, ang):
+        return np.outer(np.radians(ang), axis)
+
+    bi = lambda nm: bone_index(body, nm)  # noqa: E731
+    X, Y, Z = np.eye(3)
+    if name == "arm_raise":
+        phase = np.sin(2 * np.pi * t / seconds) ** 2  # 0 → 1 → 0 twice
+        lift = np.where(t < seconds / 2, -75 * a * phase, 60 * a * phase)
+        local[bi("LeftArm")] = rot(Y, -lift)   # +X arm: rotation about -Y lifts it
+        local[bi("RightArm")] = rot(Y, lift)
+        local[bi("LeftForeArm")] = rot(Z, -20 * a * np.abs(np.sin(np.pi * t / seconds)))
+        local[bi("RightForeArm")] = rot(Z, 20 * a * np.abs(np.sin(np.pi * t / seconds)))
+    elif name == "arms_forward":
+        ang = 80 * a * np.sin(np.pi * t / seconds * 2) ** 2
+        local[bi("LeftArm")] = rot(Z, -ang) + rot(Y, 30 * a * np.sin(np.pi * t / seconds) ** 2)
+        local[bi("RightArm")] = rot(Z, ang) + rot(Y, -30 * a * np.sin(np.pi * t / seconds) ** 2)
+        local[bi("LeftForeArm")] = rot(Z, -40 * a * np.sin(np.pi * t / seconds * 2) ** 2)
+        local[bi("RightForeArm")] = rot(Z, 40 * a * np.sin(np.pi * t / seconds * 2) ** 2)
+    elif name == "squat":
+        d = np.sin(np.pi * t / seconds * 2) ** 2  # two squats
+        local[bi("LeftUpLeg")] = rot(X, -95 * a * d)
+        local[bi("RightUpLeg")] = rot(X, -95 * a * d)
+        local[bi("LeftLeg")] = rot(X, 110 * a * d)
+        local[bi("RightLeg")] = rot(X, 110 * a * d)
+        local[bi("LeftFoot")] = rot(X, -20 * a * d)
+        local[bi("RightFoot")] = rot(X, -20 * a * d)
+        local[bi("LowerBack")] = rot(X, 35 * a * d)
+        local[bi("LeftArm")] = rot(Z, -60 * a * d)
+        local[bi("RightArm")] = rot(Z, 60 * a * d)
+    elif name == "torso_twist":
+        ang = 35 * a * np.sin(2 * np.pi * t / seconds)
+        local[bi("LowerBack")] = rot(Z, ang * 0.4)
+        local[bi("Spine")] = rot(Z, ang * 0.3)
+        local[bi("Spine1")] = rot(Z, ang * 0.3)
+        drop = 50 * a * np.sin(np.pi * t / seconds) ** 2
+        local[bi("LeftArm")] = rot(Y, drop)
+        local[bi("RightArm")] = rot(Y, -drop)
+    elif name == "leg_raise":
+        half = (t < seconds / 2)
+        lift = 70 * a * np.sin(2 * np.pi * t / seconds) ** 2
+        local[bi("LeftUpLeg")] = rot(X, -lift * half)
+        local[bi("RightUpLeg")] = rot(X, -lift * (~half))
+        local[bi("LeftLeg")] = rot(X, 60 * a * np.sin(2 * np.pi * t / seconds) ** 2 * half)
+        local[bi("RightLeg")] = rot(X, 60 * a * np.sin(2 * np.pi * t / seconds) ** 2 * (~half))
+        local[bi("LeftArm")] = rot(Y, 60 * a * np.ones_like(t) * np.sin(np.pi * np.minimum(t / 0.8, 0.5)))
+        local[bi("RightArm")] = rot(Y, -60 * a * np.ones_like(t) * np.sin(np.pi * np.minimum(t / 0.8, 0.5)))
+    parents = np.asarray(body.bone_parents)
+    deltas = np.zeros((n, j, 3, 3))
+    for k in range(j):
+        e = Rotation.from_rotvec(local[k]).as_matrix() if k in local else np.tile(np.eye(3), (n, 1, 1))
+        deltas[:, k] = e if parents[k] < 0 else deltas[:, parents[k]] @ e
+    root = np.zeros((n, 3))
+    return finish_motion(body, shape, name, fps, deltas, root, dict(source="procedural", amplitude=a),
+                   ground="frame")
+
+
+# ------------------------------------------------------------------------------------------------
+# Built-in clips (committed under deepcloth/data/motions)
+
+MOTIONS_DIR = Path(__file__).resolve().parents[2] / "data" / "motions"
+
+
+def builtin_clips() -> dict[str, Path]:
+    """Built-in real clips by name (file stem), e.g. 'cmu_131_01', 'deepmimic_walk'."""
+    out = {}
+    if MOTIONS_DIR.is_dir():
+        for p in sorted(MOTIONS_DIR.iterdir()):
+            if p.suffix == ".bvh" or (p.suffix == ".txt" and p.stem.startswith("humanoid3d_")):
+                key = ("deepmimic_" + p.stem.replace("humanoid3d_", "")) if p.suffix == ".txt" else "cmu_" + p.stem
+                out[key] = p
+    return out
+
+
+def motion_names() -> list[str]:
+    """Every clip name ``load_motion`` accepts besides file paths."""
+    return sorted(builtin_clips()) + [f"procedural:{n}" for n in PROCEDURAL]
+
+
+def load_motion(spec: str, body, shape: np.ndarray | None = None, fps: float = 30.0,
+                seconds: float | None = None, start_seconds: float = 0.0,
+                blend_seconds: float = 0.5, hold_seconds: float = 0.0, amplitude: float = 1.0,
+                clearance: float | None = None) -> Motion:
+    """A ready-to-simulate clip: a built-in name, ``procedural:NAME`` or a file path; retargeted,
+    resampled to ``fps``, trimmed and blended from the rest pose (``blend_seconds`` 0: no blend).
+    The excerpt is ``blend_seconds / 2 + seconds`` of the clip from ``start_seconds``: the blend
+    plays its first half-blend while easing in (``blend_from_rest``), ``seconds`` follow at speed."""
+    blend = max(blend_seconds, 1.0 / fps) if (blend_seconds > 0 or hold_seconds > 0) else 0.0
+    lead = blend / 2  # the blend plays the clip's first half-blend (``blend_from_rest``)
+    if spec.startswith("procedural:"):
+        # generated at their natural pace (one 4 s cycle), then cut like a real clip
+        m = procedural(spec.split(":", 1)[1], body, shape, fps=fps, seconds=PROCEDURAL_SECONDS, amplitude=amplitude)
+        if seconds is not None or start_seconds:
+            span = None if seconds is None else seconds + lead
+            start = max(0.0, min(start_seconds, m.duration - (span or 0.0)))
+            m = trim(m, span, start)
+        m.name = spec
+    else:
+        clips = builtin_clips()
+        path = clips.get(spec, Path(spec))
+        if spec not in clips and not Path(spec).is_file():
+            raise MissingInputError(
+                f"No motion {spec!r}: give a .bvh / DeepMimic file or one of {', '.join(motion_names())}.")
+        clip = loop_clip(read_clip(path), start_seconds + (seconds or 0.0) + lead)
+        m = resample(retarget(clip, body, shape), fps)
+        if seconds is not None or start_seconds:
+            # a clip too short for the excerpt starts earlier (never before its first frame)
+            span = None if seconds is None else seconds + lead
+            start = max(0.0, min(start_seconds, m.duration - (span or 0.0)))
+            m = trim(m, span, start)
+        m.name = spec
+    if clearance:
+        m = arm_clearance(m, body, shape, clearance)
+    if blend:
+        m = blend_from_rest(m, blend, hold_seconds)
+    return m
