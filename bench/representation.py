@@ -9,7 +9,7 @@ the map lost), ``to_orig_mean`` (mm, what it invented), ``seam_tears`` (boundary
 farther than two texels from the garment's own boundary), ``extra_boundary`` (every boundary edge
 that far from the garment's own boundary: holes of any cause), ``open_seams`` (seam boundary edges
 running alongside the other side of their seam, unjoined: stitching failures proper),
-``convert_time`` (s, encode + decode,
+``convert_time`` (s, encode + maps_to_mesh,
 median), ``unreached_fraction`` (garment vertices no body ray reaches) and ``unreached_to_rec_mean``
 (mm, their distance to the reconstruction: the cost of the nearest-point fallback).
 Cases ``<garment>/posed/R128``: the same after posing with a shift map. Cases ``<garment>/follow``:
@@ -44,7 +44,7 @@ def main() -> None:
     import trimesh
 
     from deepcloth.body import load_body
-    from deepcloth.garment import decode, decode_arrays, encode_posed, encode_tpose
+    from deepcloth.garment import maps_to_mesh, maps_to_arrays, shift_maps, tpose_maps
     from deepcloth.garment import makehuman as mh
     from deepcloth.garment import procedural_simple as ps
     from deepcloth.garment.layout import BodyAtlasLayout, texel_spacing
@@ -82,11 +82,11 @@ def main() -> None:
     for name, mesh, kind, layout, g in cases:
         for r in resolutions:
             def convert():
-                maps = encode_tpose(mesh, body, kind=kind, resolution=r, layout=layout, **fill)
+                maps = tpose_maps(mesh, body, kind=kind, resolution=r, layout=layout, **fill)
                 from deepcloth.garment.mesh_from_map import _MESH_CACHE
 
                 _MESH_CACHE.clear()
-                return maps, decode(maps, body)
+                return maps, maps_to_mesh(maps, body)
 
             (maps, out), dt = _median_time(convert, repeats)
             err = roundtrip_error(mesh, out)
@@ -100,7 +100,7 @@ def main() -> None:
             rec(case, "extra_boundary", seam_tears(mesh, out, 2 * h), "count")
             rec(case, "open_seams", open_seam_edges(out, out.vertex_attributes["seam"] > 0, h), "count")
             rec(case, "convert_time", dt, "s")
-            unr = ~maps.vertex_reached
+            unr = ~maps.correspondence.vertex_reached
             rec(case, "unreached_fraction", unr.mean(), "ratio")
             if unr.any():
                 d = surface_distances(trimesh.Trimesh(np.asarray(mesh.vertices)[unr], np.zeros((0, 3), int), process=False), out)
@@ -111,9 +111,9 @@ def main() -> None:
             pose = rng.normal(0.0, 0.2, (len(body.bone_names), 3))
             o = body.forward(pose)
             posed = g.binding.apply(o.vertices)
-            maps = encode_tpose(mesh, body, kind=kind, resolution=128, **fill)
-            shift = encode_posed(maps, posed, body, pose, garment_faces=g.faces, body_output=o)
-            f, v, _ = decode_arrays(maps, body, pose=pose, shift=shift)
+            maps = tpose_maps(mesh, body, kind=kind, resolution=128, **fill)
+            shift = shift_maps(maps, posed, body, pose, garment_faces=g.faces, body_output=o)
+            f, v, _ = maps_to_arrays(maps, body, pose=pose, shift=shift)
             err = roundtrip_error(trimesh.Trimesh(posed, g.faces, process=False), trimesh.Trimesh(v, f, process=False))
             rec(f"{name}/posed/R128", "roundtrip_mean", err["mean"], "mm")
             rec(f"{name}/posed/R128", "roundtrip_p99", err["p99"], "mm")

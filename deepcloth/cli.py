@@ -291,7 +291,7 @@ def _register_optional() -> None:
     for mod_name, name, help_text in (
         ("deepcloth.commands.synth", "synth", "Make training data and virtual scans."),
         ("deepcloth.commands.motion", "motion", "Import, retarget and preview motions."),
-        ("deepcloth.commands.garment", "garment", "Encode garments into UV maps and picture them."),
+        ("deepcloth.commands.garment", "garment", "Garment UV maps: make them from meshes and picture them."),
     ):
         try:
             mod = importlib.import_module(mod_name)

@@ -19,6 +19,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from deepcloth.geometry import vertex_normals  # noqa: F401  (re-exported while callers move to deepcloth.geometry)
+
 # Body regions, derived from the skinning weights (one label per vertex). The integer of a region
 # is its index in this tuple; the same names are used by segment, synth and the representation.
 REGIONS: tuple[str, ...] = (
@@ -120,27 +122,6 @@ def tpose_joints(body, shape=None) -> np.ndarray:
     if hasattr(body, "tpose_joints"):
         return body.tpose_joints(shape)
     return body.forward(None, shape).joints
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals of a triangle mesh; (V, 3) or (T, V, 3) vertices (a batch
-    is one sparse product, no loop over frames)."""
-    import scipy.sparse
-
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    tri = v[..., f, :]  # (..., F, 3, 3)
-    fn = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])  # (..., F, 3)
-    n_v, n_f = v.shape[-2], len(f)
-    incidence = scipy.sparse.csr_matrix(
-        (np.ones(3 * n_f), (f.ravel(), np.repeat(np.arange(n_f), 3))), shape=(n_v, n_f)
-    )
-    if v.ndim == 2:
-        n = incidence @ fn
-    else:
-        n = (incidence @ np.moveaxis(fn, 0, 1).reshape(n_f, -1)).reshape(n_v, v.shape[0], 3)
-        n = np.moveaxis(n, 1, 0)
-    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
 
 
 def skin_points(points: np.ndarray, weights: np.ndarray, skinning: np.ndarray) -> np.ndarray:

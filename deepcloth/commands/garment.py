@@ -1,7 +1,7 @@
-"""``deepcloth garment …``: encode a garment into its UV maps, and picture maps.
+"""``deepcloth garment …``: a garment's UV maps, and pictures of maps.
 
-    deepcloth garment encode --makehuman male_casualsuit02 --out maps/      # bundled CC0 outfits
-    deepcloth garment encode shirt.ply --type tshirt --out maps/            # your T-posed garment
+    deepcloth garment maps --makehuman male_casualsuit02 --out maps/      # bundled CC0 outfits
+    deepcloth garment maps shirt.ply --type tshirt --out maps/            # your T-posed garment
     deepcloth garment show maps/male_casualsuit02_upper.npz                 # PNGs of a map file
 """
 from __future__ import annotations
@@ -13,36 +13,36 @@ import typer
 
 from deepcloth.errors import InputError, MissingInputError
 
-app = typer.Typer(help="Garment maps: encode garments (paper sections 4, 5, 9) and picture them.",
+app = typer.Typer(help="Garment UV maps (paper sections 4, 5, 9): make them from garment meshes and picture them.",
                   no_args_is_help=True)
 
 
 def _pictures(maps, body, stem: Path) -> list[Path]:
     import trimesh
 
-    from deepcloth.garment import decode
+    from deepcloth.garment import maps_to_mesh
     from deepcloth.render.maps import save_garment_over_body_png, save_map_png
 
     body_mesh = trimesh.Trimesh(body.tpose_vertices(maps.shape), body.faces, process=False)
-    rec = decode(maps, body, maps.shape)
+    rec = maps_to_mesh(maps, body, maps.shape)
     return [save_map_png(maps, stem.with_name(stem.name + "_maps.png")),
             save_garment_over_body_png(rec, body_mesh, stem.with_name(stem.name + "_garment.png"))]
 
 
-@app.command("encode")
-def encode(
+@app.command("maps")
+def maps_command(
     mesh: Optional[Path] = typer.Argument(None, help="A garment mesh in the T-pose of the default Anny body (metres, Z up)."),
     garment_type: str = typer.Option("upper", "--type", "-t", help="tshirt, shirt, long_sleeve, front_open, upper, pants, shorts, jumpsuit, skirt, dress."),
-    makehuman: List[str] = typer.Option([], "--makehuman", "-m", help="Encode the bundled CC0 MakeHuman outfit(s) instead (e.g. male_casualsuit02)."),
-    resolution: int = typer.Option(128, "--resolution", "-r", help="Map size R (64, 128 or 256)."),
+    makehuman: List[str] = typer.Option([], "--makehuman", "-m", help="Use the bundled CC0 MakeHuman outfit(s) instead (e.g. male_casualsuit02)."),
+    resolution: Optional[int] = typer.Option(None, "--resolution", "-r", help="Map size R (default: the representation config's resolution)."),
     out: Path = typer.Option(Path("maps"), "--out", "-o", help="Folder for the .npz maps and their pictures."),
     pictures: bool = typer.Option(True, "--pictures/--no-pictures", help="Also write the map and garment PNGs."),
 ) -> None:
-    """Encode garments into T-pose UV maps (mask, distance/position map, bi-distance field)."""
+    """Make the T-pose UV maps of garments (mask, distance/position map, bi-distance field)."""
     import trimesh
 
     from deepcloth.body import load_body
-    from deepcloth.garment import encode_tpose, save_maps
+    from deepcloth.garment import tpose_maps, save_maps
 
     body = load_body("anny")
     items: list[tuple[str, object, str]] = []
@@ -68,7 +68,7 @@ def encode(
         raise InputError("give a garment mesh or --makehuman OUTFIT.")
     out.mkdir(parents=True, exist_ok=True)
     for name, garment, kind in items:
-        maps = encode_tpose(garment, body, kind=kind, resolution=resolution)
+        maps = tpose_maps(garment, body, kind=kind, resolution=resolution)
         path = out / f"{name}.npz"
         save_maps(maps, path)
         typer.echo(f"{path}  ({kind}, {maps.layout}, R={maps.resolution}, {int(maps.mask.sum())} texels)")
@@ -79,7 +79,7 @@ def encode(
 
 @app.command("show")
 def show(
-    maps_file: Path = typer.Argument(..., help="A map file written by `deepcloth garment encode` (.npz)."),
+    maps_file: Path = typer.Argument(..., help="A map file written by `deepcloth garment maps` (.npz)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Stem of the PNGs (default: next to the map file)."),
 ) -> None:
     """Picture a map file: mask, bi-distance field, distance map, and the garment over the body."""

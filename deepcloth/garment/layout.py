@@ -21,7 +21,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from deepcloth.body.base import vertex_normals
+from deepcloth.geometry import one_ring_average, one_ring_matrix, vertex_normals
 from deepcloth.errors import ConfigError, ModelError
 
 RESOLUTIONS = (64, 128, 256)
@@ -302,19 +302,11 @@ class BodyAtlasLayout:
         if self.normal_smoothing == 0:
             return n
         if self._avg is None:
-            from scipy.sparse import csr_matrix, diags
-
-            f = self.faces
-            e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-            e = np.concatenate([e, e[:, ::-1], np.stack([np.arange(n.shape[-2])] * 2, 1)])
-            a = csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n.shape[-2],) * 2)
-            a.data[:] = 1.0
-            self._avg = diags(1.0 / np.asarray(a.sum(1)).ravel()) @ a
+            self._avg = one_ring_matrix(self.faces, n.shape[-2], include_self=True)
         flat = n.reshape((-1,) + n.shape[-2:])
         out = np.empty_like(flat)
         for i, x in enumerate(flat):
-            for _ in range(self.normal_smoothing):
-                x = self._avg @ x
+            x = one_ring_average(x, iterations=self.normal_smoothing, matrix=self._avg)
             out[i] = x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
         return out.reshape(n.shape)
 

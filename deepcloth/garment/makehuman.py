@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deepcloth.body.base import vertex_normals
+from deepcloth.geometry import components, vertex_normals
 from deepcloth.errors import InputError, MissingInputError
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "makehuman"
@@ -386,13 +386,11 @@ def split_pieces(vertices: np.ndarray, faces: np.ndarray, root_z: float) -> list
     when most of it is above the root joint, else to the lower piece ('pants', or 'shorts' when it
     ends above the knees); an outfit with a component running from the chest to below the knees
     (a shirt sewn to its trousers) is one 'jumpsuit'. Returns (piece, face indices)."""
-    import trimesh
-
-    m = trimesh.Trimesh(vertices, faces, process=False)
-    comps = trimesh.graph.connected_components(m.face_adjacency, nodes=np.arange(len(faces)), min_len=1)
+    _, lab = components(len(vertices), faces)
+    face_lab = lab[np.asarray(faces)[:, 0]]
     upper, lower, whole = [], [], []
-    for c in comps:
-        c = np.asarray(c, dtype=np.int64)
+    for k in np.unique(face_lab):
+        c = np.flatnonzero(face_lab == k)
         z = vertices[np.unique(faces[c])][:, 2]
         if z.max() > root_z + 0.3 and z.min() < root_z - 0.4:
             whole.append(c)  # one piece from the chest to below the knees

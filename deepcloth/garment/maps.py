@@ -1,38 +1,63 @@
 """Garment mesh -> UV maps (paper sections 4, 7 and 9).
 
-``encode_tpose`` turns a T-posed garment into a :class:`GarmentMaps`: the mask, the T-pose map
-(1-channel normal distance on the body atlas, 3-channel position on the cylinder), the bi-distance
-field of the mask, and the correspondence that stays fixed for every pose:
+``tpose_maps`` turns a T-posed garment into its :class:`GarmentMaps` — the image part a network
+reads or writes: the mask, the T-pose map (1-channel normal distance on the body atlas, 3-channel
+position on the cylinder), the bi-distance field of the mask, and the layout settings needed to
+decode them — plus the :class:`Correspondence` with the source garment mesh that stays fixed for
+every pose:
 
 - per texel, the garment point its ray hit (garment triangle + barycentrics), so that any posed copy
-  of the same garment mesh gives the texel's posed position (``encode_posed``);
+  of the same garment mesh gives the texel's posed position (``shift_maps``);
 - per garment vertex, its body "sub-vertex" (body triangle + barycentrics) and UV coordinate.
+
+Maps decoded from a network have no correspondence (``maps.correspondence is None``); they decode
+to a mesh of their own (``deepcloth.garment.mesh_from_map``) without any source garment.
 
 Garment vertices that no body ray reaches (a flared cuff beyond the wrist, a hem hanging below the
 last body point whose normal meets it) get the nearest body point as sub-vertex; they are flagged
-in ``vertex_reached`` and the round-trip bench reports their share and their error.
+in ``Correspondence.vertex_reached`` and the round-trip bench reports their share and their error.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from deepcloth.errors import ConfigError, InputError, StorageError
+from deepcloth.garment.config import DEFAULT_REPRESENTATION, RepresentationConfig
 from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout
 from deepcloth.garment.masks import FieldVariant, bidistance
-from deepcloth.garment.types import GarmentType, garment_type
+from deepcloth.garment.types import GarmentType, Layout, garment_type
+from deepcloth.geometry import MeshScene, boundary_vertices, closest_points
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 REACH_ANGLE_DEG = 15.0
 """A garment vertex counts as reached by a body ray when its offset from its closest body point is
 within this angle of the body's smooth normal there."""
 
 
 @dataclass
+class Correspondence:
+    """Texel <-> vertex links between a garment's maps and the garment mesh they were made from."""
+
+    texel_face: np.ndarray
+    """(R, R) int64 garment triangle hit by the texel's ray (-1 outside the mask)."""
+    texel_bary: np.ndarray
+    """(R, R, 3) barycentrics of that hit in the garment triangle."""
+    vertex_uv: np.ndarray
+    """(N, 2) UV coordinate of each garment vertex (its sub-vertex), fixed for all poses."""
+    vertex_body_face: np.ndarray
+    """(N,) body triangle of the sub-vertex (-1 on the cylinder layout)."""
+    vertex_body_bary: np.ndarray
+    """(N, 3) barycentrics of the sub-vertex."""
+    vertex_reached: np.ndarray
+    """(N,) bool: the vertex lies on a ray of the layout (False: nearest-point fallback)."""
+
+
+@dataclass
 class GarmentMaps:
-    """The T-pose representation of one garment (everything a later pose needs)."""
+    """The T-pose UV maps of one garment: what a network reads or writes, and how to decode it."""
 
     garment_type: str
     layout: str
@@ -47,51 +72,54 @@ class GarmentMaps:
     """(R, R) bi-distance field of ``mask`` (Eq. 1; variant in ``field_variant``)."""
     shape: np.ndarray
     """(S,) body shape the garment was encoded on."""
-    texel_face: np.ndarray
-    """(R, R) int64 garment triangle hit by the texel's ray (-1 outside the mask)."""
-    texel_bary: np.ndarray
-    """(R, R, 3) barycentrics of that hit in the garment triangle."""
-    vertex_uv: np.ndarray
-    """(N, 2) UV coordinate of each garment vertex (its sub-vertex), fixed for all poses."""
-    vertex_body_face: np.ndarray
-    """(N,) body triangle of the sub-vertex (-1 on the cylinder layout)."""
-    vertex_body_bary: np.ndarray
-    """(N, 3) barycentrics of the sub-vertex."""
-    vertex_reached: np.ndarray
-    """(N,) bool: the vertex lies on a ray of the layout (False: nearest-point fallback)."""
     field_variant: str = "plain"
-    y0: float = 0.2
+    field_tau: float = DEFAULT_REPRESENTATION.field_tau
+    """Truncation width of the truncated and cosine field variants (UV units)."""
+    y0: float = DEFAULT_REPRESENTATION.cylinder_y0
     """Cylinder layout only: disk centre height above the root joint (m)."""
-    drop_max: float = 1.3
+    drop_max: float = DEFAULT_REPRESENTATION.drop_max
     """Cylinder layout only: height range (m) mapped to the disk radius."""
-    max_distance: float = 0.1
+    max_distance: float = DEFAULT_REPRESENTATION.max_distance
     """Largest normal distance searched (m)."""
-    normal_smoothing: int = 0
+    normal_smoothing: int = DEFAULT_REPRESENTATION.normal_smoothing
     """Body atlas only: rounds of one-ring averaging of the body normals that give the ray (and
     decoding) directions (see ``BodyAtlasLayout.normals``)."""
+    correspondence: Correspondence | None = None
+    """Links to the source garment mesh (``tpose_maps``); None for maps a network produced."""
 
     @property
     def distance(self) -> np.ndarray:
         """(R, R) the 1-channel normal-distance map (body atlas layout)."""
-        if self.layout != "body_atlas":
+        if self.layout != Layout.BODY_ATLAS.value:
             raise ConfigError("Only body-atlas maps have a normal-distance channel; cylinder maps store positions.")
         return self.tpose[..., 0]
 
     def with_mask(self, mask: np.ndarray) -> "GarmentMaps":
         """A copy with another mask (e.g. decoded from a predicted field), field recomputed."""
         m = np.asarray(mask, dtype=bool)
-        kw = {f.name: getattr(self, f.name) for f in fields(self)}
-        kw.update(mask=m, field=bidistance(m, self.field_variant))
-        return GarmentMaps(**kw)
+        return replace(self, mask=m, field=bidistance(m, self.field_variant, self.field_tau))
+
+    def images_only(self) -> "GarmentMaps":
+        """The same maps without the link to a source garment (what a network output looks like)."""
+        return replace(self, correspondence=None)
+
+    def require_correspondence(self) -> Correspondence:
+        """The correspondence, or a ConfigError saying these maps have none."""
+        if self.correspondence is None:
+            raise ConfigError("These garment maps have no correspondence with a garment mesh (network output); "
+                              "posing a garment mesh needs the maps it was encoded to.")
+        return self.correspondence
 
 
-def make_layout(kind: str, body=None, y0: float = 0.2, drop_max: float = 1.3, normal_smoothing: int = 0):
+def make_layout(kind: str, body=None, y0: float = DEFAULT_REPRESENTATION.cylinder_y0,
+                drop_max: float = DEFAULT_REPRESENTATION.drop_max,
+                normal_smoothing: int = DEFAULT_REPRESENTATION.normal_smoothing):
     """The layout object of a layout name ('body_atlas' needs the body model)."""
-    if kind == "body_atlas":
+    if kind == Layout.BODY_ATLAS.value:
         if body is None:
             raise ConfigError("The body-atlas layout needs a body model.")
         return BodyAtlasLayout(body, normal_smoothing)
-    if kind == "cylinder":
+    if kind == Layout.CYLINDER.value:
         return CylinderLayout(y0=y0, drop_max=drop_max)
     raise ConfigError(f"Unknown UV layout {kind!r}; choose body_atlas or cylinder.")
 
@@ -99,38 +127,6 @@ def make_layout(kind: str, body=None, y0: float = 0.2, drop_max: float = 1.3, no
 def maps_layout(maps: GarmentMaps, body=None):
     """The layout object a :class:`GarmentMaps` was made with."""
     return make_layout(maps.layout, body, maps.y0, maps.drop_max, maps.normal_smoothing)
-
-
-def _raycaster(vertices: np.ndarray, faces: np.ndarray):
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
-        o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
-    )
-    return scene
-
-
-def _cast_all(scene, origins: np.ndarray, dirs: np.ndarray, t_max: float):
-    """All hits of rays with t in [0, t_max]: (ray index, t, primitive, barycentric u, v) sorted by
-    ray then t (open3d ``list_intersections``; back faces count)."""
-    import open3d as o3d
-
-    rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
-    if len(rays) == 0:
-        z = np.zeros(0)
-        return z.astype(np.int64), z, z.astype(np.int64), z, z
-    res = scene.list_intersections(o3d.core.Tensor(rays))
-    split = res["ray_splits"].numpy().astype(np.int64)
-    t = res["t_hit"].numpy().astype(np.float64)
-    prim = res["primitive_ids"].numpy().astype(np.int64)
-    uv = res["primitive_uvs"].numpy().astype(np.float64)
-    ray = np.repeat(np.arange(len(rays)), np.diff(split))
-    keep = (t >= 0) & (t <= t_max)
-    ray, t, prim, uv = ray[keep], t[keep], prim[keep], uv[keep]
-    order = np.lexsort((t, ray))
-    return ray[order], t[order], prim[order], uv[order, 0], uv[order, 1]
 
 
 def _garment_arrays(garment) -> tuple[np.ndarray, np.ndarray]:
@@ -145,64 +141,60 @@ def _garment_arrays(garment) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def _closest_body_points(body_vertices, faces, points):
-    import trimesh
-
-    m = trimesh.Trimesh(body_vertices, faces, process=False)
-    cp, dist, tri = trimesh.proximity.closest_point(m, points)
-    bc = trimesh.triangles.points_to_barycentric(m.triangles[tri], cp)
-    bc = np.clip(bc, 0.0, 1.0)
-    bc /= np.maximum(bc.sum(1, keepdims=True), 1e-12)
-    return tri.astype(np.int64), bc, cp
-
-
-def encode_tpose(
+def tpose_maps(
     garment,
     body,
     shape: np.ndarray | None = None,
     *,
     kind: GarmentType | str = GarmentType.UPPER,
-    resolution: int = 128,
+    config: RepresentationConfig = DEFAULT_REPRESENTATION,
+    resolution: int | None = None,
     layout: str | None = None,
     max_distance: float | None = None,
-    back_offset: float = 0.01,
-    field_variant: FieldVariant | str = FieldVariant.PLAIN,
-    body_vertices: np.ndarray | None = None,
+    field_variant: FieldVariant | str | None = None,
     normal_smoothing: int | None = None,
-    fill_missed: int = 8,
+    fill_missed: int | None = None,
+    body_vertices: np.ndarray | None = None,
 ) -> GarmentMaps:
-    """Encode a T-posed garment mesh (trimesh-like: ``vertices``, ``faces``) on ``body``.
+    """The T-pose maps (with their correspondence) of a T-posed garment mesh (trimesh-like:
+    ``vertices``, ``faces``) on ``body``.
 
-    ``kind`` picks the layout (its ``GarmentType.layout``) unless ``layout`` overrides it (e.g. a
-    skirt on the body atlas, the paper's SMPL-UV ablation). Body-atlas rays start ``back_offset``
-    behind the body surface (garments that sink slightly into the body are still found), run along
-    the normal up to ``max_distance`` and take the first hit, front or back face; then up to
-    ``fill_missed`` passes of the texel-side nearest-point fallback (``_fill_missed``) close the
-    gaps where rays miss a garment that is there (0 turns it off). Cylinder rays run
-    horizontally outward from the body axis and take the outermost hit. ``body_vertices`` overrides
-    the T-posed body of ``shape`` (tests use it for analytic bodies)."""
+    Settings come from ``config`` (the ``representation:`` section); the keyword arguments
+    ``resolution``, ``max_distance``, ``field_variant``, ``normal_smoothing`` and ``fill_missed``
+    override single ones. ``kind`` picks the layout (its ``GarmentType.layout``) unless ``layout``
+    overrides it (e.g. a skirt on the body atlas, the paper's SMPL-UV ablation). Body-atlas rays
+    start ``config.back_offset`` behind the body surface (garments that sink slightly into the body
+    are still found), run along the normal up to the type's max distance and take the first hit,
+    front or back face; then up to ``fill_missed`` passes of the texel-side nearest-point fallback
+    (``_fill_missed``) close the gaps where rays miss a garment that is there. Cylinder rays run
+    horizontally outward from the body axis and take the outermost hit. ``body_vertices``
+    overrides the T-posed body of ``shape`` (tests use it for analytic bodies)."""
     gt = garment_type(kind)
     lay = layout or gt.layout
-    dmax = float(max_distance if max_distance is not None else gt.max_distance)
+    dmax = float(max_distance if max_distance is not None else config.max_distance_for(gt))
     if not dmax > 0:
         raise ConfigError(f"max_distance must be > 0, got {dmax}.")
+    back_offset = float(config.back_offset)
+    passes = int(config.fill_missed if fill_missed is None else fill_missed)
     shp = np.asarray(body.default_shape() if shape is None else shape, dtype=np.float64)
     bv = np.asarray(body.tpose_vertices(shp) if body_vertices is None else body_vertices, dtype=np.float64)
     gv, gf = _garment_arrays(garment)
-    r = int(resolution)
-    ns = int(gt.normal_smoothing if normal_smoothing is None else normal_smoothing)
-    lo = make_layout(lay, body, y0=gt.y0, normal_smoothing=ns)
+    r = int(config.resolution if resolution is None else resolution)
+    ns = int(config.normal_smoothing if normal_smoothing is None else normal_smoothing)
+    y0 = config.y0(gt)
+    lo = make_layout(lay, body, y0=y0, drop_max=config.drop_max, normal_smoothing=ns)
     ras = lo.rasterize(r)
-    scene = _raycaster(gv, gf)
+    scene = MeshScene(gv, gf)
     mask = np.zeros((r, r), dtype=bool)
     texel_face = np.full((r, r), -1, dtype=np.int64)
     texel_bary = np.zeros((r, r, 3))
     sel = np.nonzero(ras.valid.reshape(-1))[0]
-    if lay == "body_atlas":
+    atlas = lay == Layout.BODY_ATLAS.value
+    if atlas:
         tpose = np.zeros((r, r, 1))
         pts, frames = lo.surface(bv, ras.face.reshape(-1)[sel], ras.bary.reshape(-1, 3)[sel])
         n = frames[..., 2]
-        ray, t, prim, bu, bvv = _cast_all(scene, pts - back_offset * n, n, dmax + back_offset)
+        ray, t, prim, bu, bvv = scene.cast_all(pts - back_offset * n, n, dmax + back_offset)
         first = np.ones(len(ray), dtype=bool)
         first[1:] = ray[1:] != ray[:-1]
         ray, t, prim, bu, bvv = ray[first], t[first], prim[first], bu[first], bvv[first]
@@ -212,10 +204,10 @@ def encode_tpose(
         root = np.zeros(3)
     else:
         tpose = np.zeros((r, r, 3))
-        root = _root(body, shp)
+        root = root_joint(body, shp)
         org, d = lo.texel_rays(r, root)
         o, dd = org.reshape(-1, 3)[sel], d.reshape(-1, 3)[sel]
-        ray, t, prim, bu, bvv = _cast_all(scene, o, dd, 2.0)
+        ray, t, prim, bu, bvv = scene.cast_all(o, dd, 2.0)
         last = np.ones(len(ray), dtype=bool)
         last[:-1] = ray[1:] != ray[:-1]
         ray, t, prim, bu, bvv = ray[last], t[last], prim[last], bu[last], bvv[last]
@@ -224,11 +216,12 @@ def encode_tpose(
         tpose.reshape(-1, 3)[flat] = o[ray] + t[:, None] * dd[ray] - root
     texel_face.reshape(-1)[flat] = prim
     texel_bary.reshape(-1, 3)[flat] = np.stack([1.0 - bu - bvv, bu, bvv], axis=1)
-    if lay == "body_atlas" and fill_missed > 0:
-        _fill_missed(lo, ras, bv, gv, gf, mask, tpose, texel_face, texel_bary, dmax, int(fill_missed))
+    if atlas and passes > 0:
+        _fill_missed(lo, ras, bv, gv, gf, mask, tpose, texel_face, texel_bary, dmax, passes)
     # per-vertex sub-vertex
-    if lay == "body_atlas":
-        vf, vb, cp = _closest_body_points(bv, lo.faces, gv)
+    if atlas:
+        cl = closest_points(bv, lo.faces, gv)
+        vf, vb, cp = cl.face, cl.bary, cl.point
         _, fr = lo.surface(bv, vf, vb)
         off = gv - cp
         dist = np.linalg.norm(off, axis=1)
@@ -243,26 +236,29 @@ def encode_tpose(
         vuv, reached = lo.to_uv(gv, root)
         vf = np.full(len(gv), -1, dtype=np.int64)
         vb = np.zeros((len(gv), 3))
-    fv = FieldVariant(field_variant)
+    fv = FieldVariant(config.field_variant if field_variant is None else field_variant)
     return GarmentMaps(
         garment_type=gt.value,
         layout=lay,
         resolution=r,
         mask=mask,
         tpose=tpose,
-        field=bidistance(mask, fv),
+        field=bidistance(mask, fv, config.field_tau),
         shape=shp,
-        texel_face=texel_face,
-        texel_bary=texel_bary,
-        vertex_uv=vuv,
-        vertex_body_face=vf,
-        vertex_body_bary=vb,
-        vertex_reached=np.asarray(reached, dtype=bool),
         field_variant=fv.value,
-        y0=gt.y0 if lay == "cylinder" else 0.2,
-        drop_max=getattr(lo, "drop_max", 1.3),
+        field_tau=float(config.field_tau),
+        y0=y0 if not atlas else DEFAULT_REPRESENTATION.cylinder_y0,
+        drop_max=float(config.drop_max) if not atlas else DEFAULT_REPRESENTATION.drop_max,
         max_distance=dmax,
-        normal_smoothing=ns if lay == "body_atlas" else 0,
+        normal_smoothing=ns if atlas else 0,
+        correspondence=Correspondence(
+            texel_face=texel_face,
+            texel_bary=texel_bary,
+            vertex_uv=vuv,
+            vertex_body_face=vf,
+            vertex_body_bary=vb,
+            vertex_reached=np.asarray(reached, dtype=bool),
+        ),
     )
 
 
@@ -273,18 +269,9 @@ def _fill_missed(lo, ras, bv, gv, gf, mask, tpose, texel_face, texel_bary, dmax,
     crotch, where body normals diverge and rays leave between the legs). The texel stores the
     distance to that point and takes it as its garment correspondence."""
     import cv2
-    import trimesh
 
-    g = trimesh.Trimesh(gv, gf, process=False)
-    e = np.sort(np.concatenate([gf[:, [0, 1]], gf[:, [1, 2]], gf[:, [2, 0]]]), axis=1)
-    _, inv, cnt = np.unique(e, axis=0, return_inverse=True, return_counts=True)
-    edge_face = np.tile(np.arange(len(gf)), 3)
-    rim_face = np.zeros(len(gf), dtype=bool)
-    rim_face[edge_face[cnt[inv.reshape(-1)] == 1]] = True
     # faces touching a boundary vertex count as the garment's edge
-    rim_v = np.zeros(len(gv), dtype=bool)
-    rim_v[gf[rim_face].ravel()] = True
-    near_rim = rim_v[gf].any(1)
+    near_rim = boundary_vertices(gf, len(gv))[gf].any(1)
     valid = ras.valid
     kernel = np.ones((3, 3), np.float32)
     kernel[1, 1] = 0.0
@@ -297,7 +284,8 @@ def _fill_missed(lo, ras, bv, gv, gf, mask, tpose, texel_face, texel_bary, dmax,
         if len(cand) == 0:
             break
         p, fr = lo.surface(bv, ras.face.reshape(-1)[cand], ras.bary.reshape(-1, 3)[cand])
-        q, dist, tri = trimesh.proximity.closest_point(g, p)
+        cl = closest_points(gv, gf, p)
+        q, dist, tri = cl.point, cl.distance, cl.face
         height = np.sum((q - p) * fr[..., 2], axis=1)
         ok = (dist <= dmax) & (height > 0) & ~near_rim[tri]
         if not ok.any():
@@ -306,11 +294,10 @@ def _fill_missed(lo, ras, bv, gv, gf, mask, tpose, texel_face, texel_bary, dmax,
         mask.reshape(-1)[c] = True
         tpose.reshape(-1)[c] = dist[ok]
         texel_face.reshape(-1)[c] = tri[ok]
-        bc = trimesh.triangles.points_to_barycentric(g.triangles[tri[ok]], q[ok])
-        texel_bary.reshape(-1, 3)[c] = bc
+        texel_bary.reshape(-1, 3)[c] = cl.bary[ok]
 
 
-def _root(body, shape) -> np.ndarray:
+def root_joint(body, shape) -> np.ndarray:
     """Root joint position of the T-posed body (the model promises the origin; ask anyway)."""
     try:
         return np.asarray(body.forward(shape=shape).joints[0], dtype=np.float64)
@@ -334,7 +321,7 @@ def posed_body_frames(maps: GarmentMaps, body, body_vertices: np.ndarray):
     return pts.reshape(batch + (r, r, 3)), frames.reshape(batch + (r, r, 3, 3))
 
 
-def encode_posed(
+def shift_maps(
     maps: GarmentMaps,
     garment_vertices: np.ndarray,
     body,
@@ -354,23 +341,24 @@ def encode_posed(
     garment triangles the maps were encoded with (needed to find the texels' garment points);
     ``body_output`` reuses a ``body.forward`` result."""
     if garment_faces is None:
-        raise ConfigError("encode_posed needs the garment triangles the maps were encoded with.")
+        raise ConfigError("shift_maps needs the garment triangles the maps were encoded with.")
+    corr = maps.require_correspondence()
     gv = np.asarray(garment_vertices, dtype=np.float64)
     gf = np.asarray(garment_faces, dtype=np.int64)
     if gv.shape[-1] != 3 or not np.isfinite(gv).all():
         raise InputError("Posed garment vertices must be a finite (N, 3) or (T, N, 3) array.")
-    if maps.texel_face.max() >= len(gf) or gf.max() >= gv.shape[-2]:
+    if corr.texel_face.max() >= len(gf) or gf.max() >= gv.shape[-2]:
         raise InputError("The posed garment does not have the topology the maps were encoded with.")
     shp = maps.shape if shape is None else np.asarray(shape, dtype=np.float64)
     out = body_output if body_output is not None else body.forward(pose, shp, translation)
     r = maps.resolution
     m = maps.mask.reshape(-1)
-    tf = maps.texel_face.reshape(-1)[m]
-    tb = maps.texel_bary.reshape(-1, 3)[m]
+    tf = corr.texel_face.reshape(-1)[m]
+    tb = corr.texel_bary.reshape(-1, 3)[m]
     gpts = np.einsum("...nkc,nk->...nc", gv[..., gf[tf], :], tb)
     batch = gv.shape[:-2]
     shift = np.zeros(batch + (r * r, 3))
-    if maps.layout == "body_atlas":
+    if maps.layout == Layout.BODY_ATLAS.value:
         pts, frames = posed_body_frames(maps, body, out.vertices)
         pts = pts.reshape(pts.shape[:-3] + (r * r, 3))[..., m, :]
         frames = frames.reshape(frames.shape[:-4] + (r * r, 3, 3))[..., m, :, :]
@@ -385,17 +373,22 @@ def encode_posed(
 # Storage (.npz, never pickled)
 # --------------------------------------------------------------------------------------------
 
-_ARRAYS = ("mask", "tpose", "field", "shape", "texel_face", "texel_bary", "vertex_uv", "vertex_body_face", "vertex_body_bary", "vertex_reached")
-_SCALARS = ("garment_type", "layout", "resolution", "field_variant", "y0", "drop_max", "max_distance", "normal_smoothing")
+_ARRAYS = ("mask", "tpose", "field", "shape")
+_CORR = tuple(f.name for f in fields(Correspondence))
+_SCALARS = ("garment_type", "layout", "resolution", "field_variant", "field_tau", "y0", "drop_max", "max_distance",
+            "normal_smoothing")
 
 
 def save_maps(maps: GarmentMaps, path: str | Path) -> None:
-    """Write maps as an uncompressed-object-free .npz (loadable with allow_pickle=False)."""
+    """Write maps (and their correspondence, if any) as an object-free .npz (loadable with
+    allow_pickle=False)."""
     p = Path(path)
     arrays = {k: np.asarray(getattr(maps, k)) for k in _ARRAYS}
     arrays["format_version"] = np.array(FORMAT_VERSION)
     for k in _SCALARS:
         arrays[k] = np.array(getattr(maps, k))
+    if maps.correspondence is not None:
+        arrays.update({k: np.asarray(getattr(maps.correspondence, k)) for k in _CORR})
     try:
         with open(p, "wb") as fh:
             np.savez_compressed(fh, **arrays)
@@ -415,20 +408,29 @@ def load_maps(path: str | Path) -> GarmentMaps:
         raise MissingInputError(f"Garment maps file {p} does not exist.") from err
     except (OSError, ValueError) as err:
         raise InputError(f"{p} is not a readable garment maps .npz file.") from err
+    version = int(data["format_version"]) if "format_version" in data else 0
+    if version != FORMAT_VERSION:
+        raise InputError(f"{p} holds garment maps of format {version}; this deepcloth reads format "
+                         f"{FORMAT_VERSION} (write them again with `deepcloth garment maps`).")
     missing = [k for k in _ARRAYS + _SCALARS if k not in data]
     if missing:
         raise InputError(f"{p} lacks the garment map entries {', '.join(missing)}.")
     kw = {k: data[k] for k in _ARRAYS}
     kw["mask"] = kw["mask"].astype(bool)
-    kw["vertex_reached"] = kw["vertex_reached"].astype(bool)
     for k in ("garment_type", "layout", "field_variant"):
         kw[k] = str(data[k])
     kw["resolution"] = int(data["resolution"])
     kw["normal_smoothing"] = int(data["normal_smoothing"])
-    for k in ("y0", "drop_max", "max_distance"):
+    for k in ("field_tau", "y0", "drop_max", "max_distance"):
         kw[k] = float(data[k])
     r = kw["resolution"]
     if kw["mask"].shape != (r, r) or kw["tpose"].shape[:2] != (r, r) or not np.isfinite(kw["tpose"]).all():
         raise InputError(f"{p} holds garment maps of inconsistent shape or with non-finite values.")
     garment_type(kw["garment_type"])
+    if all(k in data for k in _CORR):
+        c = {k: data[k] for k in _CORR}
+        c["vertex_reached"] = c["vertex_reached"].astype(bool)
+        if c["texel_face"].shape != (r, r):
+            raise InputError(f"{p} holds a garment correspondence of inconsistent shape.")
+        kw["correspondence"] = Correspondence(**c)
     return GarmentMaps(**kw)

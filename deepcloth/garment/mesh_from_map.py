@@ -21,13 +21,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from deepcloth.errors import ConfigError, InputError
 from deepcloth.garment.layout import BodyAtlasLayout, texel_uv
-from deepcloth.garment.maps import GarmentMaps, maps_layout
+from deepcloth.garment.maps import GarmentMaps, maps_layout, root_joint
 from deepcloth.garment.masks import mask_from_field
+from deepcloth.geometry import boundary_edges, boundary_loops, components, taubin_smooth
 
 _OFFSETS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
@@ -158,19 +158,6 @@ def _grid_triangles(tex, isl, ref, r):
     return np.concatenate(tris).astype(np.int64)
 
 
-def _boundary_edges(faces):
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    es = np.sort(e, axis=1)
-    _, inv, cnt = np.unique(es, axis=0, return_inverse=True, return_counts=True)
-    return e[cnt[inv.reshape(-1)] == 1]
-
-
-def boundary_edge_count(faces: np.ndarray) -> int:
-    """Number of edges used by exactly one triangle."""
-    f = np.asarray(faces, dtype=np.int64)
-    return 0 if len(f) == 0 else int(len(_boundary_edges(f)))
-
-
 def _clean(faces):
     f = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
     if len(f) == 0:
@@ -189,14 +176,13 @@ def _stitch(faces, ref, seam, h):
     tol = 0.3 * h
     pairs = cKDTree(ref[si]).query_pairs(0.25 * h, output_type="ndarray")
     if len(pairs):
-        g = sp.coo_matrix((np.ones(len(pairs)), (si[pairs[:, 0]], si[pairs[:, 1]])), shape=(n, n))
-        _, lab = connected_components(g, directed=False)
+        _, lab = components(n, edge_index=si[pairs])
         first = np.full(lab.max() + 1, n)
         np.minimum.at(first, lab, np.arange(n))
         rep = first[lab]
     faces = _clean(rep[faces])
     for _ in range(8):
-        be = _boundary_edges(faces)
+        be = boundary_edges(faces)
         if len(be) == 0:
             break
         on_seam = seam[be[:, 0]] & seam[be[:, 1]]
@@ -248,29 +234,6 @@ def _stitch(faces, ref, seam, h):
     return _fill_seam_holes(faces, ref, seam, h), rep
 
 
-def _boundary_loops(faces):
-    """Boundary loops as vertex lists, following the faces' edge direction (manifold parts only)."""
-    be = _boundary_edges(faces)
-    nxt: dict[int, int] = {}
-    bad = set()
-    for a, b in be:
-        if a in nxt:
-            bad.add(a)
-        nxt[a] = b
-    loops, seen = [], set()
-    for start in list(nxt):
-        if start in seen or start in bad:
-            continue
-        loop, v = [], start
-        while v not in seen and v in nxt and v not in bad:
-            seen.add(v)
-            loop.append(v)
-            v = nxt[v]
-        if v == start and len(loop) >= 3:
-            loops.append(loop)
-    return loops
-
-
 def _fill_seam_holes(faces, ref, seam, h):
     """Close the small holes left where a seam turns a corner: boundary loops of at most 32 edges
     and 16 texels of perimeter made mostly of seam vertices (a garment's own openings are made of
@@ -278,7 +241,7 @@ def _fill_seam_holes(faces, ref, seam, h):
     if len(faces) == 0:
         return faces
     new = []
-    for loop in _boundary_loops(faces):
+    for loop in boundary_loops(faces):
         lp = np.asarray(loop)
         per = np.linalg.norm(ref[lp] - ref[np.roll(lp, -1)], axis=1).sum()
         if len(lp) <= 32 and per <= 16.0 * h and seam[lp].mean() >= 0.5:
@@ -366,29 +329,7 @@ def map_mesh(maps: GarmentMaps, body, mask: np.ndarray | None = None, body_verti
     return _MESH_CACHE[key]
 
 
-def smooth_positions(faces: np.ndarray, positions: np.ndarray, iterations: int = 0, lam: float = 0.5, mu: float = -0.53) -> np.ndarray:
-    """Taubin smoothing (no shrinking) of (…, N, 3) positions on a fixed triangulation."""
-    if iterations <= 0 or len(faces) == 0:
-        return positions
-    n = positions.shape[-2]
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.concatenate([e, e[:, ::-1]])
-    adj = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    adj.data[:] = 1.0
-    deg = np.asarray(adj.sum(1)).ravel()
-    w = sp.diags(1.0 / np.maximum(deg, 1)) @ adj
-    p = np.array(positions, dtype=np.float64)
-    flat = p.reshape(-1, n, 3)
-    for i in range(flat.shape[0]):
-        x = flat[i]
-        for _ in range(int(iterations)):
-            x = x + lam * (w @ x - x)
-            x = x + mu * (w @ x - x)
-        flat[i] = x
-    return flat.reshape(p.shape)
-
-
-def decode(
+def maps_to_mesh(
     maps: GarmentMaps,
     body,
     shape: np.ndarray | None = None,
@@ -406,7 +347,7 @@ def decode(
     ``body_vertices`` (the posed or T-posed body) skips the body model's forward pass."""
     import trimesh
 
-    faces, verts, uv = decode_arrays(maps, body, shape, pose, translation, shift=shift, field=field, smooth=smooth, body_vertices=body_vertices)
+    faces, verts, uv = maps_to_arrays(maps, body, shape, pose, translation, shift=shift, field=field, smooth=smooth, body_vertices=body_vertices)
     mesh = trimesh.Trimesh(verts, faces, process=False)
     mesh.visual = trimesh.visual.TextureVisuals(uv=uv)
     mm = map_mesh(maps, body, _decode_mask(maps, body, field), _tpose_body(maps, body, shape, shift, body_vertices))
@@ -430,8 +371,8 @@ def _tpose_body(maps, body, shape, shift, body_vertices):
     return body_vertices
 
 
-def decode_arrays(maps, body, shape=None, pose=None, translation=None, *, shift=None, field=None, smooth=0, body_vertices=None):
-    """Like :func:`decode` but returns (faces, vertices, uv) arrays; ``shift`` (T, R, R, 3) with
+def maps_to_arrays(maps, body, shape=None, pose=None, translation=None, *, shift=None, field=None, smooth=0, body_vertices=None):
+    """Like :func:`maps_to_mesh` but returns (faces, vertices, uv) arrays; ``shift`` (T, R, R, 3) with
     ``pose`` (T, J, 3) gives vertices (T, N, 3) over one fixed triangulation (an animation)."""
     shp = maps.shape if shape is None else np.asarray(shape, dtype=np.float64)
     lo = maps_layout(maps, body)
@@ -441,7 +382,7 @@ def decode_arrays(maps, body, shape=None, pose=None, translation=None, *, shift=
         if pose is not None:
             raise ConfigError("Decoding a posed garment needs its shift map.")
         if maps.layout == "cylinder":
-            root = _tpose_root(body, shp)
+            root = root_joint(body, shp)
             verts = mm.positions(maps.tpose, lo, mode="tpose", root=root)
         else:
             verts = mm.positions(maps.tpose, lo, tbv, mode="tpose")
@@ -460,11 +401,5 @@ def decode_arrays(maps, body, shape=None, pose=None, translation=None, *, shift=
             verts = mm.positions(s, lo, mode="shift", root=root)
         else:
             verts = mm.positions(s, lo, pv, mode="shift")
-    verts = smooth_positions(mm.faces, verts, smooth)
+    verts = taubin_smooth(mm.faces, verts, smooth)
     return mm.faces, verts, mm.uv
-
-
-def _tpose_root(body, shape):
-    from deepcloth.garment.maps import _root
-
-    return _root(body, shape)

@@ -3,14 +3,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from deepcloth.garment.mesh_from_map import _boundary_edges
+from deepcloth.geometry import boundary_edges, closest_points
 
 
 def surface_distances(a, b) -> np.ndarray:
     """Distance (m) of every vertex of mesh ``a`` to the surface of mesh ``b`` (trimesh meshes)."""
-    import trimesh
-
-    return np.abs(trimesh.proximity.closest_point(b, np.asarray(a.vertices))[1])
+    return closest_points(np.asarray(b.vertices), np.asarray(b.faces), np.asarray(a.vertices)).distance
 
 
 def roundtrip_error(original, reconstructed) -> dict[str, float]:
@@ -31,11 +29,8 @@ def roundtrip_error(original, reconstructed) -> dict[str, float]:
 
 def boundary_segments(mesh) -> np.ndarray:
     """(B, 2, 3) boundary edges of a mesh as segments."""
-    f = np.asarray(mesh.faces, dtype=np.int64)
-    if len(f) == 0:
-        return np.zeros((0, 2, 3))
-    e = _boundary_edges(f)
-    return np.asarray(mesh.vertices)[e]
+    e = boundary_edges(mesh.faces)
+    return np.asarray(mesh.vertices)[e].reshape(-1, 2, 3)
 
 
 def _point_segment_distance(p: np.ndarray, seg: np.ndarray) -> np.ndarray:
@@ -62,7 +57,7 @@ def tear_edges(original, reconstructed, tolerance: float, seam_vertex: np.ndarra
     f = np.asarray(reconstructed.faces, dtype=np.int64)
     if len(f) == 0:
         return np.zeros((0, 2, 3))
-    e = _boundary_edges(f)
+    e = boundary_edges(f)
     if seam_vertex is not None:
         sv = np.asarray(seam_vertex, dtype=bool)
         e = e[sv[e[:, 0]] & sv[e[:, 1]]]
@@ -89,7 +84,7 @@ def open_seam_edges(reconstructed, seam_vertex: np.ndarray, spacing: float, tole
     if len(f) == 0:
         return 0
     sv = np.asarray(seam_vertex, dtype=bool)
-    e = _boundary_edges(f)
+    e = boundary_edges(f)
     se = e[sv[e[:, 0]] & sv[e[:, 1]]]
     if len(se) == 0:
         return 0

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from deepcloth.body.base import REGIONS, BodyOutput, vertex_normals
+from deepcloth.body.base import REGIONS, BodyOutput
+from deepcloth.geometry import largest_component, vertex_normals
 from deepcloth.errors import ConfigError
 
 
@@ -122,17 +123,6 @@ def cylinder_shell(radius: float, z0: float, z1: float, segments: int = 192, rin
     return trimesh.Trimesh(v, tube_faces(rings, segments), process=False)
 
 
-def _largest_component(mesh):
-    import trimesh
-
-    comps = trimesh.graph.connected_components(mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1)
-    if not comps:
-        return mesh
-    big = max(comps, key=len)
-    sub = mesh.submesh([np.asarray(big)], append=True, repair=False)
-    return trimesh.Trimesh(sub.vertices, sub.faces, process=False)
-
-
 def offset_shell(body_vertices: np.ndarray, faces: np.ndarray, face_keep: np.ndarray, offset: float, subdivide: int = 1):
     """The body faces ``face_keep`` (bool (F,)) pushed ``offset`` (m) along the vertex normals,
     largest connected piece, optionally subdivided (midpoint) to garment-like density."""
@@ -143,7 +133,8 @@ def offset_shell(body_vertices: np.ndarray, faces: np.ndarray, face_keep: np.nda
     m.remove_unreferenced_vertices()
     for _ in range(int(subdivide)):
         m = m.subdivide()
-    return _largest_component(m)
+    v, f = largest_component(m.vertices, m.faces)
+    return trimesh.Trimesh(v, f, process=False)
 
 
 def _face_region(body, faces):

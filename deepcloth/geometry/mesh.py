@@ -129,19 +129,34 @@ def largest_component(vertices: np.ndarray, faces) -> tuple[np.ndarray, np.ndarr
     return remove_unused(vertices, f[face_lab == best])
 
 
-def one_ring_average(values: np.ndarray, faces=None, iterations: int = 1, *, adjacency: sp.spmatrix | None = None,
-                     lam: float = 1.0, keep: np.ndarray | None = None) -> np.ndarray:
-    """``iterations`` rounds of x ← x + lam·(mean of the one-ring − x) on per-vertex ``values``
-    (V,) or (V, C) (lam = 1: plain one-ring averaging, i.e. umbrella Laplacian smoothing).
+def one_ring_matrix(faces, n: int, *, include_self: bool = False) -> sp.csr_matrix:
+    """(n, n) row-stochastic sparse matrix that averages a per-vertex quantity over each vertex's
+    one-ring (and the vertex itself with ``include_self``); rows of isolated vertices are 0 (or the
+    identity with ``include_self``)."""
+    adj = vertex_adjacency(faces, n)
+    if include_self:
+        adj = (adj + sp.identity(n, format="csr")).tocsr()
+        adj.data[:] = 1.0
+    deg = np.asarray(adj.sum(1)).ravel()
+    return (sp.diags(1.0 / np.maximum(deg, 1)) @ adj).tocsr()
+
+
+def one_ring_average(values: np.ndarray, faces=None, iterations: int = 1, *, matrix: sp.spmatrix | None = None,
+                     lam: float = 1.0, keep: np.ndarray | None = None, include_self: bool = False) -> np.ndarray:
+    """``iterations`` rounds of x ← x + lam·(one-ring mean − x) on per-vertex ``values`` (V,) or
+    (V, C) (lam = 1: plain one-ring averaging, i.e. umbrella Laplacian smoothing; with
+    ``include_self`` the mean counts the vertex too). ``matrix`` reuses a :func:`one_ring_matrix`.
     Vertices without neighbours, and those where ``keep`` is True, keep their value."""
     x = np.array(values, dtype=np.float64)
     n = x.shape[0]
-    adj = vertex_adjacency(faces, n) if adjacency is None else sp.csr_matrix(adjacency)
-    deg = np.asarray(adj.sum(1)).ravel()
-    w = sp.diags(1.0 / np.maximum(deg, 1)) @ adj
-    fixed = deg == 0
+    w = one_ring_matrix(faces, n, include_self=include_self) if matrix is None else sp.csr_matrix(matrix)
+    fixed = np.diff(w.indptr) == 0
     if keep is not None:
         fixed = fixed | np.asarray(keep, dtype=bool)
+    if lam == 1.0 and not fixed.any():
+        for _ in range(int(iterations)):
+            x = w @ x
+        return x
     move = ~fixed
     for _ in range(int(iterations)):
         nb = w @ x
@@ -156,9 +171,7 @@ def taubin_smooth(faces, positions: np.ndarray, iterations: int = 0, lam: float 
     if iterations <= 0 or len(f) == 0:
         return positions
     n = positions.shape[-2]
-    adj = vertex_adjacency(f, n)
-    deg = np.asarray(adj.sum(1)).ravel()
-    w = sp.diags(1.0 / np.maximum(deg, 1)) @ adj
+    w = one_ring_matrix(f, n)
     p = np.array(positions, dtype=np.float64)
     flat = p.reshape(-1, n, 3)
     for i in range(flat.shape[0]):

@@ -14,6 +14,13 @@ from deepcloth.pipeline.stage import check_stage_module
 
 STAGE_ORDER: tuple[str, ...] = ("cleanup", "align", "segment", "encode", "edit", "animate")
 
+SHARED_SECTIONS: dict[str, str] = {
+    "body": "deepcloth.body:BodyConfig",
+    "representation": "deepcloth.garment.config:RepresentationConfig",
+}
+"""Config sections that are not a stage's own: section name → ``module:dataclass``. A stage reads
+one by naming it in ``SECTIONS``; its values are then part of that stage's cache key."""
+
 
 @functools.lru_cache(maxsize=1)
 def stages() -> dict[str, ModuleType]:
@@ -54,11 +61,14 @@ def get(name: str) -> ModuleType:
     return all_stages[name]
 
 
+@functools.lru_cache(maxsize=1)
 def shared_sections() -> dict[str, type]:
-    """Config sections that are not a stage's own (read by stages through SECTIONS)."""
-    from deepcloth.body import BodyConfig
-
-    return {"body": BodyConfig}
+    """The dataclasses of ``SHARED_SECTIONS`` (read by stages through SECTIONS)."""
+    out = {}
+    for name, spec in SHARED_SECTIONS.items():
+        module, _, cls = spec.partition(":")
+        out[name] = getattr(importlib.import_module(module), cls)
+    return out
 
 
 def section_classes() -> dict[str, type]:

@@ -41,9 +41,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import sparse
-from scipy.sparse.csgraph import connected_components, maximum_flow
+from scipy.sparse.csgraph import maximum_flow
 
-from deepcloth.body.base import REGIONS, tpose_joints, vertex_normals
+from deepcloth.body.base import REGIONS, tpose_joints
+from deepcloth import geometry
+from deepcloth.geometry import closest_points, components, vertex_normals
 from deepcloth.errors import InputError
 from deepcloth.garment.types import HAIR, LOWER, SHOES, SKIN, SKIRT, UPPER
 from deepcloth.garment.types import SCAN_LABELS
@@ -115,34 +117,11 @@ def nearest_body(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.n
     """For each point: signed distance to the body surface (+ outside), the nearest body vertex
     (largest barycentric weight of the closest triangle), and the body normal there; with
     ``barycentric`` also the closest triangle and the point's barycentric weights in it."""
-    import open3d as o3d
-
-    m = o3d.t.geometry.TriangleMesh()
-    m.vertex.positions = o3d.core.Tensor(np.asarray(body_vertices, np.float32))
-    m.triangle.indices = o3d.core.Tensor(np.asarray(body_faces, np.int32))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(m)
-    ans = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
-    p = ans["points"].numpy().astype(np.float64)
-    n = ans["primitive_normals"].numpy().astype(np.float64)
-    tri = ans["primitive_ids"].numpy().astype(np.int64)
-    uv = ans["primitive_uvs"].numpy().astype(np.float64)
-    bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
-    vid = np.asarray(body_faces)[tri, np.argmax(bary, 1)]
-    d = points - p
-    dist = np.linalg.norm(d, axis=1)
-    sign = np.where(np.einsum("ij,ij->i", d, n) >= 0, 1.0, -1.0)
+    cl = closest_points(body_vertices, body_faces, points)
+    vid = cl.nearest_vertex(body_faces)
     if barycentric:
-        return dist * sign, vid, n, tri, bary
-    return dist * sign, vid, n
-
-
-def mesh_edges(faces: np.ndarray, n: int) -> np.ndarray:
-    """(E, 2) unique undirected edges of a triangle mesh, i < j."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.sort(e, axis=1)
-    e = np.unique(e, axis=0)
-    return e[e[:, 0] != e[:, 1]]
+        return cl.signed(), vid, cl.normal, cl.face, cl.bary
+    return cl.signed(), vid, cl.normal
 
 
 def _expansion(unary: np.ndarray, edges: np.ndarray, w: np.ndarray, labels: np.ndarray,
@@ -217,8 +196,7 @@ def clean_components(labels: np.ndarray, edges: np.ndarray, min_size: int) -> np
     out = labels.copy()
     for _ in range(4):
         same = out[edges[:, 0]] == out[edges[:, 1]]
-        g = sparse.coo_matrix((np.ones(same.sum()), (edges[same, 0], edges[same, 1])), shape=(n, n))
-        ncomp, comp = connected_components(g, directed=False)
+        ncomp, comp = components(n, edge_index=edges[same])
         sizes = np.bincount(comp, minlength=ncomp)
         small = sizes[comp] < min_size
         if not small.any():
@@ -381,9 +359,7 @@ def _fill_enclosed(labels: np.ndarray, edges: np.ndarray, inside: np.ndarray, ho
     mostly (``share``) label ``fill`` take label ``fill``: a garment has no hole in its middle."""
     n = len(labels)
     h = (labels == hole) & inside
-    same = h[edges[:, 0]] & h[edges[:, 1]]
-    g = sparse.coo_matrix((np.ones(same.sum()), (edges[same, 0], edges[same, 1])), shape=(n, n))
-    _, comp = connected_components(g, directed=False)
+    _, comp = components(n, edge_index=edges, mask=h)
     out = labels.copy()
     cross = h[edges[:, 0]] != h[edges[:, 1]]
     ea, eb = edges[cross, 0], edges[cross, 1]
@@ -491,7 +467,7 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
         on_leg = np.isin(region, [_R["thigh"], _R["shin"]]) & (d < cfg.skirt_gap_mm / 1000)
         ring_med[on_leg] = _group_median(np.clip(d[on_leg], -0.02, 0.08), ring[on_leg])
     evidence = 0.5 * np.clip(d, -0.02, 0.08) + 0.5 * ring_med
-    edges = mesh_edges(f, len(v))
+    edges = geometry.edges(f)
     if cfg.roughness_weight > 0:
         # skin runs parallel to the fitted body even where the fit is off it; cloth folds and
         # wrinkles: the spread of the body distance over a vertex's two-ring

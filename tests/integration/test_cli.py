@@ -33,7 +33,7 @@ def small_scan(tmp_path_factory) -> Path:
 
 
 # ------------------------------------------------------------------ help and usage
-@pytest.mark.parametrize("cmd", [[], ["run"], ["stage"], ["status"], ["show"], ["config"], ["doctor"], ["garment"], ["garment", "encode"],
+@pytest.mark.parametrize("cmd", [[], ["run"], ["stage"], ["status"], ["show"], ["config"], ["doctor"], ["garment"], ["garment", "maps"],
                                  ["body"], ["body", "convert"]])
 def test_help_of_every_command(cmd):
     r = dc(*cmd, "--help")
@@ -214,7 +214,7 @@ def test_snakefile_runs_cleanup_and_reruns_on_config_change(tmp_path, small_scan
 
 
 def test_garment_encode_and_show_write_maps_and_pictures(tmp_path):
-    r = dc("garment", "encode", "--makehuman", "female_sportsuit01", "--out", tmp_path, "--resolution", "64")
+    r = dc("garment", "maps", "--makehuman", "female_sportsuit01", "--out", tmp_path, "--resolution", "64")
     assert r.returncode == 0, r.stderr
     maps = sorted(tmp_path.glob("*.npz"))
     assert [m.stem for m in maps] == ["female_sportsuit01_pants", "female_sportsuit01_upper"]
@@ -226,5 +226,5 @@ def test_garment_encode_and_show_write_maps_and_pictures(tmp_path):
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "pic_maps.png").stat().st_size > 1000
     assert (tmp_path / "pic_garment.png").stat().st_size > 1000
-    r = dc("garment", "encode", "--makehuman", "nosuchoutfit", "--out", tmp_path)
+    r = dc("garment", "maps", "--makehuman", "nosuchoutfit", "--out", tmp_path)
     assert r.returncode == 65 and "unknown MakeHuman outfit" in r.stderr

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from deepcloth.errors import InputError, MissingInputError
-from deepcloth.garment import decode, decode_arrays, encode_posed, encode_tpose
+from deepcloth.garment import maps_to_mesh, maps_to_arrays, shift_maps, tpose_maps
 from deepcloth.garment import makehuman as mh
 from deepcloth.garment.layout import texel_spacing, BodyAtlasLayout
 from deepcloth.garment.metrics import roundtrip_error, seam_tears
@@ -94,26 +94,26 @@ def test_roundtrip_on_makehuman_garment(body, garments, name):
     g = garments[name]
     tv = body.tpose_vertices()
     mesh = g.on_body(tv)
-    maps = encode_tpose(mesh, body, kind="pants" if name.endswith("pants") else "upper", resolution=128)
-    rec = decode(maps, body)
+    maps = tpose_maps(mesh, body, kind="pants" if name.endswith("pants") else "upper", resolution=128)
+    rec = maps_to_mesh(maps, body)
     err = roundtrip_error(mesh, rec)
     assert err["mean"] < 2.0, err
     h = texel_spacing(BodyAtlasLayout(body), tv, 128)
     assert seam_tears(mesh, rec, 2 * h, rec.vertex_attributes["seam"] > 0) == 0
-    assert maps.vertex_reached.mean() > 0.95
+    assert maps.correspondence.vertex_reached.mean() > 0.95
 
 
 def test_posed_makehuman_garment_shift_map_roundtrip(body, garments):
     g = garments["male_casualsuit02/upper"]
     tv = body.tpose_vertices()
-    maps = encode_tpose(g.on_body(tv), body, kind="upper", resolution=64)
+    maps = tpose_maps(g.on_body(tv), body, kind="upper", resolution=64)
     rng = np.random.default_rng(3)
     pose = rng.normal(0.0, 0.15, (2, len(body.bone_names), 3))
     out = body.forward(pose)
     posed = g.binding.apply(out.vertices)  # (2, N, 3)
-    shift = encode_posed(maps, posed, body, pose, garment_faces=g.faces, body_output=out)
-    f0, v0, uv0 = decode_arrays(maps, body)
-    f1, v1, uv1 = decode_arrays(maps, body, pose=pose, shift=shift)
+    shift = shift_maps(maps, posed, body, pose, garment_faces=g.faces, body_output=out)
+    f0, v0, uv0 = maps_to_arrays(maps, body)
+    f1, v1, uv1 = maps_to_arrays(maps, body, pose=pose, shift=shift)
     assert np.array_equal(f0, f1) and v1.shape == (2,) + v0.shape
     for k in range(2):
         err = roundtrip_error(trimesh.Trimesh(posed[k], g.faces, process=False), trimesh.Trimesh(v1[k], f1, process=False))
@@ -125,10 +125,10 @@ def test_texel_fallback_closes_the_trouser_crotch(body, garments):
     tv = body.tpose_vertices()
     mesh = g.on_body(tv)
     h = texel_spacing(BodyAtlasLayout(body), tv, 128)
-    raw = encode_tpose(mesh, body, kind="pants", resolution=128, fill_missed=0)
-    filled = encode_tpose(mesh, body, kind="pants", resolution=128)
+    raw = tpose_maps(mesh, body, kind="pants", resolution=128, fill_missed=0)
+    filled = tpose_maps(mesh, body, kind="pants", resolution=128)
     assert filled.mask.sum() > raw.mask.sum() and (filled.mask | raw.mask).sum() == filled.mask.sum()
-    r0, r1 = decode(raw, body), decode(filled, body)
+    r0, r1 = maps_to_mesh(raw, body), maps_to_mesh(filled, body)
     assert seam_tears(mesh, r1, 2 * h) < seam_tears(mesh, r0, 2 * h) / 2
     # the filled texels stay on the garment: what they invent is a few millimetres at most
     assert roundtrip_error(mesh, r1)["to_orig_p99"] < roundtrip_error(mesh, r0)["to_orig_p99"] + 3.0

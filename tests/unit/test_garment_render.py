@@ -5,7 +5,7 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from deepcloth.garment import encode_posed, encode_tpose, decode
+from deepcloth.garment import shift_maps, tpose_maps, maps_to_mesh
 from deepcloth.garment.maps import maps_layout
 from deepcloth.garment.procedural_simple import CylinderBody, cylinder_shell
 from deepcloth.render.maps import field_image, map_images, save_garment_over_body_png, save_map_png
@@ -14,9 +14,9 @@ from deepcloth.render.maps import field_image, map_images, save_garment_over_bod
 def test_map_png_has_one_panel_per_map(tmp_path):
     body = CylinderBody()
     shell = cylinder_shell(0.17, -0.2, 0.3, segments=96, rings=16)
-    maps = encode_tpose(shell, body, resolution=64)
+    maps = tpose_maps(shell, body, resolution=64)
     valid = maps_layout(maps, body).rasterize(64).valid
-    shift = encode_posed(maps, shell.vertices, body, garment_faces=shell.faces)
+    shift = shift_maps(maps, shell.vertices, body, garment_faces=shell.faces)
     panels = map_images(maps, valid, shift)
     assert [t.split()[0] for t, _ in panels] == ["mask", "bi-distance", "distance", "shift", "shift", "shift"]
     mask_img = panels[0][1]
@@ -24,7 +24,7 @@ def test_map_png_has_one_panel_per_map(tmp_path):
     p = save_map_png(maps, tmp_path / "maps.png", valid, shift)
     im = np.asarray(Image.open(p))
     assert im.shape[1] > 6 * 256 and im.shape[0] == 256 + 22
-    q = save_garment_over_body_png(decode(maps, body), trimesh.Trimesh(body.tpose_vertices(), body.faces, process=False), tmp_path / "g.png", views=("front",), size=96)
+    q = save_garment_over_body_png(maps_to_mesh(maps, body), trimesh.Trimesh(body.tpose_vertices(), body.faces, process=False), tmp_path / "g.png", views=("front",), size=96)
     g = np.asarray(Image.open(q))
     assert g.shape[:2] == (96, 96) and (g < 250).any()
 

@@ -7,18 +7,19 @@ import trimesh
 
 from deepcloth.errors import ConfigError, InputError
 from deepcloth.garment import (
+    DEFAULT_REPRESENTATION,
     GarmentType,
     bidistance,
-    decode,
-    decode_arrays,
-    encode_posed,
-    encode_tpose,
+    maps_to_mesh,
+    maps_to_arrays,
+    shift_maps,
+    tpose_maps,
     load_maps,
     mask_from_field,
     save_maps,
 )
 from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout, rasterize_atlas, texel_uv
-from deepcloth.garment.mesh_from_map import boundary_edge_count
+from deepcloth.geometry import boundary_edges
 from deepcloth.garment.metrics import roundtrip_error, seam_tears
 from deepcloth.garment.procedural_simple import CylinderBody, _rodrigues, cylinder_shell, tube_faces
 
@@ -78,7 +79,7 @@ def test_bad_resolution_and_uvs_raise(body):
 
 
 def test_cylindrical_shell_has_known_distance_and_mask(body, shell):
-    maps = encode_tpose(shell, body, kind=GarmentType.UPPER, resolution=128)
+    maps = tpose_maps(shell, body, kind=GarmentType.UPPER, resolution=128)
     d = maps.distance[maps.mask]
     assert np.abs(d - 0.02).max() < 5e-4  # shell 2 cm outside the 0.15 m cylinder (polygon sag)
     # known mask: the side-island texels whose body point lies between the shell's heights
@@ -91,12 +92,12 @@ def test_cylindrical_shell_has_known_distance_and_mask(body, shell):
     assert (maps.mask & ~expect).sum() == 0
     # only the texel rows at the two hems may differ (a texel is 1/(0.65*128) m high)
     assert (expect & ~maps.mask).sum() <= 2 * 0.9 * 128 + 4
-    assert maps.vertex_reached.all()
+    assert maps.correspondence.vertex_reached.all()
 
 
 def test_cylinder_band_roundtrip_is_stitched_and_accurate(body, shell):
-    maps = encode_tpose(shell, body, resolution=128)
-    rec = decode(maps, body)
+    maps = tpose_maps(shell, body, resolution=128)
+    rec = maps_to_mesh(maps, body)
     # a tube: one component, Euler characteristic 0, boundary only at the two hems
     assert rec.euler_number == 0
     assert seam_tears(shell, rec, 0.02, rec.vertex_attributes["seam"] > 0) == 0
@@ -108,25 +109,25 @@ def test_cylinder_band_roundtrip_is_stitched_and_accurate(body, shell):
 def test_seam_stitching_adds_no_boundary_edges(body):
     # a closed band all around: without stitching the seam column would add two boundary rows
     full = cylinder_shell(0.17, -0.45, 0.45)
-    maps = encode_tpose(full, body, resolution=64)
-    rec = decode(maps, body)
+    maps = tpose_maps(full, body, resolution=64)
+    rec = maps_to_mesh(maps, body)
     assert seam_tears(full, rec, 0.03, rec.vertex_attributes["seam"] > 0) == 0
     # the boundary is two rings of about one edge per texel column of the seamed island
-    assert boundary_edge_count(rec.faces) <= 2 * (0.9 * 64 + 4)
+    assert len(boundary_edges(rec.faces)) <= 2 * (0.9 * 64 + 4)
 
 
 def test_correspondence_is_fixed_across_poses(body, shell):
-    maps = encode_tpose(shell, body, resolution=64)
-    faces0, v0, uv0 = decode_arrays(maps, body)
+    maps = tpose_maps(shell, body, resolution=64)
+    faces0, v0, uv0 = maps_to_arrays(maps, body)
     poses = np.array([[[0.3, -0.5, 0.8]], [[1.2, 0.1, 0.0]]])
     trans = np.array([[0.1, 0.2, -0.3], [0.0, -0.5, 1.0]])
     posed = np.stack([np.asarray(shell.vertices) @ _rodrigues(p[0]).T + t for p, t in zip(poses, trans)])
-    shifts = np.stack([encode_posed(maps, g, body, p, None, t, garment_faces=shell.faces) for g, p, t in zip(posed, poses, trans)])
+    shifts = np.stack([shift_maps(maps, g, body, p, None, t, garment_faces=shell.faces) for g, p, t in zip(posed, poses, trans)])
     # in the body's local frame a rigidly moved shell has the same shift everywhere: (0, 0, 2 cm)
     s = shifts[:, maps.mask]
     assert np.abs(s - np.array([0, 0, 0.02])).max() < 5e-4
     # one triangulation for all frames; vertex i follows the rigid motion
-    f1, v1, uv1 = decode_arrays(maps, body, pose=poses, translation=trans, shift=shifts)
+    f1, v1, uv1 = maps_to_arrays(maps, body, pose=poses, translation=trans, shift=shifts)
     assert np.array_equal(f1, faces0) and np.array_equal(uv1, uv0)
     for k in range(2):
         expect = v0 @ _rodrigues(poses[k, 0]).T + trans[k]
@@ -134,11 +135,11 @@ def test_correspondence_is_fixed_across_poses(body, shell):
 
 
 def test_vertex_uv_is_the_sub_vertex(body, shell):
-    maps = encode_tpose(shell, body, resolution=64)
+    maps = tpose_maps(shell, body, resolution=64)
     lay = BodyAtlasLayout(body)
-    uv = lay.point_uv(maps.vertex_body_face, maps.vertex_body_bary)
-    assert np.allclose(uv, maps.vertex_uv)
-    p, fr = lay.surface(body.tpose_vertices(), maps.vertex_body_face, maps.vertex_body_bary)
+    uv = lay.point_uv(maps.correspondence.vertex_body_face, maps.correspondence.vertex_body_bary)
+    assert np.allclose(uv, maps.correspondence.vertex_uv)
+    p, fr = lay.surface(body.tpose_vertices(), maps.correspondence.vertex_body_face, maps.correspondence.vertex_body_bary)
     off = np.asarray(shell.vertices) - p
     assert np.abs(np.linalg.norm(off, axis=1) - 0.02).max() < 5e-4
 
@@ -146,23 +147,23 @@ def test_vertex_uv_is_the_sub_vertex(body, shell):
 def test_unreached_vertices_fall_back_to_nearest_point(body):
     # a wide cuff that runs past the cylinder's top: no body normal ray reaches its upper part
     cuff = cylinder_shell(0.3, 0.2, 0.65, segments=96, rings=18)
-    maps = encode_tpose(cuff, body, resolution=64, max_distance=0.2)
+    maps = tpose_maps(cuff, body, resolution=64, max_distance=0.2)
     z = np.asarray(cuff.vertices)[:, 2]
-    assert not maps.vertex_reached[z > 0.51].any()
-    assert maps.vertex_reached[z < 0.45].all()
+    assert not maps.correspondence.vertex_reached[z > 0.51].any()
+    assert maps.correspondence.vertex_reached[z < 0.45].all()
     # the fallback: the nearest body point (the rim of the top) for the unreached ones
     lay = BodyAtlasLayout(body)
-    p, _ = lay.surface(body.tpose_vertices(), maps.vertex_body_face, maps.vertex_body_bary)
+    p, _ = lay.surface(body.tpose_vertices(), maps.correspondence.vertex_body_face, maps.correspondence.vertex_body_bary)
     top = z > 0.51
     assert np.allclose(p[top, 2], 0.5, atol=1e-6) and np.allclose(np.hypot(p[top, 0], p[top, 1]), 0.15, atol=1e-3)
     # what it costs: the map holds only what the rays reach (here up to the rim's tilted rays)
-    rec = decode(maps, body)
+    rec = maps_to_mesh(maps, body)
     d = np.abs(trimesh.proximity.closest_point(rec, np.asarray(cuff.vertices))[1])
     assert d[z > 0.64].min() > 0.02 and d[(z > 0.25) & (z < 0.45)].max() < 2e-3
 
 
 def test_save_load_roundtrip(tmp_path, body, shell):
-    maps = encode_tpose(shell, body, resolution=64)
+    maps = tpose_maps(shell, body, resolution=64)
     p = tmp_path / "m.npz"
     save_maps(maps, p)
     with np.load(p, allow_pickle=False) as z:
@@ -177,15 +178,15 @@ def test_save_load_roundtrip(tmp_path, body, shell):
 
 def test_empty_garment_and_bad_inputs_raise(body, shell):
     far = cylinder_shell(0.6, -0.2, 0.3, segments=24, rings=2)
-    maps = encode_tpose(far, body, resolution=64, max_distance=0.1)
+    maps = tpose_maps(far, body, resolution=64, max_distance=0.1)
     assert not maps.mask.any()
     with pytest.raises(InputError):
-        decode(maps, body)
+        maps_to_mesh(maps, body)
     bad = trimesh.Trimesh(np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), np.array([[0, 1, 2]]), process=False)
     with pytest.raises(InputError):
-        encode_tpose(bad, body, resolution=64)
+        tpose_maps(bad, body, resolution=64)
     with pytest.raises(ConfigError):
-        encode_tpose(shell, body, kind="poncho")
+        tpose_maps(shell, body, kind="poncho")
 
 
 # --- bi-distance -------------------------------------------------------------------------------
@@ -232,29 +233,29 @@ def test_cylinder_layout_skirt_position_roundtrip(body):
     v = np.stack([r * np.cos(tt), r * np.sin(tt), zz], -1).reshape(-1, 3)
     f = tube_faces(29, 128)
     skirt = trimesh.Trimesh(v, f, process=False)
-    maps = encode_tpose(skirt, body, kind=GarmentType.SKIRT, resolution=128)
+    maps = tpose_maps(skirt, body, kind=GarmentType.SKIRT, resolution=128)
     assert maps.layout == "cylinder" and maps.tpose.shape == (128, 128, 3)
     lay = CylinderLayout(y0=maps.y0, drop_max=maps.drop_max)
     uv, ok = lay.to_uv(v, np.zeros(3))
-    assert ok.all() and np.allclose(uv, maps.vertex_uv)
+    assert ok.all() and np.allclose(uv, maps.correspondence.vertex_uv)
     # the mask is the annulus between the drops 0.15 and 0.7 m
     rad = np.linalg.norm(texel_uv(128) - 0.5, axis=-1) / lay.scale
     inner = (rad > 0.15 + 0.02) & (rad < 0.7 - 0.02)
     assert maps.mask[inner].all() and not maps.mask[(rad < 0.13) | (rad > 0.72)].any()
-    rec = decode(maps, body)
+    rec = maps_to_mesh(maps, body)
     err = roundtrip_error(skirt, rec)
     assert err["to_orig_p99"] < 1.0 and err["mean"] < 3.0
     assert rec.euler_number == 0  # an annulus: no seam, no hole
     # posed: the position map relative to the posed root, back to the same skirt moved along
     t = np.array([0.3, -0.1, 0.2])
     pose = np.zeros((1, 3))
-    shift = encode_posed(maps, v + t, body, pose, None, t, garment_faces=skirt.faces)
-    recp = decode(maps, body, pose=pose, translation=t, shift=shift)
+    shift = shift_maps(maps, v + t, body, pose, None, t, garment_faces=skirt.faces)
+    recp = maps_to_mesh(maps, body, pose=pose, translation=t, shift=shift)
     assert np.allclose(recp.vertices, rec.vertices + t, atol=1e-5)
 
 
 def test_decode_with_a_predicted_field_uses_field_above_zero(body, shell):
-    maps = encode_tpose(shell, body, resolution=64)
+    maps = tpose_maps(shell, body, resolution=64)
     lay = BodyAtlasLayout(body)
     ras = lay.rasterize(64)
     pts, _ = lay.surface(body.tpose_vertices(), ras.face[ras.valid], ras.bary[ras.valid])
@@ -262,7 +263,7 @@ def test_decode_with_a_predicted_field_uses_field_above_zero(body, shell):
     z[ras.valid] = pts[:, 2]
     shorter = maps.mask & (np.nan_to_num(z, nan=-9) > 0.0)  # cut the band at z = 0 (a shorter hem)
     for variant in ("plain", "truncated", "cosine"):
-        rec = decode(maps, body, field=bidistance(shorter, variant))
+        rec = maps_to_mesh(maps, body, field=bidistance(shorter, variant))
         zr = np.asarray(rec.vertices)[:, 2]
         assert zr.min() > -0.03 and zr.max() > 0.28
         assert rec.euler_number == 0
@@ -273,13 +274,13 @@ def test_open_seam_metric_sees_an_unstitched_seam(body, shell, monkeypatch):
     from deepcloth.garment.layout import texel_spacing
     from deepcloth.garment.metrics import open_seam_edges
 
-    maps = encode_tpose(shell, body, resolution=64)
+    maps = tpose_maps(shell, body, resolution=64)
     h = texel_spacing(BodyAtlasLayout(body), body.tpose_vertices(), 64)
-    rec = decode(maps, body)
+    rec = maps_to_mesh(maps, body)
     assert open_seam_edges(rec, rec.vertex_attributes["seam"] > 0, h) == 0
     monkeypatch.setattr(mfm, "_stitch", lambda faces, ref, seam, h: (faces, np.arange(len(ref))))
     monkeypatch.setattr(mfm, "_MESH_CACHE", type(mfm._MESH_CACHE)())
-    torn = decode(maps, body)
+    torn = maps_to_mesh(maps, body)
     assert torn.euler_number == 1  # the tube is cut open along the seam
     assert open_seam_edges(torn, torn.vertex_attributes["seam"] > 0, h) > 20
     assert seam_tears(shell, torn, 0.03, torn.vertex_attributes["seam"] > 0) > 20
@@ -294,9 +295,9 @@ def test_dress_on_the_cylinder_reaches_above_the_waist(body):
     v = np.stack([r * np.cos(tt), r * np.sin(tt), zz], -1).reshape(-1, 3)
     f = tube_faces(39, 96)
     dress = trimesh.Trimesh(v, f, process=False)
-    maps = encode_tpose(dress, body, kind=GarmentType.DRESS, resolution=128)
-    assert maps.layout == "cylinder" and maps.y0 == GarmentType.DRESS.y0
-    rec = decode(maps, body)
+    maps = tpose_maps(dress, body, kind=GarmentType.DRESS, resolution=128)
+    assert maps.layout == "cylinder" and maps.y0 == DEFAULT_REPRESENTATION.y0(GarmentType.DRESS) == DEFAULT_REPRESENTATION.dress_y0
+    rec = maps_to_mesh(maps, body)
     zr = np.asarray(rec.vertices)[:, 2]
     assert zr.max() > 0.42 and zr.min() < -0.47 and rec.euler_number == 0
     assert roundtrip_error(dress, rec)["mean"] < 3.0

@@ -8,14 +8,13 @@ import pytest
 from deepcloth.body import load_body
 from deepcloth.body.base import REGIONS, vertex_normals
 from deepcloth.errors import InputError
+from deepcloth.garment.types import SKIN, UPPER
+from deepcloth.geometry import edges as mesh_edges
 from deepcloth.segment.labels import (
-    SKIN,
-    UPPER,
     accuracy,
     clean_components,
     garment_meshes,
     iou,
-    mesh_edges,
     mrf_labels,
     segment_scan,
 )
@@ -75,7 +74,7 @@ def test_mrf_removes_speckle_and_lowers_energy():
     U = np.full((len(v), 6), 5.0)
     U[np.arange(len(v)), noisy] = 0.0
     U[np.arange(len(v)), 1 - noisy] = 1.0
-    edges = mesh_edges(f, len(v))
+    edges = mesh_edges(f)
     w = np.full(len(edges), 1.0)
     lab = mrf_labels(U, edges, w)
 
@@ -114,7 +113,7 @@ def test_ring_spread_is_zero_on_a_smooth_offset_and_grows_with_wrinkles():
     idx = np.arange(n * n).reshape(n, n)
     a, b, c, d4 = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
     faces = np.concatenate([np.stack([a, b, c], 1), np.stack([b, d4, c], 1)])
-    edges = mesh_edges(faces, n * n)
+    edges = mesh_edges(faces)
     offset = np.full(n * n, 0.004)  # skin 4 mm off a badly fitted body: smooth
     assert np.allclose(_ring_spread(offset, edges, n * n), 0.0, atol=1e-9)
     xs = np.tile(np.arange(n), n)
