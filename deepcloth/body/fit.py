@@ -33,20 +33,28 @@ Method (torch on the CPU, float32 inside, float64 numpy outside):
 The skinning of the sampled points follows the protocol's convention (``G_c = G_parent @ R(pose_c)``
 in T-pose world axes, bones rotate about their heads, ``translation`` = root head); it is verified
 against ``body.forward`` once per fit (a ``ModelError`` when a body model disagrees).
+
+Code: :func:`fit_body` runs :class:`_BodyFit`, whose ``run`` reads as the method above — scan
+targets, body sample and skinner, hypotheses, rigid refinement, first stage from several starts,
+the last two stages, result and refusal — one method or function per step. ``FitResult.to_json`` /
+``FitResult.from_json`` write and read align's ``fit.json``.
 """
 from __future__ import annotations
 
 import itertools
+import json
 import logging
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from deepcloth.body.base import vertex_normals
 from deepcloth.errors import InputError, ModelError
+from deepcloth.geometry import area_sample, boundary_vertices, scene_for, vertex_normals
 
 log = logging.getLogger("deepcloth.fit")
 
@@ -60,38 +68,48 @@ SEMANTIC_JOINTS = (
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Knobs of :func:`fit_body` (the ``align`` stage's config mirrors them)."""
+    """The body fit: point sampling, optimisation steps, energy weights, refusal of what is not a person."""
 
     scan_points: int = 4000
-    """Scan points sampled (area-weighted) for the fit."""
+    """Scan points sampled for the fit (vertices drawn with probability proportional to their
+    area; uniformly from a point cloud)."""
     body_points: int = 2500
-    """Body points sampled (area-weighted) for the fit."""
+    """Body points sampled (area-weighted, on the body at the default shape) and skinned at every
+    optimisation step."""
     steps: tuple[int, int, int] = (80, 80, 100)
-    """Adam steps of the three coarse-to-fine stages (shoulders/hips, elbows/knees/head, all)."""
+    """Adam steps of the three coarse-to-fine stages (bones to shoulders, hips and spine; then
+    elbows, knees, neck and head; then wrists and ankles). The first stage runs from up to four
+    starts, the second from the best two, the third from the best one."""
     init_steps: int = 30
-    """Rigid steps for each refined initial hypothesis (of 8 orientations x 5 arm poses)."""
+    """Rigid steps (rotation and translation) for each refined initial hypothesis (the best three
+    of 8 orientations x 5 arm poses, and the best of every other arm pose)."""
     outside_weight: float = 1.0
-    """Weight of body points poking out of the scan (per metre squared, scaled by 1e4)."""
+    """Weight of body points poking out of the scan surface by more than 3 mm along its normal
+    (squared metres, scaled by 1e4; 3 % of it in the first stage): the body may sit inside loose
+    clothes but not poke out of them."""
     inside_weight: float = 0.3
-    """Weight of the robust pull of body points towards the scan (weak: loose clothes allowed)."""
+    """Weight of the robust (Geman-McClure) pull of body points towards the scan (weak: loose
+    clothes allowed)."""
     scan_weight: float = 1.0
-    """Weight of the robust scan-to-body term."""
+    """Weight of the robust (Geman-McClure) scan-to-body term."""
     clothes_weight: float = 0.7
-    """Relative weight of scan points outside the body in the scan-to-body term (clothes stand off
-    the body; points the body pokes through weigh 1)."""
+    """Pull of scan points outside the body relative to points the body pokes through (which
+    weigh 1): clothes and hair stand off the skin."""
     robust_sigma: float = 0.03
-    """Geman-McClure scale (m) of the scan-to-body term."""
+    """Final Geman-McClure scale (m) of both robust terms, annealed from 8 cm over the first two
+    stages."""
     pose_prior: float = 0.002
-    """Weight of the squared axis-angle of the optimised bones (not the root)."""
+    """Weight of the pose prior (mean squared axis-angle of the optimised bones, root excluded)."""
     shape_prior: float = 0.002
-    """Weight of the squared distance of the shape from the default shape."""
+    """Weight of the shape prior (squared distance of the shape from the body's default shape)."""
     fit_scale: bool = False
-    """Optimise a global scale too (written as ``scale``); otherwise the scale is only reported."""
+    """Also optimise a global scale (written to fit.json as ``scale``); otherwise the scale is 1
+    and only a closed-form best scale is reported (align's metric ``scale_check``)."""
     max_residual_mm: float = 20.0
-    """A fit whose 30th-percentile scan-to-body distance exceeds this is refused as 'not a
-    person' (the 30 % of the scan nearest the body: skin and tight clothes, not a skirt)."""
+    """Refuse the scan as 'not a person' when the 30 % of its points nearest the fitted body stay
+    farther than this from it (skin and tight clothes must fit; a skirt or a coat may stand off)."""
     seed: int = 0
-    """Seed of the point sampling."""
+    """Seed of the random draws (scan and body points, their subsets, the skinning check's pose)."""
 
 
 @dataclass
@@ -108,6 +126,7 @@ class FitResult:
     metrics: dict = field(default_factory=dict)
 
     def to_json(self, body) -> dict:
+        """The fit as a JSON document (align's ``fit.json``); :meth:`from_json` reads it back."""
         sj = _semantic(body)
         return {
             "body": getattr(body, "name", "body"),
@@ -120,6 +139,65 @@ class FitResult:
             "metrics": {k: v for k, v in self.metrics.items()},
         }
 
+    @classmethod
+    def from_json(cls, source: dict | str | Path, body) -> FitResult:
+        """Read a fit written by :meth:`to_json`: the document, or the path of its JSON file.
+
+        ``body`` must be the fitted model: the vertices and joints are recomputed through it. A
+        file that cannot be read, is not JSON, lacks pose / shape / translation, has arrays of the
+        wrong size or was fitted with another body model or rig raises ``InputError`` (one
+        sentence naming the file)."""
+        where = "the body fit" if isinstance(source, dict) else f"the body fit {source}"
+        if isinstance(source, dict):
+            doc = source
+        else:
+            try:
+                doc = json.loads(Path(source).read_text())
+            except OSError as err:
+                raise InputError(f"Cannot read {where}: {err.strerror or err}.") from err
+            except (ValueError, UnicodeDecodeError) as err:
+                raise InputError(f"Cannot read {where}: it is not valid JSON ({err}).") from err
+        if not isinstance(doc, dict):
+            raise InputError(f"Cannot read {where}: expected a JSON object, found {type(doc).__name__}.")
+        name = getattr(body, "name", None)
+        subject = where[0].upper() + where[1:]
+        if doc.get("body") is not None and name is not None and doc["body"] != name:
+            raise InputError(f"{subject} was made with the {doc['body']} body model, not {name}: run "
+                             "align again.")
+        bones = doc.get("bone_names")
+        if bones is not None and (not isinstance(bones, list) or bones != list(body.bone_names)):
+            raise InputError(f"{subject} was made with another skeleton (its bone names are not "
+                             f"{name}'s): run align again.")
+        n_shape = len(np.asarray(body.default_shape()))
+
+        def array(key, shape):
+            if key not in doc:
+                raise InputError(f"Cannot read {where}: it has no {key!r}.")
+            try:
+                a = np.asarray(doc[key], dtype=np.float64)
+            except (TypeError, ValueError) as err:
+                raise InputError(f"Cannot read {where}: {key!r} is not an array of numbers.") from err
+            if a.shape != shape or not np.isfinite(a).all():
+                size = " x ".join(map(str, a.shape)) or "one"
+                raise InputError(f"Cannot read {where}: {key!r} should hold {' x '.join(map(str, shape))} "
+                                 f"finite numbers for the {name} model, found {size}.")
+            return a
+
+        pose = array("pose", (len(body.bone_names), 3))
+        shape = array("shape", (n_shape,))
+        translation = array("translation", (3,))
+        scale = doc.get("scale", 1.0)
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not np.isfinite(scale) \
+                or scale <= 0:
+            raise InputError(f"Cannot read {where}: 'scale' should be a positive number, found {scale!r}.")
+        metrics = doc.get("metrics") or {}
+        if not isinstance(metrics, dict):
+            raise InputError(f"Cannot read {where}: 'metrics' should be an object.")
+        out = body.forward(pose=pose, shape=shape)
+        return cls(pose, shape, translation, float(scale),
+                   float(scale) * np.asarray(out.vertices) + translation,
+                   float(scale) * np.asarray(out.joints) + translation, dict(metrics))
+
 
 # ------------------------------------------------------------------------------------------------
 # helpers
@@ -130,25 +208,6 @@ def _semantic(body) -> dict[str, int]:
     if sj is None:
         raise ModelError(f"The body model {getattr(body, 'name', '?')} names no semantic joints.")
     return dict(sj())
-
-
-def _vertex_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    tri = v[f]
-    a = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    out = np.zeros(len(v))
-    for k in range(3):
-        np.add.at(out, f[:, k], a / 3)
-    return out
-
-
-def area_sample(v: np.ndarray, f: np.ndarray | None, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Indices of ``n`` vertices drawn without replacement with probability ∝ vertex area."""
-    if f is None or len(f) == 0:
-        w = np.ones(len(v))
-    else:
-        w = _vertex_areas(v, f) + 1e-12
-    n = min(n, int((w > 1e-10).sum()), len(v))
-    return np.sort(rng.choice(len(v), size=n, replace=False, p=w / w.sum()))
 
 
 def check_person(vertices: np.ndarray) -> dict:
@@ -290,65 +349,147 @@ def fit_body(body, vertices: np.ndarray, faces: np.ndarray | None = None, cfg: F
     the scan is not a person."""
     import torch
 
-
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small tensors: one thread is several times faster on a busy CPU
     try:
-        return _fit(body, vertices, faces, cfg, progress)
+        return _BodyFit(body, cfg, progress).run(vertices, faces)
     finally:
         torch.set_num_threads(threads)
 
 
-def _fit(body, vertices, faces, cfg, progress):
+@dataclass
+class _ScanTargets:
+    """The scan as the energy sees it: area-sampled points with their normals, which of them lie
+    away from a hole's rim, a KD-tree over them, and the same as float32 tensors."""
+
+    vertices: np.ndarray
+    """(N, 3) float64 every scan vertex (for the final residuals)."""
+    info: dict
+    """:func:`check_person`'s height, width, depth and horizontal major axis."""
+    points: np.ndarray
+    """(n, 3) the sampled scan points (float64)."""
+    normals: np.ndarray
+    """(n, 3) their outward unit normals."""
+    tree: cKDTree
+    """KD-tree over ``points``."""
+    points_t: object
+    """``points`` as a float32 tensor."""
+    normals_t: object
+    """``normals`` as a float32 tensor."""
+    inner_t: object
+    """(n,) float32 tensor: 1 for a point away from a hole's rim, 0 on one."""
+
+
+class _Hypothesis(NamedTuple):
+    """An initial guess: arm pose and root rotation, scaled to the scan's height, rigidly placed."""
+
+    loss: float
+    arms: str
+    pose: np.ndarray
+    """(J, 3) the arm pose (root zero)."""
+    rot: np.ndarray
+    """(3,) root rotation vector."""
+    scale: float
+    translation: object
+    """(3,) tensor (a numpy array once rigidly refined)."""
+    points: object = None
+    """The body subset in that arm pose, unscaled and unrotated (tensor; refined ones drop it)."""
+
+
+@dataclass
+class _Start:
+    """The optimisation state of one start through the coarse-to-fine stages."""
+
+    arms: str
+    rot: np.ndarray
+    """Root rotation vector the start began with (the facing the other arm poses are turned to)."""
+    skin: object
+    """The skinner of the sampled body points (re-linearised at every stage)."""
+    bones: set
+    """Bones optimised so far (their pose gradients are unmasked)."""
+    P: object
+    """(J, 3) pose parameter."""
+    s: object
+    """(S,) shape parameter."""
+    t: object
+    """(3,) translation parameter."""
+    log_scale: object
+    """() log of the global scale (a parameter only with ``fit_scale``)."""
+    opt: object = None
+    base_lr: list | None = None
+    loss: float = float("nan")
+    data: float = float("nan")
+    """The data terms (inside + scan-to-body) after the last stage: what starts are ranked by."""
+
+
+_ARMS = {"horizontal": 0.0, "A": np.radians(45), "down": np.radians(72), "raised": np.radians(-35),
+         "up": np.radians(-65)}
+"""Arm poses of the initial hypotheses: the shoulders' rotation about the body's front axis."""
+
+_STAGE_TARGETS = [
+    ["l_shoulder", "r_shoulder", "l_hip", "r_hip", "spine"],
+    ["l_elbow", "r_elbow", "l_knee", "r_knee", "head", "neck"],
+    ["l_wrist", "r_wrist", "l_ankle", "r_ankle"],
+]
+"""Semantic joints whose kinematic paths join the optimised bones at each stage."""
+
+
+def _scan_normals(v: np.ndarray, f: np.ndarray | None) -> np.ndarray:
+    """Outward unit normals of the scan: the mesh's vertex normals, or for a point cloud normals
+    estimated by open3d (16 neighbours), oriented consistently and then outwards on average."""
+    if f is not None and len(f):
+        return vertex_normals(v, f)
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(v))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
+    pc.orient_normals_consistent_tangent_plane(12)
+    n = np.asarray(pc.normals)
+    if np.mean(np.einsum("ij,ij->i", n, v - v.mean(0))) < 0:
+        n = -n
+    return n
+
+
+def _hole_rims(v: np.ndarray, f: np.ndarray | None) -> np.ndarray:
+    """(N,) bool: scan vertices on or within 2 cm of the rim of a hole (boundary edges). A body
+    point whose nearest scan point is there is not constrained by the scan (it may lie in the
+    hole); none for a point cloud."""
+    rim = np.zeros(len(v), bool)
+    if f is not None and len(f):
+        rim = boundary_vertices(f, len(v))
+        if rim.any():
+            near_rim, _ = cKDTree(v[rim]).query(v, distance_upper_bound=0.02)
+            rim |= np.isfinite(near_rim)
+    return rim
+
+
+def _scan_targets(vertices, faces, cfg: FitConfig, rng: np.random.Generator) -> _ScanTargets:
+    """Check the scan is a person (``InputError`` if not), then sample ``cfg.scan_points`` of its
+    vertices with their normals and rim flags."""
     import torch
 
-    from deepcloth.body.base import rotvec_to_rotmat_torch
-
-    t_start = time.perf_counter()
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
     scan_v = np.asarray(vertices, np.float64)
     scan_f = None if faces is None else np.asarray(faces, np.int64)
     info = check_person(scan_v)
-    if scan_f is not None and len(scan_f):
-        scan_n = vertex_normals(scan_v, scan_f)
-    else:
-        import open3d as o3d
-
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan_v))
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
-        pc.orient_normals_consistent_tangent_plane(12)
-        scan_n = np.asarray(pc.normals)
-        if np.mean(np.einsum("ij,ij->i", scan_n, scan_v - scan_v.mean(0))) < 0:
-            scan_n = -scan_n
-    # vertices on the rim of a hole: a body point whose nearest scan point is there is not
-    # constrained by the scan (it may lie in the hole)
-    rim = np.zeros(len(scan_v), bool)
-    if scan_f is not None and len(scan_f):
-        e = np.sort(np.concatenate([scan_f[:, [0, 1]], scan_f[:, [1, 2]], scan_f[:, [2, 0]]]), axis=1)
-        uniq, counts = np.unique(e, axis=0, return_counts=True)
-        rim[uniq[counts == 1].ravel()] = True
-        rim_tree = cKDTree(scan_v[rim]) if rim.any() else None
-        if rim_tree is not None:
-            near_rim, _ = rim_tree.query(scan_v, distance_upper_bound=0.02)
-            rim |= np.isfinite(near_rim)
+    scan_n = _scan_normals(scan_v, scan_f)
+    rim = _hole_rims(scan_v, scan_f)
     si = area_sample(scan_v, scan_f, cfg.scan_points, rng)
     S = scan_v[si]
-    SN = scan_n[si]
-    s_tree = cKDTree(S)
-    S_t = torch.tensor(S, dtype=torch.float32)
-    SN_t = torch.tensor(SN, dtype=torch.float32)
-    inner_t = torch.tensor(~rim[si], dtype=torch.float32)
+    return _ScanTargets(vertices=scan_v, info=info, points=S, normals=scan_n[si], tree=cKDTree(S),
+                        points_t=torch.tensor(S, dtype=torch.float32),
+                        normals_t=torch.tensor(scan_n[si], dtype=torch.float32),
+                        inner_t=torch.tensor(~rim[si], dtype=torch.float32))
 
-    sj = _semantic(body)
+
+def _verified_skinner(body, bi: np.ndarray, shape0: np.ndarray, sj: dict[str, int], rng: np.random.Generator):
+    """The skinner of the sampled body points: the fast linearised :class:`_Skinner` when it
+    reproduces ``body.forward`` (within 2 mm on a random pose), else the body's own
+    :class:`_FullSkinner` (pose correctives, another convention); ``ModelError`` when neither does.
+    Returns (skinner, its class)."""
+    import torch
+
     J = len(body.bone_names)
-    parents = np.asarray(body.bone_parents, np.int64)
-    shape0 = np.asarray(body.default_shape(), np.float64)
-    zero = body.forward(shape=shape0)
-    bi = area_sample(np.asarray(zero.vertices), body.faces, cfg.body_points, rng)
     skin = _Skinner(body, bi, shape0)
-
-    # verify the fast skinning against the body model on a non-trivial pose
     test_pose = np.zeros((J, 3))
     for k, j in sj.items():
         if k != "pelvis":
@@ -358,34 +499,43 @@ def _fit(body, vertices, faces, cfg, progress):
         fast, _ = skin(torch.tensor(test_pose, dtype=torch.float32),
                        torch.tensor(shape0, dtype=torch.float32), torch.zeros(3))
     ref = np.asarray(body.forward(pose=test_pose, shape=shape0).vertices)[bi]
-    skinner_cls = _Skinner
-    if np.abs(fast.numpy() - ref).max() > 2e-3:
-        # pose-dependent correctives (SMPL) or another convention: differentiate through the
-        # model's own forward pass instead (slower per step, exact)
-        skinner_cls = _FullSkinner
-        skin = _FullSkinner(body, bi, shape0)
-        with torch.no_grad():
-            full, _ = skin(torch.tensor(test_pose, dtype=torch.float32),
-                           torch.tensor(shape0, dtype=torch.float32), torch.zeros(3))
-        if np.abs(full.numpy() - ref).max() > 2e-3:
-            raise ModelError(
-                f"The body model {getattr(body, 'name', '?')}'s forward_torch disagrees with its "
-                "forward, so it cannot be fitted.")
+    if np.abs(fast.numpy() - ref).max() <= 2e-3:
+        return skin, _Skinner
+    # pose-dependent correctives (SMPL) or another convention: differentiate through the model's
+    # own forward pass instead (slower per step, exact)
+    skin = _FullSkinner(body, bi, shape0)
+    with torch.no_grad():
+        full, _ = skin(torch.tensor(test_pose, dtype=torch.float32),
+                       torch.tensor(shape0, dtype=torch.float32), torch.zeros(3))
+    if np.abs(full.numpy() - ref).max() > 2e-3:
+        raise ModelError(
+            f"The body model {getattr(body, 'name', '?')}'s forward_torch disagrees with its "
+            "forward, so it cannot be fitted.")
+    return skin, _FullSkinner
 
-    steps_done = 0
-    small_idx = rng.choice(len(S), size=min(1500, len(S)), replace=False)
-    S_small = S[small_idx]
-    S_small_t = torch.tensor(S_small, dtype=torch.float32)
-    SN_small_t = SN_t[small_idx]
 
-    def energy(pts, sigma, w_out, w_in, targets=S, targets_t=S_t, targets_n=SN_t):
-        """Robust two-way scan/body energy of posed body points ``pts`` (n, 3)."""
+class _Energy:
+    """Robust two-way scan/body energy of posed body points (see the module docstring, 4.)."""
+
+    def __init__(self, scan: _ScanTargets, cfg: FitConfig):
+        self.scan = scan
+        self.cfg = cfg
+
+    def __call__(self, pts, sigma, w_out, w_in, targets=None, targets_t=None, targets_n=None):
+        """(energy, (outside, inside, scan-to-body)) of body points ``pts`` (n, 3) at robust scale
+        ``sigma``; the scan-to-body term over ``targets`` (numpy), ``targets_t``, ``targets_n``
+        (tensors), all the sampled scan points by default."""
+        import torch
+
+        sc, cfg = self.scan, self.cfg
+        if targets is None:
+            targets, targets_t, targets_n = sc.points, sc.points_t, sc.normals_t
         pn = pts.detach().numpy()
-        _, nn_s = s_tree.query(pn)
-        q = S_t[nn_s]
-        d = ((pts - q) * SN_t[nn_s]).sum(-1)
+        _, nn_s = sc.tree.query(pn)
+        q = sc.points_t[nn_s]
+        d = ((pts - q) * sc.normals_t[nn_s]).sum(-1)
         out = torch.relu(d - 0.003)
-        inner = inner_t[nn_s]
+        inner = sc.inner_t[nn_s]
         e_out = (inner * out * out).mean() * 1e4 * w_out
         e_in = (inner * _gm(((pts - q) ** 2).sum(-1), sigma)).mean() * w_in
         _, nn_b = cKDTree(pn).query(targets)
@@ -395,245 +545,314 @@ def _fit(body, vertices, faces, cfg, progress):
         e_scan = (w_side * _gm((r ** 2).sum(-1), sigma)).mean() * cfg.scan_weight
         return e_out + e_in + e_scan, (e_out, e_in, e_scan)
 
-    # ---- initial hypotheses: facing x arms ---------------------------------------------------
-    major = info["major_axis"]
-    yaw0 = float(np.arctan2(major[1], major[0]))  # the body's lateral axis is +X in the zero pose
-    arms = {"horizontal": 0.0, "A": np.radians(45), "down": np.radians(72), "raised": np.radians(-35),
-            "up": np.radians(-65)}
-    base_height = float(np.ptp(np.asarray(zero.vertices)[:, 2]))
-    t_init = time.perf_counter()
-    sub = rng.choice(len(bi), size=min(1500, len(bi)), replace=False)
-    hyps = []
-    with torch.no_grad():
-        for arm_name, ang in arms.items():
-            P0 = np.zeros((J, 3))
-            P0[sj["l_shoulder"], 1] = ang
-            P0[sj["r_shoulder"], 1] = -ang
-            pts0, _ = skin(torch.tensor(P0, dtype=torch.float32),
-                           torch.tensor(shape0, dtype=torch.float32), torch.zeros(3))
-            pts0 = pts0[sub]
-            sc = float(info["height"] / float(pts0[:, 2].max() - pts0[:, 2].min()))
-            # four facings about the scan's principal axes, upright or upside down (a scan whose
-            # up axis was misread by cleanup)
-            for k, upright in itertools.product(range(4), (True, False)):
-                rm = Rotation.from_rotvec([0.0, 0.0, yaw0 + k * np.pi / 2])
-                if not upright:
-                    rm = rm * Rotation.from_rotvec([np.pi, 0.0, 0.0])
-                R = torch.tensor(rm.as_matrix(), dtype=torch.float32)
-                pts = sc * pts0 @ R.T
-                tr = torch.tensor([0.0, 0.0, float(S[:, 2].min() - pts[:, 2].min())])
-                e, _ = energy(pts + tr, 0.1, 0.0, 0.5, S_small, S_small_t, SN_small_t)
-                hyps.append((float(e), arm_name, P0, rm.as_rotvec(), sc, tr, pts0))
-    hyps.sort(key=lambda h: h[0])
-    for h in hyps:
-        log.debug("hypothesis arms=%s rot=%s scale=%.3f loss=%.4f", h[1], np.round(h[3], 2), h[4], h[0])
-    refined = []
-    # refine the best 3 hypotheses and the best one of every other arm pose
-    chosen = hyps[:3] + [next(h for h in hyps if h[1] == a) for a in arms
-                         if a not in {h[1] for h in hyps[:3]}]
-    for val, arm_name, P0, rv0, sc0, tr0, pts0 in chosen:
-        rot = torch.tensor(rv0, dtype=torch.float32, requires_grad=True)
-        sc = torch.tensor(sc0)  # the size comes from the scan's height, not from this rigid fit
-        tr = tr0.clone().requires_grad_(True)
-        opt = torch.optim.Adam([{"params": [rot], "lr": 0.03}, {"params": [tr], "lr": 0.01}])
-        for _ in range(cfg.init_steps):
-            opt.zero_grad()
-            pts = sc * pts0 @ rotvec_to_rotmat_torch(rot).T + tr
-            e, _ = energy(pts, 0.08, 0.02, 0.5, S_small, S_small_t, SN_small_t)
-            e.backward()
-            opt.step()
-        val = float(e.detach())
-        log.debug("init arms=%s facing=%.0f loss=%.4f scale=%.3f", arm_name, _facing_deg(rv0), val,
-                  float(sc.detach()))
-        refined.append((val, arm_name, P0, rot.detach().numpy().copy(), float(sc.detach()),
-                        tr.detach().numpy().copy()))
-    refined.sort(key=lambda h: h[0])
-    t_init = time.perf_counter() - t_init
 
-    stage_targets = [
-        ["l_shoulder", "r_shoulder", "l_hip", "r_hip", "spine"],
-        ["l_elbow", "r_elbow", "l_knee", "r_knee", "head", "neck"],
-        ["l_wrist", "r_wrist", "l_ankle", "r_ankle"],
-    ]
-    sigmas = [(0.08, 0.04), (0.04, cfg.robust_sigma), (cfg.robust_sigma, cfg.robust_sigma)]
-    out_w = [0.03, 1.0, 1.0]
-    shape_ref = torch.tensor(shape0, dtype=torch.float32)
-    labels = getattr(body, "shape_labels", None)
+class _BodyFit:
+    """One run of :func:`fit_body`; each step of the method is a method, called in order by
+    :meth:`run` (the random draws happen in that order, so a seed gives one result)."""
 
-    def start(h):
-        """Optimisation state of an initial hypothesis; its scale turned into the height phenotype."""
-        _, arm_name, P0, rot0, scale0, tr0 = h
+    def __init__(self, body, cfg: FitConfig, progress=None):
+        self.body = body
+        self.cfg = cfg
+        self.progress = progress
+        self.steps_done = 0
+
+    def run(self, vertices, faces) -> FitResult:
+        """Scan targets, body sample, hypotheses, rigid refinement, coarse-to-fine stages, result."""
+        import torch
+
+        t_start = time.perf_counter()
+        torch.manual_seed(self.cfg.seed)
+        self.rng = np.random.default_rng(self.cfg.seed)
+        self.scan = _scan_targets(vertices, faces, self.cfg, self.rng)
+        self._sample_body()
+        t_init = time.perf_counter()
+        hyps = self._hypotheses()
+        refined = self._refine_rigid(self._chosen(hyps))
+        t_init = time.perf_counter() - t_init
+        starts = self._first_stage(refined)
+        st = self._last_stages(starts)
+        return self._result(st, len(refined), len(starts), t_init, t_start)
+
+    # -- the body side ---------------------------------------------------------------------------
+
+    def _sample_body(self) -> None:
+        """Sample ``body_points`` of the body at its default shape, choose and verify their
+        skinner, and draw the scan subset the hypotheses are ranked on."""
+        import torch
+
+        body, cfg = self.body, self.cfg
+        self.sj = _semantic(body)
+        self.J = len(body.bone_names)
+        self.parents = np.asarray(body.bone_parents, np.int64)
+        self.shape0 = np.asarray(body.default_shape(), np.float64)
+        self.zero = body.forward(shape=self.shape0)
+        self.bi = area_sample(np.asarray(self.zero.vertices), body.faces, cfg.body_points, self.rng)
+        self.skin, self.skinner_cls = _verified_skinner(body, self.bi, self.shape0, self.sj, self.rng)
+        self.energy = _Energy(self.scan, cfg)
+        S = self.scan.points
+        small_idx = self.rng.choice(len(S), size=min(1500, len(S)), replace=False)
+        self.small = (S[small_idx], torch.tensor(S[small_idx], dtype=torch.float32),
+                      self.scan.normals_t[small_idx])
+
+    # -- initialisation ----------------------------------------------------------------------------
+
+    def _hypotheses(self) -> list[_Hypothesis]:
+        """Every arm pose (:data:`_ARMS`) x four facings about the scan's horizontal principal axes,
+        upright or upside down (a scan whose up axis cleanup misread), sized to the scan's height,
+        feet on the floor; ranked by the energy on the scan subset, best first."""
+        import torch
+
+        sj, J, S = self.sj, self.J, self.scan.points
+        major = self.scan.info["major_axis"]
+        yaw0 = float(np.arctan2(major[1], major[0]))  # the body's lateral axis is +X in the zero pose
+        sub = self.rng.choice(len(self.bi), size=min(1500, len(self.bi)), replace=False)
+        hyps = []
+        with torch.no_grad():
+            for arm_name, ang in _ARMS.items():
+                P0 = np.zeros((J, 3))
+                P0[sj["l_shoulder"], 1] = ang
+                P0[sj["r_shoulder"], 1] = -ang
+                pts0, _ = self.skin(torch.tensor(P0, dtype=torch.float32),
+                                    torch.tensor(self.shape0, dtype=torch.float32), torch.zeros(3))
+                pts0 = pts0[sub]
+                sc = float(self.scan.info["height"] / float(pts0[:, 2].max() - pts0[:, 2].min()))
+                for k, upright in itertools.product(range(4), (True, False)):
+                    rm = Rotation.from_rotvec([0.0, 0.0, yaw0 + k * np.pi / 2])
+                    if not upright:
+                        rm = rm * Rotation.from_rotvec([np.pi, 0.0, 0.0])
+                    R = torch.tensor(rm.as_matrix(), dtype=torch.float32)
+                    pts = sc * pts0 @ R.T
+                    tr = torch.tensor([0.0, 0.0, float(S[:, 2].min() - pts[:, 2].min())])
+                    e, _ = self.energy(pts + tr, 0.1, 0.0, 0.5, *self.small)
+                    hyps.append(_Hypothesis(float(e), arm_name, P0, rm.as_rotvec(), sc, tr, pts0))
+        hyps.sort(key=lambda h: h.loss)
+        for h in hyps:
+            log.debug("hypothesis arms=%s rot=%s scale=%.3f loss=%.4f", h.arms, np.round(h.rot, 2), h.scale,
+                      h.loss)
+        return hyps
+
+    @staticmethod
+    def _chosen(hyps: list[_Hypothesis]) -> list[_Hypothesis]:
+        """The hypotheses worth a rigid fit: the best three and the best one of every other arm pose."""
+        best_arms = {h.arms for h in hyps[:3]}
+        return hyps[:3] + [next(h for h in hyps if h.arms == a) for a in _ARMS if a not in best_arms]
+
+    def _refine_rigid(self, chosen: list[_Hypothesis]) -> list[_Hypothesis]:
+        """``init_steps`` of Adam on the root rotation and translation of each hypothesis (the size
+        stays what the scan's height says); sorted by their energy, best first."""
+        import torch
+
+        from deepcloth.body.base import rotvec_to_rotmat_torch
+
+        refined = []
+        for h in chosen:
+            rot = torch.tensor(h.rot, dtype=torch.float32, requires_grad=True)
+            sc = torch.tensor(h.scale)  # the size comes from the scan's height, not from this rigid fit
+            tr = h.translation.clone().requires_grad_(True)
+            opt = torch.optim.Adam([{"params": [rot], "lr": 0.03}, {"params": [tr], "lr": 0.01}])
+            for _ in range(self.cfg.init_steps):
+                opt.zero_grad()
+                pts = sc * h.points @ rotvec_to_rotmat_torch(rot).T + tr
+                e, _ = self.energy(pts, 0.08, 0.02, 0.5, *self.small)
+                e.backward()
+                opt.step()
+            val = float(e.detach())
+            log.debug("init arms=%s facing=%.0f loss=%.4f scale=%.3f", h.arms, _facing_deg(h.rot), val,
+                      float(sc.detach()))
+            refined.append(_Hypothesis(val, h.arms, h.pose, rot.detach().numpy().copy(), float(sc.detach()),
+                                       tr.detach().numpy().copy()))
+        refined.sort(key=lambda h: h.loss)
+        return refined
+
+    def _start(self, h: _Hypothesis) -> _Start:
+        """Optimisation state of a hypothesis: its size turned into the height phenotype where the
+        body has one (the rest stays a scale), feet put back on the floor."""
+        import torch
+
+        cfg, skin, shape0 = self.cfg, self.skin, self.shape0
+        base_height = float(np.ptp(np.asarray(self.zero.vertices)[:, 2]))
+        labels = getattr(self.body, "shape_labels", None)
         shape_init = shape0.copy()
-        scale_init = scale0
+        scale_init = h.scale
         if labels and "height" in labels:
             k = labels.index("height")
             dz = skin.dv[:, 2, k].numpy()
             dh = float(dz.max() - dz.min())
             if dh > 1e-4:
-                want = (scale0 - 1.0) * base_height
+                want = (h.scale - 1.0) * base_height
                 shape_init[k] = float(np.clip(shape0[k] + want / dh, 0.0, 1.0))
                 achieved = (shape_init[k] - shape0[k]) * dh
                 scale_init = (base_height + want) / (base_height + achieved)
-        P_init = P0.copy()
-        P_init[0] = rot0
-        st = {
-            "arms": arm_name, "rot": np.asarray(rot0, np.float64), "skin": skin, "bones": {0},
-            "P": torch.tensor(P_init, dtype=torch.float32, requires_grad=True),
-            "s": torch.tensor(shape_init, dtype=torch.float32, requires_grad=True),
-            "t": torch.tensor(tr0, dtype=torch.float32, requires_grad=True),
-            "log_scale": torch.tensor(float(np.log(scale_init)) if cfg.fit_scale else 0.0,
-                                      requires_grad=cfg.fit_scale),
-        }
+        P_init = h.pose.copy()
+        P_init[0] = h.rot
+        st = _Start(
+            arms=h.arms, rot=np.asarray(h.rot, np.float64), skin=skin, bones={0},
+            P=torch.tensor(P_init, dtype=torch.float32, requires_grad=True),
+            s=torch.tensor(shape_init, dtype=torch.float32, requires_grad=True),
+            t=torch.tensor(h.translation, dtype=torch.float32, requires_grad=True),
+            log_scale=torch.tensor(float(np.log(scale_init)) if cfg.fit_scale else 0.0,
+                                   requires_grad=cfg.fit_scale),
+        )
         with torch.no_grad():  # feet on the floor for the size the shape now explains
-            pts, _ = skin(st["P"], st["s"], torch.zeros(3))
-            pts = torch.exp(st["log_scale"]) * pts + st["t"]
-            st["t"][2] -= float(pts[:, 2].min()) - float(S[:, 2].min())
+            pts, _ = skin(st.P, st.s, torch.zeros(3))
+            pts = torch.exp(st.log_scale) * pts + st.t
+            st.t[2] -= float(pts[:, 2].min()) - float(self.scan.points[:, 2].min())
         return st
 
-    def run_stage(st, stage, n_steps):
-        nonlocal steps_done
+    # -- coarse to fine ----------------------------------------------------------------------------
+
+    def _stage(self, st: _Start, stage: int, n_steps: int) -> _Start:
+        """``n_steps`` of the shared Adam optimiser on stage ``stage``'s bones (and all earlier
+        ones), the shape and the translation (and the scale): cosine step size decayed per stage,
+        robust scale annealed, shape re-linearised where it is at the start of every stage after
+        the first. Records the start's final loss and data terms."""
+        import torch
+
+        body, cfg = self.body, self.cfg
         if stage > 0:  # re-linearise the shape where it now is (same tensor, same optimiser)
-            st["skin"] = skinner_cls(body, bi, st["s"].detach().numpy().astype(np.float64))
-        sk, P, s_param, t, log_scale = st["skin"], st["P"], st["s"], st["t"], st["log_scale"]
-        st["bones"] |= _paths_to(parents, [sj[k] for k in stage_targets[stage] if k in sj])
-        bones = np.array(sorted(st["bones"]))
-        mask = torch.zeros(J, 1)
+            st.skin = self.skinner_cls(body, self.bi, st.s.detach().numpy().astype(np.float64))
+        sk, P, s_param, t, log_scale = st.skin, st.P, st.s, st.t, st.log_scale
+        st.bones |= _paths_to(self.parents, [self.sj[k] for k in _STAGE_TARGETS[stage] if k in self.sj])
+        bones = np.array(sorted(st.bones))
+        mask = torch.zeros(self.J, 1)
         mask[bones] = 1.0
         non_root = torch.tensor([b for b in bones if b != 0], dtype=torch.long)
-        if "opt" not in st:
+        if st.opt is None:
             params = [{"params": [P], "lr": 0.02}, {"params": [t], "lr": 0.005},
                       {"params": [s_param], "lr": 0.02}]
             if cfg.fit_scale:
                 params.append({"params": [log_scale], "lr": 0.003})
-            st["opt"] = torch.optim.Adam(params)
-            st["base_lr"] = [g["lr"] for g in st["opt"].param_groups]
-        opt = st["opt"]
+            st.opt = torch.optim.Adam(params)
+            st.base_lr = [g["lr"] for g in st.opt.param_groups]
+        opt = st.opt
         decay = (1.0, 0.6, 0.4)[stage]
-
-        def set_lr(frac):
-            for g, lr0 in zip(opt.param_groups, st["base_lr"]):
-                g["lr"] = lr0 * decay * (0.2 + 0.8 * 0.5 * (1 + np.cos(np.pi * frac)))
+        sigmas = [(0.08, 0.04), (0.04, cfg.robust_sigma), (cfg.robust_sigma, cfg.robust_sigma)][stage]
+        out_w = [0.03, 1.0, 1.0][stage]
+        shape_ref = torch.tensor(self.shape0, dtype=torch.float32)
+        boxed = _boxed(body)
 
         e = torch.zeros(())
         parts = (e, e, e)
         for i in range(n_steps):
             opt.zero_grad()
             frac = i / max(n_steps - 1, 1)
-            set_lr(frac)
-            sigma = sigmas[stage][0] * (1 - frac) + sigmas[stage][1] * frac
+            for g, lr0 in zip(opt.param_groups, st.base_lr):
+                g["lr"] = lr0 * decay * (0.2 + 0.8 * 0.5 * (1 + np.cos(np.pi * frac)))
+            sigma = sigmas[0] * (1 - frac) + sigmas[1] * frac
             pts, _ = sk(P, s_param, torch.zeros(3))
             pts = torch.exp(log_scale) * pts + t
-            e, parts = energy(pts, sigma, cfg.outside_weight * out_w[stage], cfg.inside_weight)
+            e, parts = self.energy(pts, sigma, cfg.outside_weight * out_w, cfg.inside_weight)
             e = e + cfg.pose_prior * (P[non_root] ** 2).sum(-1).mean()
             e = e + cfg.shape_prior * ((s_param - shape_ref) ** 2).sum()
-            if _boxed(body):
+            if boxed:
                 e = e + 10.0 * (torch.relu(s_param - 1) ** 2 + torch.relu(-s_param) ** 2).sum()
             e.backward()
             P.grad *= mask
             opt.step()
-            if _boxed(body):
+            if boxed:
                 with torch.no_grad():
                     s_param.clamp_(0.0, 1.0)
-            steps_done += 1
-            if progress is not None:
-                progress(1)
-        st["loss"] = float(e.detach())
-        st["data"] = float(parts[1].detach() + parts[2].detach())
+            self.steps_done += 1
+            if self.progress is not None:
+                self.progress(1)
+        st.loss = float(e.detach())
+        st.data = float(parts[1].detach() + parts[2].detach())
         log.debug("stage %d arms=%s facing=%.0f bones=%d loss=%.4f out=%.4f in=%.4f scan=%.4f shape=%s",
-                  stage, st["arms"], _facing_deg(st["P"].detach().numpy()[0]), len(bones), st["loss"],
+                  stage, st.arms, _facing_deg(st.P.detach().numpy()[0]), len(bones), st.loss,
                   *(float(x.detach()) for x in parts), np.round(s_param.detach().numpy(), 2))
         return st
 
-    # stage 0 from the best hypothesis, from the same turned by 180 degrees (front/back is the
-    # ambiguity a rigid fit cannot settle) and from the best hypothesis with other arms; the lowest
-    # energy goes on
-    best = refined[0]
-    turned = (Rotation.from_rotvec([0.0, 0.0, np.pi]) * Rotation.from_rotvec(best[3])).as_rotvec()
-    flip = (best[0], best[1], best[2], turned, best[4], best[5])
-    # facing first (best hypothesis against its flip), then the other arm poses at that facing
-    states = [run_stage(start(h), 0, cfg.steps[0]) for h in (best, flip)]
-    facing = min(states, key=lambda x: x["data"])
-    others = []
-    for h in refined[1:]:
-        if h[1] != best[1] and h[1] not in {o[1] for o in others}:
-            others.append(h)
-    w = Rotation.from_rotvec(facing["rot"])
-    for h in others[:2]:  # other arms, their own rigid fit turned to the winner's facing
-        r = Rotation.from_rotvec(h[3])
-        if r.apply([0.0, 0.0, 1.0]) @ w.apply([0.0, 0.0, 1.0]) < 0:
-            r = w
-        elif r.apply([0.0, -1.0, 0.0]) @ w.apply([0.0, -1.0, 0.0]) < 0:
-            r = Rotation.from_rotvec([0.0, 0.0, np.pi]) * r
-        states.append(run_stage(start((h[0], h[1], h[2], r.as_rotvec(), h[4], h[5])), 0, cfg.steps[0]))
-    starts = states
-    # choose by how well the scan is explained (the outside term is not comparable across poses
-    # that put limbs in different garments)
-    # the two best go through the second stage too (limbs settle into sleeves there)
-    finalists = sorted(states, key=lambda x: x["data"])[:2]
-    st = min((run_stage(x, 1, cfg.steps[1]) for x in finalists), key=lambda x: x["data"])
-    st = run_stage(st, 2, cfg.steps[2])
-    arm_name = st["arms"]
-    P, s_param, t, log_scale = st["P"], st["s"], st["t"], st["log_scale"]
-    history = [st["loss"]]
+    def _first_stage(self, refined: list[_Hypothesis]) -> list[_Start]:
+        """The first stage from the best hypothesis and from it turned by 180 degrees (front/back
+        is what a rigid fit cannot settle), then from the best two other arm poses, each turned to
+        the facing that explained the scan better."""
+        n = self.cfg.steps[0]
+        best = refined[0]
+        turned = (Rotation.from_rotvec([0.0, 0.0, np.pi]) * Rotation.from_rotvec(best.rot)).as_rotvec()
+        states = [self._stage(self._start(h), 0, n) for h in (best, best._replace(rot=turned))]
+        facing = min(states, key=lambda x: x.data)
+        others = []
+        for h in refined[1:]:
+            if h.arms != best.arms and h.arms not in {o.arms for o in others}:
+                others.append(h)
+        w = Rotation.from_rotvec(facing.rot)
+        for h in others[:2]:  # other arms, their own rigid fit turned to the winner's facing
+            r = Rotation.from_rotvec(h.rot)
+            if r.apply([0.0, 0.0, 1.0]) @ w.apply([0.0, 0.0, 1.0]) < 0:
+                r = w
+            elif r.apply([0.0, -1.0, 0.0]) @ w.apply([0.0, -1.0, 0.0]) < 0:
+                r = Rotation.from_rotvec([0.0, 0.0, np.pi]) * r
+            states.append(self._stage(self._start(h._replace(rot=r.as_rotvec())), 0, n))
+        return states
 
-    pose = P.detach().numpy().astype(np.float64)
-    shape = s_param.detach().numpy().astype(np.float64)
-    scale = float(torch.exp(log_scale).detach())
-    translation = t.detach().numpy().astype(np.float64)
-    out = body.forward(pose=pose, shape=shape)
-    verts = scale * np.asarray(out.vertices) + translation
-    joints = scale * np.asarray(out.joints) + translation
-    res = residuals(scan_v, verts, body.faces)
-    mean_res = float(np.abs(res).mean() * 1000)
-    # closed-form scale check: best scale about the body's centre matching scan points to the body
+    def _last_stages(self, starts: list[_Start]) -> _Start:
+        """The two starts that explain the scan best (data terms: the outside term is not
+        comparable across poses that put limbs in different garments) through the second stage
+        (limbs settle into sleeves there), the better one through the third."""
+        finalists = sorted(starts, key=lambda x: x.data)[:2]
+        st = min((self._stage(x, 1, self.cfg.steps[1]) for x in finalists), key=lambda x: x.data)
+        return self._stage(st, 2, self.cfg.steps[2])
+
+    # -- the result --------------------------------------------------------------------------------
+
+    def _result(self, st: _Start, n_rigid: int, n_starts: int, t_init: float, t_start: float) -> FitResult:
+        """The fitted body through the full model, its metrics; ``InputError`` when the scan's
+        nearest 30 % stay farther than ``max_residual_mm`` from it."""
+        import torch
+
+        body, cfg, scan = self.body, self.cfg, self.scan
+        pose = st.P.detach().numpy().astype(np.float64)
+        shape = st.s.detach().numpy().astype(np.float64)
+        scale = float(torch.exp(st.log_scale).detach())
+        translation = st.t.detach().numpy().astype(np.float64)
+        out = body.forward(pose=pose, shape=shape)
+        verts = scale * np.asarray(out.vertices) + translation
+        joints = scale * np.asarray(out.joints) + translation
+        res = residuals(scan.vertices, verts, body.faces)
+        metrics = {
+            "residual_mean_mm": float(np.abs(res).mean() * 1000),
+            "residual_p90_mm": float(np.percentile(np.abs(res), 90) * 1000),
+            "outside_mm": float(np.clip(-res, 0, None).mean() * 1000),
+            "iterations": int(self.steps_done + n_rigid * cfg.init_steps),
+            "starts": n_starts,
+            "skinning": "fast" if self.skinner_cls is _Skinner else "full",
+            "init_time_s": float(t_init),
+            "time_s": float(time.perf_counter() - t_start),
+            "arms": st.arms,
+            "facing_deg": _facing_deg(pose[0]),
+            "upside_down": int(Rotation.from_rotvec(pose[0]).apply([0.0, 0.0, 1.0])[2] < 0),
+            "scale": _scale_check(verts, scan.points, scale),
+            "height_m": float(scan.info["height"]),
+            "loss": st.loss,
+        }
+        metrics["residual_p30_mm"] = _check_explained(res, cfg)
+        return FitResult(pose, shape, translation, scale, verts, joints, metrics)
+
+
+def _scale_check(verts: np.ndarray, targets: np.ndarray, scale: float) -> float:
+    """Closed-form best scale about the body's centre matching scan points to their nearest body
+    vertices (times the fitted ``scale``): 1 when the body's size explains the scan."""
     c = verts.mean(0)
-    _, nn = cKDTree(verts).query(S)
-    a, b = verts[nn] - c, S - c
-    scale_check = float((a * b).sum() / max((a * a).sum(), 1e-12)) * scale
-    metrics = {
-        "residual_mean_mm": mean_res,
-        "residual_p90_mm": float(np.percentile(np.abs(res), 90) * 1000),
-        "outside_mm": float(np.clip(-res, 0, None).mean() * 1000),
-        "iterations": int(steps_done + len(chosen) * cfg.init_steps),
-        "starts": len(starts),
-        "skinning": "fast" if skinner_cls is _Skinner else "full",
-        "init_time_s": float(t_init),
-        "time_s": float(time.perf_counter() - t_start),
-        "arms": arm_name,
-        "facing_deg": _facing_deg(pose[0]),
-        "upside_down": int(Rotation.from_rotvec(pose[0]).apply([0.0, 0.0, 1.0])[2] < 0),
-        "scale": float(scale_check),
-        "height_m": float(info["height"]),
-        "loss": history[-1],
-    }
+    _, nn = cKDTree(verts).query(targets)
+    a, b = verts[nn] - c, targets - c
+    return float(float((a * b).sum() / max((a * a).sum(), 1e-12)) * scale)
+
+
+def _check_explained(res: np.ndarray, cfg: FitConfig) -> float:
+    """The 30th-percentile distance (mm) of the scan from the fitted body; ``InputError`` above
+    ``cfg.max_residual_mm`` (the body cannot explain the scan: not a person)."""
     near_res = float(np.percentile(np.abs(res), 30) * 1000)
-    metrics["residual_p30_mm"] = near_res
     if near_res > cfg.max_residual_mm:
         raise InputError(
             f"The scan does not look like a person: even its 30 % of points closest to the best body "
             f"fit stay {near_res:.0f} mm from it (limit {cfg.max_residual_mm:.0f} mm).")
-    return FitResult(pose, shape, translation, scale, verts, joints, metrics)
+    return near_res
 
 
 def residuals(scan_vertices: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray) -> np.ndarray:
     """(N,) signed distance of each scan vertex to the body surface (m): positive outside the body
     (clothes, hair), negative where the body pokes out of the scan."""
-    import open3d as o3d
-
-    m = o3d.t.geometry.TriangleMesh()
-    m.vertex.positions = o3d.core.Tensor(np.asarray(body_vertices, np.float32))
-    m.triangle.indices = o3d.core.Tensor(np.asarray(body_faces, np.int32))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(m)
-    q = o3d.core.Tensor(np.asarray(scan_vertices, np.float32))
-    ans = scene.compute_closest_points(q)
-    p = ans["points"].numpy().astype(np.float64)
-    n = ans["primitive_normals"].numpy().astype(np.float64)
-    d = scan_vertices - p
-    dist = np.linalg.norm(d, axis=1)
-    sign = np.where(np.einsum("ij,ij->i", d, n) >= 0, 1.0, -1.0)
-    return dist * sign
-
+    return scene_for(body_vertices, body_faces).closest(scan_vertices).signed()
 
 def vertex_error_mm(pred: np.ndarray, truth: np.ndarray) -> float:
     """Mean per-vertex distance (mm) between two bodies of the same topology."""

@@ -147,3 +147,54 @@ def test_falls_back_to_the_models_own_forward(body, monkeypatch):
     fit = fit_body(body, v, body.faces, FitConfig(steps=(3, 3, 3), init_steps=3, max_residual_mm=1e3))
     assert fit.metrics["skinning"] == "full"
     assert np.isfinite(fit.vertices).all()
+
+
+def test_fit_result_reads_back_what_it_writes(body, tmp_path):
+    import json
+
+    from deepcloth.body.fit import FitResult
+
+    pose = np.random.default_rng(2).normal(0, 0.2, (len(body.bone_names), 3))
+    shape = np.array([0.3, 0.5, 0.6, 0.4, 0.65, 0.5])
+    out = body.forward(pose=pose, shape=shape)
+    tr = np.array([0.1, -0.2, 0.9])
+    fit = FitResult(pose, shape, tr, 1.0, out.vertices + tr, out.joints + tr, {"residual_mean_mm": 3.5})
+    path = tmp_path / "fit.json"
+    path.write_text(json.dumps(fit.to_json(body)))
+    for source in (path, str(path), json.loads(path.read_text())):
+        back = FitResult.from_json(source, body)
+        assert np.array_equal(back.pose, pose) and np.array_equal(back.shape, shape)
+        assert np.array_equal(back.translation, tr) and back.scale == 1.0
+        assert np.abs(back.vertices - fit.vertices).max() < 1e-9
+        assert np.abs(back.joints - fit.joints).max() < 1e-9
+        assert back.metrics == {"residual_mean_mm": 3.5}
+
+
+@pytest.mark.parametrize("case", ["missing", "not json", "a list", "no pose", "short shape", "text pose",
+                                  "other skeleton", "other model", "bad scale"])
+def test_fit_result_refuses_a_bad_fit_json(body, tmp_path, case):
+    import json
+
+    from deepcloth.body.fit import FitResult
+
+    doc = {"body": body.name, "pose": np.zeros((len(body.bone_names), 3)).tolist(),
+           "shape": list(map(float, body.default_shape())), "translation": [0.0, 0.0, 0.0], "scale": 1.0,
+           "bone_names": list(body.bone_names)}
+    path = tmp_path / "fit.json"
+    text = {"not json": "{ pose: [", "a list": "[1, 2]"}.get(case)
+    if case == "no pose":
+        del doc["pose"]
+    elif case == "short shape":
+        doc["shape"] = doc["shape"][:-1]
+    elif case == "text pose":
+        doc["pose"] = "zero"
+    elif case == "other skeleton":
+        doc["bone_names"] = doc["bone_names"][:-1]
+    elif case == "other model":
+        doc["body"] = "smpl"
+    elif case == "bad scale":
+        doc["scale"] = -1
+    if case != "missing":
+        path.write_text(text if text is not None else json.dumps(doc))
+    with pytest.raises(InputError, match="body fit"):
+        FitResult.from_json(path, body)
