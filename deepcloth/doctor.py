@@ -6,9 +6,10 @@ import importlib.metadata
 import platform
 import time
 
-PACKAGES = ("numpy", "scipy", "torch", "anny", "open3d", "pymeshlab", "trimesh", "manifold3d",
-            "pycolmap", "cv2", "snakemake", "safetensors", "smplx", "newton", "warp", "typer", "rich")
-DIST = {"cv2": "opencv-contrib-python-headless", "warp": "warp-lang"}
+PACKAGES = ("numpy", "scipy", "torch", "anny", "open3d", "pymeshlab", "trimesh", "cv2", "safetensors", "warp", "typer",
+            "rich")
+"""What ``deepcloth run`` needs."""
+DIST = {"cv2": "opencv-contrib-python-headless", "warp": "warp-lang", "skimage": "scikit-image"}
 
 
 def cpu_name() -> str:
@@ -40,6 +41,16 @@ def run_checks(console) -> bool:
         t.add_column(col)
     ok_all = True
 
+    def optional(name, module):
+        from deepcloth.extras import EXTRAS
+
+        extra, purpose = EXTRAS[module]
+        try:
+            importlib.import_module(module)
+            t.add_row(name, "[green]ok[/]", f"{_version(module)} (optional: {purpose})")
+        except ImportError:
+            t.add_row(name, "[yellow]absent[/]", f"optional, for {purpose}: pip install 'deepcloth[{extra}]'")
+
     def row(name, fn):
         nonlocal ok_all
         t0 = time.perf_counter()
@@ -55,6 +66,10 @@ def run_checks(console) -> bool:
     row("warp init", lambda: (quiet_warp(), "quiet")[1])
     for pkg in PACKAGES:
         row(f"import {pkg}", lambda pkg=pkg: (importlib.import_module(pkg), _version(pkg))[1])
+    from deepcloth.extras import EXTRAS
+
+    for module in EXTRAS:
+        optional(f"import {module}", module)
 
     def torch_threads():
         import torch

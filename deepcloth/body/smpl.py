@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.body.base import REGIONS, BodyOutput, regions_from_weights, rotvec_to_rotmat_torch, vertex_normals
+from deepcloth.extras import require
 from deepcloth.errors import InputError, ModelError
 
 SMPL_TO_DEEPCLOTH = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -373,7 +374,8 @@ class SMPLBody:
         """Differentiable forward pass (see the module docstring for frames); torch tensors out:
         vertices (B, V, 3), joints (B, J, 3), bone_transforms, skinning (B, J, 4, 4), tpose_vertices."""
         import torch
-        from smplx.lbs import batch_rigid_transform, blend_shapes, vertices2joints
+        lbs = require("smplx.lbs")
+        batch_rigid_transform, blend_shapes, vertices2joints = lbs.batch_rigid_transform, lbs.blend_shapes, lbs.vertices2joints
 
         n_j = len(self.bone_names)
         betas = self._betas(shape)

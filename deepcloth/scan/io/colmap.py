@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deepcloth.extras import require
 from deepcloth.errors import InputError
 from deepcloth.scan.io.common import MAX_FILE_BYTES, Scan, finish, is_text
 
@@ -74,7 +75,7 @@ def read_colmap(folder: Path) -> Scan:
         raise InputError(f"Scan {model} has images observing {len(missing):,} 3D points that do not exist.")
     if not point_ids:
         raise InputError(f"Scan {model} is a COLMAP sparse model without any 3D points.")
-    import pycolmap
+    pycolmap = require("pycolmap")
 
     # pycolmap reads only the three files validated above, from a private copy
     with tempfile.TemporaryDirectory(prefix="deepcloth-colmap-") as tmp:
