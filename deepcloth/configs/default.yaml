@@ -20,6 +20,37 @@ body:
   # SMPL / SMPL-X only: how many shape coefficients (betas) to use.
   num_betas: 10
 
+# How garments become UV maps and back (paper sections 4, 5 and 9; docs/representation.md).
+representation:
+  # Map size R in texels per side (64, 128 and 256 are tested; any R >= 16 works).
+  resolution: 128
+  # Continuous mask encoding: 'plain' bi-distance transform (Eq. 1), or its 'truncated' and 'cosine'
+  # variants (Fig. 16).
+  field_variant: plain
+  # Truncation width (UV units) of the truncated and cosine field variants.
+  field_tau: 0.0625
+  # Body atlas: rounds of one-ring averaging of the body normals that give the ray (and decoding)
+  # directions; 0 uses the plain area-weighted normals.
+  normal_smoothing: 0
+  # Body atlas: farthest normal distance (m) a body ray looks for the garment at.
+  max_distance: 0.1
+  # Body atlas: the same for jumpsuits (looser over the seat).
+  max_distance_jumpsuit: 0.12
+  # Skirts and dresses encoded on the body atlas (the paper's SMPL-UV ablation): the same.
+  max_distance_skirt: 0.35
+  # Body atlas: rays start this far (m) behind the body surface, so garments that sink slightly into
+  # the body are still found.
+  back_offset: 0.01
+  # Body atlas: passes of the texel-side nearest-point fallback that closes gaps where rays miss a
+  # garment that is there (0 turns it off).
+  fill_missed: 8
+  # Cylinder layout: height (m) above the root joint of the disk centre for skirts (paper: 0.2).
+  cylinder_y0: 0.2
+  # Cylinder layout: the same for dresses (above the shoulders, so the bodice maps inside the disk).
+  dress_y0: 0.65
+  # Cylinder layout: height range (m) below the disk centre mapped to the disk radius.
+  drop_max: 1.3
+
 # Scan cleanup: units and up axis, mesh repair, point-cloud reconstruction.
 cleanup:
   # Units of the scan file; auto picks the unit that makes the person 0.5-2.5 m tall.
@@ -46,29 +77,47 @@ cleanup:
   # Point clouds with more points are evenly thinned to about this many before reconstruction.
   max_points: 300000
 
+# The body fit: point sampling, optimisation steps, energy weights, refusal of what is not a person.
 align:
-  # Scan points sampled (area-weighted) for the fit.
+  # Scan points sampled for the fit (vertices drawn with probability proportional to their area;
+  # uniformly from a point cloud).
   scan_points: 4000
-  # Body points sampled (area-weighted) for the fit.
+  # Body points sampled (area-weighted, on the body at the default shape) and skinned at every
+  # optimisation step.
   body_points: 2500
-  # Optimisation steps of the three coarse-to-fine stages (shoulders and hips; elbows, knees and
-  # head; wrists and ankles).
+  # Adam steps of the three coarse-to-fine stages (bones to shoulders, hips and spine; then elbows,
+  # knees, neck and head; then wrists and ankles). The first stage runs from up to four starts, the
+  # second from the best two, the third from the best one.
   steps: [80, 80, 100]
-  # Pull of scan points outside the body relative to points the body pokes through (clothes stand
-  # off the skin).
-  clothes_weight: 0.7
-  # Penalty on body points outside the scan surface (the body may not poke out of clothes).
+  # Rigid steps (rotation and translation) for each refined initial hypothesis (the best three of 8
+  # orientations x 5 arm poses, and the best of every other arm pose).
+  init_steps: 30
+  # Weight of body points poking out of the scan surface by more than 3 mm along its normal (squared
+  # metres, scaled by 1e4; 3 % of it in the first stage): the body may sit inside loose clothes but
+  # not poke out of them.
   outside_weight: 1.0
-  # Weight of the pose prior (squared axis-angle of the fitted bones).
+  # Weight of the robust (Geman-McClure) pull of body points towards the scan (weak: loose clothes
+  # allowed).
+  inside_weight: 0.3
+  # Weight of the robust (Geman-McClure) scan-to-body term.
+  scan_weight: 1.0
+  # Pull of scan points outside the body relative to points the body pokes through (which weigh 1):
+  # clothes and hair stand off the skin.
+  clothes_weight: 0.7
+  # Final Geman-McClure scale (m) of both robust terms, annealed from 8 cm over the first two
+  # stages.
+  robust_sigma: 0.03
+  # Weight of the pose prior (mean squared axis-angle of the optimised bones, root excluded).
   pose_prior: 0.002
-  # Weight of the shape prior (squared distance from the default shape).
+  # Weight of the shape prior (squared distance of the shape from the body's default shape).
   shape_prior: 0.002
-  # Also fit a global scale (written to fit.json as ``scale``); otherwise it is only checked.
+  # Also optimise a global scale (written to fit.json as ``scale``); otherwise the scale is 1 and
+  # only a closed-form best scale is reported (align's metric ``scale_check``).
   fit_scale: false
   # Refuse the scan as 'not a person' when the 30 % of its points nearest the fitted body stay
-  # farther than this from it.
+  # farther than this from it (skin and tight clothes must fit; a skirt or a coat may stand off).
   max_residual_mm: 20.0
-  # Seed of the point sampling.
+  # Seed of the random draws (scan and body points, their subsets, the skinning check's pose).
   seed: 0
 
 # The library's SegmentConfig (every segmentation knob) plus what only the stage uses.

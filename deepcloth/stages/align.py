@@ -5,7 +5,6 @@ The body model is the ``body:`` config section (Anny by default, SMPL / SMPL-X f
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,38 +23,8 @@ INPUTS = {"mesh": "cleanup.mesh", "frame": "cleanup.frame"}
 OUTPUTS = {"fit": "fit.json", "body": "body.ply", "residuals": "residuals.npy", "preview": "preview.png"}
 
 
-@dataclass(frozen=True)
-class Config:
-    scan_points: int = 4000
-    """Scan points sampled (area-weighted) for the fit."""
-    body_points: int = 2500
-    """Body points sampled (area-weighted) for the fit."""
-    steps: tuple[int, int, int] = (80, 80, 100)
-    """Optimisation steps of the three coarse-to-fine stages (shoulders and hips; elbows, knees
-    and head; wrists and ankles)."""
-    clothes_weight: float = 0.7
-    """Pull of scan points outside the body relative to points the body pokes through (clothes
-    stand off the skin)."""
-    outside_weight: float = 1.0
-    """Penalty on body points outside the scan surface (the body may not poke out of clothes)."""
-    pose_prior: float = 0.002
-    """Weight of the pose prior (squared axis-angle of the fitted bones)."""
-    shape_prior: float = 0.002
-    """Weight of the shape prior (squared distance from the default shape)."""
-    fit_scale: bool = False
-    """Also fit a global scale (written to fit.json as ``scale``); otherwise it is only checked."""
-    max_residual_mm: float = 20.0
-    """Refuse the scan as 'not a person' when the 30 % of its points nearest the fitted body stay
-    farther than this from it."""
-    seed: int = 0
-    """Seed of the point sampling."""
-
-
-def fit_config(cfg: Config) -> FitConfig:
-    return FitConfig(scan_points=cfg.scan_points, body_points=cfg.body_points, steps=tuple(cfg.steps),
-                     clothes_weight=cfg.clothes_weight, outside_weight=cfg.outside_weight,
-                     pose_prior=cfg.pose_prior, shape_prior=cfg.shape_prior, fit_scale=cfg.fit_scale,
-                     max_residual_mm=cfg.max_residual_mm, seed=cfg.seed)
+Config = FitConfig
+"""The library's :class:`~deepcloth.body.fit.FitConfig`: every knob of the fit, documented there."""
 
 
 def preview(scan_v, scan_f, body_v, body_f, res) -> np.ndarray:
@@ -73,9 +42,8 @@ def preview(scan_v, scan_f, body_v, body_f, res) -> np.ndarray:
 def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[str, float | str]:
     scan = io.read_scan(inputs["mesh"])
     body = ctx.body()
-    fc = fit_config(cfg)
-    with ctx.progress("fitting the body", sum(fc.steps)) as advance:
-        res = fit_body(body, scan.vertices, scan.faces if scan.n_faces else None, fc, progress=advance)
+    with ctx.progress("fitting the body", sum(cfg.steps)) as advance:
+        res = fit_body(body, scan.vertices, scan.faces if scan.n_faces else None, cfg, progress=advance)
     r = residuals(scan.vertices, res.vertices, body.faces)
     io.write_mesh(out / OUTPUTS["body"], res.vertices, body.faces)
     np.save(out / OUTPUTS["residuals"], r.astype(np.float32))

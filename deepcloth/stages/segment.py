@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deepcloth.body.fit import FitResult
 from deepcloth.errors import InputError, StorageError
 from deepcloth.segment.labels import SegmentConfig, garment_meshes, segment_scan
 from deepcloth.pipeline.stage import Context
@@ -51,16 +52,13 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
     if scan.n_faces == 0:
         raise InputError("segment needs a triangle mesh; cleanup produced a point cloud.")
     body = ctx.body()
-    try:
-        fit = json.loads(Path(inputs["fit"]).read_text())
-    except (OSError, ValueError) as err:
-        raise InputError(f"Cannot read the body fit {inputs['fit']}: {err}.") from err
+    fit = FitResult.from_json(Path(inputs["fit"]), body)
     fitted = io.read_scan(inputs["body"])
     if fitted.n_vertices != len(body.skin_weights):
         raise InputError(
             f"The fitted body has {fitted.n_vertices} vertices but the {body.name} model has "
             f"{len(body.skin_weights)}: align ran with another body model.")
-    shape = np.asarray(fit["shape"], np.float64)
+    shape = fit.shape
     with ctx.progress("segmenting garments", None):
         seg = segment_scan(scan.vertices, scan.faces, fitted.vertices, body, shape, scan.colors,
                            segment_config(cfg))

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from deepcloth.body import BodyConfig, load_body
+from deepcloth.body.fit import FitConfig, FitResult
 from deepcloth.errors import InputError
 from deepcloth.pipeline.stage import Context, check_stage_module
 from deepcloth.scan import io
@@ -34,6 +35,7 @@ def test_contract():
     check_stage_module(align)
     assert align.SECTIONS == ("body",)
     assert align.INPUTS == {"mesh": "cleanup.mesh", "frame": "cleanup.frame"}
+    assert align.Config is FitConfig  # the library's config, not a restatement
 
 
 def test_align_writes_outputs_that_reproduce_the_body(body, tmp_path):
@@ -56,6 +58,8 @@ def test_align_writes_outputs_that_reproduce_the_body(body, tmp_path):
     assert fit["scale"] == 1.0
     assert np.abs(again - fitted).max() < 1e-5
     assert np.linalg.norm(fitted - v, axis=1).mean() < 0.02
+    back = FitResult.from_json(out / "fit.json", body)
+    assert np.abs(back.vertices - fitted).max() < 1e-5
     res = np.load(out / "residuals.npy")
     assert res.shape == (len(v),) and np.isfinite(res).all()
 

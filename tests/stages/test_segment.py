@@ -24,7 +24,7 @@ def _run(tmp_path, v, f, body_v, shape, body):
     mesh = io.write_mesh(tmp_path / "mesh.ply", v, f)
     bply = io.write_mesh(tmp_path / "body.ply", body_v, body.faces)
     fit = tmp_path / "fit.json"
-    fit.write_text(json.dumps({"shape": list(map(float, shape))}))
+    fit.write_text(json.dumps({"pose": np.zeros((len(body.bone_names), 3)).tolist(), "shape": list(map(float, shape)), "translation": [0.0, 0.0, 0.0]}))
     out = tmp_path / "out"
     out.mkdir()
     m = segment.run({"mesh": mesh, "fit": fit, "body": bply}, segment.Config(), out,
