@@ -883,7 +883,7 @@ def fit_to_vertices(body, target: np.ndarray, steps: int = 200) -> FitResult:
         P = torch.zeros(J, 3, requires_grad=True)
         t = torch.tensor(target.mean(0) - np.asarray(body.forward(shape=shape).vertices).mean(0),
                          dtype=torch.float32, requires_grad=True)
-        for rnd in range(2):
+        for _ in range(2):
             skin = _Skinner(body, idx, shape)
             s = torch.tensor(shape, dtype=torch.float32, requires_grad=True)
             opt = torch.optim.Adam([{"params": [P], "lr": 0.01}, {"params": [t], "lr": 0.003},

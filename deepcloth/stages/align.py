@@ -12,8 +12,8 @@ import numpy as np
 from deepcloth.body.fit import FitConfig, fit_body, residuals
 from deepcloth.errors import StorageError
 from deepcloth.pipeline.stage import Context
-from deepcloth.scan import io
 from deepcloth.render.offscreen import MeshView, render_rows
+from deepcloth.scan import io
 from deepcloth.synth.virtual_scan import write_png
 
 NAME = "align"
