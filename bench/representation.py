@@ -44,6 +44,7 @@ def main() -> None:
     import trimesh
 
     from deepcloth.body import load_body
+    from deepcloth.garment.mesh_from_map import clear_mesh_cache
     from deepcloth.garment import maps_to_mesh, maps_to_arrays, shift_maps, tpose_maps
     from deepcloth.garment import makehuman as mh
     from deepcloth.garment import procedural_simple as ps
@@ -83,9 +84,7 @@ def main() -> None:
         for r in resolutions:
             def convert():
                 maps = tpose_maps(mesh, body, kind=kind, resolution=r, layout=layout, **fill)
-                from deepcloth.garment.mesh_from_map import _MESH_CACHE
-
-                _MESH_CACHE.clear()
+                clear_mesh_cache()
                 return maps, maps_to_mesh(maps, body)
 
             (maps, out), dt = _median_time(convert, repeats)

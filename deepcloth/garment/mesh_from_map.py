@@ -312,6 +312,11 @@ def build_map_mesh(mask: np.ndarray, layout, resolution: int, body_vertices: np.
 _MESH_CACHE: "OrderedDict[tuple, MapMesh]" = OrderedDict()
 
 
+def clear_mesh_cache() -> None:
+    """Forget the cached triangulations (benchmarks time a cold conversion)."""
+    _MESH_CACHE.clear()
+
+
 def map_mesh(maps: GarmentMaps, body, mask: np.ndarray | None = None, body_vertices: np.ndarray | None = None) -> MapMesh:
     """The (cached) triangulation of ``mask`` (default: the maps' own) for these maps' layout."""
     m = maps.mask if mask is None else np.asarray(mask, dtype=bool)

@@ -194,9 +194,10 @@ def face_normals(vertices: np.ndarray, faces, *, unit: bool = True) -> np.ndarra
     return fn
 
 
-def vertex_normals(vertices: np.ndarray, faces) -> np.ndarray:
+def vertex_normals(vertices: np.ndarray, faces, *, default: tuple[float, float, float] | None = None) -> np.ndarray:
     """Area-weighted unit vertex normals; (V, 3) or (T, V, 3) vertices (a batch is one sparse
-    product, no loop over frames)."""
+    product, no loop over frames). A vertex whose triangles have no area has no usable normal: it
+    gets ~0, or ``default`` when given (e.g. +Z for scans)."""
     v = np.asarray(vertices, dtype=np.float64)
     f = _faces(faces)
     fn = face_normals(v, f, unit=False)  # (..., F, 3)
@@ -207,7 +208,10 @@ def vertex_normals(vertices: np.ndarray, faces) -> np.ndarray:
     else:
         n = (incidence @ np.moveaxis(fn, 0, 1).reshape(n_f, -1)).reshape(n_v, v.shape[0], 3)
         n = np.moveaxis(n, 1, 0)
-    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    if default is not None:
+        n[np.einsum("...i,...i->...", n, n) < 0.25] = default
+    return n
 
 
 def face_areas(vertices: np.ndarray, faces) -> np.ndarray:

@@ -279,7 +279,7 @@ def repair_mesh(v: np.ndarray, f: np.ndarray, colors: np.ndarray | None, steps: 
     if _signed_volume(vv, ff) < 0:
         ff = ff[:, ::-1].copy()
         flipped = 1
-    normals = vertex_normals(vv, ff)
+    normals = geom.vertex_normals(vv, ff, default=(0.0, 0.0, 1.0))
     steps["normals"] = {"orientation_flipped": flipped, "seconds": round(time.perf_counter() - t, 4)}
     return vv, ff, normals, cc
 
@@ -288,14 +288,6 @@ def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
     c = v.mean(axis=0)
     a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
     return float(np.einsum("ij,ij->i", a, np.cross(b, d)).sum() / 6.0)
-
-
-def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (:func:`deepcloth.geometry.mesh.vertex_normals`); a vertex
-    whose triangles have no area (no usable normal) gets +Z."""
-    n = geom.vertex_normals(v, f)
-    n[np.einsum("ij,ij->i", n, n) < 0.25] = (0.0, 0.0, 1.0)
-    return n
 
 
 # ----------------------------------------------------------------------------------------------
