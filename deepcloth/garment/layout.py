@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from deepcloth.geometry import one_ring_average, one_ring_matrix, vertex_normals
 from deepcloth.errors import ConfigError, ModelError
+from deepcloth.garment.config import DEFAULT_REPRESENTATION
 
 RESOLUTIONS = (64, 128, 256)
 """Resolutions the representation is tested and benchmarked at (any R >= 16 works)."""
@@ -310,7 +311,7 @@ class BodyAtlasLayout:
             out[i] = x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
         return out.reshape(n.shape)
 
-    def rasterize(self, resolution: int = 128) -> Raster:
+    def rasterize(self, resolution: int = DEFAULT_REPRESENTATION.resolution) -> Raster:
         """Texel -> (body face, barycentrics), cached per body model and resolution."""
         r = int(resolution)
         try:
@@ -325,7 +326,7 @@ class BodyAtlasLayout:
         """Points (…, N, 3) and frames (…, N, 3, 3) of body locations, for (V, 3) or (T, V, 3)."""
         return surface_frames(vertices, self.faces, self.face_uvs, face_idx, bary, normals=self.normals(vertices))
 
-    def texel_surface(self, vertices: np.ndarray, resolution: int = 128):
+    def texel_surface(self, vertices: np.ndarray, resolution: int = DEFAULT_REPRESENTATION.resolution):
         """Per covered texel (row-major order of ``np.nonzero(raster.valid)``): points and frames."""
         ras = self.rasterize(resolution)
         sel = ras.valid
@@ -347,7 +348,7 @@ class CylinderLayout:
 
     name = "cylinder"
 
-    def __init__(self, y0: float = 0.2, drop_max: float = 1.3):
+    def __init__(self, y0: float = DEFAULT_REPRESENTATION.cylinder_y0, drop_max: float = DEFAULT_REPRESENTATION.drop_max):
         if not drop_max > 0:
             raise ConfigError(f"The cylinder layout needs drop_max > 0, got {drop_max}.")
         self.y0 = float(y0)
@@ -358,7 +359,7 @@ class CylinderLayout:
     def scale(self) -> float:
         return 0.5 / self.drop_max
 
-    def rasterize(self, resolution: int = 128) -> Raster:
+    def rasterize(self, resolution: int = DEFAULT_REPRESENTATION.resolution) -> Raster:
         """All texels of the unit disk are valid (one island, no seam, no gutter)."""
         r = int(resolution)
         if r < 16:
@@ -412,7 +413,8 @@ def texel_spacing(layout, vertices: np.ndarray, resolution: int) -> float:
     return float(np.median(np.linalg.norm(pa - pb, axis=-1)))
 
 
-def body_surface_maps(layout: BodyAtlasLayout, body_vertices: np.ndarray, resolution: int = 128) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def body_surface_maps(layout: BodyAtlasLayout, body_vertices: np.ndarray,
+                      resolution: int = DEFAULT_REPRESENTATION.resolution) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The body itself as UV maps (AnimNet's pose/shape input): position (…, R, R, 3) and unit
     normal (…, R, R, 3) per covered texel (0 elsewhere), and the (R, R) bool coverage, for body
     vertices (V, 3) or (T, V, 3)."""

@@ -26,6 +26,7 @@ import numpy as np
 
 from deepcloth.errors import ConfigError
 from deepcloth.garment.config import DEFAULT_REPRESENTATION, RepresentationConfig
+from deepcloth.garment.layout import body_surface_maps
 from deepcloth.garment.maps import GarmentMaps, make_layout
 from deepcloth.garment.types import GarmentType, Layout, garment_type
 
@@ -120,12 +121,7 @@ def body_arrays(body, body_vertices: np.ndarray, root: np.ndarray,
     bv = np.asarray(body_vertices, dtype=np.float64)
     if bv.ndim == 2:
         bv = bv[None]
-    r = config.resolution
     lo = make_layout(Layout.BODY_ATLAS.value, body, normal_smoothing=config.normal_smoothing)
-    ras = lo.rasterize(r)
-    sel = ras.valid.reshape(-1)
-    p, fr = lo.surface(bv, ras.face.reshape(-1)[sel], ras.bary.reshape(-1, 3)[sel])
-    out = np.zeros((len(bv), r * r, 6))
-    out[:, sel, :3] = p - np.asarray(root, dtype=np.float64).reshape(-1, 1, 3)
-    out[:, sel, 3:] = fr[..., 2]
-    return _chw(out.reshape(len(bv), r, r, 6))
+    pos, nrm, valid = body_surface_maps(lo, bv, config.resolution)
+    pos = np.where(valid[..., None], pos - np.asarray(root, dtype=np.float64).reshape(-1, 1, 1, 3), 0.0)
+    return _chw(np.concatenate([pos, nrm], axis=-1))
