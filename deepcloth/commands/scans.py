@@ -6,7 +6,10 @@ from typing import Optional
 
 import typer
 
+from deepcloth.commands.synth import dataclass_option, dataclass_values
 from deepcloth.errors import UsageError
+
+_SCAN = ("deepcloth.synth.virtual_scan", "ScanConfig")
 
 
 def scans(
@@ -18,9 +21,9 @@ def scans(
                    "tshirt_pants, longsleeve_shorts, tank_skirt, dress, loose_tshirt_shorts; or the "
                    "bundled MakeHuman outfits: mh_male_casualsuit01, mh_male_casualsuit02, "
                    "mh_male_casualsuit03, mh_female_casualsuit01, mh_female_sportsuit01."),
-    cameras: int = typer.Option(8, help="Virtual depth cameras per ring (3 rings)."),
-    noise_mm: float = typer.Option(1.5, help="Depth noise (standard deviation, mm)."),
-    poisson_depth: int = typer.Option(8, help="Octree depth of the Poisson reconstruction."),
+    cameras: Optional[int] = dataclass_option(*_SCAN, "cameras_per_ring", "--cameras", suffix="(3 rings)"),
+    noise_mm: Optional[float] = dataclass_option(*_SCAN, "noise_mm", suffix="(mm)"),
+    poisson_depth: Optional[int] = dataclass_option(*_SCAN, "poisson_depth"),
 ) -> None:
     """Dress random Anny bodies, scan them with virtual depth cameras (noise, occlusion holes),
     Poisson-reconstruct, and save scan.ply with its truth (truth.json, truth.npz, labels.npy,
@@ -30,12 +33,14 @@ def scans(
     from deepcloth.body import load_body
     from deepcloth.synth.virtual_scan import ScanConfig, make_scan_set
 
+    given = dataclass_values(ScanConfig, cameras_per_ring=cameras, noise_mm=noise_mm, poisson_depth=poisson_depth)
+    cameras, noise_mm, poisson_depth = given["cameras_per_ring"], given["noise_mm"], given["poisson_depth"]
     if count < 1:
         raise UsageError("--count must be at least 1.")
     if cameras < 1 or poisson_depth < 5 or noise_mm < 0:
         raise UsageError("Use at least 1 camera, a Poisson depth of at least 5 and a noise >= 0.")
     names = tuple(s.strip() for s in outfits.split(",")) if outfits else None
-    cfg = ScanConfig(cameras_per_ring=cameras, noise_mm=noise_mm, poisson_depth=poisson_depth)
+    cfg = ScanConfig(**given)
     body = load_body("anny")
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn()) as bar:

@@ -2,6 +2,7 @@
 pictures). Every command is resumable: finished items are skipped, a killed run continues."""
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Optional
 
@@ -10,6 +11,68 @@ import typer
 from deepcloth.errors import ConfigError, InputError, UsageError
 
 app = typer.Typer(no_args_is_help=True, help="Make training data: procedural garments simulated with newton.")
+
+
+def _default_text(value) -> str:
+    if isinstance(value, (tuple, list)):
+        return ",".join(str(v) for v in value)
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+@functools.lru_cache(maxsize=None)
+def dataclass_fields(module: str, cls: str) -> dict[str, tuple[object, str]]:
+    """{field: (default, docstring)} of the dataclass ``cls`` in the deepcloth module ``module``,
+    read from its source without importing it, so that the CLI starts without loading numpy, scipy
+    or torch. A default that is not a literal comes back as its source text (e.g. a constant's name);
+    docstrings are read as ``deepcloth.pipeline.config.field_docs`` reads them."""
+    import ast
+
+    import deepcloth
+
+    path = Path(deepcloth.__file__).parent.joinpath(*module.split(".")[1:]).with_suffix(".py")
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    node = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == cls)
+    out: dict[str, tuple[object, str]] = {}
+    for a, b in zip(node.body, node.body[1:] + [None]):
+        if not (isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name)):
+            continue
+        try:
+            default = ast.literal_eval(a.value) if a.value is not None else None
+        except ValueError:
+            default = ast.unparse(a.value)
+        doc = (" ".join(b.value.value.split()) if isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
+               and isinstance(b.value.value, str) else "")
+        out[a.target.id] = (default, doc)
+    return out
+
+
+def dataclass_option(module: str, cls: str, name: str, *flags: str, prefix: str = "", suffix: str = "",
+                     shown: str | None = None):
+    """A typer option for field ``name`` of dataclass ``cls`` (in ``module``) whose value is None
+    unless given (the command then takes the dataclass's default), its help the field's docstring
+    and the default as the dataclass writes it (``shown`` instead, for a default that is not a
+    literal): every default is written once, in the dataclass."""
+    default, doc = dataclass_fields(module, cls)[name]
+    text = " ".join(t for t in (prefix, doc.rstrip("."), suffix) if t)
+    try:  # typer renders help as rich markup: '[seed, i]' must not read as a tag
+        from rich.markup import escape
+
+        text = escape(text)
+    except ImportError:
+        pass
+    return typer.Option(None, *flags, help=f"{text} (default {shown or _default_text(default)}).")
+
+
+def dataclass_values(cls: type, **given) -> dict:
+    """The options given on the command line for fields of ``cls``, None replaced by the
+    dataclass's default."""
+    defaults = cls()
+    return {k: getattr(defaults, k) if v is None else v for k, v in given.items()}
+
+
+def _plan_option(name: str, *flags: str, prefix: str = "", suffix: str = "", shown: str | None = None):
+    return dataclass_option("deepcloth.synth.dataset", "Plan", name, *flags, prefix=prefix, suffix=suffix,
+                            shown=shown)
 
 
 def _progress():
@@ -67,15 +130,15 @@ def _plan(out: Path, **overrides):
 @app.command("init")
 def init(
     out: Path = typer.Argument(..., help="Dataset folder."),
-    garments: Optional[int] = typer.Option(None, help="Number of garments (default 20)."),
-    seed: Optional[int] = typer.Option(None, help="Master seed (default 0)."),
-    kinds: Optional[str] = typer.Option(None, help="Comma-separated garment kinds (default all)."),
-    sequences_per_garment: Optional[int] = typer.Option(None, help="Sequences per garment (default 1)."),
-    seconds: Optional[float] = typer.Option(None, help="Seconds of clip per sequence (default 2)."),
-    fps: Optional[float] = typer.Option(None, help="Frames per second (default 30)."),
-    vertices: Optional[int] = typer.Option(None, "--vertices", help="Target garment vertex count (default 2500)."),
-    drape_seconds: Optional[float] = typer.Option(None, help="T-pose drape time (default 1 s)."),
-    substeps: Optional[int] = typer.Option(None, help="Solver substeps per frame (default 20)."),
+    garments: Optional[int] = _plan_option("garments"),
+    seed: Optional[int] = _plan_option("seed"),
+    kinds: Optional[str] = _plan_option("kinds", suffix="(comma-separated)", shown="all"),
+    sequences_per_garment: Optional[int] = _plan_option("sequences_per_garment"),
+    seconds: Optional[float] = _plan_option("seconds"),
+    fps: Optional[float] = _plan_option("fps"),
+    vertices: Optional[int] = _plan_option("garment_vertices", "--vertices"),
+    drape_seconds: Optional[float] = _plan_option("drape_seconds", suffix="(s)"),
+    substeps: Optional[int] = _plan_option("substeps"),
 ) -> None:
     """Write the dataset plan (plan.json); everything after is a function of it."""
     plan = _plan(out, garments=garments, seed=seed, kinds=kinds, sequences_per_garment=sequences_per_garment,
@@ -87,11 +150,12 @@ def init(
 def garments(
     out: Path = typer.Argument(..., help="Dataset folder (created with its plan if new)."),
     only: Optional[str] = typer.Option(None, "--only", help="Garment indices to make: 3, 0-9 or 1,4,7 (default all)."),
-    garments: Optional[int] = typer.Option(None, help="Plan: number of garments (new folders only)."),
-    seed: Optional[int] = typer.Option(None, help="Plan: master seed (new folders only)."),
-    kinds: Optional[str] = typer.Option(None, help="Plan: comma-separated kinds (new folders only)."),
-    vertices: Optional[int] = typer.Option(None, "--vertices", help="Plan: target garment vertex count."),
-    drape_seconds: Optional[float] = typer.Option(None, help="Plan: T-pose drape time."),
+    garments: Optional[int] = _plan_option("garments", prefix="Plan:", suffix="(new folders only)"),
+    seed: Optional[int] = _plan_option("seed", prefix="Plan:", suffix="(new folders only)"),
+    kinds: Optional[str] = _plan_option("kinds", prefix="Plan:", suffix="(comma-separated; new folders only)",
+                                         shown="all"),
+    vertices: Optional[int] = _plan_option("garment_vertices", "--vertices", prefix="Plan:"),
+    drape_seconds: Optional[float] = _plan_option("drape_seconds", prefix="Plan:", suffix="(s)"),
 ) -> None:
     """Build and drape the plan's garments (skips finished ones)."""
     from deepcloth.synth.dataset import build_manifest, make_garment
