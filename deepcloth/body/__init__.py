@@ -28,6 +28,10 @@ MODELS = ("anny", "smpl", "smplx")
 
 GENDERS = ("neutral", "female", "male")
 
+RIG = "cmu_mb"
+"""The one rig: align fits it, motions are retargeted to it and training data are simulated on it
+(Anny's CMU-like skeleton; docs/body.md, "One rig")."""
+
 
 @dataclass(frozen=True)
 class BodyConfig:
@@ -38,8 +42,9 @@ class BodyConfig:
     gender: str = "neutral"
     """"neutral", "female" or "male": Anny's default gender phenotype (0.5, 1.0, 0.0); for SMPL the
     gender of the supplied file (informational, the file decides)."""
-    rig: str = "default"
-    """Anny skeleton: "default" (Anny's own rig) or "cmu_mb" (CMU-like bone names, for BVH motions)."""
+    rig: str = RIG
+    """Anny skeleton: "cmu_mb" (default: CMU-like bone names; align fits it and BVH / DeepMimic motions
+    and the training data use it) or "default" (Anny's own rig, which motions cannot drive)."""
     uv_path: str = ""
     """SMPL / SMPL-X only: UV atlas file (.npz with `vt`, `ft`, or an .obj with vt/f) for the body UV layout."""
     tpose: bool = True
@@ -91,6 +96,7 @@ def load_body(cfg: BodyConfig | str = "anny") -> BodyModel:
 __all__ = [
     "REGIONS",
     "MODELS",
+    "RIG",
     "ArticulatedBodyModel",
     "BodyConfig",
     "BodyModel",

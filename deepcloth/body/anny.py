@@ -40,7 +40,8 @@ from deepcloth.body.base import (
 from deepcloth.errors import ConfigError, ModelError
 
 RIGS = ("default", "cmu_mb")
-"""Rigs the adapter knows (T-pose recipe and semantic joints): Anny's default rig and the CMU-like one."""
+"""Rigs the adapter knows (T-pose recipe and semantic joints): Anny's default rig and the CMU-like one
+(``cmu_mb``, the one rig deepcloth fits, animates and trains on: ``deepcloth.body.RIG``)."""
 
 SEMANTIC_JOINTS: tuple[str, ...] = (
     "pelvis", "spine", "neck", "head",
@@ -113,7 +114,7 @@ class AnnyBody:
 
     name = "anny"
 
-    def __init__(self, rig: str = "default", tpose: bool = True, gender: float = 0.5):
+    def __init__(self, rig: str = "cmu_mb", tpose: bool = True, gender: float = 0.5):
         if rig not in RIGS:
             raise ConfigError(f"Unknown Anny rig {rig!r}; choose one of {', '.join(RIGS)}.")
         import torch

@@ -14,7 +14,7 @@ app = typer.Typer(no_args_is_help=True, help="Import (BVH, DeepMimic), retarget 
 def _body():
     from deepcloth.body import BodyConfig, load_body
 
-    return load_body(BodyConfig(rig="cmu_mb"))
+    return load_body(BodyConfig())  # the one rig (deepcloth.body.RIG)
 
 
 def _shape(body, spec: Optional[str]):

@@ -9,8 +9,9 @@ body:
   # "neutral", "female" or "male": Anny's default gender phenotype (0.5, 1.0, 0.0); for SMPL the
   # gender of the supplied file (informational, the file decides).
   gender: neutral
-  # Anny skeleton: "default" (Anny's own rig) or "cmu_mb" (CMU-like bone names, for BVH motions).
-  rig: default
+  # Anny skeleton: "cmu_mb" (default: CMU-like bone names; align fits it and BVH / DeepMimic motions
+  # and the training data use it) or "default" (Anny's own rig, which motions cannot drive).
+  rig: cmu_mb
   # SMPL / SMPL-X only: UV atlas file (.npz with `vt`, `ft`, or an .obj with vt/f) for the body UV
   # layout.
   uv_path: ''

@@ -321,7 +321,7 @@ def load_plan(root: str | Path) -> Plan:
 def _body():
     from deepcloth.body import BodyConfig, load_body
 
-    return load_body(BodyConfig(rig="cmu_mb"))
+    return load_body(BodyConfig())  # the one rig (deepcloth.body.RIG)
 
 
 def _sim_config(plan: Plan, **kw):

@@ -131,7 +131,7 @@ def format_stats(st: dict) -> str:
 def _body():
     from deepcloth.body import BodyConfig, load_body
 
-    return load_body(BodyConfig(rig="cmu_mb"))
+    return load_body(BodyConfig())  # the one rig (deepcloth.body.RIG)
 
 
 def garment_sheet(root: str | Path, picture: str | Path, which: str = "rest", cols: int = 6, limit: int = 36) -> Path:

@@ -10,9 +10,10 @@ from deepcloth.body import REGIONS, ArticulatedBodyModel, BodyConfig, BodyModel,
 from deepcloth.errors import ConfigError, InputError, MissingInputError, ModelError
 
 
-@pytest.fixture(scope="module")
-def anny_body():
-    return load_body("anny")
+@pytest.fixture(scope="module", params=["cmu_mb", "default"])
+def anny_body(request):
+    """The Anny adapter with the one rig (the default, docs/body.md) and with Anny's own rig."""
+    return load_body(BodyConfig(rig=request.param))
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +44,8 @@ def test_anny_is_a_body_model(anny_body):
     np.testing.assert_allclose(b.skin_weights.sum(1), 1.0, atol=1e-9)
     assert b.bone_parents[0] == -1 and np.all(b.bone_parents[1:] < np.arange(1, len(b.bone_parents)))
     assert b.base_mesh_vertex_indices.shape == (len(v),)
-    assert b.bone_names[b.bone_index("wrist.L")] == "wrist.L"
+    wrist = {"cmu_mb": "LeftHand", "default": "wrist.L"}[b.rig]
+    assert b.bone_names[b.bone_index(wrist)] == wrist
     with pytest.raises(ModelError):
         b.bone_index("no-such-bone")
 
@@ -221,6 +223,15 @@ def test_anny_shape_dict_and_errors(anny_body):
     assert female.default_shape()[female.shape_labels.index("gender")] == 1.0
     with pytest.raises(ModelError):
         b.forward(np.zeros((3, 3)))
+
+
+def test_one_rig_is_the_default():
+    """Align fits, motions drive and the training data use one skeleton (docs/body.md, "One rig")."""
+    from deepcloth.body import RIG
+
+    assert RIG == "cmu_mb" and BodyConfig().rig == RIG
+    assert load_body("anny") is load_body(BodyConfig(rig="cmu_mb"))
+    assert "Hips" in load_body("anny").bone_names
 
 
 def test_anny_cmu_rig():

@@ -213,3 +213,67 @@ def test_arm_clearance_lifts_arms_pressed_into_the_torso(body):
     # arms held up in the T-pose are already clear: nothing changes
     still = load_motion("procedural:arm_raise", body, None, fps=30, seconds=0.1, blend_seconds=0)
     assert np.allclose(arm_clearance(still, body, None).pose, still.pose)
+
+
+def test_a_fitted_body_plays_a_cmu_clip():
+    """One rig (docs/body.md): the body align fits (the default body config) is the body a CMU clip
+    is retargeted to. Fit it to a posed body of another shape, retarget a shipped CMU BVH onto the
+    fitted shape and check that the posed body follows the clip."""
+    from deepcloth.body import BodyConfig, load_body
+    from deepcloth.body.fit import fit_to_vertices
+
+    body = load_body(BodyConfig())  # the one rig: what align fits, what motions and data use
+    rng = np.random.default_rng(3)
+    shape = body.default_shape().copy()
+    for k, v in dict(height=0.7, weight=0.65, muscle=0.4, gender=0.2).items():
+        shape[body.shape_labels.index(k)] = v
+    sj = body.semantic_joints()
+    pose = np.zeros((len(body.bone_names), 3))
+    for side, sgn in (("l", 1.0), ("r", -1.0)):
+        pose[sj[f"{side}_shoulder"]] = [0.0, sgn * 1.1, 0.0]  # arms down
+        pose[sj[f"{side}_elbow"]] = [0.0, 0.0, sgn * 0.3]
+        pose[sj[f"{side}_knee"]] = [0.15, 0.0, 0.0]
+    pose[sj["spine"]] = rng.normal(0, 0.05, 3)
+    target = body.forward(pose, shape, np.array([0.1, -0.2, 0.05])).vertices
+    fit = fit_to_vertices(body, target)
+    assert fit.metrics["vertex_error_mm"] < 10.0
+    assert np.abs(fit.shape - body.default_shape()).max() > 0.1  # a shape of its own, not the default
+
+    clip = M.read_bvh(M.builtin_clips()["cmu_01_01"])  # ships with the package (30 fps excerpt)
+    m = M.retarget(clip, body, fit.shape)
+    assert m.bone_names == list(body.bone_names) and m.num_frames == clip.num_frames
+    out = body.forward(m.pose, fit.shape, m.translation)
+    assert np.all(np.isfinite(out.vertices)) and np.all(np.isfinite(out.joints))
+
+    # limbs point where the source's do: the tilt from the vertical of every mapped limb bone is
+    # independent of the heading retargeting turns the clip to
+    src_rot, src_pos = clip.world()
+    src_pos = src_pos @ clip.to_world.T
+    table = M.JOINT_MAPS[clip.scheme]
+    src = {n: clip.joint_names.index(n) for n in clip.joint_names}
+    bi = lambda n: M.bone_index(body, n)  # noqa: E731
+    for side in ("Left", "Right"):
+        for a, b in (("UpLeg", "Leg"), ("Leg", "Foot"), ("Arm", "ForeArm"), ("ForeArm", "Hand")):
+            t_dir = out.joints[:, bi(side + b)] - out.joints[:, bi(side + a)]
+            s_dir = src_pos[:, src[table[side + b]]] - src_pos[:, src[table[side + a]]]
+            tz = t_dir[:, 2] / np.linalg.norm(t_dir, axis=1)
+            sz = s_dir[:, 2] / np.linalg.norm(s_dir, axis=1)
+            assert np.abs(tz - sz).mean() < 0.05, (side + a, np.abs(tz - sz).mean())
+    # the root travels as the source's does (scaled by the leg ratio), the feet step and stay on the floor
+    s_path = np.linalg.norm(np.diff(src_pos[:, src["Hips"]][:, :2], axis=0), axis=1).sum()
+    t_path = np.linalg.norm(np.diff(m.translation[:, :2], axis=0), axis=1).sum()
+    assert t_path == pytest.approx(s_path * m.meta["scale"], rel=1e-6) and t_path > 1.0
+    feet = out.joints[:, [bi("LeftFoot"), bi("RightFoot")]]
+    assert np.ptp(feet[:, :, 0], axis=0).min() > 0.3 or np.ptp(feet[:, :, 1], axis=0).min() > 0.3
+    assert np.ptp(feet[:, :, 2], axis=0).min() > 0.05  # the feet lift
+    assert out.vertices[..., 2].min() > m.floor_z - 0.03  # nothing sinks far into the floor
+
+
+def test_retargeting_names_the_rig_it_needs():
+    from deepcloth.body import BodyConfig, load_body
+    from deepcloth.errors import ModelError
+
+    anny_rig = load_body(BodyConfig(rig="default"))  # Anny's own rig has no CMU bones
+    clip = M.read_bvh(M.builtin_clips()["cmu_01_01"])
+    with pytest.raises(ModelError, match=r"no bone 'Hips'.*'cmu_mb' rig, the default \(body.rig: cmu_mb\)"):
+        M.retarget(clip, anny_rig)

@@ -140,7 +140,7 @@ def bone_index(body, name: str) -> int:
         return list(body.bone_names).index(name)
     except ValueError:
         raise ModelError(
-            f"The body rig has no bone {name!r}: retargeting needs Anny's 'cmu_mb' rig (body.rig: cmu_mb)."
+            f"The body rig has no bone {name!r}: motions play on Anny's 'cmu_mb' rig, the default (body.rig: cmu_mb)."
         ) from None
 
 

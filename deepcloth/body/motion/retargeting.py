@@ -132,8 +132,8 @@ def finish_motion(body, shape, name, fps, deltas, root, meta, ground: str = "cli
 
 
 def retarget(clip: SourceClip, body, shape: np.ndarray | None = None) -> Motion:
-    """Retarget a source clip onto ``body`` (a BodyModel with the CMU-named rig, e.g.
-    ``load_body(BodyConfig(rig="cmu_mb"))``) for one shape."""
+    """Retarget a source clip onto ``body`` (a BodyModel with the CMU-named rig: the default body,
+    ``load_body(BodyConfig())``, Anny's ``cmu_mb`` rig) for one shape."""
     if clip.scheme not in JOINT_MAPS:
         raise InputError(f"The motion {clip.name!r} uses joint names deepcloth cannot map (CMU or DeepMimic names expected).")
     table = JOINT_MAPS[clip.scheme]
