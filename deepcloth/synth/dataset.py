@@ -352,7 +352,8 @@ def sequence_key(plan: Plan, i: int, j: int, garment_record: dict, frames: int |
 def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None = None) -> dict:
     """Build and drape garment i; writes garments/gNNNNN.npz (+ .json); skips it when done."""
     from deepcloth.synth.garments import Landmarks, build_garment, manifold_report
-    from deepcloth.synth.simulate import drape, frame_checks, _edges
+    from deepcloth.geometry import edge_lengths, edges
+    from deepcloth.synth.simulate import drape, frame_checks
 
     root = Path(root)
     spec = garment_spec(plan, i)
@@ -372,8 +373,8 @@ def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None 
     cfg = _sim_config(plan)
     res = drape(g.vertices, g.faces, bv, body.faces, cfg, pinned=g.pinned, frames=drape_frames)
     rest = res.vertices[-1].astype(np.float64)
-    e = _edges(g.faces)
-    rl = np.linalg.norm(g.vertices[e[:, 0]] - g.vertices[e[:, 1]], axis=1)
+    e = edges(g.faces)
+    rl = edge_lengths(g.vertices, e)
     chk = frame_checks(rest, g.faces, bv, body.faces, e, rl)
     record = dict(name=spec.name, index=i, kind=spec.kind, label=g.label, split=spec.split, style=spec.style,
                   body_shape=spec.body_shape, spec_hash=key, vertices=int(len(g.vertices)),

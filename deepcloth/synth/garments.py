@@ -34,6 +34,17 @@ import numpy as np
 from deepcloth.body.base import tpose_joints
 from deepcloth.errors import InputError, StageError
 from deepcloth.garment.types import SYNTH_KINDS
+from deepcloth.geometry import (
+    MeshScene,
+    boundary_loops,
+    components,
+    edges,
+    face_areas,
+    face_normals,
+    largest_component,
+    remove_unused,
+    scene_for,
+)
 
 STYLE_PARAMS: dict[str, tuple[str, ...]] = {
     "upper": ("sleeve", "neck_depth", "neck_width", "hem", "opening", "looseness"),
@@ -129,30 +140,6 @@ def _lerp(a, b, t):
 
 # ------------------------------------------------------------------------------------------------
 # Fields
-
-
-class BodyField:
-    """Signed distance to the T-posed body (negative inside) on demand, via open3d's ray casting."""
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
-        import open3d as o3d
-
-        self.vertices = np.asarray(vertices, dtype=np.float64)
-        self.faces = np.asarray(faces, dtype=np.int64)
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
-                                  o3d.core.Tensor(self.faces.astype(np.uint32)))
-        self._o3d = o3d
-
-    def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        p = self._o3d.core.Tensor(np.asarray(points, dtype=np.float32).reshape(-1, 3))
-        return self._scene.compute_signed_distance(p).numpy().astype(np.float64)
-
-    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closest body points and their triangle normals."""
-        p = self._o3d.core.Tensor(np.asarray(points, dtype=np.float32).reshape(-1, 3))
-        ans = self._scene.compute_closest_points(p)
-        return ans["points"].numpy().astype(np.float64), ans["primitive_normals"].numpy().astype(np.float64)
 
 
 def _region_upper(p, lm: Landmarks, st: dict, hem_z: float, phys: dict):
@@ -295,28 +282,7 @@ def clip_mesh(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray) -> tu
         out.append(np.array(tris, dtype=np.int64))
     all_v = np.concatenate([v, np.array(new_pts).reshape(-1, 3)]) if new_pts else v
     all_f = np.concatenate(out) if out else np.zeros((0, 3), np.int64)
-    used = np.unique(all_f)
-    remap = -np.ones(len(all_v), np.int64)
-    remap[used] = np.arange(len(used))
-    return all_v[used], remap[all_f]
-
-
-def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The connected component (by shared vertices) with the most faces."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    n = len(vertices)
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    adj = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    _, lab = connected_components(adj, directed=False)
-    face_lab = lab[faces[:, 0]]
-    best = np.bincount(face_lab).argmax()
-    f = faces[face_lab == best]
-    used = np.unique(f)
-    remap = -np.ones(n, np.int64)
-    remap[used] = np.arange(len(used))
-    return vertices[used], remap[f]
+    return remove_unused(all_v, all_f)
 
 
 def collapse_short_edges(vertices: np.ndarray, faces: np.ndarray, min_length: float,
@@ -330,8 +296,7 @@ def collapse_short_edges(vertices: np.ndarray, faces: np.ndarray, min_length: fl
     v = np.asarray(vertices, dtype=np.float64).copy()
     f = np.asarray(faces, dtype=np.int64).copy()
     for _ in range(passes):
-        e_all = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-        e, count = np.unique(e_all, axis=0, return_counts=True)
+        e, count = edges(f, counts=True)
         length = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
         short = np.flatnonzero(length < min_length)
         if not len(short):
@@ -357,18 +322,14 @@ def collapse_short_edges(vertices: np.ndarray, faces: np.ndarray, min_length: fl
             touched[list(nbrs[a] | nbrs[b] | {a, b})] = True  # one collapse per neighbourhood per pass
         f = target[f]
         f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
-    used = np.unique(f)
-    remap = -np.ones(len(v), np.int64)
-    remap[used] = np.arange(len(used))
-    return v[used], remap[f]
+    return remove_unused(v, f)
 
 
 def manifold_report(vertices: np.ndarray, faces: np.ndarray) -> dict:
     """Edge- and vertex-manifoldness of an open triangle mesh: counts of edges with more than two
     faces, vertices whose face fan is not one disc or half-disc, degenerate faces, boundary loops."""
     f = np.asarray(faces, dtype=np.int64)
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(e, axis=0, return_counts=True)
+    uniq, counts = edges(f, counts=True)
     bad_edges = int((counts > 2).sum())
     boundary = uniq[counts == 1]
     # vertex manifoldness: the faces around a vertex form one fan (connected via shared edges)
@@ -400,19 +361,14 @@ def manifold_report(vertices: np.ndarray, faces: np.ndarray) -> dict:
                 parent[find(a)] = find(lst[0])
         if len({find(int(x)) for x in fs}) > 1:
             bad_vertices += 1
-    area = np.linalg.norm(np.cross(vertices[f[:, 1]] - vertices[f[:, 0]], vertices[f[:, 2]] - vertices[f[:, 0]]), axis=1)
-    # boundary loops: components of the boundary edge graph
+    area2 = 2.0 * face_areas(vertices, f)
+    # boundary loops: components of the boundary edge graph (loops that touch at a vertex count once)
     loops = 0
     if len(boundary):
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-
-        nb = len(vertices)
-        adj = coo_matrix((np.ones(len(boundary)), (boundary[:, 0], boundary[:, 1])), shape=(nb, nb))
-        ncomp, lab = connected_components(adj, directed=False)
+        _, lab = components(len(vertices), edge_index=boundary)
         loops = len(np.unique(lab[np.unique(boundary)]))
     return dict(nonmanifold_edges=bad_edges, nonmanifold_vertices=bad_vertices,
-                degenerate_faces=int((area < 1e-12).sum()), boundary_loops=int(loops),
+                degenerate_faces=int((area2 < 1e-12).sum()), boundary_loops=int(loops),
                 manifold=bad_edges == 0 and bad_vertices == 0)
 
 
@@ -431,7 +387,7 @@ def remesh(vertices: np.ndarray, faces: np.ndarray, edge: float, iterations: int
     return m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
 
 
-def push_out(vertices: np.ndarray, body: BodyField, clearance: float) -> np.ndarray:
+def push_out(vertices: np.ndarray, body: MeshScene, clearance: float) -> np.ndarray:
     """Move vertices closer to the body than ``clearance`` (or inside it) out along the normal of
     the closest body triangle, to ``clearance``."""
     v = vertices.copy()
@@ -440,8 +396,8 @@ def push_out(vertices: np.ndarray, body: BodyField, clearance: float) -> np.ndar
         bad = sd < clearance
         if not bad.any():
             break
-        cp, n = body.closest(v[bad])
-        v[bad] = cp + n * clearance
+        near = body.closest(v[bad])
+        v[bad] = near.point + near.normal * clearance
     return v
 
 
@@ -464,7 +420,7 @@ def build_garment(kind: str, style: dict, body_vertices: np.ndarray, body_faces:
     st = {k: float(np.clip(style[k], 0.0, 1.0)) for k in STYLE_PARAMS[kind]}
     lm = landmarks
     bv = np.asarray(body_vertices, dtype=np.float64)
-    body = BodyField(bv, body_faces)
+    body = scene_for(bv, body_faces)
     phys: dict = {}
     loose = st.get("looseness", 0.3 if kind in ("skirt",) else 0.0)
     offset = 0.008 + 0.035 * loose
@@ -536,8 +492,7 @@ def build_garment(kind: str, style: dict, body_vertices: np.ndarray, body_faces:
     if len(faces) == 0:
         raise StageError(f"The {kind} garment region is empty.")
     verts, faces = largest_component(verts, faces)
-    area = float(np.linalg.norm(np.cross(verts[faces[:, 1]] - verts[faces[:, 0]],
-                                         verts[faces[:, 2]] - verts[faces[:, 0]]), axis=1).sum() / 2)
+    area = float(face_areas(verts, faces).sum())
     edge = float(np.sqrt(area / (max(target_vertices, 50) * 0.866)))
     verts, faces = remesh(verts, faces, edge)
     verts, faces = largest_component(verts, faces)
@@ -546,8 +501,8 @@ def build_garment(kind: str, style: dict, body_vertices: np.ndarray, body_faces:
         verts, faces = collapsed
     verts = push_out(verts, body, clearance)
     # outward orientation: normals away from the body
-    cp, _ = body.closest(verts)
-    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    cp = body.closest(verts).point
+    fn = face_normals(verts, faces, unit=False)
     away = (verts[faces].mean(axis=1) - cp[faces].mean(axis=1))
     if np.sum(np.einsum("ij,ij->i", fn, away)) < 0:
         faces = faces[:, ::-1].copy()
@@ -559,24 +514,6 @@ def build_garment(kind: str, style: dict, body_vertices: np.ndarray, body_faces:
     return Garment(kind=kind, style={k: float(style[k]) for k in STYLE_PARAMS[kind]}, vertices=verts,
                    faces=faces, pinned=pinned, physical={k: float(v) for k, v in phys.items()},
                    label=garment_label(kind, st))
-
-
-def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
-    """Vertex index arrays of each boundary loop (unordered)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    f = np.asarray(faces, dtype=np.int64)
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(e, axis=0, return_counts=True)
-    b = uniq[counts == 1]
-    if len(b) == 0:
-        return []
-    n = int(f.max()) + 1
-    adj = coo_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(n, n))
-    _, lab = connected_components(adj, directed=False)
-    verts = np.unique(b)
-    return [verts[lab[verts] == k] for k in np.unique(lab[verts])]
 
 
 def waistband(vertices: np.ndarray, faces: np.ndarray, band: float = 0.012) -> np.ndarray:

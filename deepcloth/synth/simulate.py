@@ -18,6 +18,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from deepcloth.geometry import boundary_vertices, edge_lengths, edges, scene_for
+
 
 os.environ.setdefault("WARP_QUIET", "1")
 
@@ -164,8 +166,8 @@ class ClothSim:
         self.wmesh = self.body_mesh.mesh  # the finalized wp.Mesh
         self.body_now = bv.astype(np.float32)
         self.pin_now = gv[self.pinned].astype(np.float32) if len(self.pinned) else None
-        self.rest_edges = _edges(np.asarray(garment_faces))
-        self.rest_lengths = np.linalg.norm(gv[self.rest_edges[:, 0]] - gv[self.rest_edges[:, 1]], axis=1)
+        self.rest_edges = edges(garment_faces)
+        self.rest_lengths = edge_lengths(gv, self.rest_edges)
         w = np.ones(len(gv), dtype=np.float32)  # inverse masses of the strain limit (pins do not move)
         w[self.pinned] = 0.0
         self.strain = StrainLimit(self.rest_edges, self.rest_lengths, w, cfg.strain_limit) if cfg.strain_limit > 0 else None
@@ -309,12 +311,6 @@ class StrainLimit:
         return (x - x0).astype(np.float32) if moved else None
 
 
-def _edges(faces: np.ndarray) -> np.ndarray:
-    f = np.asarray(faces, dtype=np.int64)
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    return np.unique(e, axis=0)
-
-
 # ------------------------------------------------------------------------------------------------
 # Quality checks
 
@@ -380,17 +376,10 @@ def covered_vertices(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.nd
                      boundary: np.ndarray | None = None) -> np.ndarray:
     """(V,) bool: body vertices the garment covers in its rest pose — on the inner side of a garment
     triangle within ``reach`` that is not on the garment's border. Only these can poke through."""
-    import open3d as o3d
-
-    g = np.asarray(garment_v, np.float32)
-    sc = o3d.t.geometry.RaycastingScene()
-    sc.add_triangles(o3d.core.Tensor(g), o3d.core.Tensor(np.asarray(garment_f, np.uint32)))
-    ans = sc.compute_closest_points(o3d.core.Tensor(np.asarray(body_v, np.float32)))
-    d = np.asarray(body_v, np.float32) - ans["points"].numpy()
-    side = np.einsum("ij,ij->i", d, ans["primitive_normals"].numpy())
-    out = (np.linalg.norm(d, axis=1) < reach) & (side < 0)
+    near = scene_for(garment_v, garment_f).closest(np.asarray(body_v, np.float32))
+    out = (near.distance < reach) & (near.side < 0)
     if boundary is not None and len(boundary):
-        out &= ~np.isin(np.asarray(garment_f)[ans["primitive_ids"].numpy()], boundary).any(axis=1)
+        out &= ~np.isin(np.asarray(garment_f)[near.face], boundary).any(axis=1)
     return out
 
 
@@ -405,15 +394,11 @@ def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarra
     vertices the garment covers at rest are tested for poking through (a hand beside a skirt is not).
     ``exempt`` (V,) bool marks further body vertices treated like folds (the hands: fingers are
     thinner than the cloth's edges and slip between its vertices)."""
-    import open3d as o3d
     from scipy.spatial import cKDTree
 
     g = np.asarray(garment_v, dtype=np.float64)
-    stretch = np.linalg.norm(g[rest_edges[:, 0]] - g[rest_edges[:, 1]], axis=1) / np.maximum(rest_lengths, 1e-9)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(body_v, np.float32)), o3d.core.Tensor(np.asarray(body_f, np.uint32)))
-    sd = scene.compute_signed_distance(o3d.core.Tensor(g.astype(np.float32))).numpy()
-    inside = -sd
+    stretch = edge_lengths(g, rest_edges) / np.maximum(rest_lengths, 1e-9)
+    inside = -scene_for(body_v, body_f).signed_distance(g)
     bv = np.asarray(body_v, np.float64)
     pinched_g = np.zeros(len(g), dtype=bool)
     exempt_b = np.zeros(len(bv), dtype=bool) if exempt is None else np.asarray(exempt, dtype=bool)
@@ -437,16 +422,9 @@ def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarra
             pinched_g[cand] = [bool(fold[np.asarray(n, np.int64)].any()) for n in near_b]
     depth = np.where(pinched_g, 0.0, inside)
     # body points poking through the garment: body vertices near the garment but on its outer side
-    gscene = o3d.t.geometry.RaycastingScene()
-    gscene.add_triangles(o3d.core.Tensor(g.astype(np.float32)), o3d.core.Tensor(np.asarray(garment_f, np.uint32)))
-    bv = bv.astype(np.float32)
-    ans = gscene.compute_closest_points(o3d.core.Tensor(bv))
-    cp = ans["points"].numpy()
-    nrm = ans["primitive_normals"].numpy()
-    tri = ans["primitive_ids"].numpy()
-    d = bv - cp
-    dist = np.linalg.norm(d, axis=1)
-    side = np.einsum("ij,ij->i", d, nrm)
+    bv = bv.astype(np.float32)  # (the fold tests below see the body in float32, as they always did)
+    hit = scene_for(g, garment_f).closest(bv)
+    dist, side, tri = hit.distance, hit.side, hit.face
     near = dist < 0.03
     if boundary is not None and len(boundary):
         on_edge = np.isin(np.asarray(garment_f)[tri], boundary).any(axis=1)
@@ -534,10 +512,7 @@ def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.n
     lo = body_frames.reshape(-1, 3).min(0)
     hi = body_frames.reshape(-1, 3).max(0)
     sim = ClothSim(garment_v, garment_f, body_frames[0], body_f, cfg, pinned=pinned, bounds=(lo, hi))
-    from deepcloth.synth.garments import boundary_loops
-
-    loops = boundary_loops(garment_f)
-    boundary = np.concatenate(loops) if loops else np.zeros(0, np.int64)
+    boundary = np.flatnonzero(boundary_vertices(garment_f, len(garment_v)))  # every vertex of an opening
     pin_rest = np.asarray(garment_v, dtype=np.float64)[pinned] if len(pinned) else None
     inv0 = np.linalg.inv(pin_frames[0]) if pin_frames is not None else None
     covered = covered_vertices(garment_v, garment_f, body_frames[0], boundary=boundary)

@@ -7,6 +7,7 @@ import pytest
 
 from deepcloth.errors import InputError, StorageError
 from deepcloth.garment.types import SYNTH_KINDS
+from deepcloth.geometry import MeshScene, edges
 from deepcloth.synth import dataset as D
 from deepcloth.synth import garments as G
 
@@ -36,7 +37,7 @@ def test_each_kind_is_manifold_and_outside_the_body(body, kind):
     expected_loops = {"upper": 4, "pants": 3, "skirt": 2, "dress": 4, "jumpsuit": 5}[kind]
     assert rep["boundary_loops"] == expected_loops
     assert 300 < len(g.vertices) < 900
-    sd = G.BodyField(v, b.faces).signed_distance(g.vertices)
+    sd = MeshScene(v, b.faces).signed_distance(g.vertices)
     assert sd.min() > 0.002  # starts outside the body, with clearance
     assert g.style == MID[kind] and g.label
     if kind in ("pants", "skirt"):
@@ -45,7 +46,7 @@ def test_each_kind_is_manifold_and_outside_the_body(body, kind):
     # outward orientation: face normals point away from the body
     c = g.vertices[g.faces].mean(axis=1)
     fn = np.cross(g.vertices[g.faces[:, 1]] - g.vertices[g.faces[:, 0]], g.vertices[g.faces[:, 2]] - g.vertices[g.faces[:, 0]])
-    cp, _ = G.BodyField(v, b.faces).closest(c)
+    cp = MeshScene(v, b.faces).closest(c).point
     assert np.mean(np.einsum("ij,ij->i", fn, c - cp) > 0) > 0.9
 
 
@@ -174,9 +175,7 @@ def test_collapse_short_edges_keeps_a_manifold_and_its_border():
                  + [[y * n + x, (y + 1) * n + x + 1, (y + 1) * n + x] for y in range(n - 1) for x in range(n - 1)])
     v[1] = [0.0005, 0.0, 0.0]
     v2, f2 = G.collapse_short_edges(v, f, 0.003)
-    from deepcloth.synth.simulate import _edges
-
-    e = _edges(f2)
+    e = edges(f2)
     assert np.linalg.norm(v2[e[:, 0]] - v2[e[:, 1]], axis=1).min() > 0.003
     assert len(v2) == len(v) - 1 and G.manifold_report(v2, f2)["manifold"]
     assert G.manifold_report(v2, f2)["boundary_loops"] == 1
@@ -185,3 +184,20 @@ def test_collapse_short_edges_keeps_a_manifold_and_its_border():
     # nothing short: unchanged
     v3, f3 = G.collapse_short_edges(v2, f2, 0.003)
     assert len(v3) == len(v2) and len(f3) == len(f2)
+
+
+def test_cli_options_read_the_dataclass_defaults_and_docs():
+    import dataclasses
+
+    from deepcloth.commands.synth import dataclass_fields
+    from deepcloth.synth.virtual_scan import ScanConfig
+
+    for module, cls in (("deepcloth.synth.dataset", D.Plan), ("deepcloth.synth.virtual_scan", ScanConfig)):
+        read = dataclass_fields(module, cls.__name__)
+        assert set(read) == {f.name for f in dataclasses.fields(cls)}
+        for f in dataclasses.fields(cls):
+            default, doc = read[f.name]
+            assert doc, f.name
+            if isinstance(default, str) and not isinstance(f.default, str):
+                continue  # a constant's name (Plan.kinds = SYNTH_KINDS)
+            assert default == f.default, f.name

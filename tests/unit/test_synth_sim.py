@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from deepcloth.errors import ConfigError
+from deepcloth.geometry import MeshScene, edges
 from deepcloth.synth import dataset as D
 from deepcloth.synth import garments as G
 from deepcloth.synth import simulate as S
@@ -51,7 +52,7 @@ def test_checks_detect_penetration_and_stretch(body):
     front = v[np.argmin(v[:, 1] + 10 * np.abs(v[:, 2] - 0.1) + 10 * np.abs(v[:, 0]))]
     grid = np.array([[x, 0.0, z] for z in (-0.02, 0.0, 0.02) for x in (-0.02, 0.0, 0.02)]) + front + [0, -0.01, 0]
     faces = np.array([[0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [3, 4, 7], [3, 7, 6], [4, 5, 8], [4, 8, 7]])
-    e = S._edges(faces)
+    e = edges(faces)
     rl = np.linalg.norm(grid[e[:, 0]] - grid[e[:, 1]], axis=1)
     ok = S.frame_checks(grid, faces, v, b.faces, e, rl)
     assert ok["depth_max"] == 0 and ok["stretch_p99"] == pytest.approx(1.0)
@@ -157,7 +158,7 @@ def test_strain_limit_shortens_overstretched_edges_only():
     xs = np.linspace(0.0, 0.1, 11)
     rest = np.array([[x, 0.0, z] for z in (0.0, 0.01) for x in xs])
     faces = np.array([[i, i + 1, i + 12] for i in range(10)] + [[i, i + 12, i + 11] for i in range(10)])
-    e = S._edges(faces)
+    e = edges(faces)
     rl = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
     q = rest + (rest[:, :1] > 0.055) * [0.004, 0.0, 0.0]
     w = np.ones(len(rest), np.float32)
@@ -180,7 +181,7 @@ def test_push_out_moves_cloth_out_of_the_body(body):
     front = v[np.argmin(v[:, 1] + 10 * np.abs(v[:, 2] - 0.1) + 10 * np.abs(v[:, 0]))]
     grid = np.array([[x, 0.0, z] for z in (-0.02, 0.0, 0.02) for x in (-0.02, 0.0, 0.02)]) + front + [0, 0.006, 0]
     faces = np.array([[0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [3, 4, 7], [3, 7, 6], [4, 5, 8], [4, 8, 7]])
-    field = G.BodyField(v, b.faces)
+    field = MeshScene(v, b.faces)
     assert field.signed_distance(grid).min() < -0.003
     out = {}
     for push in (0.0, 0.002):
