@@ -68,7 +68,9 @@ def show(
     import numpy as np
 
     from deepcloth.body.motion import load_motion
-    from deepcloth.synth.preview import BODY_COLOR, contact_sheet, render_frames, write_video
+    from deepcloth.render.palette import BODY_COLOR
+    from deepcloth.render.sheets import contact_sheet, render_frames
+    from deepcloth.render.video import write_video
 
     body = _body()
     s = _shape(body, shape)

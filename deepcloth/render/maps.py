@@ -94,7 +94,8 @@ def save_map_png(maps, path: str | Path, valid: np.ndarray | None = None, shift:
 
 def save_garment_over_body_png(garment_mesh, body_mesh, path: str | Path, views=("front", "side", "back"), size: int = 400) -> Path:
     """Render a garment (blue) over the body (skin) from ``views`` into one PNG."""
-    from deepcloth.render.offscreen import PALETTE, render_views
+    from deepcloth.render.offscreen import render_views
+    from deepcloth.render.palette import PALETTE
 
     p = Path(path)
     try:

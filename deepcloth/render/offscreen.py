@@ -5,6 +5,10 @@ llvmpipe and took 10 s per 320×240 frame on the 2-core build machine under load
 picture of a 30k-triangle body at 480×480 takes tens of milliseconds, needs no display, EGL or
 Vulkan, and gives the same image everywhere. Shading: Lambert with a key light and ambient term,
 per-face normals, one colour per mesh (or per vertex), points drawn as small discs.
+
+This is deepcloth's one renderer: stage pictures (``deepcloth show``), map pictures
+(``deepcloth.render.maps``) and the pictures and videos of the training data
+(``deepcloth.render.sheets``) all draw through :func:`render_array`.
 """
 from __future__ import annotations
 
@@ -14,21 +18,13 @@ from typing import Sequence
 import numpy as np
 
 from deepcloth.errors import StageError
-
-PALETTE = np.array([
-    [0.80, 0.68, 0.58],  # skin / body
-    [0.20, 0.45, 0.80],  # garment 1
-    [0.85, 0.35, 0.25],  # garment 2
-    [0.30, 0.65, 0.35],  # garment 3
-    [0.55, 0.40, 0.70],
-    [0.90, 0.70, 0.20],
-    [0.40, 0.40, 0.40],
-    [0.15, 0.70, 0.75],
-])
+from deepcloth.render.palette import PALETTE
 
 VIEWS = {"front": np.array([0.0, -1.0, 0.0]), "side": np.array([1.0, 0.0, 0.0]),
          "back": np.array([0.0, 1.0, 0.0]), "left": np.array([-1.0, 0.0, 0.0]),
-         "three_quarter": np.array([0.7, -0.7, 0.0]), "top": np.array([0.0, -0.01, 1.0])}
+         "three_quarter": np.array([0.7, -0.7, 0.0]), "top": np.array([0.0, -0.01, 1.0]),
+         "front34": np.array([-np.sin(np.pi / 5), -np.cos(np.pi / 5), 0.0])}
+"""View directions (from the scene to the eye) by name; Z is up and a body faces -Y."""
 
 
 def _face_colors(mesh, color) -> np.ndarray:
@@ -59,8 +55,36 @@ def render_views(meshes: Sequence[tuple[object, object]], path: Path,
     return path
 
 
-def render_array(meshes, direction, size=480, points=(), background=1.0) -> np.ndarray:
-    """One view as an (size, size, 3) uint8 image; ``direction`` points from the scene to the eye."""
+def view_basis(direction) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(d, right, up) unit vectors of an orthographic view: ``d`` from the scene to the eye, image
+    x along ``right``, image y (upwards) along ``up`` (Z, or Y when looking along Z)."""
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    up = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    right = np.cross(up, d)
+    right /= np.linalg.norm(right)
+    up = np.cross(d, right)
+    return d, right, up
+
+
+def view_frame(vertices, direction, margin: float = 1.06) -> tuple[np.ndarray, float]:
+    """The tightest square window (centre (3,), half width) around ``vertices`` (a (N, 3) array or a
+    list of them, e.g. every frame of a sequence) seen from ``direction``, widened by ``margin``:
+    pass it as ``render_array(frame=...)`` to frame several pictures alike (a video)."""
+    v = np.concatenate([np.asarray(x, dtype=np.float64).reshape(-1, 3) for x in
+                        (vertices if isinstance(vertices, (list, tuple)) else [vertices])])
+    d, right, up = view_basis(direction)
+    u, w, z = v @ right, v @ up, v @ d
+    cu, cw, cz = (u.min() + u.max()) / 2, (w.min() + w.max()) / 2, (z.min() + z.max()) / 2
+    half = max(np.ptp(u), np.ptp(w)) / 2 * margin + 1e-6
+    return right * cu + up * cw + d * cz, float(half)
+
+
+def render_array(meshes, direction, size=480, points=(), background=1.0,
+                 frame: tuple[np.ndarray, float] | None = None) -> np.ndarray:
+    """One view as an (size, size, 3) uint8 image; ``direction`` points from the scene to the eye.
+    ``frame`` (centre, half width) fixes the window (``view_frame``); by default it is the sphere
+    around the scene's bounding box."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
@@ -83,18 +107,18 @@ def render_array(meshes, direction, size=480, points=(), background=1.0) -> np.n
         raise StageError("nothing to render.")
     allv = np.concatenate(allv)
     lo, hi = allv.min(0), allv.max(0)
-    centre = (lo + hi) / 2
-    d = np.asarray(direction, dtype=np.float64)
-    d /= np.linalg.norm(d)
-    up = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    right = np.cross(up, d)
-    right /= np.linalg.norm(right)
-    up = np.cross(d, right)
-    radius = float(np.linalg.norm(hi - lo)) / 2 * 1.05 + 1e-6
+    d, right, up = view_basis(direction)
+    if frame is None:
+        centre = (lo + hi) / 2
+        radius = float(np.linalg.norm(hi - lo)) / 2 * 1.05 + 1e-6
+        eye = radius * 4
+    else:
+        centre, radius = np.asarray(frame[0], dtype=np.float64), float(frame[1])
+        eye = radius * 4 + float(np.abs((np.array([lo, hi]) - centre) @ d).max())  # in front of everything
     # orthographic camera: parallel rays along -d
     s = (np.arange(size) + 0.5) / size * 2 - 1
     gx, gy = np.meshgrid(s * radius, -s * radius)
-    origins = centre + d * radius * 4 + gx[..., None] * right + gy[..., None] * up
+    origins = centre + d * eye + gx[..., None] * right + gy[..., None] * up
     rays = np.concatenate([origins, np.broadcast_to(-d, origins.shape)], axis=-1).astype(np.float32)
     img = np.full((size, size, 3), background, dtype=np.float64)
     depth = np.full((size, size), np.inf)
@@ -117,7 +141,7 @@ def render_array(meshes, direction, size=480, points=(), background=1.0) -> np.n
         p = np.asarray(pts, dtype=np.float64) - centre
         u = ((p @ right) / radius + 1) / 2 * size
         w = ((-(p @ up)) / radius + 1) / 2 * size
-        z = radius * 4 - p @ d
+        z = eye - p @ d
         iu, iw = u.astype(int), w.astype(int)
         ok = (iu >= 0) & (iu < size) & (iw >= 0) & (iw < size)
         iu, iw, z = iu[ok], iw[ok], z[ok]

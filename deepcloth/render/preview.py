@@ -6,7 +6,8 @@ from pathlib import Path
 from types import ModuleType
 
 from deepcloth.errors import InputError
-from deepcloth.render.offscreen import PALETTE, render_views
+from deepcloth.render.offscreen import render_views
+from deepcloth.render.palette import PALETTE
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb", ".off", ".stl")
 

@@ -13,8 +13,8 @@ from deepcloth.body.fit import FitConfig, fit_body, residuals
 from deepcloth.errors import StorageError
 from deepcloth.pipeline.stage import Context
 from deepcloth.render.offscreen import MeshView, render_rows
+from deepcloth.render.video import write_png
 from deepcloth.scan import io
-from deepcloth.synth.virtual_scan import write_png
 
 NAME = "align"
 VERSION = 1

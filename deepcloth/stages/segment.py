@@ -20,7 +20,8 @@ from deepcloth.pipeline.stage import Context
 from deepcloth.scan import io
 from deepcloth.render.offscreen import MeshView, render_rows
 from deepcloth.garment.types import SCAN_LABELS
-from deepcloth.synth.virtual_scan import LABEL_COLOURS, write_png
+from deepcloth.render.palette import LABEL_COLOURS
+from deepcloth.render.video import write_png
 
 NAME = "segment"
 VERSION = 1

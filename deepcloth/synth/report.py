@@ -136,7 +136,8 @@ def _body():
 
 def garment_sheet(root: str | Path, picture: str | Path, which: str = "rest", cols: int = 6, limit: int = 36) -> Path:
     """Contact sheet of the accepted garments on their T-posed bodies."""
-    from deepcloth.synth.preview import BODY_COLOR, GARMENT_COLORS, contact_sheet
+    from deepcloth.render.palette import BODY_COLOR, GARMENT_COLORS
+    from deepcloth.render.sheets import contact_sheet
 
     root = Path(root)
     body = _body()
@@ -162,7 +163,9 @@ def garment_sheet(root: str | Path, picture: str | Path, which: str = "rest", co
 
 def sequence_video(root: str | Path, name: str, out: str | Path, size: int = 480, view: str = "front34") -> Path:
     """MP4 (or a PNG contact sheet of 8 frames) of a simulated sequence with its body."""
-    from deepcloth.synth.preview import BODY_COLOR, GARMENT_COLORS, contact_sheet, render_frames, write_video
+    from deepcloth.render.palette import BODY_COLOR, GARMENT_COLORS
+    from deepcloth.render.sheets import contact_sheet, render_frames
+    from deepcloth.render.video import write_video
 
     root = Path(root)
     path = root / "sequences" / f"{name}.npz"
@@ -209,7 +212,8 @@ GALLERY: tuple[tuple[str, dict], ...] = (
 def style_gallery(picture: str | Path, target_vertices: int = 2500, shape: dict | None = None) -> Path:
     """Contact sheet of garments as built (before the drape) at the style extremes of ``GALLERY``."""
     from deepcloth.synth.garments import Landmarks, build_garment
-    from deepcloth.synth.preview import BODY_COLOR, GARMENT_COLORS, contact_sheet
+    from deepcloth.render.palette import BODY_COLOR, GARMENT_COLORS
+    from deepcloth.render.sheets import contact_sheet
 
     body = _body()
     s = body.shape_from_dict(shape or {})

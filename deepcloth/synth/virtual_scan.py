@@ -34,10 +34,11 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from deepcloth.body.base import REGIONS, vertex_normals
+from deepcloth.body.base import REGIONS
 from deepcloth.errors import InputError, StorageError
 from deepcloth.garment import makehuman as _mh
 from deepcloth.garment.types import SCAN_LABELS
+from deepcloth.geometry import face_normals, remove_unused, scene_for, vertex_normals
 
 
 _R = {name: i for i, name in enumerate(REGIONS)}
@@ -194,13 +195,9 @@ def _selections(rest: np.ndarray, regions: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def _offset_part(name, label, mask, posed, normals, faces, offset) -> Part:
-    fmask = mask[faces].all(axis=1)
-    sub = faces[fmask]
-    used = np.unique(sub)
-    remap = -np.ones(len(posed), dtype=np.int64)
-    remap[used] = np.arange(len(used))
-    verts = posed[used] + normals[used] * offset[used, None]
-    return Part(name, label, verts, remap[sub])
+    sub = faces[mask[faces].all(axis=1)]
+    verts, sub = remove_unused(posed + normals * offset[:, None], sub)
+    return Part(name, label, verts, sub)
 
 
 def _hull_grid(posed: np.ndarray, regions: np.ndarray, top_z: float, bottom_z: float,
@@ -410,12 +407,9 @@ def makehuman_parts(body, outfit: str, posed: np.ndarray) -> list[Part]:
                             SCAN_LABELS.index("upper"), SCAN_LABELS.index("lower"))
         present = np.unique(face_lab)
         for k in present:
-            sub = g.faces[face_lab == k]
-            used = np.unique(sub)
-            remap = -np.ones(len(verts), np.int64)
-            remap[used] = np.arange(len(used))
+            pv, pf = remove_unused(verts, g.faces[face_lab == k])
             name = f"mh_{piece}" if len(present) == 1 else f"mh_{piece}_{SCAN_LABELS[k]}"
-            parts.append(Part(name, int(k), verts[used], remap[sub]))
+            parts.append(Part(name, int(k), pv, pf))
     return parts
 
 
@@ -459,33 +453,27 @@ def scan_parts(parts: list[Part], cfg: ScanConfig, rng: np.random.Generator):
     from the points themselves, as a real pipeline must), and ``labels`` (N,) of the part hit."""
     import open3d as o3d
 
-    scene = o3d.t.geometry.RaycastingScene()
-    gid_label = {}
-    for p in parts:
-        m = o3d.t.geometry.TriangleMesh()
-        m.vertex.positions = o3d.core.Tensor(p.vertices.astype(np.float32))
-        m.triangle.indices = o3d.core.Tensor(p.faces.astype(np.int32))
-        gid_label[scene.add_triangles(m)] = p.label
+    # the whole scene as one mesh, each triangle knowing its part's label
     allv = np.concatenate([p.vertices for p in parts])
+    start = np.cumsum([0] + [len(p.vertices) for p in parts])
+    allf = np.concatenate([np.asarray(p.faces, np.int64) + s for p, s in zip(parts, start)])
+    face_label = np.concatenate([np.full(len(p.faces), p.label, np.int64) for p in parts])
+    scene = scene_for(allv, allf)
+    # triangle normals as embree sees them (float32 vertices)
+    normal = face_normals(allv.astype(np.float32), allf)
     center = 0.5 * (allv.min(0) + allv.max(0))
     height = float(allv[:, 2].max() - allv[:, 2].min())
     pts, lab, eyes = [], [], []
-    lut = np.full(max(gid_label) + 2, -1, dtype=np.int64)
-    for g, l in gid_label.items():
-        lut[g] = l
     for eye, target in _cameras(center, height, cfg, rng):
         rays = _rays(eye, target, cfg)
-        ans = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
-        t = ans["t_hit"].numpy().astype(np.float64)
-        n = ans["primitive_normals"].numpy().astype(np.float64)
-        gid = ans["geometry_ids"].numpy().astype(np.int64)
+        t, tri, _ = scene.cast_first(rays[:, :3], rays[:, 3:])
         ok = np.isfinite(t)
-        cosang = np.abs(np.einsum("ij,ij->i", n, rays[:, 3:]))
+        cosang = np.abs(np.einsum("ij,ij->i", normal[np.maximum(tri, 0)], rays[:, 3:]))
         ok &= cosang > cfg.grazing_cos
         ok &= rng.random(len(t)) > cfg.dropout
         tt = t[ok] + rng.normal(0, cfg.noise_mm / 1000.0, ok.sum())
         pts.append(rays[ok, :3] + rays[ok, 3:] * tt[:, None])
-        lab.append(lut[np.clip(gid[ok], 0, len(lut) - 1)])
+        lab.append(face_label[tri[ok]])
         eyes.append(np.broadcast_to(eye, (ok.sum(), 3)))
     points = np.concatenate(pts)
     labels = np.concatenate(lab)
@@ -637,12 +625,9 @@ def composite_scene(obj_path: Path, labels_path: Path, yaw: float = 0.0):
     for raw, target in COMPOSITE_LABELS.items():
         fm = (lab[f] == raw).all(axis=1)
         if fm.any():
-            sub = f[fm]
-            used = np.unique(sub)
-            remap = -np.ones(len(v), np.int64)
-            remap[used] = np.arange(len(used))
+            pv, pf = remove_unused(v, f[fm])
             name = {0: "body", 1: "outfit", 2: "shoes"}[raw]
-            parts.append(Part(name, target, v[used], remap[sub]))
+            parts.append(Part(name, target, pv, pf))
     parts, _, R, shift = to_pipeline_frame(parts, None, yaw)
     return parts, {"source": "composite", "file": Path(obj_path).name, "yaw": float(yaw),
                    "frame_rotation": R.tolist(), "frame_shift": shift.tolist()}
@@ -684,19 +669,6 @@ def read_virtual_scan(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray,
         truth.update({k: z[k] for k in z.files})
     return (np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64),
             np.load(folder / "labels.npy", allow_pickle=False), truth)
-
-
-LABEL_COLOURS = np.array([[0.93, 0.75, 0.62], [0.20, 0.40, 0.90], [0.20, 0.65, 0.30],
-                          [0.85, 0.25, 0.60], [0.25, 0.25, 0.25], [0.55, 0.35, 0.10]])
-"""RGB in [0, 1] of each of ``SCAN_LABELS`` in previews."""
-
-
-def write_png(path: Path, image: np.ndarray) -> None:
-    """Write an RGB uint8 image."""
-    import cv2
-
-    if not cv2.imwrite(str(path), np.ascontiguousarray(image[..., ::-1])):
-        raise StorageError(f"cannot write the picture {path}.")
 
 
 def random_pose(body, rng: np.random.Generator, arms: str | None = None) -> np.ndarray:
