@@ -4,6 +4,7 @@
 # executor plugin (e.g. `--executor slurm`). Warp runs CPU kernels on one thread: use -j = cores.
 #
 #   snakemake -s workflow/synth.smk -j 2 --config out=runs/synth garments=30 seed=0
+#   snakemake -s workflow/synth.smk -j 2 --config out=runs/synth garments=30 prepare=1   # + map tensors
 #
 # Every output is a record JSON written atomically after its shard, so an interrupted run resumes
 # (snakemake re-runs only missing outputs; the commands themselves also skip finished items).
@@ -26,9 +27,23 @@ PLAN_OPTS = " ".join(
 IDS = [f"{i:05d}" for i in range(N)]
 
 
+def prepared_index():
+    """Where `deepcloth synth prepare` puts the tensors for the representation config (default, or the
+    representation: section of config file `deepcloth_config`)."""
+    from deepcloth.pipeline.config import resolve
+    from deepcloth.pipeline.registry import section_classes
+    from deepcloth.synth.prepare import prepared_dir
+
+    rep = resolve(section_classes(), config.get("deepcloth_config"))["representation"]
+    return str(prepared_dir(OUT, rep) / "index.json")
+
+
+CFG_OPT = f"--config {shlex.quote(config['deepcloth_config'])}" if config.get("deepcloth_config") else ""
+
+
 rule all:
     input:
-        f"{OUT}/manifest.json",
+        prepared_index() if config.get("prepare") else f"{OUT}/manifest.json",
 
 
 rule plan:
@@ -67,3 +82,14 @@ rule manifest:
         f"{OUT}/manifest.json",
     shell:
         f"{DEEPCLOTH} synth manifest {{OUT}}"
+
+
+rule prepare:
+    input:
+        f"{OUT}/manifest.json",
+    output:
+        prepared_index(),
+    log:
+        f"{OUT}/logs/prepare.log",
+    shell:
+        f"nice {DEEPCLOTH} synth prepare {{OUT}} {CFG_OPT} > {{log}} 2>&1"

@@ -216,6 +216,24 @@ def manifest(out: Path = typer.Argument(..., help="Dataset folder."),
         typer.echo("all shard hashes match")
 
 
+@app.command("prepare")
+def prepare(out: Path = typer.Argument(..., help="Dataset folder (with manifest.json)."),
+            config: Optional[Path] = typer.Option(None, "--config", help="YAML config file; its representation: section applies."),
+            sets: list[str] = typer.Option([], "--set", help="representation.KEY=VALUE (e.g. representation.resolution=64)."),
+            ) -> None:
+    """Turn the accepted shards into training-ready map tensors (prepared/r<R>-<config hash>/)."""
+    from deepcloth.pipeline.config import resolve
+    from deepcloth.pipeline.registry import section_classes
+    from deepcloth.synth.prepare import count_items, describe, prepare_dataset, prepared_dir
+
+    cfg = resolve(section_classes(), config, sets)["representation"]
+    n = count_items(out)
+    with _progress() as prog:
+        task = prog.add_task("prepare", total=n)
+        index = prepare_dataset(out, cfg, progress=lambda name: prog.update(task, advance=1, description=f"prepare ({name})"))
+    typer.echo(f"{prepared_dir(out, cfg)}: {describe(index)}")
+
+
 @app.command("stats")
 def stats(out: Path = typer.Argument(..., help="Dataset folder."),
           json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the figures as JSON.")) -> None:

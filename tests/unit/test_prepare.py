@@ -95,3 +95,18 @@ def test_maps_and_tensors_round_trip(body):
     assert (back[0].mask == maps.mask).all() and np.allclose(back[1].tpose, maps.tpose, atol=1e-6)
     with pytest.raises(ConfigError):
         tensors_to_maps(batch["tpose"].repeat(1, 3, 1, 1), batch["field"], kind="upper", shape=maps.shape, body=body)
+
+
+def test_cli_prepare_takes_the_representation_section(tmp_path, body):
+    import subprocess
+    import sys
+
+    _dataset(tmp_path, body)
+    r = subprocess.run([sys.executable, "-m", "deepcloth.cli", "synth", "prepare", str(tmp_path),
+                        "--set", "representation.resolution=32"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    idx = json.loads((prepared_dir(tmp_path, RepresentationConfig(resolution=32)) / "index.json").read_text())
+    assert idx["representation"]["resolution"] == 32 and len(idx["sequences"]) == 1
+    bad = subprocess.run([sys.executable, "-m", "deepcloth.cli", "synth", "prepare", str(tmp_path / "nowhere")],
+                         capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 66 and "manifest.json" in bad.stderr and "Traceback" not in bad.stderr
