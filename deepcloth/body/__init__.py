@@ -19,7 +19,6 @@ from deepcloth.body.base import (
     rotmat_to_rotvec,
     rotvec_to_rotmat_torch,
     skin_points,
-    vertex_normals,
 )
 from deepcloth.errors import ConfigError, MissingInputError, ModelError
 
@@ -108,5 +107,4 @@ __all__ = [
     "rotmat_to_rotvec",
     "rotvec_to_rotmat_torch",
     "skin_points",
-    "vertex_normals",
 ]

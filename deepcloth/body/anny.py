@@ -35,9 +35,9 @@ from deepcloth.body.base import (
     regions_from_weights,
     rotmat_to_rotvec,
     rotvec_to_rotmat_torch,
-    vertex_normals,
 )
 from deepcloth.errors import ConfigError, ModelError
+from deepcloth.geometry import vertex_normals
 
 RIGS = ("default", "cmu_mb")
 """Rigs the adapter knows (T-pose recipe and semantic joints): Anny's default rig and the CMU-like one

@@ -19,7 +19,6 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from deepcloth.geometry import vertex_normals  # noqa: F401  (re-exported while callers move to deepcloth.geometry)
 
 # Body regions, derived from the skinning weights (one label per vertex). The integer of a region
 # is its index in this tuple; the same names are used by segment, synth and the representation.

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deepcloth.body.base import REGIONS, BodyOutput, regions_from_weights, rotvec_to_rotmat_torch, vertex_normals
+from deepcloth.body.base import REGIONS, BodyOutput, regions_from_weights, rotvec_to_rotmat_torch
+from deepcloth.geometry import vertex_normals
 from deepcloth.extras import require
 from deepcloth.errors import InputError, ModelError
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from deepcloth.body import load_body
-from deepcloth.body.base import REGIONS, vertex_normals
+from deepcloth.body.base import REGIONS
+from deepcloth.geometry import vertex_normals
 from deepcloth.errors import InputError
 from deepcloth.garment.types import SKIN, UPPER
 from deepcloth.geometry import edges as mesh_edges
