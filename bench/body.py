@@ -1,7 +1,8 @@
 """Body-model timings: load, T-pose build, forward for 1 and N frames, forward+backward (torch).
 
-    python bench/body.py [--quick] [--json FILE]
+python bench/body.py [--quick] [--json FILE]
 """
+
 from __future__ import annotations
 
 import argparse

@@ -9,6 +9,7 @@ GarmentCode bodies (another body model and topology). Every scan goes through cl
 
     python bench/frontend.py [--quick] [--json FILE] [--count N] [--mh-count N] [--groups G,...]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,9 @@ BENCH = "frontend"
 def _clean(v, f, name):
     from deepcloth.scan import io, repair
 
-    scan = io.Scan(vertices=np.asarray(v, np.float64), faces=np.asarray(f, np.int64), kind="mesh",
-                   source=Path(name), format="obj")
+    scan = io.Scan(
+        vertices=np.asarray(v, np.float64), faces=np.asarray(f, np.int64), kind="mesh", source=Path(name), format="obj"
+    )
     c = repair.clean(scan)
     return c
 
@@ -50,11 +52,20 @@ def virtual_cases(body, count: int, out: Path, outfits=None, group: str = "virtu
         # the virtual scans are already in the pipeline frame; cleanup re-anchors them
         moved = c.frame.apply(v)
         shift = c.frame.apply(np.zeros((1, 3)))[0] - np.zeros(3)
-        cases.append(dict(case=f"{group}/{folder.name}/{truth['outfit']}", kind=group,
-                          v=c.vertices, f=c.faces, colours=c.colors,
-                          labels=_transfer(moved, lab, c.vertices),
-                          body_vertices=c.frame.apply(truth["body_vertices"]),
-                          joints=c.frame.apply(truth["joints"]), merge=None, shift=shift))
+        cases.append(
+            dict(
+                case=f"{group}/{folder.name}/{truth['outfit']}",
+                kind=group,
+                v=c.vertices,
+                f=c.faces,
+                colours=c.colors,
+                labels=_transfer(moved, lab, c.vertices),
+                body_vertices=c.frame.apply(truth["body_vertices"]),
+                joints=c.frame.apply(truth["joints"]),
+                merge=None,
+                shift=shift,
+            )
+        )
     return cases
 
 
@@ -76,10 +87,20 @@ def composite_cases(body):
         c = _clean(v, f, obj.name)
         tb = c.frame.apply(truth_body)
         ref = fit_to_vertices(body, tb)
-        cases.append(dict(case=f"composite/{name}", kind="composite", v=c.vertices, f=c.faces,
-                          colours=c.colors, labels=_transfer(c.frame.apply(v), lab, c.vertices),
-                          body_vertices=tb, joints=ref.joints, merge="composite",
-                          joint_truth_fit_mm=ref.metrics["vertex_error_mm"]))
+        cases.append(
+            dict(
+                case=f"composite/{name}",
+                kind="composite",
+                v=c.vertices,
+                f=c.faces,
+                colours=c.colors,
+                labels=_transfer(c.frame.apply(v), lab, c.vertices),
+                body_vertices=tb,
+                joints=ref.joints,
+                merge="composite",
+                joint_truth_fit_mm=ref.metrics["vertex_error_mm"],
+            )
+        )
     return cases
 
 
@@ -92,9 +113,19 @@ def body_cases():
         if obj.is_file():
             v, f, _ = load_obj_labelled(obj)
             c = _clean(v, f, obj.name)
-            cases.append(dict(case=f"garmentcode/{name}", kind="unclothed", v=c.vertices, f=c.faces,
-                              colours=c.colors, labels=np.zeros(len(c.vertices), np.int64),
-                              body_vertices=None, joints=None, merge=None))
+            cases.append(
+                dict(
+                    case=f"garmentcode/{name}",
+                    kind="unclothed",
+                    v=c.vertices,
+                    f=c.faces,
+                    colours=c.colors,
+                    labels=np.zeros(len(c.vertices), np.int64),
+                    body_vertices=None,
+                    joints=None,
+                    merge=None,
+                )
+            )
     return cases
 
 
@@ -110,8 +141,8 @@ def _merge_composite(labels):
 
 def run_case(body, case, records):
     from deepcloth.body.fit import FitConfig, chamfer_mm, fit_body, vertex_error_mm
-    from deepcloth.segment.labels import SegmentConfig, accuracy, iou, segment_scan
     from deepcloth.garment.types import SCAN_LABELS
+    from deepcloth.segment.labels import SegmentConfig, accuracy, iou, segment_scan
 
     name = case["case"]
 
@@ -145,8 +176,15 @@ def run_case(body, case, records):
 
 
 def table(records):
-    metrics = ["align_vertex_error", "align_joint_error", "align_chamfer", "align_residual", "align_time",
-               "segment_accuracy", "segment_time"]
+    metrics = [
+        "align_vertex_error",
+        "align_joint_error",
+        "align_chamfer",
+        "align_residual",
+        "align_time",
+        "segment_accuracy",
+        "segment_time",
+    ]
     cases = list(dict.fromkeys(r["case"] for r in records))
     by = {(r["case"], r["metric"]): r["value"] for r in records}
     head = ["case"] + [m.replace("align_", "a_").replace("segment_", "s_") for m in metrics] + ["IoU per class"]
@@ -156,7 +194,9 @@ def table(records):
         for m in metrics:
             v = by.get((c, m))
             row.append("" if v is None else (f"{v:.3f}" if m == "segment_accuracy" else f"{v:.1f}"))
-        ious = [(r["metric"][12:], r["value"]) for r in records if r["case"] == c and r["metric"].startswith("segment_iou_")]
+        ious = [
+            (r["metric"][12:], r["value"]) for r in records if r["case"] == c and r["metric"].startswith("segment_iou_")
+        ]
         row.append(" ".join(f"{k}={v:.2f}" for k, v in ious))
         rows.append(row)
     # means per kind
@@ -166,7 +206,9 @@ def table(records):
             row = [f"mean {kind} ({len(sel)})"]
             for m in metrics:
                 vals = [by[(c, m)] for c in sel if (c, m) in by]
-                row.append("" if not vals else (f"{np.mean(vals):.3f}" if m == "segment_accuracy" else f"{np.mean(vals):.1f}"))
+                row.append(
+                    "" if not vals else (f"{np.mean(vals):.3f}" if m == "segment_accuracy" else f"{np.mean(vals):.1f}")
+                )
             row.append("")
             rows.append(row)
     widths = [max(len(str(x)) for x in col) for col in zip(head, *rows)]
@@ -178,17 +220,34 @@ def table(records):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="2 virtual scans, 1 in a MakeHuman outfit and one composite (about a minute)")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="2 virtual scans, 1 in a MakeHuman outfit and one composite (about a minute)",
+    )
     ap.add_argument("--count", type=int, default=8, help="virtual scans in the full run")
-    ap.add_argument("--mh-count", type=int, default=10,
-                    help="virtual scans in MakeHuman outfits in the full run (cycling the 5 outfits)")
-    ap.add_argument("--groups", default="virtual,makehuman,composite,garmentcode",
-                    help="comma-separated case groups to run")
+    ap.add_argument(
+        "--mh-count",
+        type=int,
+        default=10,
+        help="virtual scans in MakeHuman outfits in the full run (cycling the 5 outfits)",
+    )
+    ap.add_argument(
+        "--groups", default="virtual,makehuman,composite,garmentcode", help="comma-separated case groups to run"
+    )
     ap.add_argument("--json", type=Path, help="write the records here")
-    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "frontend" / "virtual",
-                    help="folder of the virtual scan set (made on first use)")
-    ap.add_argument("--mh-out", type=Path, default=ROOT / "runs" / "frontend" / "virtual_mh",
-                    help="folder of the MakeHuman-outfit virtual scan set (made on first use)")
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=ROOT / "runs" / "frontend" / "virtual",
+        help="folder of the virtual scan set (made on first use)",
+    )
+    ap.add_argument(
+        "--mh-out",
+        type=Path,
+        default=ROOT / "runs" / "frontend" / "virtual_mh",
+        help="folder of the MakeHuman-outfit virtual scan set (made on first use)",
+    )
     args = ap.parse_args(argv)
     groups = {g.strip() for g in args.groups.split(",") if g.strip()}
     known = {"virtual", "makehuman", "composite", "garmentcode"}
@@ -202,8 +261,9 @@ def main(argv=None) -> int:
     if "virtual" in groups:
         cases += virtual_cases(body, 2 if args.quick else args.count, args.out)
     if "makehuman" in groups:
-        cases += virtual_cases(body, 1 if args.quick else args.mh_count, args.mh_out,
-                               outfits=tuple(MAKEHUMAN_OUTFITS), group="makehuman")
+        cases += virtual_cases(
+            body, 1 if args.quick else args.mh_count, args.mh_out, outfits=tuple(MAKEHUMAN_OUTFITS), group="makehuman"
+        )
     if "composite" in groups:
         comp = composite_cases(body)
         cases += comp[:1] if args.quick else comp
@@ -216,11 +276,12 @@ def main(argv=None) -> int:
         try:
             run_case(body, case, records)
         except DeepclothError as err:  # a refused scan is a result too
-            records.append({"bench": BENCH, "case": case["case"], "metric": "failed", "value": 1.0,
-                            "unit": str(err)})
+            records.append({"bench": BENCH, "case": case["case"], "metric": "failed", "value": 1.0, "unit": str(err)})
         print(f"done {case['case']}", file=sys.stderr, flush=True)
-    print(f"deepcloth bench {BENCH} on {platform.node()} ({platform.processor() or platform.machine()}), "
-          f"{len(cases)} scans")
+    print(
+        f"deepcloth bench {BENCH} on {platform.node()} ({platform.processor() or platform.machine()}), "
+        f"{len(cases)} scans"
+    )
     print(table(records))
     if args.json:
         args.json.write_text(json.dumps(records, indent=1) + "\n")

@@ -15,6 +15,7 @@ median), ``unreached_fraction`` (garment vertices no body ray reaches) and ``unr
 Cases ``<garment>/posed/R128``: the same after posing with a shift map. Cases ``<garment>/follow``:
 penetration and stretch of the surface binding in the T-pose, a random pose and another shape.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,23 +40,30 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="R = 128 only, three garments, one repeat (about a minute)")
     ap.add_argument("--json", default="", help="write the records to this file")
-    ap.add_argument("--fill-missed", type=int, default=None, help="passes of the texel nearest-point fallback (default: the library's)")
+    ap.add_argument(
+        "--fill-missed",
+        type=int,
+        default=None,
+        help="passes of the texel nearest-point fallback (default: the library's)",
+    )
     args = ap.parse_args()
     import trimesh
 
     from deepcloth.body import load_body
-    from deepcloth.garment.mesh_from_map import clear_mesh_cache
-    from deepcloth.garment import maps_to_mesh, maps_to_arrays, shift_maps, tpose_maps
     from deepcloth.garment import makehuman as mh
+    from deepcloth.garment import maps_to_arrays, maps_to_mesh, shift_maps, tpose_maps
     from deepcloth.garment import procedural_simple as ps
     from deepcloth.garment.layout import BodyAtlasLayout, texel_spacing
+    from deepcloth.garment.mesh_from_map import clear_mesh_cache
     from deepcloth.garment.metrics import open_seam_edges, roundtrip_error, seam_tears, surface_distances
 
     records = []
     fill = {} if args.fill_missed is None else {"fill_missed": args.fill_missed}
 
     def rec(case, metric, value, unit):
-        records.append({"bench": "representation", "case": case, "metric": metric, "value": round(float(value), 4), "unit": unit})
+        records.append(
+            {"bench": "representation", "case": case, "metric": metric, "value": round(float(value), 4), "unit": unit}
+        )
 
     body = load_body("anny")
     tv = body.tpose_vertices()
@@ -82,6 +90,7 @@ def main() -> None:
         rec("anny_atlas", f"texel_size_R{r}", spacing[r] * 1000, "mm")
     for name, mesh, kind, layout, g in cases:
         for r in resolutions:
+
             def convert():
                 maps = tpose_maps(mesh, body, kind=kind, resolution=r, layout=layout, **fill)
                 clear_mesh_cache()
@@ -102,7 +111,9 @@ def main() -> None:
             unr = ~maps.correspondence.vertex_reached
             rec(case, "unreached_fraction", unr.mean(), "ratio")
             if unr.any():
-                d = surface_distances(trimesh.Trimesh(np.asarray(mesh.vertices)[unr], np.zeros((0, 3), int), process=False), out)
+                d = surface_distances(
+                    trimesh.Trimesh(np.asarray(mesh.vertices)[unr], np.zeros((0, 3), int), process=False), out
+                )
                 rec(case, "unreached_to_rec_mean", 1000 * d.mean(), "mm")
         # posed round trip and binding quality (MakeHuman garments)
         if g is not None:
@@ -143,18 +154,24 @@ def _print(records, resolutions, machine):
     by = {}
     for r in records:
         by.setdefault(r["case"], {})[r["metric"]] = r["value"]
-    print(f"# representation bench ({machine}); mm unless noted; atlas texel size " + ", ".join(
-        f"R{r}: {by['anny_atlas'][f'texel_size_R{r}']:.1f}" for r in resolutions))
+    print(
+        f"# representation bench ({machine}); mm unless noted; atlas texel size "
+        + ", ".join(f"R{r}: {by['anny_atlas'][f'texel_size_R{r}']:.1f}" for r in resolutions)
+    )
     print()
-    print("| garment | R | mean | p99 | lost (to rec) | invented (to orig) | seam tears | open seams | extra boundary | unreached % | unreached err | time s |")
+    print(
+        "| garment | R | mean | p99 | lost (to rec) | invented (to orig) | seam tears | open seams | extra boundary | unreached % | unreached err | time s |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for case, m in by.items():
         if "roundtrip_mean" not in m or "/posed/" in case:
             continue
         name, res = case.rsplit("/R", 1)
         ue = f"{m['unreached_to_rec_mean']:.1f}" if "unreached_to_rec_mean" in m else "-"
-        print(f"| {name} | {res} | {m['roundtrip_mean']:.2f} | {m['roundtrip_p99']:.1f} | {m['to_rec_mean']:.2f} | {m['to_orig_mean']:.2f} | "
-              f"{int(m['seam_tears'])} | {int(m['open_seams'])} | {int(m['extra_boundary'])} | {100 * m['unreached_fraction']:.1f} | {ue} | {m['convert_time']:.2f} |")
+        print(
+            f"| {name} | {res} | {m['roundtrip_mean']:.2f} | {m['roundtrip_p99']:.1f} | {m['to_rec_mean']:.2f} | {m['to_orig_mean']:.2f} | "
+            f"{int(m['seam_tears'])} | {int(m['open_seams'])} | {int(m['extra_boundary'])} | {100 * m['unreached_fraction']:.1f} | {ue} | {m['convert_time']:.2f} |"
+        )
     posed = [(c, m) for c, m in by.items() if "/posed/" in c]
     if posed:
         print()
@@ -170,8 +187,12 @@ def _print(records, resolutions, machine):
         for c, m in fol:
             g, st = c.split("/follow/")
             base = by.get(f"{g}/follow/makehuman_default", {}).get("penetrating_fraction")
-            pen = f"{100 * m['penetrating_fraction']:.1f}" + (f" (MakeHuman: {100 * base:.1f})" if base is not None else "")
-            print(f"| {g} | {st} | {pen} | {m['stretch_p99']:.2f} | {m['stretch_max']:.2f} | {m['body_stretch_p99']:.2f} |")
+            pen = f"{100 * m['penetrating_fraction']:.1f}" + (
+                f" (MakeHuman: {100 * base:.1f})" if base is not None else ""
+            )
+            print(
+                f"| {g} | {st} | {pen} | {m['stretch_p99']:.2f} | {m['stretch_max']:.2f} | {m['body_stretch_p99']:.2f} |"
+            )
 
 
 if __name__ == "__main__":

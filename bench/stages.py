@@ -6,6 +6,7 @@ of the whole `deepcloth stage` process, and the process's peak RSS.
 Each stage is run with --force in its own process (after its upstream is cached), so a number is
 the cost of that stage alone. Figures are medians over the repeats.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,8 +26,9 @@ sys.path.insert(0, str(REPO))
 def run_child(args: list[str]) -> tuple[float, float, int]:
     env = {**os.environ, "WARP_QUIET": "1"}
     t = time.perf_counter()
-    p = subprocess.Popen([sys.executable, "-m", "deepcloth.cli", "-q", *args], env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "deepcloth.cli", "-q", *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     _, status, usage = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t
     rc = os.waitstatus_to_exitcode(status)
@@ -73,11 +75,17 @@ def main() -> None:
         t = time.perf_counter()
         run_child(["run", str(args.scan), "--out", str(run_dir)])
         cached = time.perf_counter() - t
-        records.append({"bench": "stages", "case": f"{args.scan.stem}/all", "metric": "cached_rerun",
-                        "value": round(cached, 3), "unit": "s"})
+        records.append(
+            {
+                "bench": "stages",
+                "case": f"{args.scan.stem}/all",
+                "metric": "cached_rerun",
+                "value": round(cached, 3),
+                "unit": "s",
+            }
+        )
 
-    print(f"deepcloth stages on {args.scan.name} — {cpu_name()}, {os.cpu_count()} cores, "
-          f"median of {repeats}")
+    print(f"deepcloth stages on {args.scan.name} — {cpu_name()}, {os.cpu_count()} cores, median of {repeats}")
     print(f"{'stage':<10} {'wall s':>8} {'process s':>10} {'peak RSS MB':>12}")
     for stage, wall, proc, peak in rows:
         print(f"{stage:<10} {wall:>8.2f} {proc:>10.2f} {peak:>12.0f}")

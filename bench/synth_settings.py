@@ -11,6 +11,7 @@ itself is not touched. One simulation per cell (the simulator is deterministic o
 ``--settings`` takes names from SETTINGS or JSON objects of SimConfig fields, e.g.
 '{"strain_limit": 1.07}'.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,13 +50,25 @@ def run(data: Path, names: list[str], overrides: dict, stop_early: bool = True) 
         t0 = time.perf_counter()
         _, res = D.simulate_spec(plan, spec, g, body, sim=cfg, checks=CheckConfig(stop_early=stop_early))
         st = res.stats
-        row = dict(sequence=name, motion=spec.motion, kind=str(g["kind"]), accepted=bool(res.stable), reason=res.reason,
-                   frames=int(st["frames"]), stretch_p99=st.get("stretch_p99_max", 0.0),
-                   depth_mm=1000 * st.get("depth_max_max", 0.0), pokes=int(st.get("poke_count_max", 0)),
-                   seconds_per_frame=st["seconds_per_frame"], wall_seconds=time.perf_counter() - t0)
-        print(f"  {name} {spec.motion:24s} {row['kind']:8s} {'accepted' if row['accepted'] else 'rejected':8s} "
-              f"{row['reason']:18s} frames {row['frames']:3d}  stretch {row['stretch_p99']:.3f}  "
-              f"depth {row['depth_mm']:.1f} mm  pokes {row['pokes']:3d}  {row['seconds_per_frame']:.2f} s/frame", flush=True)
+        row = dict(
+            sequence=name,
+            motion=spec.motion,
+            kind=str(g["kind"]),
+            accepted=bool(res.stable),
+            reason=res.reason,
+            frames=int(st["frames"]),
+            stretch_p99=st.get("stretch_p99_max", 0.0),
+            depth_mm=1000 * st.get("depth_max_max", 0.0),
+            pokes=int(st.get("poke_count_max", 0)),
+            seconds_per_frame=st["seconds_per_frame"],
+            wall_seconds=time.perf_counter() - t0,
+        )
+        print(
+            f"  {name} {spec.motion:24s} {row['kind']:8s} {'accepted' if row['accepted'] else 'rejected':8s} "
+            f"{row['reason']:18s} frames {row['frames']:3d}  stretch {row['stretch_p99']:.3f}  "
+            f"depth {row['depth_mm']:.1f} mm  pokes {row['pokes']:3d}  {row['seconds_per_frame']:.2f} s/frame",
+            flush=True,
+        )
         out.append(row)
     return out
 
@@ -70,7 +83,7 @@ def main() -> None:
     a = ap.parse_args()
     names = [s for s in a.sequences.split(",") if s]
     settings = []
-    for item in (a.settings.split(",") if not a.settings.strip().startswith("{") else [a.settings]):
+    for item in a.settings.split(",") if not a.settings.strip().startswith("{") else [a.settings]:
         settings.append((item, SETTINGS[item]) if item in SETTINGS else (item, json.loads(item)))
     print(f"machine: {platform.processor() or platform.machine()}, Python {platform.python_version()}")
     report = {}

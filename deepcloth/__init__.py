@@ -1,4 +1,5 @@
 """deepcloth: a 3D scan of a clothed person → editable, animated garments (DeepCloth, TPAMI 2022)."""
+
 from __future__ import annotations
 
 import os as _os

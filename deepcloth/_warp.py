@@ -4,6 +4,7 @@ Warp (used by Anny's skinning and by newton) prints a greeting on initialisation
 level is above INFO, and its native library writes a CUDA-driver warning straight to file
 descriptor 2 on machines without a GPU. ``quiet_warp()`` raises the log level and initialises Warp
 once with descriptor 2 pointed at /dev/null. Set DEEPCLOTH_WARP_VERBOSE=1 to see everything."""
+
 from __future__ import annotations
 
 import contextlib

@@ -4,6 +4,7 @@ Every command raises deepcloth's typed errors; ``main`` turns them into one sent
 the documented exit code (see ``deepcloth.errors.EXIT_CODES``). ``--debug`` shows tracebacks.
 Heavy libraries (torch, open3d, warp) are imported only by the commands that need them.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -14,7 +15,7 @@ import sys
 import time
 import traceback
 from pathlib import Path
-from typing import List, Optional
+from typing import Optional
 
 import typer
 from rich.console import Console
@@ -85,9 +86,15 @@ def progress_factory():
 
     @contextlib.contextmanager
     def factory(description: str, total: int | None):
-        with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
-                      MofNCompleteColumn(), TimeElapsedColumn(), console=console,
-                      transient=True) as progress:
+        with Progress(
+            SpinnerColumn(),
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            console=console,
+            transient=True,
+        ) as progress:
             task = progress.add_task(description, total=total)
             yield lambda n=1: progress.advance(task, n)
 
@@ -128,17 +135,26 @@ def _fmt(v) -> str:
 # --------------------------------------------------------------------------- commands
 @app.command()
 def run(
-    scan: Path = typer.Argument(..., help="The scan: a mesh (.ply .obj .stl .off .glb), a point cloud (.ply .pcd .xyz) or a COLMAP workspace folder."),
+    scan: Path = typer.Argument(
+        ...,
+        help="The scan: a mesh (.ply .obj .stl .off .glb), a point cloud (.ply .pcd .xyz) or a COLMAP workspace folder.",
+    ),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run folder (default results/<scan name>)."),
     from_stage: Optional[str] = typer.Option(None, "--from", help="First stage to run (earlier ones must be done)."),
     until: Optional[str] = typer.Option(None, "--until", help="Last stage to run."),
     force: bool = typer.Option(False, "--force", help="Recompute the selected stages even if cached."),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config file (any subset of the default config)."),
-    set_: List[str] = typer.Option([], "--set", help="Override one key: section.key=value (repeatable)."),
+    config: Optional[Path] = typer.Option(
+        None, "--config", "-c", help="YAML config file (any subset of the default config)."
+    ),
+    set_: list[str] = typer.Option([], "--set", help="Override one key: section.key=value (repeatable)."),
     body: Optional[str] = typer.Option(None, "--body", help="Body model: anny (default), smpl or smplx."),
     body_model: Optional[Path] = typer.Option(None, "--body-model", help="Model file for --body smpl/smplx (.npz)."),
-    body_uv: Optional[Path] = typer.Option(None, "--body-uv", help="UV atlas for --body smpl/smplx (.npz with vt/ft, or .obj)."),
-    lock_timeout: float = typer.Option(0.0, "--lock-timeout", help="Seconds to wait for a run folder another process is writing."),
+    body_uv: Optional[Path] = typer.Option(
+        None, "--body-uv", help="UV atlas for --body smpl/smplx (.npz with vt/ft, or .obj)."
+    ),
+    lock_timeout: float = typer.Option(
+        0.0, "--lock-timeout", help="Seconds to wait for a run folder another process is writing."
+    ),
 ) -> None:
     """Run the pipeline on a scan (every stage is cached in the run folder)."""
     from deepcloth.pipeline import runner
@@ -153,8 +169,9 @@ def run(
     info = runner.prepare_run_dir(run_dir, scan)
     logfile = setup_logging(run_dir)
     log.info("run folder %s (scan %s)", run_dir, info.scan)
-    results = runner.run_stages(run_dir, names, resolved, force=force,
-                                progress_factory=progress_factory(), lock_timeout=lock_timeout)
+    results = runner.run_stages(
+        run_dir, names, resolved, force=force, progress_factory=progress_factory(), lock_timeout=lock_timeout
+    )
     _print_results(results)
     if not STATE.quiet:
         console.print(f"results in {run_dir}  (log {logfile})")
@@ -169,12 +186,22 @@ def _scan_name(scan: Path) -> str:
 def stage(
     name: str = typer.Argument(..., help="Stage to run (cleanup, align, segment, ...)."),
     run_dir: Path = typer.Option(..., "--run", help="Run folder."),
-    scan: Optional[Path] = typer.Option(None, "--scan", help="The scan (needed the first time, when the run folder is new)."),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config file; default: the run folder's saved config."),
-    set_: List[str] = typer.Option([], "--set", help="Override one key: section.key=value (repeatable)."),
+    scan: Optional[Path] = typer.Option(
+        None, "--scan", help="The scan (needed the first time, when the run folder is new)."
+    ),
+    config: Optional[Path] = typer.Option(
+        None, "--config", "-c", help="YAML config file; default: the run folder's saved config."
+    ),
+    set_: list[str] = typer.Option([], "--set", help="Override one key: section.key=value (repeatable)."),
     force: bool = typer.Option(False, "--force", help="Recompute even if cached."),
-    saved_config: bool = typer.Option(True, "--saved-config/--no-saved-config", help="Start from the run folder's saved config (default) or from the defaults."),
-    lock_timeout: float = typer.Option(600.0, "--lock-timeout", help="Seconds to wait for a run folder another process is writing."),
+    saved_config: bool = typer.Option(
+        True,
+        "--saved-config/--no-saved-config",
+        help="Start from the run folder's saved config (default) or from the defaults.",
+    ),
+    lock_timeout: float = typer.Option(
+        600.0, "--lock-timeout", help="Seconds to wait for a run folder another process is writing."
+    ),
 ) -> None:
     """Run one stage in a run folder (for debugging, and what the Snakefile calls)."""
     from deepcloth.pipeline import registry, runner
@@ -184,8 +211,9 @@ def stage(
     resolved = runner.resolve_config(run_dir, config, set_, reuse_saved=saved_config)
     runner.prepare_run_dir(run_dir, scan)
     setup_logging(run_dir)
-    results = runner.run_stages(run_dir, [name], resolved, force=force,
-                                progress_factory=progress_factory(), lock_timeout=lock_timeout)
+    results = runner.run_stages(
+        run_dir, [name], resolved, force=force, progress_factory=progress_factory(), lock_timeout=lock_timeout
+    )
     _print_results(results)
 
 
@@ -193,8 +221,10 @@ def stage(
 def status(
     run_dir: Path = typer.Argument(..., help="Run folder."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Compare against this config instead of the saved one."),
-    set_: List[str] = typer.Option([], "--set", help="Compare against the saved config with this override."),
+    config: Optional[Path] = typer.Option(
+        None, "--config", "-c", help="Compare against this config instead of the saved one."
+    ),
+    set_: list[str] = typer.Option([], "--set", help="Compare against the saved config with this override."),
 ) -> None:
     """Per stage: done / stale / missing, cache key, wall time, metrics."""
     from deepcloth.pipeline import runner
@@ -213,8 +243,13 @@ def status(
     colour = {"done": "green", "stale": "yellow", "missing": "red"}
     for r in rows:
         metrics = ", ".join(f"{k}={_fmt(v)}" for k, v in list(r.metrics.items())[:6])
-        t.add_row(r.stage, f"[{colour[r.state]}]{r.state}[/]", r.key[:12],
-                  "" if r.wall_s is None else f"{r.wall_s:.2f}", metrics)
+        t.add_row(
+            r.stage,
+            f"[{colour[r.state]}]{r.state}[/]",
+            r.key[:12],
+            "" if r.wall_s is None else f"{r.wall_s:.2f}",
+            metrics,
+        )
     out_console.print(t)
 
 
@@ -241,9 +276,11 @@ def show(
 
 @app.command()
 def config(
-    defaults: bool = typer.Option(True, "--defaults/--resolved", help="Print the documented defaults, or the resolved config."),
+    defaults: bool = typer.Option(
+        True, "--defaults/--resolved", help="Print the documented defaults, or the resolved config."
+    ),
     config_file: Optional[Path] = typer.Option(None, "--config", "-c", help="Config file to resolve."),
-    set_: List[str] = typer.Option([], "--set", help="Override one key: section.key=value."),
+    set_: list[str] = typer.Option([], "--set", help="Override one key: section.key=value."),
 ) -> None:
     """Print the configuration: every key with its meaning, or the resolved values."""
     from deepcloth.pipeline import config as cfgmod
@@ -274,7 +311,9 @@ app.add_typer(body_app, name="body")
 
 @body_app.command("convert")
 def body_convert(
-    src: Path = typer.Argument(..., help="Your SMPL/SMPL-X .pkl model file (it is unpickled: use only a file you trust)."),
+    src: Path = typer.Argument(
+        ..., help="Your SMPL/SMPL-X .pkl model file (it is unpickled: use only a file you trust)."
+    ),
     dst: Path = typer.Argument(..., help="The .npz to write (loadable without pickle)."),
 ) -> None:
     """Convert a licensed SMPL/SMPL-X .pkl into a pickle-free .npz."""
@@ -342,8 +381,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - the last line of defence: one sentence, code 70
         if STATE.debug:
             traceback.print_exc()
-        console.print(f"[bold red]internal error:[/] {type(e).__name__}: {e} (rerun with --debug for the traceback)",
-                      highlight=False)
+        console.print(
+            f"[bold red]internal error:[/] {type(e).__name__}: {e} (rerun with --debug for the traceback)",
+            highlight=False,
+        )
         return 70
 
 

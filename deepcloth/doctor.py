@@ -1,4 +1,5 @@
 """``deepcloth doctor``: is everything deepcloth needs here and working?"""
+
 from __future__ import annotations
 
 import importlib
@@ -6,8 +7,20 @@ import importlib.metadata
 import platform
 import time
 
-PACKAGES = ("numpy", "scipy", "torch", "anny", "open3d", "pymeshlab", "trimesh", "cv2", "safetensors", "warp", "typer",
-            "rich")
+PACKAGES = (
+    "numpy",
+    "scipy",
+    "torch",
+    "anny",
+    "open3d",
+    "pymeshlab",
+    "trimesh",
+    "cv2",
+    "safetensors",
+    "warp",
+    "typer",
+    "rich",
+)
 """What ``deepcloth run`` needs."""
 DIST = {"cv2": "opencv-contrib-python-headless", "warp": "warp-lang", "skimage": "scikit-image"}
 
@@ -36,7 +49,9 @@ def _version(name: str) -> str:
 def run_checks(console) -> bool:
     from rich.table import Table
 
-    t = Table(title=f"deepcloth doctor ({platform.python_implementation()} {platform.python_version()}, {platform.machine()})")
+    t = Table(
+        title=f"deepcloth doctor ({platform.python_implementation()} {platform.python_version()}, {platform.machine()})"
+    )
     for col in ("check", "result", "detail"):
         t.add_column(col)
     ok_all = True

@@ -1,5 +1,6 @@
 """Typed errors of deepcloth. Library code raises these and never prints or exits; ``cli.py`` maps
 each to an exit code (sysexits.h style) and one clear sentence."""
+
 from __future__ import annotations
 
 

@@ -1,5 +1,6 @@
 """Optional parts of deepcloth (``pip install 'deepcloth[EXTRA]'``) and the one clear error a user
 gets when one is missing. The extras are listed in pyproject.toml: colmap, smpl, synth, batch."""
+
 from __future__ import annotations
 
 import importlib
@@ -25,5 +26,7 @@ def require(module: str) -> ModuleType:
         if err.name is not None and err.name.split(".")[0] != module.split(".")[0]:
             raise
         extra, purpose = EXTRAS.get(module.split(".")[0], ("all", "this"))
-        raise ConfigError(f"{purpose[0].upper() + purpose[1:]} needs the optional package {module.split('.')[0]}; "
-                          f"install it with: pip install 'deepcloth[{extra}]'.") from None
+        raise ConfigError(
+            f"{purpose[0].upper() + purpose[1:]} needs the optional package {module.split('.')[0]}; "
+            f"install it with: pip install 'deepcloth[{extra}]'."
+        ) from None

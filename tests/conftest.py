@@ -1,4 +1,5 @@
 """Shared fixtures. Tests build their inputs in code; ../shared/data is optional (skip if absent)."""
+
 from __future__ import annotations
 
 import os

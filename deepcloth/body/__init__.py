@@ -2,6 +2,7 @@
 
 ``load_body(cfg)`` is the one entry point; ``BodyConfig`` is the ``body:`` config section.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -18,6 +18,7 @@ With ``tpose=False`` the zero pose is Anny's own rest pose instead (root head mo
 ``forward`` then equals Anny's own forward pass (its "local-ref" pose parameters, see
 ``anny_pose_parameters`` / ``pose_from_anny``).
 """
+
 from __future__ import annotations
 
 import re
@@ -44,9 +45,22 @@ RIGS = ("default", "cmu_mb")
 (``cmu_mb``, the one rig deepcloth fits, animates and trains on: ``deepcloth.body.RIG``)."""
 
 SEMANTIC_JOINTS: tuple[str, ...] = (
-    "pelvis", "spine", "neck", "head",
-    "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist",
-    "l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle",
+    "pelvis",
+    "spine",
+    "neck",
+    "head",
+    "l_shoulder",
+    "r_shoulder",
+    "l_elbow",
+    "r_elbow",
+    "l_wrist",
+    "r_wrist",
+    "l_hip",
+    "r_hip",
+    "l_knee",
+    "r_knee",
+    "l_ankle",
+    "r_ankle",
 )
 """Semantic joints every body model maps to one of its bones (align and retargeting use them);
 ``l_`` is the person's left (+X)."""
@@ -56,16 +70,37 @@ SEMANTIC_JOINTS: tuple[str, ...] = (
 _RIG_TABLES = {
     "default": dict(
         side=lambda s: f".{s}",
-        semantic=dict(pelvis="root", spine="spine03", neck="neck01", head="head", shoulder="upperarm01{s}",
-                      elbow="lowerarm01{s}", wrist="wrist{s}", hip="upperleg01{s}", knee="lowerleg01{s}",
-                      ankle="foot{s}"),
-        hand_tip="finger3-1{s}", knuckles=("finger2-1{s}", "finger5-1{s}"),
+        semantic=dict(
+            pelvis="root",
+            spine="spine03",
+            neck="neck01",
+            head="head",
+            shoulder="upperarm01{s}",
+            elbow="lowerarm01{s}",
+            wrist="wrist{s}",
+            hip="upperleg01{s}",
+            knee="lowerleg01{s}",
+            ankle="foot{s}",
+        ),
+        hand_tip="finger3-1{s}",
+        knuckles=("finger2-1{s}", "finger5-1{s}"),
     ),
     "cmu_mb": dict(
         side=lambda s: "Left" if s == "L" else "Right",
-        semantic=dict(pelvis="Hips", spine="Spine", neck="Neck", head="Head", shoulder="{s}Arm",
-                      elbow="{s}ForeArm", wrist="{s}Hand", hip="{s}UpLeg", knee="{s}Leg", ankle="{s}Foot"),
-        hand_tip="{s}HandFinger1", knuckles=None,
+        semantic=dict(
+            pelvis="Hips",
+            spine="Spine",
+            neck="Neck",
+            head="Head",
+            shoulder="{s}Arm",
+            elbow="{s}ForeArm",
+            wrist="{s}Hand",
+            hip="{s}UpLeg",
+            knee="{s}Leg",
+            ankle="{s}Foot",
+        ),
+        hand_tip="{s}HandFinger1",
+        knuckles=None,
     ),
 }
 
@@ -207,9 +242,7 @@ class AnnyBody:
         proportions, each in [0, 1]; missing ones stay at 0.5)."""
         unknown = set(values) - set(self.shape_labels)
         if unknown:
-            raise ConfigError(
-                f"Unknown Anny shape value(s) {sorted(unknown)}; known: {', '.join(self.shape_labels)}."
-            )
+            raise ConfigError(f"Unknown Anny shape value(s) {sorted(unknown)}; known: {', '.join(self.shape_labels)}.")
         shape = np.full(self.shape_size, 0.5)
         for k, v in values.items():
             shape[self.shape_labels.index(k)] = float(v)
@@ -417,8 +450,8 @@ class AnnyBody:
         with torch.no_grad():
             for start in range(0, n, chunk):
                 out = self.forward_torch(
-                    torch.from_numpy(np.ascontiguousarray(p[start:start + chunk])),
-                    translation=torch.from_numpy(np.ascontiguousarray(t[start:start + chunk])),
+                    torch.from_numpy(np.ascontiguousarray(p[start : start + chunk])),
+                    translation=torch.from_numpy(np.ascontiguousarray(t[start : start + chunk])),
                     model=model,
                 )
                 parts.append({k: out[k].numpy() for k in ("vertices", "bone_transforms", "joints", "skinning")})

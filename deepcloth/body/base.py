@@ -12,13 +12,13 @@ bone; each bone rotates about its own head. ``shape`` is the model's own shape v
 phenotype values in [0, 1]; SMPL: betas). ``translation`` (3,) is the world position of the root
 bone's head (at the origin in the zero pose). See docs/body.md.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-
 
 # Body regions, derived from the skinning weights (one label per vertex). The integer of a region
 # is its index in this tuple; the same names are used by segment, synth and the representation.
@@ -248,7 +248,9 @@ def lbs_torch(points, weights, rotations, translations, premultiplied=None):
             (rows, cols), vals = w.indices(), w.values()
             k = torch.arange(4, device=p.device)
             idx = torch.stack([rows[:, None].expand(-1, 4).reshape(-1), (cols[:, None] * 4 + k).reshape(-1)])
-            wp = torch.sparse_coo_tensor(idx, (vals[:, None] * ph[rows]).reshape(-1), (n_v, j * 4), check_invariants=False)
+            wp = torch.sparse_coo_tensor(
+                idx, (vals[:, None] * ph[rows]).reshape(-1), (n_v, j * 4), check_invariants=False
+            )
             out = torch.sparse.mm(wp, mt)
         else:
             out = (weights[:, :, None] * ph[:, None, :]).reshape(n_v, j * 4) @ mt

@@ -39,6 +39,7 @@ targets, body sample and skinner, hypotheses, rigid refinement, first stage from
 the last two stages, result and refusal — one method or function per step. ``FitResult.to_json`` /
 ``FitResult.from_json`` write and read align's ``fit.json``.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -59,9 +60,22 @@ from deepcloth.geometry import area_sample, boundary_vertices, scene_for, vertex
 log = logging.getLogger("deepcloth.fit")
 
 SEMANTIC_JOINTS = (
-    "pelvis", "spine", "neck", "head",
-    "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist",
-    "l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle",
+    "pelvis",
+    "spine",
+    "neck",
+    "head",
+    "l_shoulder",
+    "r_shoulder",
+    "l_elbow",
+    "r_elbow",
+    "l_wrist",
+    "r_wrist",
+    "l_hip",
+    "r_hip",
+    "l_knee",
+    "r_knee",
+    "l_ankle",
+    "r_ankle",
 )
 """The joints errors are measured on (the body layer's semantic joints)."""
 
@@ -162,12 +176,12 @@ class FitResult:
         name = getattr(body, "name", None)
         subject = where[0].upper() + where[1:]
         if doc.get("body") is not None and name is not None and doc["body"] != name:
-            raise InputError(f"{subject} was made with the {doc['body']} body model, not {name}: run "
-                             "align again.")
+            raise InputError(f"{subject} was made with the {doc['body']} body model, not {name}: run align again.")
         bones = doc.get("bone_names")
         if bones is not None and (not isinstance(bones, list) or bones != list(body.bone_names)):
-            raise InputError(f"{subject} was made with another skeleton (its bone names are not "
-                             f"{name}'s): run align again.")
+            raise InputError(
+                f"{subject} was made with another skeleton (its bone names are not {name}'s): run align again."
+            )
         n_shape = len(np.asarray(body.default_shape()))
 
         def array(key, shape):
@@ -179,24 +193,31 @@ class FitResult:
                 raise InputError(f"Cannot read {where}: {key!r} is not an array of numbers.") from err
             if a.shape != shape or not np.isfinite(a).all():
                 size = " x ".join(map(str, a.shape)) or "one"
-                raise InputError(f"Cannot read {where}: {key!r} should hold {' x '.join(map(str, shape))} "
-                                 f"finite numbers for the {name} model, found {size}.")
+                raise InputError(
+                    f"Cannot read {where}: {key!r} should hold {' x '.join(map(str, shape))} "
+                    f"finite numbers for the {name} model, found {size}."
+                )
             return a
 
         pose = array("pose", (len(body.bone_names), 3))
         shape = array("shape", (n_shape,))
         translation = array("translation", (3,))
         scale = doc.get("scale", 1.0)
-        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not np.isfinite(scale) \
-                or scale <= 0:
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not np.isfinite(scale) or scale <= 0:
             raise InputError(f"Cannot read {where}: 'scale' should be a positive number, found {scale!r}.")
         metrics = doc.get("metrics") or {}
         if not isinstance(metrics, dict):
             raise InputError(f"Cannot read {where}: 'metrics' should be an object.")
         out = body.forward(pose=pose, shape=shape)
-        return cls(pose, shape, translation, float(scale),
-                   float(scale) * np.asarray(out.vertices) + translation,
-                   float(scale) * np.asarray(out.joints) + translation, dict(metrics))
+        return cls(
+            pose,
+            shape,
+            translation,
+            float(scale),
+            float(scale) * np.asarray(out.vertices) + translation,
+            float(scale) * np.asarray(out.joints) + translation,
+            dict(metrics),
+        )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -225,13 +246,14 @@ def check_person(vertices: np.ndarray) -> dict:
     if not 0.5 <= height <= 2.6:
         raise InputError(
             f"The scan is {height:.2f} m tall (Z up, metres), which is not a standing person "
-            "(expected 0.5-2.6 m); check the scan's units and up axis.")
+            "(expected 0.5-2.6 m); check the scan's units and up axis."
+        )
     if depth < 0.08:
         raise InputError(f"The scan is only {depth * 100:.1f} cm deep: a flat surface, not a person.")
     if depth > 0.75 * height or width > 1.4 * height:
         raise InputError(
-            f"The scan is {width:.2f} x {depth:.2f} m across for {height:.2f} m of height: a block, "
-            "not a person.")
+            f"The scan is {width:.2f} x {depth:.2f} m across for {height:.2f} m of height: a block, not a person."
+        )
     # a person is narrow at the ankles and the neck: the middle 60 % of the height must not be
     # covered as fully as a box's
     return {"height": height, "width": width, "depth": depth, "major_axis": major}
@@ -287,7 +309,7 @@ class _Skinner:
 
         from deepcloth.body.base import lbs_torch, rotvec_to_rotmat_torch
 
-        ds = (shape - torch.tensor(self.shape0, dtype=shape.dtype))
+        ds = shape - torch.tensor(self.shape0, dtype=shape.dtype)
         v = self.v0 + self.dv @ ds
         jt = self.j0 + self.dj @ ds
         offsets = jt - jt[np.maximum(self.parents, 0)]
@@ -319,8 +341,9 @@ class _FullSkinner:
     def __call__(self, pose, shape, translation):
         import torch
 
-        out = self.body.forward_torch(pose.to(torch.float64)[None], shape.to(torch.float64)[None],
-                                      translation.to(torch.float64)[None])
+        out = self.body.forward_torch(
+            pose.to(torch.float64)[None], shape.to(torch.float64)[None], translation.to(torch.float64)[None]
+        )
         return out["vertices"][0, self.idx].to(torch.float32), out["joints"][0].to(torch.float32)
 
 
@@ -341,8 +364,9 @@ def _paths_to(parents: np.ndarray, bones: list[int]) -> set[int]:
 # the fit
 
 
-def fit_body(body, vertices: np.ndarray, faces: np.ndarray | None = None, cfg: FitConfig = FitConfig(),
-             progress=None) -> FitResult:
+def fit_body(
+    body, vertices: np.ndarray, faces: np.ndarray | None = None, cfg: FitConfig = FitConfig(), progress=None
+) -> FitResult:
     """Fit ``body`` (a BodyModel with ``semantic_joints``) to a scan in the pipeline frame.
 
     ``progress``: optional callable advanced by one per optimisation step. Raises ``InputError`` when
@@ -422,8 +446,13 @@ class _Start:
     """The data terms (inside + scan-to-body) after the last stage: what starts are ranked by."""
 
 
-_ARMS = {"horizontal": 0.0, "A": np.radians(45), "down": np.radians(72), "raised": np.radians(-35),
-         "up": np.radians(-65)}
+_ARMS = {
+    "horizontal": 0.0,
+    "A": np.radians(45),
+    "down": np.radians(72),
+    "raised": np.radians(-35),
+    "up": np.radians(-65),
+}
 """Arm poses of the initial hypotheses: the shoulders' rotation about the body's front axis."""
 
 _STAGE_TARGETS = [
@@ -475,10 +504,16 @@ def _scan_targets(vertices, faces, cfg: FitConfig, rng: np.random.Generator) -> 
     rim = _hole_rims(scan_v, scan_f)
     si = area_sample(scan_v, scan_f, cfg.scan_points, rng)
     S = scan_v[si]
-    return _ScanTargets(vertices=scan_v, info=info, points=S, normals=scan_n[si], tree=cKDTree(S),
-                        points_t=torch.tensor(S, dtype=torch.float32),
-                        normals_t=torch.tensor(scan_n[si], dtype=torch.float32),
-                        inner_t=torch.tensor(~rim[si], dtype=torch.float32))
+    return _ScanTargets(
+        vertices=scan_v,
+        info=info,
+        points=S,
+        normals=scan_n[si],
+        tree=cKDTree(S),
+        points_t=torch.tensor(S, dtype=torch.float32),
+        normals_t=torch.tensor(scan_n[si], dtype=torch.float32),
+        inner_t=torch.tensor(~rim[si], dtype=torch.float32),
+    )
 
 
 def _verified_skinner(body, bi: np.ndarray, shape0: np.ndarray, sj: dict[str, int], rng: np.random.Generator):
@@ -496,8 +531,9 @@ def _verified_skinner(body, bi: np.ndarray, shape0: np.ndarray, sj: dict[str, in
             test_pose[j] = rng.normal(0, 0.15, 3)
     test_pose[0] = [0.1, -0.2, 0.3]
     with torch.no_grad():
-        fast, _ = skin(torch.tensor(test_pose, dtype=torch.float32),
-                       torch.tensor(shape0, dtype=torch.float32), torch.zeros(3))
+        fast, _ = skin(
+            torch.tensor(test_pose, dtype=torch.float32), torch.tensor(shape0, dtype=torch.float32), torch.zeros(3)
+        )
     ref = np.asarray(body.forward(pose=test_pose, shape=shape0).vertices)[bi]
     if np.abs(fast.numpy() - ref).max() <= 2e-3:
         return skin, _Skinner
@@ -505,12 +541,14 @@ def _verified_skinner(body, bi: np.ndarray, shape0: np.ndarray, sj: dict[str, in
     # own forward pass instead (slower per step, exact)
     skin = _FullSkinner(body, bi, shape0)
     with torch.no_grad():
-        full, _ = skin(torch.tensor(test_pose, dtype=torch.float32),
-                       torch.tensor(shape0, dtype=torch.float32), torch.zeros(3))
+        full, _ = skin(
+            torch.tensor(test_pose, dtype=torch.float32), torch.tensor(shape0, dtype=torch.float32), torch.zeros(3)
+        )
     if np.abs(full.numpy() - ref).max() > 2e-3:
         raise ModelError(
             f"The body model {getattr(body, 'name', '?')}'s forward_torch disagrees with its "
-            "forward, so it cannot be fitted.")
+            "forward, so it cannot be fitted."
+        )
     return skin, _FullSkinner
 
 
@@ -542,7 +580,7 @@ class _Energy:
         r = targets_t - pts[nn_b]
         # scan points outside the body (clothes, hair) pull less than points the body pokes through
         w_side = torch.where((r * targets_n).sum(-1) > 0, cfg.clothes_weight, 1.0)
-        e_scan = (w_side * _gm((r ** 2).sum(-1), sigma)).mean() * cfg.scan_weight
+        e_scan = (w_side * _gm((r**2).sum(-1), sigma)).mean() * cfg.scan_weight
         return e_out + e_in + e_scan, (e_out, e_in, e_scan)
 
 
@@ -591,8 +629,7 @@ class _BodyFit:
         self.energy = _Energy(self.scan, cfg)
         S = self.scan.points
         small_idx = self.rng.choice(len(S), size=min(1500, len(S)), replace=False)
-        self.small = (S[small_idx], torch.tensor(S[small_idx], dtype=torch.float32),
-                      self.scan.normals_t[small_idx])
+        self.small = (S[small_idx], torch.tensor(S[small_idx], dtype=torch.float32), self.scan.normals_t[small_idx])
 
     # -- initialisation ----------------------------------------------------------------------------
 
@@ -612,8 +649,11 @@ class _BodyFit:
                 P0 = np.zeros((J, 3))
                 P0[sj["l_shoulder"], 1] = ang
                 P0[sj["r_shoulder"], 1] = -ang
-                pts0, _ = self.skin(torch.tensor(P0, dtype=torch.float32),
-                                    torch.tensor(self.shape0, dtype=torch.float32), torch.zeros(3))
+                pts0, _ = self.skin(
+                    torch.tensor(P0, dtype=torch.float32),
+                    torch.tensor(self.shape0, dtype=torch.float32),
+                    torch.zeros(3),
+                )
                 pts0 = pts0[sub]
                 sc = float(self.scan.info["height"] / float(pts0[:, 2].max() - pts0[:, 2].min()))
                 for k, upright in itertools.product(range(4), (True, False)):
@@ -627,8 +667,7 @@ class _BodyFit:
                     hyps.append(_Hypothesis(float(e), arm_name, P0, rm.as_rotvec(), sc, tr, pts0))
         hyps.sort(key=lambda h: h.loss)
         for h in hyps:
-            log.debug("hypothesis arms=%s rot=%s scale=%.3f loss=%.4f", h.arms, np.round(h.rot, 2), h.scale,
-                      h.loss)
+            log.debug("hypothesis arms=%s rot=%s scale=%.3f loss=%.4f", h.arms, np.round(h.rot, 2), h.scale, h.loss)
         return hyps
 
     @staticmethod
@@ -657,10 +696,14 @@ class _BodyFit:
                 e.backward()
                 opt.step()
             val = float(e.detach())
-            log.debug("init arms=%s facing=%.0f loss=%.4f scale=%.3f", h.arms, _facing_deg(h.rot), val,
-                      float(sc.detach()))
-            refined.append(_Hypothesis(val, h.arms, h.pose, rot.detach().numpy().copy(), float(sc.detach()),
-                                       tr.detach().numpy().copy()))
+            log.debug(
+                "init arms=%s facing=%.0f loss=%.4f scale=%.3f", h.arms, _facing_deg(h.rot), val, float(sc.detach())
+            )
+            refined.append(
+                _Hypothesis(
+                    val, h.arms, h.pose, rot.detach().numpy().copy(), float(sc.detach()), tr.detach().numpy().copy()
+                )
+            )
         refined.sort(key=lambda h: h.loss)
         return refined
 
@@ -686,12 +729,14 @@ class _BodyFit:
         P_init = h.pose.copy()
         P_init[0] = h.rot
         st = _Start(
-            arms=h.arms, rot=np.asarray(h.rot, np.float64), skin=skin, bones={0},
+            arms=h.arms,
+            rot=np.asarray(h.rot, np.float64),
+            skin=skin,
+            bones={0},
             P=torch.tensor(P_init, dtype=torch.float32, requires_grad=True),
             s=torch.tensor(shape_init, dtype=torch.float32, requires_grad=True),
             t=torch.tensor(h.translation, dtype=torch.float32, requires_grad=True),
-            log_scale=torch.tensor(float(np.log(scale_init)) if cfg.fit_scale else 0.0,
-                                   requires_grad=cfg.fit_scale),
+            log_scale=torch.tensor(float(np.log(scale_init)) if cfg.fit_scale else 0.0, requires_grad=cfg.fit_scale),
         )
         with torch.no_grad():  # feet on the floor for the size the shape now explains
             pts, _ = skin(st.P, st.s, torch.zeros(3))
@@ -718,8 +763,7 @@ class _BodyFit:
         mask[bones] = 1.0
         non_root = torch.tensor([b for b in bones if b != 0], dtype=torch.long)
         if st.opt is None:
-            params = [{"params": [P], "lr": 0.02}, {"params": [t], "lr": 0.005},
-                      {"params": [s_param], "lr": 0.02}]
+            params = [{"params": [P], "lr": 0.02}, {"params": [t], "lr": 0.005}, {"params": [s_param], "lr": 0.02}]
             if cfg.fit_scale:
                 params.append({"params": [log_scale], "lr": 0.003})
             st.opt = torch.optim.Adam(params)
@@ -757,9 +801,16 @@ class _BodyFit:
                 self.progress(1)
         st.loss = float(e.detach())
         st.data = float(parts[1].detach() + parts[2].detach())
-        log.debug("stage %d arms=%s facing=%.0f bones=%d loss=%.4f out=%.4f in=%.4f scan=%.4f shape=%s",
-                  stage, st.arms, _facing_deg(st.P.detach().numpy()[0]), len(bones), st.loss,
-                  *(float(x.detach()) for x in parts), np.round(s_param.detach().numpy(), 2))
+        log.debug(
+            "stage %d arms=%s facing=%.0f bones=%d loss=%.4f out=%.4f in=%.4f scan=%.4f shape=%s",
+            stage,
+            st.arms,
+            _facing_deg(st.P.detach().numpy()[0]),
+            len(bones),
+            st.loss,
+            *(float(x.detach()) for x in parts),
+            np.round(s_param.detach().numpy(), 2),
+        )
         return st
 
     def _first_stage(self, refined: list[_Hypothesis]) -> list[_Start]:
@@ -845,7 +896,8 @@ def _check_explained(res: np.ndarray, cfg: FitConfig) -> float:
     if near_res > cfg.max_residual_mm:
         raise InputError(
             f"The scan does not look like a person: even its 30 % of points closest to the best body "
-            f"fit stay {near_res:.0f} mm from it (limit {cfg.max_residual_mm:.0f} mm).")
+            f"fit stay {near_res:.0f} mm from it (limit {cfg.max_residual_mm:.0f} mm)."
+        )
     return near_res
 
 
@@ -853,6 +905,7 @@ def residuals(scan_vertices: np.ndarray, body_vertices: np.ndarray, body_faces: 
     """(N,) signed distance of each scan vertex to the body surface (m): positive outside the body
     (clothes, hair), negative where the body pokes out of the scan."""
     return scene_for(body_vertices, body_faces).closest(scan_vertices).signed()
+
 
 def vertex_error_mm(pred: np.ndarray, truth: np.ndarray) -> float:
     """Mean per-vertex distance (mm) between two bodies of the same topology."""
@@ -881,17 +934,21 @@ def fit_to_vertices(body, target: np.ndarray, steps: int = 200) -> FitResult:
         J = len(body.bone_names)
         T = torch.tensor(target, dtype=torch.float32)
         P = torch.zeros(J, 3, requires_grad=True)
-        t = torch.tensor(target.mean(0) - np.asarray(body.forward(shape=shape).vertices).mean(0),
-                         dtype=torch.float32, requires_grad=True)
+        t = torch.tensor(
+            target.mean(0) - np.asarray(body.forward(shape=shape).vertices).mean(0),
+            dtype=torch.float32,
+            requires_grad=True,
+        )
         for _ in range(2):
             skin = _Skinner(body, idx, shape)
             s = torch.tensor(shape, dtype=torch.float32, requires_grad=True)
-            opt = torch.optim.Adam([{"params": [P], "lr": 0.01}, {"params": [t], "lr": 0.003},
-                                    {"params": [s], "lr": 0.01}])
+            opt = torch.optim.Adam(
+                [{"params": [P], "lr": 0.01}, {"params": [t], "lr": 0.003}, {"params": [s], "lr": 0.01}]
+            )
             for _ in range(steps // 2):
                 opt.zero_grad()
                 pts, _ = skin(P, s, torch.zeros(3))
-                e = ((pts + t - T) ** 2).sum(-1).mean() + 1e-6 * (P ** 2).sum()
+                e = ((pts + t - T) ** 2).sum(-1).mean() + 1e-6 * (P**2).sum()
                 e.backward()
                 opt.step()
                 if _boxed(body):

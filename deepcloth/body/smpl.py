@@ -16,6 +16,7 @@ T-pose, in world axes carried by the parent bone. ``translation`` is the world p
 applied when ``pose_correctives`` is true (SMPL's own model); ``BodyOutput.skinning`` then moves
 T-pose points by linear blend skinning only (exact for the body when pose_correctives is false).
 """
+
 from __future__ import annotations
 
 import io
@@ -26,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.body.base import REGIONS, BodyOutput, regions_from_weights, rotvec_to_rotmat_torch
-from deepcloth.geometry import vertex_normals
-from deepcloth.extras import require
 from deepcloth.errors import InputError, ModelError
+from deepcloth.extras import require
+from deepcloth.geometry import vertex_normals
 
 SMPL_TO_DEEPCLOTH = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 """C: SMPL's Y-up, +Z-facing frame → deepcloth's Z-up, -Y-facing frame."""
@@ -36,24 +37,57 @@ SMPL_TO_DEEPCLOTH = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]
 REQUIRED_KEYS = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table")
 
 _BODY22 = (
-    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle",
-    "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar", "right_collar", "head",
-    "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
+    "pelvis",
+    "left_hip",
+    "right_hip",
+    "spine1",
+    "left_knee",
+    "right_knee",
+    "spine2",
+    "left_ankle",
+    "right_ankle",
+    "spine3",
+    "left_foot",
+    "right_foot",
+    "neck",
+    "left_collar",
+    "right_collar",
+    "head",
+    "left_shoulder",
+    "right_shoulder",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
 )
 _HAND15 = tuple(f"{f}{k}" for f in ("index", "middle", "pinky", "ring", "thumb") for k in (1, 2, 3))
 JOINT_NAMES = {
     24: _BODY22 + ("left_hand", "right_hand"),
     52: _BODY22 + tuple("left_" + n for n in _HAND15) + tuple("right_" + n for n in _HAND15),
-    55: _BODY22 + ("jaw", "left_eye", "right_eye") + tuple("left_" + n for n in _HAND15)
+    55: _BODY22
+    + ("jaw", "left_eye", "right_eye")
+    + tuple("left_" + n for n in _HAND15)
     + tuple("right_" + n for n in _HAND15),
 }
 """Bone (joint) names of SMPL (24), SMPL-H (52) and SMPL-X (55), in file order."""
 
 _SEMANTIC = dict(
-    pelvis="pelvis", spine="spine2", neck="neck", head="head",
-    l_shoulder="left_shoulder", r_shoulder="right_shoulder", l_elbow="left_elbow", r_elbow="right_elbow",
-    l_wrist="left_wrist", r_wrist="right_wrist", l_hip="left_hip", r_hip="right_hip",
-    l_knee="left_knee", r_knee="right_knee", l_ankle="left_ankle", r_ankle="right_ankle",
+    pelvis="pelvis",
+    spine="spine2",
+    neck="neck",
+    head="head",
+    l_shoulder="left_shoulder",
+    r_shoulder="right_shoulder",
+    l_elbow="left_elbow",
+    r_elbow="right_elbow",
+    l_wrist="left_wrist",
+    r_wrist="right_wrist",
+    l_hip="left_hip",
+    r_hip="right_hip",
+    l_knee="left_knee",
+    r_knee="right_knee",
+    l_ankle="left_ankle",
+    r_ankle="right_ankle",
 )
 
 
@@ -180,8 +214,11 @@ class _RestrictedUnpickler(pickle.Unpickler):
     """Unpickler that only builds numpy arrays, scipy.sparse matrices and chumpy stand-ins."""
 
     _NUMPY = {
-        ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-        ("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "scalar"),
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("numpy.core.multiarray", "scalar"),
         ("numpy._core.multiarray", "scalar"),
     }
 
@@ -282,9 +319,18 @@ class SMPLBody:
             raise InputError(f"{Path(path).name}: an SMPL array has a non-numeric type: {err}.") from err
         n_v, n_j = len(v), w.shape[1] if w.ndim == 2 else -1
         ok = (
-            v.ndim == 2 and v.shape[1] == 3 and f.ndim == 2 and f.shape[1] == 3 and f.min() >= 0
-            and f.max() < n_v and sd.ndim == 3 and sd.shape[:2] == (n_v, 3) and pd.shape[:2] == (n_v, 3)
-            and pd.shape[2] == 9 * (n_j - 1) and jr.shape == (n_j, n_v) and w.shape == (n_v, n_j)
+            v.ndim == 2
+            and v.shape[1] == 3
+            and f.ndim == 2
+            and f.shape[1] == 3
+            and f.min() >= 0
+            and f.max() < n_v
+            and sd.ndim == 3
+            and sd.shape[:2] == (n_v, 3)
+            and pd.shape[:2] == (n_v, 3)
+            and pd.shape[2] == 9 * (n_j - 1)
+            and jr.shape == (n_j, n_v)
+            and w.shape == (n_v, n_j)
             and kt.shape == (2, n_j)
         )
         if not ok:
@@ -292,7 +338,9 @@ class SMPLBody:
         if not all(np.isfinite(x).all() for x in (v, sd, pd, jr, w)):
             raise InputError(f"{Path(path).name}: the SMPL arrays contain NaN or Inf.")
         if n_j not in JOINT_NAMES:
-            raise ModelError(f"{Path(path).name} has {n_j} joints; deepcloth knows SMPL (24), SMPL-H (52), SMPL-X (55).")
+            raise ModelError(
+                f"{Path(path).name} has {n_j} joints; deepcloth knows SMPL (24), SMPL-H (52), SMPL-X (55)."
+            )
         parents = kt[0].copy()
         parents[0] = -1
         if np.any(parents[1:] < 0) or np.any(parents[1:] >= np.arange(1, n_j)):
@@ -364,7 +412,11 @@ class SMPLBody:
     def _betas(self, shape):
         import torch
 
-        s = torch.zeros(1, self.shape_size, dtype=torch.float64) if shape is None else torch.as_tensor(shape, dtype=torch.float64)
+        s = (
+            torch.zeros(1, self.shape_size, dtype=torch.float64)
+            if shape is None
+            else torch.as_tensor(shape, dtype=torch.float64)
+        )
         if s.dim() == 1:
             s = s[None]
         if s.shape[-1] != self.shape_size:
@@ -375,18 +427,29 @@ class SMPLBody:
         """Differentiable forward pass (see the module docstring for frames); torch tensors out:
         vertices (B, V, 3), joints (B, J, 3), bone_transforms, skinning (B, J, 4, 4), tpose_vertices."""
         import torch
+
         lbs = require("smplx.lbs")
-        batch_rigid_transform, blend_shapes, vertices2joints = lbs.batch_rigid_transform, lbs.blend_shapes, lbs.vertices2joints
+        batch_rigid_transform, blend_shapes, vertices2joints = (
+            lbs.batch_rigid_transform,
+            lbs.blend_shapes,
+            lbs.vertices2joints,
+        )
 
         n_j = len(self.bone_names)
         betas = self._betas(shape)
-        pose = torch.zeros(1, n_j, 3, dtype=torch.float64) if pose is None else torch.as_tensor(pose, dtype=torch.float64)
+        pose = (
+            torch.zeros(1, n_j, 3, dtype=torch.float64) if pose is None else torch.as_tensor(pose, dtype=torch.float64)
+        )
         if pose.dim() == 2:
             pose = pose[None]
         if pose.shape[-2:] != (n_j, 3):
             raise ModelError(f"A {self.name} pose has shape (T, {n_j}, 3), got {tuple(pose.shape)}.")
         b = max(pose.shape[0], betas.shape[0])
-        trans = torch.zeros(1, 3, dtype=torch.float64) if translation is None else torch.as_tensor(translation, dtype=torch.float64)
+        trans = (
+            torch.zeros(1, 3, dtype=torch.float64)
+            if translation is None
+            else torch.as_tensor(translation, dtype=torch.float64)
+        )
         trans = trans.reshape(-1, 3).expand(b, 3)
         c = self._c
         v_shaped = self._v + blend_shapes(betas, self._sd)  # (B', V, 3), SMPL frame

@@ -1,20 +1,23 @@
 """``deepcloth garment …``: a garment's UV maps, and pictures of maps.
 
-    deepcloth garment maps --makehuman male_casualsuit02 --out maps/      # bundled CC0 outfits
-    deepcloth garment maps shirt.ply --type tshirt --out maps/            # your T-posed garment
-    deepcloth garment show maps/male_casualsuit02_upper.npz                 # PNGs of a map file
+deepcloth garment maps --makehuman male_casualsuit02 --out maps/      # bundled CC0 outfits
+deepcloth garment maps shirt.ply --type tshirt --out maps/            # your T-posed garment
+deepcloth garment show maps/male_casualsuit02_upper.npz                 # PNGs of a map file
 """
+
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
+from typing import Optional
 
 import typer
 
 from deepcloth.errors import InputError, MissingInputError
 
-app = typer.Typer(help="Garment UV maps (paper sections 4, 5, 9): make them from garment meshes and picture them.",
-                  no_args_is_help=True)
+app = typer.Typer(
+    help="Garment UV maps (paper sections 4, 5, 9): make them from garment meshes and picture them.",
+    no_args_is_help=True,
+)
 
 
 def _pictures(maps, body, stem: Path) -> list[Path]:
@@ -25,16 +28,29 @@ def _pictures(maps, body, stem: Path) -> list[Path]:
 
     body_mesh = trimesh.Trimesh(body.tpose_vertices(maps.shape), body.faces, process=False)
     rec = maps_to_mesh(maps, body, maps.shape)
-    return [save_map_png(maps, stem.with_name(stem.name + "_maps.png")),
-            save_garment_over_body_png(rec, body_mesh, stem.with_name(stem.name + "_garment.png"))]
+    return [
+        save_map_png(maps, stem.with_name(stem.name + "_maps.png")),
+        save_garment_over_body_png(rec, body_mesh, stem.with_name(stem.name + "_garment.png")),
+    ]
 
 
 @app.command("maps")
 def maps_command(
-    mesh: Optional[Path] = typer.Argument(None, help="A garment mesh in the T-pose of the default Anny body (metres, Z up)."),
-    garment_type: str = typer.Option("upper", "--type", "-t", help="tshirt, shirt, long_sleeve, front_open, upper, pants, shorts, jumpsuit, skirt, dress."),
-    makehuman: List[str] = typer.Option([], "--makehuman", "-m", help="Use the bundled CC0 MakeHuman outfit(s) instead (e.g. male_casualsuit02)."),
-    resolution: Optional[int] = typer.Option(None, "--resolution", "-r", help="Map size R (default: the representation config's resolution)."),
+    mesh: Optional[Path] = typer.Argument(
+        None, help="A garment mesh in the T-pose of the default Anny body (metres, Z up)."
+    ),
+    garment_type: str = typer.Option(
+        "upper",
+        "--type",
+        "-t",
+        help="tshirt, shirt, long_sleeve, front_open, upper, pants, shorts, jumpsuit, skirt, dress.",
+    ),
+    makehuman: list[str] = typer.Option(
+        [], "--makehuman", "-m", help="Use the bundled CC0 MakeHuman outfit(s) instead (e.g. male_casualsuit02)."
+    ),
+    resolution: Optional[int] = typer.Option(
+        None, "--resolution", "-r", help="Map size R (default: the representation config's resolution)."
+    ),
     out: Path = typer.Option(Path("maps"), "--out", "-o", help="Folder for the .npz maps and their pictures."),
     pictures: bool = typer.Option(True, "--pictures/--no-pictures", help="Also write the map and garment PNGs."),
 ) -> None:
@@ -42,7 +58,7 @@ def maps_command(
     import trimesh
 
     from deepcloth.body import load_body
-    from deepcloth.garment import tpose_maps, save_maps
+    from deepcloth.garment import save_maps, tpose_maps
 
     body = load_body("anny")
     items: list[tuple[str, object, str]] = []

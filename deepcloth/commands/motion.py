@@ -1,4 +1,5 @@
 """`deepcloth motion ...`: list, inspect, retarget and preview body motions."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -48,8 +49,10 @@ def info(clip: str = typer.Argument(..., help="A .bvh / DeepMimic file or a buil
 
     path = builtin_clips().get(clip, Path(clip))
     c = read_clip(path)
-    typer.echo(f"{c.name}: {len(c.joint_names)} joints ({c.scheme} names), {c.num_frames} frames at {c.fps:.2f} fps "
-               f"({(c.num_frames - 1) / c.fps:.2f} s), ~{c.unit_m:.4f} m per unit, loop={c.loop}")
+    typer.echo(
+        f"{c.name}: {len(c.joint_names)} joints ({c.scheme} names), {c.num_frames} frames at {c.fps:.2f} fps "
+        f"({(c.num_frames - 1) / c.fps:.2f} s), ~{c.unit_m:.4f} m per unit, loop={c.loop}"
+    )
 
 
 @app.command("show")
@@ -78,13 +81,22 @@ def show(
     verts = body.forward(m.pose, s, m.translation).vertices
     suffix = out.suffix.lower()
     if suffix == ".mp4":
-        imgs = render_frames([[(v, body.faces, BODY_COLOR)] for v in verts], size=size, view="front34",
-                             titles=[f"{m.name} {i}/{len(verts) - 1}" for i in range(len(verts))])
+        imgs = render_frames(
+            [[(v, body.faces, BODY_COLOR)] for v in verts],
+            size=size,
+            view="front34",
+            titles=[f"{m.name} {i}/{len(verts) - 1}" for i in range(len(verts))],
+        )
         write_video(imgs, out, fps=m.fps)
     elif suffix == ".png":
         idx = np.linspace(0, len(verts) - 1, min(frames, len(verts))).astype(int)
-        contact_sheet([(f"{m.name} t={i / m.fps:.2f}s", [(verts[i], body.faces, BODY_COLOR)]) for i in idx], out,
-                      cols=min(6, len(idx)), view="front34", cell=size)
+        contact_sheet(
+            [(f"{m.name} t={i / m.fps:.2f}s", [(verts[i], body.faces, BODY_COLOR)]) for i in idx],
+            out,
+            cols=min(6, len(idx)),
+            view="front34",
+            cell=size,
+        )
     else:
         raise UsageError(f"Unknown preview format {out.suffix!r}: use .png or .mp4.")
     typer.echo(f"{out} ({m.num_frames} frames, {m.duration:.2f} s at {m.fps:g} fps)")
@@ -107,8 +119,18 @@ def export(
 
     body = _body()
     m = load_motion(clip, body, _shape(body, shape), fps=fps, seconds=seconds, blend_seconds=blend)
-    write_shard(out, dict(pose=m.pose, translation=m.translation, fps=np.array(m.fps), bone_names=np.array(m.bone_names),
-                          rest_frames=np.array(m.rest_frames), floor_z=np.array(m.floor_z), name=np.array(m.name)))
+    write_shard(
+        out,
+        dict(
+            pose=m.pose,
+            translation=m.translation,
+            fps=np.array(m.fps),
+            bone_names=np.array(m.bone_names),
+            rest_frames=np.array(m.rest_frames),
+            floor_z=np.array(m.floor_z),
+            name=np.array(m.name),
+        ),
+    )
     typer.echo(f"{out} ({m.num_frames} frames)")
 
 

@@ -1,4 +1,5 @@
 """`deepcloth synth scans`: a set of virtual scans with their ground truth (body, labels, garments)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -17,10 +18,12 @@ def scans(
     count: int = typer.Option(8, "--count", "-n", help="How many scans."),
     seed: int = typer.Option(0, help="Seed of shapes, poses, yaw and sensor noise."),
     outfits: Optional[str] = typer.Option(
-        None, help="Comma-separated outfits to cycle through (default: the procedural ones): "
-                   "tshirt_pants, longsleeve_shorts, tank_skirt, dress, loose_tshirt_shorts; or the "
-                   "bundled MakeHuman outfits: mh_male_casualsuit01, mh_male_casualsuit02, "
-                   "mh_male_casualsuit03, mh_female_casualsuit01, mh_female_sportsuit01."),
+        None,
+        help="Comma-separated outfits to cycle through (default: the procedural ones): "
+        "tshirt_pants, longsleeve_shorts, tank_skirt, dress, loose_tshirt_shorts; or the "
+        "bundled MakeHuman outfits: mh_male_casualsuit01, mh_male_casualsuit02, "
+        "mh_male_casualsuit03, mh_female_casualsuit01, mh_female_sportsuit01.",
+    ),
     cameras: Optional[int] = dataclass_option(*_SCAN, "cameras_per_ring", "--cameras", suffix="(3 rings)"),
     noise_mm: Optional[float] = dataclass_option(*_SCAN, "noise_mm", suffix="(mm)"),
     poisson_depth: Optional[int] = dataclass_option(*_SCAN, "poisson_depth"),
@@ -42,9 +45,7 @@ def scans(
     names = tuple(s.strip() for s in outfits.split(",")) if outfits else None
     cfg = ScanConfig(**given)
     body = load_body("anny")
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn()) as bar:
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()) as bar:
         task = bar.add_task("virtual scans", total=count)
-        folders = make_scan_set(body, out, count, seed, names, cfg,
-                                progress=lambda n=1: bar.advance(task, n))
+        folders = make_scan_set(body, out, count, seed, names, cfg, progress=lambda n=1: bar.advance(task, n))
     typer.echo(f"{len(folders)} virtual scans in {out}")

@@ -1,5 +1,6 @@
 """`deepcloth synth ...`: make the synthetic training data (garments, simulated sequences, manifest,
 pictures). Every command is resumable: finished items are skipped, a killed run continues."""
+
 from __future__ import annotations
 
 import functools
@@ -19,7 +20,7 @@ def _default_text(value) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def dataclass_fields(module: str, cls: str) -> dict[str, tuple[object, str]]:
     """{field: (default, docstring)} of the dataclass ``cls`` in the deepcloth module ``module``,
     read from its source without importing it, so that the CLI starts without loading numpy, scipy
@@ -40,14 +41,18 @@ def dataclass_fields(module: str, cls: str) -> dict[str, tuple[object, str]]:
             default = ast.literal_eval(a.value) if a.value is not None else None
         except ValueError:
             default = ast.unparse(a.value)
-        doc = (" ".join(b.value.value.split()) if isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
-               and isinstance(b.value.value, str) else "")
+        doc = (
+            " ".join(b.value.value.split())
+            if isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)
+            else ""
+        )
         out[a.target.id] = (default, doc)
     return out
 
 
-def dataclass_option(module: str, cls: str, name: str, *flags: str, prefix: str = "", suffix: str = "",
-                     shown: str | None = None):
+def dataclass_option(
+    module: str, cls: str, name: str, *flags: str, prefix: str = "", suffix: str = "", shown: str | None = None
+):
     """A typer option for field ``name`` of dataclass ``cls`` (in ``module``) whose value is None
     unless given (the command then takes the dataclass's default), its help the field's docstring
     and the default as the dataclass writes it (``shown`` instead, for a default that is not a
@@ -71,15 +76,27 @@ def dataclass_values(cls: type, **given) -> dict:
 
 
 def _plan_option(name: str, *flags: str, prefix: str = "", suffix: str = "", shown: str | None = None):
-    return dataclass_option("deepcloth.synth.dataset", "Plan", name, *flags, prefix=prefix, suffix=suffix,
-                            shown=shown)
+    return dataclass_option("deepcloth.synth.dataset", "Plan", name, *flags, prefix=prefix, suffix=suffix, shown=shown)
 
 
 def _progress():
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TimeRemainingColumn(), transient=False)
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        transient=False,
+    )
 
 
 def _indices(spec: Optional[str], n: int) -> list[int]:
@@ -118,8 +135,10 @@ def _plan(out: Path, **overrides):
                 try:
                     init_dataset(out, new)  # the same plan with more garments grows the dataset
                 except ConfigError:
-                    raise UsageError(f"{out} already holds a plan with other settings; drop the plan options or use "
-                                     f"a new folder (only --garments may grow, from {plan.garments}).") from None
+                    raise UsageError(
+                        f"{out} already holds a plan with other settings; drop the plan options or use "
+                        f"a new folder (only --garments may grow, from {plan.garments})."
+                    ) from None
                 return new
         return plan
     plan = Plan(**given)
@@ -141,8 +160,18 @@ def init(
     substeps: Optional[int] = _plan_option("substeps"),
 ) -> None:
     """Write the dataset plan (plan.json); everything after is a function of it."""
-    plan = _plan(out, garments=garments, seed=seed, kinds=kinds, sequences_per_garment=sequences_per_garment,
-                 seconds=seconds, fps=fps, garment_vertices=vertices, drape_seconds=drape_seconds, substeps=substeps)
+    plan = _plan(
+        out,
+        garments=garments,
+        seed=seed,
+        kinds=kinds,
+        sequences_per_garment=sequences_per_garment,
+        seconds=seconds,
+        fps=fps,
+        garment_vertices=vertices,
+        drape_seconds=drape_seconds,
+        substeps=substeps,
+    )
     typer.echo(f"{out / 'plan.json'}: {plan.garments} garments × {plan.sequences_per_garment} sequences")
 
 
@@ -152,8 +181,9 @@ def garments(
     only: Optional[str] = typer.Option(None, "--only", help="Garment indices to make: 3, 0-9 or 1,4,7 (default all)."),
     garments: Optional[int] = _plan_option("garments", prefix="Plan:", suffix="(new folders only)"),
     seed: Optional[int] = _plan_option("seed", prefix="Plan:", suffix="(new folders only)"),
-    kinds: Optional[str] = _plan_option("kinds", prefix="Plan:", suffix="(comma-separated; new folders only)",
-                                         shown="all"),
+    kinds: Optional[str] = _plan_option(
+        "kinds", prefix="Plan:", suffix="(comma-separated; new folders only)", shown="all"
+    ),
     vertices: Optional[int] = _plan_option("garment_vertices", "--vertices", prefix="Plan:"),
     drape_seconds: Optional[float] = _plan_option("drape_seconds", prefix="Plan:", suffix="(s)"),
 ) -> None:
@@ -200,15 +230,19 @@ def sequences(
 
 
 @app.command("manifest")
-def manifest(out: Path = typer.Argument(..., help="Dataset folder."),
-             verify: bool = typer.Option(False, help="Also check every shard's sha256.")) -> None:
+def manifest(
+    out: Path = typer.Argument(..., help="Dataset folder."),
+    verify: bool = typer.Option(False, help="Also check every shard's sha256."),
+) -> None:
     """Write manifest.json (accepted shards with sha256, splits, totals)."""
     from deepcloth.synth.dataset import build_manifest, verify_manifest
 
     man = build_manifest(out)
     t = man["totals"]
-    typer.echo(f"{out / 'manifest.json'}: {t['garments']} garments, {t['sequences']} sequences, {t['frames']} frames, "
-               f"{len(man['rejected'])} rejected")
+    typer.echo(
+        f"{out / 'manifest.json'}: {t['garments']} garments, {t['sequences']} sequences, {t['frames']} frames, "
+        f"{len(man['rejected'])} rejected"
+    )
     if verify:
         bad = verify_manifest(out)
         if bad:
@@ -217,10 +251,13 @@ def manifest(out: Path = typer.Argument(..., help="Dataset folder."),
 
 
 @app.command("prepare")
-def prepare(out: Path = typer.Argument(..., help="Dataset folder (with manifest.json)."),
-            config: Optional[Path] = typer.Option(None, "--config", help="YAML config file; its representation: section applies."),
-            sets: list[str] = typer.Option([], "--set", help="representation.KEY=VALUE (e.g. representation.resolution=64)."),
-            ) -> None:
+def prepare(
+    out: Path = typer.Argument(..., help="Dataset folder (with manifest.json)."),
+    config: Optional[Path] = typer.Option(
+        None, "--config", help="YAML config file; its representation: section applies."
+    ),
+    sets: list[str] = typer.Option([], "--set", help="representation.KEY=VALUE (e.g. representation.resolution=64)."),
+) -> None:
     """Turn the accepted shards into training-ready map tensors (prepared/r<R>-<config hash>/)."""
     from deepcloth.pipeline.config import resolve
     from deepcloth.pipeline.registry import section_classes
@@ -230,13 +267,17 @@ def prepare(out: Path = typer.Argument(..., help="Dataset folder (with manifest.
     n = count_items(out)
     with _progress() as prog:
         task = prog.add_task("prepare", total=n)
-        index = prepare_dataset(out, cfg, progress=lambda name: prog.update(task, advance=1, description=f"prepare ({name})"))
+        index = prepare_dataset(
+            out, cfg, progress=lambda name: prog.update(task, advance=1, description=f"prepare ({name})")
+        )
     typer.echo(f"{prepared_dir(out, cfg)}: {describe(index)}")
 
 
 @app.command("stats")
-def stats(out: Path = typer.Argument(..., help="Dataset folder."),
-          json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the figures as JSON.")) -> None:
+def stats(
+    out: Path = typer.Argument(..., help="Dataset folder."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the figures as JSON."),
+) -> None:
     """Throughput, rejections, penetration/stretch and style coverage of a dataset."""
     import json
 
@@ -264,8 +305,10 @@ def preview(
 
 
 @app.command("gallery")
-def gallery(picture: Path = typer.Option(..., "--out", help="Contact sheet to write (.png)."),
-            vertices: int = typer.Option(2500, help="Target garment vertex count.")) -> None:
+def gallery(
+    picture: Path = typer.Option(..., "--out", help="Contact sheet to write (.png)."),
+    vertices: int = typer.Option(2500, help="Target garment vertex count."),
+) -> None:
     """Garments at the extremes of their style parameters (as built, before the drape)."""
     from deepcloth.synth.report import style_gallery
 

@@ -3,6 +3,7 @@ representation config, UV layouts (body atlas, cylinder), garment mesh -> UV map
 (``tpose_maps``, ``shift_maps``), bi-distance mask fields, UV maps -> mesh with seam stitching
 (``maps_to_mesh``), batch tensors for training, and real MakeHuman garments. See
 docs/representation.md."""
+
 from __future__ import annotations
 
 from deepcloth.garment.config import DEFAULT_REPRESENTATION, RepresentationConfig

@@ -1,6 +1,7 @@
 """The representation's settings: one dataclass, the ``representation:`` section of the pipeline
 config, shared by every stage and every training script that encodes or decodes garment maps
 (changing it re-keys exactly those stages)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

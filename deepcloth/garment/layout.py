@@ -11,6 +11,7 @@ UV island of that triangle, and a *gutter*: for every texel just outside an isla
 neighbouring island with the closest point of that island's border (a point on a body seam). The
 gutter is what lets ``mesh_from_map`` reach the seams from both sides and stitch them.
 """
+
 from __future__ import annotations
 
 import weakref
@@ -21,9 +22,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from deepcloth.geometry import one_ring_average, one_ring_matrix, vertex_normals
 from deepcloth.errors import ConfigError, ModelError
 from deepcloth.garment.config import DEFAULT_REPRESENTATION
+from deepcloth.geometry import one_ring_average, one_ring_matrix, vertex_normals
 
 RESOLUTIONS = (64, 128, 256)
 """Resolutions the representation is tested and benchmarked at (any R >= 16 works)."""
@@ -123,7 +124,11 @@ def surface_frames(
     tl = np.linalg.norm(t, axis=-1, keepdims=True)
     # a tangent parallel to the normal cannot happen on a non-degenerate UV map; guard anyway
     fallback = np.cross(n, np.array([0.0, 0.0, 1.0]))
-    t = np.where(tl > 1e-9, t / np.maximum(tl, 1e-12), fallback / np.maximum(np.linalg.norm(fallback, axis=-1, keepdims=True), 1e-12))
+    t = np.where(
+        tl > 1e-9,
+        t / np.maximum(tl, 1e-12),
+        fallback / np.maximum(np.linalg.norm(fallback, axis=-1, keepdims=True), 1e-12),
+    )
     b = np.cross(n, t)
     return pts, np.stack([t, b, n], axis=-1)
 
@@ -229,7 +234,7 @@ def _gutter(px, island_f, border, isl_img, r):
         for dj in (-1, 0, 1):
             if di == 0 and dj == 0:
                 continue
-            nb = pad[1 + di:1 + di + r, 1 + dj:1 + dj + r]
+            nb = pad[1 + di : 1 + di + r, 1 + dj : 1 + dj + r]
             sel = (nb >= 0) & (nb != isl_img)
             t = np.nonzero(sel.reshape(-1))[0]
             cand_t.append(t)
@@ -273,7 +278,7 @@ def _gutter(px, island_f, border, isl_img, r):
 # Layouts
 # --------------------------------------------------------------------------------------------
 
-_RASTER_CACHE: "weakref.WeakKeyDictionary[object, dict[int, Raster]]" = weakref.WeakKeyDictionary()
+_RASTER_CACHE: weakref.WeakKeyDictionary[object, dict[int, Raster]] = weakref.WeakKeyDictionary()
 
 
 class BodyAtlasLayout:
@@ -348,7 +353,9 @@ class CylinderLayout:
 
     name = "cylinder"
 
-    def __init__(self, y0: float = DEFAULT_REPRESENTATION.cylinder_y0, drop_max: float = DEFAULT_REPRESENTATION.drop_max):
+    def __init__(
+        self, y0: float = DEFAULT_REPRESENTATION.cylinder_y0, drop_max: float = DEFAULT_REPRESENTATION.drop_max
+    ):
         if not drop_max > 0:
             raise ConfigError(f"The cylinder layout needs drop_max > 0, got {drop_max}.")
         self.y0 = float(y0)
@@ -373,7 +380,10 @@ class CylinderLayout:
                 np.full((r, r), -1, dtype=np.int64),
                 np.zeros((r, r, 3)),
                 np.where(inside, 0, -1).astype(np.int64),
-                e, e, e, np.zeros((0, 3)),
+                e,
+                e,
+                e,
+                np.zeros((0, 3)),
             )
         return self._cache[r]
 
@@ -413,8 +423,9 @@ def texel_spacing(layout, vertices: np.ndarray, resolution: int) -> float:
     return float(np.median(np.linalg.norm(pa - pb, axis=-1)))
 
 
-def body_surface_maps(layout: BodyAtlasLayout, body_vertices: np.ndarray,
-                      resolution: int = DEFAULT_REPRESENTATION.resolution) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def body_surface_maps(
+    layout: BodyAtlasLayout, body_vertices: np.ndarray, resolution: int = DEFAULT_REPRESENTATION.resolution
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The body itself as UV maps (AnimNet's pose/shape input): position (…, R, R, 3) and unit
     normal (…, R, R, 3) per covered texel (0 elsewhere), and the (R, R) bool coverage, for body
     vertices (V, 3) or (T, V, 3)."""

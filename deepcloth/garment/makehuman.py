@@ -15,6 +15,7 @@ default A-pose body it reproduces the MakeHuman placement exactly.
 Shipped garments (``deepcloth/data/makehuman/``, CC0): the original ``.obj`` and ``.mhclo`` files
 and the helper-vertex subset of ``base_hm08.obj`` their bindings use.
 """
+
 from __future__ import annotations
 
 import re
@@ -23,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deepcloth.geometry import components, vertex_normals
 from deepcloth.errors import InputError, MissingInputError
+from deepcloth.geometry import components, vertex_normals
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "makehuman"
 """Garments committed with the package (CC0, see LICENSE.ASSETS_CC0.md there)."""
@@ -175,7 +176,15 @@ def parse_mhclo(path: str | Path) -> Mhclo:
         raise InputError(f"MakeHuman clothes file {p} binds no vertex.")
     if re.search(r"[/\\]", obj_file) or obj_file.startswith("."):
         raise InputError(f"MakeHuman clothes file {p} names an OBJ outside its folder.")
-    return Mhclo(name, obj_file, np.asarray(ref, dtype=np.int64), np.asarray(w), np.asarray(off), scales, np.asarray(dele, dtype=np.int64))
+    return Mhclo(
+        name,
+        obj_file,
+        np.asarray(ref, dtype=np.int64),
+        np.asarray(w),
+        np.asarray(off),
+        scales,
+        np.asarray(dele, dtype=np.int64),
+    )
 
 
 def evaluate_mhclo(clo: Mhclo, base_vertices: np.ndarray) -> np.ndarray:
@@ -281,7 +290,9 @@ class SurfaceBinding:
         return blend + np.sum((pred[..., 0, :] - blend) * nrm, -1, keepdims=True) * nrm
 
 
-def bind_to_surface(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, neighbours: int = 24, radius: float = 0.05) -> SurfaceBinding:
+def bind_to_surface(
+    points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, neighbours: int = 24, radius: float = 0.05
+) -> SurfaceBinding:
     """Bind points to the body surface: the closest point (weight 1) plus the ``neighbours`` - 1
     nearest body vertices, weighted by a Gaussian of their distance to the closest point
     (``radius`` m). Exact on the body it was made on, for any K."""
@@ -367,7 +378,9 @@ def outfit_dir(outfit: str, root: str | Path | None = None) -> Path:
     return d
 
 
-def load_outfit_rest(outfit: str, body, root: str | Path | None = None, hm08: np.ndarray | None = None) -> tuple[ObjMesh, np.ndarray]:
+def load_outfit_rest(
+    outfit: str, body, root: str | Path | None = None, hm08: np.ndarray | None = None
+) -> tuple[ObjMesh, np.ndarray]:
     """The outfit OBJ and its vertices on the default body (Anny frame, A-pose)."""
     d = outfit_dir(outfit, root)
     clo = parse_mhclo(d / f"{outfit}.mhclo")
@@ -409,7 +422,9 @@ def split_pieces(vertices: np.ndarray, faces: np.ndarray, root_z: float) -> list
     return out
 
 
-def load_garments(body, outfits=OUTFITS, root: str | Path | None = None, hm08: np.ndarray | None = None) -> list[MakeHumanGarment]:
+def load_garments(
+    body, outfits=OUTFITS, root: str | Path | None = None, hm08: np.ndarray | None = None
+) -> list[MakeHumanGarment]:
     """All garment pieces of MakeHuman outfits, bound to ``body``'s surface (Anny)."""
     base = anny_default_vertices(body, hm08)
     faces = np.asarray(body.faces, dtype=np.int64)
@@ -435,7 +450,9 @@ def load_garments(body, outfits=OUTFITS, root: str | Path | None = None, hm08: n
     return out
 
 
-def follow_quality(garment: MakeHumanGarment, body_vertices: np.ndarray, body_faces: np.ndarray, rest_body_vertices: np.ndarray) -> dict[str, float]:
+def follow_quality(
+    garment: MakeHumanGarment, body_vertices: np.ndarray, body_faces: np.ndarray, rest_body_vertices: np.ndarray
+) -> dict[str, float]:
     """How well a bound garment follows a body (``body_vertices``, e.g. posed) from a reference
     state of the same body (``rest_body_vertices``, e.g. its rest pose): penetration (share of
     garment vertices inside the body and their mean depth, mm) and stretch (|edge length ratio - 1|

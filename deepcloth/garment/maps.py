@@ -17,6 +17,7 @@ Garment vertices that no body ray reaches (a flared cuff beyond the wrist, a hem
 last body point whose normal meets it) get the nearest body point as sub-vertex; they are flagged
 in ``Correspondence.vertex_reached`` and the round-trip bench reports their share and their error.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
@@ -94,26 +95,32 @@ class GarmentMaps:
             raise ConfigError("Only body-atlas maps have a normal-distance channel; cylinder maps store positions.")
         return self.tpose[..., 0]
 
-    def with_mask(self, mask: np.ndarray) -> "GarmentMaps":
+    def with_mask(self, mask: np.ndarray) -> GarmentMaps:
         """A copy with another mask (e.g. decoded from a predicted field), field recomputed."""
         m = np.asarray(mask, dtype=bool)
         return replace(self, mask=m, field=bidistance(m, self.field_variant, self.field_tau))
 
-    def images_only(self) -> "GarmentMaps":
+    def images_only(self) -> GarmentMaps:
         """The same maps without the link to a source garment (what a network output looks like)."""
         return replace(self, correspondence=None)
 
     def require_correspondence(self) -> Correspondence:
         """The correspondence, or a ConfigError saying these maps have none."""
         if self.correspondence is None:
-            raise ConfigError("These garment maps have no correspondence with a garment mesh (network output); "
-                              "posing a garment mesh needs the maps it was encoded to.")
+            raise ConfigError(
+                "These garment maps have no correspondence with a garment mesh (network output); "
+                "posing a garment mesh needs the maps it was encoded to."
+            )
         return self.correspondence
 
 
-def make_layout(kind: str, body=None, y0: float = DEFAULT_REPRESENTATION.cylinder_y0,
-                drop_max: float = DEFAULT_REPRESENTATION.drop_max,
-                normal_smoothing: int = DEFAULT_REPRESENTATION.normal_smoothing):
+def make_layout(
+    kind: str,
+    body=None,
+    y0: float = DEFAULT_REPRESENTATION.cylinder_y0,
+    drop_max: float = DEFAULT_REPRESENTATION.drop_max,
+    normal_smoothing: int = DEFAULT_REPRESENTATION.normal_smoothing,
+):
     """The layout object of a layout name ('body_atlas' needs the body model)."""
     if kind == Layout.BODY_ATLAS.value:
         if body is None:
@@ -375,8 +382,17 @@ def shift_maps(
 
 _ARRAYS = ("mask", "tpose", "field", "shape")
 _CORR = tuple(f.name for f in fields(Correspondence))
-_SCALARS = ("garment_type", "layout", "resolution", "field_variant", "field_tau", "y0", "drop_max", "max_distance",
-            "normal_smoothing")
+_SCALARS = (
+    "garment_type",
+    "layout",
+    "resolution",
+    "field_variant",
+    "field_tau",
+    "y0",
+    "drop_max",
+    "max_distance",
+    "normal_smoothing",
+)
 
 
 def save_maps(maps: GarmentMaps, path: str | Path) -> None:
@@ -410,8 +426,10 @@ def load_maps(path: str | Path) -> GarmentMaps:
         raise InputError(f"{p} is not a readable garment maps .npz file.") from err
     version = int(data["format_version"]) if "format_version" in data else 0
     if version != FORMAT_VERSION:
-        raise InputError(f"{p} holds garment maps of format {version}; this deepcloth reads format "
-                         f"{FORMAT_VERSION} (write them again with `deepcloth garment maps`).")
+        raise InputError(
+            f"{p} holds garment maps of format {version}; this deepcloth reads format "
+            f"{FORMAT_VERSION} (write them again with `deepcloth garment maps`)."
+        )
     missing = [k for k in _ARRAYS + _SCALARS if k not in data]
     if missing:
         raise InputError(f"{p} lacks the garment map entries {', '.join(missing)}.")

@@ -6,6 +6,7 @@ field is >= 1, outside <= -1: it changes sign exactly at the mask border, and de
 ``field > 0`` as the mask. Fields are returned in texel units divided by ``R`` (UV units), so that
 the same garment gives the same field at every resolution.
 """
+
 from __future__ import annotations
 
 from enum import Enum
@@ -40,7 +41,9 @@ def _dt(binary: np.ndarray) -> np.ndarray:
     return cv2.distanceTransform(b, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float64)
 
 
-def bidistance(mask: np.ndarray, variant: FieldVariant | str = FieldVariant.PLAIN, tau: float = DEFAULT_TAU) -> np.ndarray:
+def bidistance(
+    mask: np.ndarray, variant: FieldVariant | str = FieldVariant.PLAIN, tau: float = DEFAULT_TAU
+) -> np.ndarray:
     """(R, R) continuous field of a binary ``mask``: > 0 inside, < 0 outside (UV units for the plain
     and truncated variants, [-1, 1] for the cosine one)."""
     m = np.asarray(mask).astype(bool)

@@ -14,6 +14,7 @@ The triangulation depends only on the mask and the layout (never on the map valu
 ``MapMesh`` is built once and ``positions()`` evaluates it for any frame, so vertex ``i`` is the
 same garment point over a whole animation.
 """
+
 from __future__ import annotations
 
 from collections import OrderedDict
@@ -53,7 +54,15 @@ class MapMesh:
     seam_vertex: np.ndarray
     """(N,) bool: the vertex lies on a body seam (a stitched gutter entry)."""
 
-    def positions(self, values: np.ndarray, layout, body_vertices: np.ndarray | None = None, *, mode: str = "tpose", root: np.ndarray | None = None) -> np.ndarray:
+    def positions(
+        self,
+        values: np.ndarray,
+        layout,
+        body_vertices: np.ndarray | None = None,
+        *,
+        mode: str = "tpose",
+        root: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Vertex positions (…, N, 3) from a map ``values`` (…, R, R, C).
 
         Body atlas: ``mode='tpose'``: body point + distance * normal (C = 1); ``mode='shift'``:
@@ -127,7 +136,14 @@ def _entries(mask, ras, layout):
     else:
         gutter = np.zeros(n, dtype=bool)
     vm = sp.csr_matrix((np.concatenate(vm_w), (np.concatenate(vm_r), np.concatenate(vm_c))), shape=(n, r * r))
-    return (np.concatenate(rows_t), np.concatenate(rows_i), np.concatenate(rows_f), np.concatenate(rows_b, axis=0), vm, gutter)
+    return (
+        np.concatenate(rows_t),
+        np.concatenate(rows_i),
+        np.concatenate(rows_f),
+        np.concatenate(rows_b, axis=0),
+        vm,
+        gutter,
+    )
 
 
 def _grid_triangles(tex, isl, ref, r):
@@ -309,7 +325,7 @@ def build_map_mesh(mask: np.ndarray, layout, resolution: int, body_vertices: np.
     )
 
 
-_MESH_CACHE: "OrderedDict[tuple, MapMesh]" = OrderedDict()
+_MESH_CACHE: OrderedDict[tuple, MapMesh] = OrderedDict()
 
 
 def clear_mesh_cache() -> None:
@@ -317,15 +333,25 @@ def clear_mesh_cache() -> None:
     _MESH_CACHE.clear()
 
 
-def map_mesh(maps: GarmentMaps, body, mask: np.ndarray | None = None, body_vertices: np.ndarray | None = None) -> MapMesh:
+def map_mesh(
+    maps: GarmentMaps, body, mask: np.ndarray | None = None, body_vertices: np.ndarray | None = None
+) -> MapMesh:
     """The (cached) triangulation of ``mask`` (default: the maps' own) for these maps' layout."""
     m = maps.mask if mask is None else np.asarray(mask, dtype=bool)
     lo = maps_layout(maps, body)
     bv = None
     if maps.layout == "body_atlas":
         bv = body.tpose_vertices(maps.shape) if body_vertices is None else body_vertices
-    key = (id(body), maps.layout, maps.resolution, maps.y0, maps.drop_max, maps.normal_smoothing, np.packbits(m).tobytes(),
-           None if bv is None else hash(np.asarray(bv, dtype=np.float64).tobytes()))
+    key = (
+        id(body),
+        maps.layout,
+        maps.resolution,
+        maps.y0,
+        maps.drop_max,
+        maps.normal_smoothing,
+        np.packbits(m).tobytes(),
+        None if bv is None else hash(np.asarray(bv, dtype=np.float64).tobytes()),
+    )
     if key not in _MESH_CACHE:
         _MESH_CACHE[key] = build_map_mesh(m, lo, maps.resolution, bv)
         while len(_MESH_CACHE) > 8:
@@ -352,7 +378,9 @@ def maps_to_mesh(
     ``body_vertices`` (the posed or T-posed body) skips the body model's forward pass."""
     import trimesh
 
-    faces, verts, uv = maps_to_arrays(maps, body, shape, pose, translation, shift=shift, field=field, smooth=smooth, body_vertices=body_vertices)
+    faces, verts, uv = maps_to_arrays(
+        maps, body, shape, pose, translation, shift=shift, field=field, smooth=smooth, body_vertices=body_vertices
+    )
     mesh = trimesh.Trimesh(verts, faces, process=False)
     mesh.visual = trimesh.visual.TextureVisuals(uv=uv)
     mm = map_mesh(maps, body, _decode_mask(maps, body, field), _tpose_body(maps, body, shape, shift, body_vertices))
@@ -376,7 +404,9 @@ def _tpose_body(maps, body, shape, shift, body_vertices):
     return body_vertices
 
 
-def maps_to_arrays(maps, body, shape=None, pose=None, translation=None, *, shift=None, field=None, smooth=0, body_vertices=None):
+def maps_to_arrays(
+    maps, body, shape=None, pose=None, translation=None, *, shift=None, field=None, smooth=0, body_vertices=None
+):
     """Like :func:`maps_to_mesh` but returns (faces, vertices, uv) arrays; ``shift`` (T, R, R, 3) with
     ``pose`` (T, J, 3) gives vertices (T, N, 3) over one fixed triangulation (an animation)."""
     shp = maps.shape if shape is None else np.asarray(shape, dtype=np.float64)

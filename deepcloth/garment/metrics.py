@@ -1,4 +1,5 @@
 """Measured properties of the representation: round-trip distances and seam tears."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -5,14 +5,14 @@ regions (a T-shirt-like shell over the torso and upper arms, pants over the legs
 around the hips, and :class:`CylinderBody`, a capped cylinder with a seamed UV atlas that follows
 the ``BodyModel`` protocol, so that distances and masks have known answers.
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 from deepcloth.body.base import REGIONS, BodyOutput
-from deepcloth.geometry import largest_component, vertex_normals
 from deepcloth.errors import ConfigError
-
+from deepcloth.geometry import largest_component, vertex_normals
 
 
 def tube_faces(rings: int, segments: int, flip: bool = False) -> np.ndarray:
@@ -25,6 +25,7 @@ def tube_faces(rings: int, segments: int, flip: bool = False) -> np.ndarray:
     d = (i + 1) * segments + j
     tri = np.stack([np.stack([a, b, c], -1), np.stack([a, c, d], -1)], axis=2).reshape(-1, 3)
     return tri[:, ::-1].copy() if flip else tri
+
 
 def _rodrigues(aa: np.ndarray) -> np.ndarray:
     aa = np.asarray(aa, dtype=np.float64)
@@ -105,7 +106,9 @@ class CylinderBody:
         v = np.einsum("tab,vb->tva", ms[:, :3, :3], v0) + t[:, None]
         out = BodyOutput(vertices=v, bone_transforms=ms[:, None], joints=t[:, None].copy(), skinning=ms[:, None].copy())
         if single and n == 1:
-            out = BodyOutput(vertices=v[0], bone_transforms=ms[0][None], joints=t[0][None].copy(), skinning=ms[0][None].copy())
+            out = BodyOutput(
+                vertices=v[0], bone_transforms=ms[0][None], joints=t[0][None].copy(), skinning=ms[0][None].copy()
+            )
         return out
 
     def vertex_normals(self, vertices: np.ndarray) -> np.ndarray:
@@ -123,7 +126,9 @@ def cylinder_shell(radius: float, z0: float, z1: float, segments: int = 192, rin
     return trimesh.Trimesh(v, tube_faces(rings, segments), process=False)
 
 
-def offset_shell(body_vertices: np.ndarray, faces: np.ndarray, face_keep: np.ndarray, offset: float, subdivide: int = 1):
+def offset_shell(
+    body_vertices: np.ndarray, faces: np.ndarray, face_keep: np.ndarray, offset: float, subdivide: int = 1
+):
     """The body faces ``face_keep`` (bool (F,)) pushed ``offset`` (m) along the vertex normals,
     largest connected piece, optionally subdivided (midpoint) to garment-like density."""
     import trimesh
@@ -166,7 +171,16 @@ def pants_shell(body, shape=None, offset: float = 0.012, waist: float = 0.02, he
     return offset_shell(v, f, ok, offset)
 
 
-def skirt_cone(body, shape=None, top: float = 0.05, length: float = 0.55, flare: float = 0.12, margin: float = 0.02, segments: int = 128, rings: int = 40):
+def skirt_cone(
+    body,
+    shape=None,
+    top: float = 0.05,
+    length: float = 0.55,
+    flare: float = 0.12,
+    margin: float = 0.02,
+    segments: int = 128,
+    rings: int = 40,
+):
     """A flared skirt: at each angle the top ring hugs the body at the waist (``top`` m above the
     root) + ``margin``; the radius grows linearly by ``flare`` m down to ``length`` below the top,
     never closer than ``margin`` to the body at any height."""

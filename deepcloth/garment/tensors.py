@@ -18,9 +18,10 @@ name          shape           content
 ``tensors_to_maps`` turns network outputs back into :class:`GarmentMaps` (no correspondence), which
 ``maps_to_mesh`` decodes without any source garment.
 """
+
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -72,8 +73,15 @@ def maps_to_tensors(maps: Sequence[GarmentMaps]) -> dict:
     return {k: torch.from_numpy(np.stack([a[k] for a in arrays])) for k in ("tpose", "field", "mask")}
 
 
-def tensors_to_maps(tpose, field, *, kind: GarmentType | str, shape: np.ndarray, body=None,
-                    config: RepresentationConfig = DEFAULT_REPRESENTATION) -> list[GarmentMaps]:
+def tensors_to_maps(
+    tpose,
+    field,
+    *,
+    kind: GarmentType | str,
+    shape: np.ndarray,
+    body=None,
+    config: RepresentationConfig = DEFAULT_REPRESENTATION,
+) -> list[GarmentMaps]:
     """Network outputs -> maps: ``tpose`` (B, C, R, R) and ``field`` (B, 1, R, R) tensors or arrays of
     garments of type ``kind`` on the body ``shape`` (S,) or (B, S). The mask is ``field > 0`` on
     the layout's valid texels (``body`` is needed for the body atlas), the T-pose map is zeroed
@@ -93,12 +101,23 @@ def tensors_to_maps(tpose, field, *, kind: GarmentType | str, shape: np.ndarray,
     out = []
     for i in range(b):
         mask = (fd[i] > 0) & valid
-        out.append(GarmentMaps(
-            garment_type=gt.value, layout=gt.layout, resolution=r, mask=mask,
-            tpose=np.where(mask[..., None], tp[i], 0.0), field=fd[i].copy(), shape=shapes[i].copy(),
-            field_variant=config.field_variant, field_tau=config.field_tau,
-            y0=config.cylinder_y0 if atlas else y0, drop_max=config.drop_max,
-            max_distance=config.max_distance_for(gt), normal_smoothing=config.normal_smoothing if atlas else 0))
+        out.append(
+            GarmentMaps(
+                garment_type=gt.value,
+                layout=gt.layout,
+                resolution=r,
+                mask=mask,
+                tpose=np.where(mask[..., None], tp[i], 0.0),
+                field=fd[i].copy(),
+                shape=shapes[i].copy(),
+                field_variant=config.field_variant,
+                field_tau=config.field_tau,
+                y0=config.cylinder_y0 if atlas else y0,
+                drop_max=config.drop_max,
+                max_distance=config.max_distance_for(gt),
+                normal_smoothing=config.normal_smoothing if atlas else 0,
+            )
+        )
     return out
 
 
@@ -112,8 +131,9 @@ def tensor_to_shift(tensor) -> np.ndarray:
     return _hwc(tensor)
 
 
-def body_arrays(body, body_vertices: np.ndarray, root: np.ndarray,
-                config: RepresentationConfig = DEFAULT_REPRESENTATION) -> np.ndarray:
+def body_arrays(
+    body, body_vertices: np.ndarray, root: np.ndarray, config: RepresentationConfig = DEFAULT_REPRESENTATION
+) -> np.ndarray:
     """(T, 6, R, R) float32 posed-body maps on the body atlas (for every garment layout: they
     describe the body): the body point of each texel relative to the posed root joint ``root``
     (T, 3), and its unit normal; 0 outside the atlas. ``body_vertices`` (T, V, 3) are the posed

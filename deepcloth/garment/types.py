@@ -12,6 +12,7 @@
 Every module (segment, the virtual scanner, synth, the representation, the CLI) takes its names
 from here.
 """
+
 from __future__ import annotations
 
 from enum import Enum
@@ -49,7 +50,7 @@ class GarmentType(str, Enum):
         return (Layout.CYLINDER if self in (GarmentType.SKIRT, GarmentType.DRESS) else Layout.BODY_ATLAS).value
 
 
-def garment_type(value: "GarmentType | str") -> GarmentType:
+def garment_type(value: GarmentType | str) -> GarmentType:
     """Parse a garment type name (raises ConfigError with the valid names)."""
     try:
         return GarmentType(value)
@@ -66,8 +67,14 @@ SKIN, UPPER, LOWER, SKIRT, SHOES, HAIR = range(len(SCAN_LABELS))
 """Label indices into ``SCAN_LABELS``."""
 
 LABEL_TYPES: dict[str, tuple[GarmentType, ...]] = {
-    "upper": (GarmentType.UPPER, GarmentType.TSHIRT, GarmentType.SHIRT, GarmentType.LONG_SLEEVE,
-              GarmentType.FRONT_OPEN, GarmentType.JUMPSUIT),
+    "upper": (
+        GarmentType.UPPER,
+        GarmentType.TSHIRT,
+        GarmentType.SHIRT,
+        GarmentType.LONG_SLEEVE,
+        GarmentType.FRONT_OPEN,
+        GarmentType.JUMPSUIT,
+    ),
     "lower": (GarmentType.PANTS, GarmentType.SHORTS),
     "skirt": (GarmentType.SKIRT, GarmentType.DRESS),
 }
@@ -77,8 +84,9 @@ are not garments). A dress is labelled ``skirt`` (segment finds the top and skir
 GARMENT_LABELS: tuple[str, ...] = tuple(LABEL_TYPES)
 """The scan labels that are garments."""
 
-SYNTH_KINDS: tuple[str, ...] = tuple(t.value for t in (GarmentType.UPPER, GarmentType.PANTS, GarmentType.SKIRT,
-                                                       GarmentType.DRESS, GarmentType.JUMPSUIT))
+SYNTH_KINDS: tuple[str, ...] = tuple(
+    t.value for t in (GarmentType.UPPER, GarmentType.PANTS, GarmentType.SKIRT, GarmentType.DRESS, GarmentType.JUMPSUIT)
+)
 """The garment types the data factory makes (``deepcloth.synth.garments``); sleeve length, front
 opening and leg length are style parameters of these, so a short-sleeved top is an ``upper``."""
 

@@ -8,6 +8,7 @@ smoothing, vertex normals and areas, area-weighted sampling.
 (embree) — closest points with triangle and barycentrics, signed distance and inside tests, first
 and all ray hits — behind :class:`MeshScene`, which is cached by mesh content (``scene_for``).
 """
+
 from __future__ import annotations
 
 from deepcloth.geometry.mesh import (

@@ -2,6 +2,7 @@
 
 Faces are ``(F, 3)`` integer arrays; vertices ``(V, 3)`` or a batch ``(T, V, 3)`` where a function
 says so. Every helper here is the one the rest of deepcloth uses."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -95,7 +96,9 @@ def vertex_adjacency(faces, n: int, *, edge_index: np.ndarray | None = None) -> 
     return adj
 
 
-def components(n: int, faces=None, *, edge_index: np.ndarray | None = None, mask: np.ndarray | None = None) -> tuple[int, np.ndarray]:
+def components(
+    n: int, faces=None, *, edge_index: np.ndarray | None = None, mask: np.ndarray | None = None
+) -> tuple[int, np.ndarray]:
     """Connected components of ``n`` vertices joined by the mesh's edges (or ``edge_index``),
     optionally only through edges whose both ends are in ``mask``: (count, (n,) labels).
     Isolated vertices are components of their own."""
@@ -141,8 +144,16 @@ def one_ring_matrix(faces, n: int, *, include_self: bool = False) -> sp.csr_matr
     return (sp.diags(1.0 / np.maximum(deg, 1)) @ adj).tocsr()
 
 
-def one_ring_average(values: np.ndarray, faces=None, iterations: int = 1, *, matrix: sp.spmatrix | None = None,
-                     lam: float = 1.0, keep: np.ndarray | None = None, include_self: bool = False) -> np.ndarray:
+def one_ring_average(
+    values: np.ndarray,
+    faces=None,
+    iterations: int = 1,
+    *,
+    matrix: sp.spmatrix | None = None,
+    lam: float = 1.0,
+    keep: np.ndarray | None = None,
+    include_self: bool = False,
+) -> np.ndarray:
     """``iterations`` rounds of x ← x + lam·(one-ring mean − x) on per-vertex ``values`` (V,) or
     (V, C) (lam = 1: plain one-ring averaging, i.e. umbrella Laplacian smoothing; with
     ``include_self`` the mean counts the vertex too). ``matrix`` reuses a :func:`one_ring_matrix`.

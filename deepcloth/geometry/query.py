@@ -4,6 +4,7 @@
 vertices and faces (a small LRU keyed by their content), so code that asks the same body several
 questions builds its BVH once. Queries run in float32 (embree's precision, ~0.1 µm at 1 m) and
 return float64 arrays."""
+
 from __future__ import annotations
 
 from collections import OrderedDict
@@ -50,8 +51,10 @@ class MeshScene:
         self.vertices = np.asarray(vertices, dtype=np.float64)
         self.faces = np.asarray(faces, dtype=np.int64)
         self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(self.vertices, dtype=np.float32)),
-                                  o3d.core.Tensor(np.ascontiguousarray(self.faces, dtype=np.uint32)))
+        self._scene.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(self.vertices, dtype=np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(self.faces, dtype=np.uint32)),
+        )
 
     def _points(self, points: np.ndarray):
         return self._o3d.core.Tensor(np.ascontiguousarray(np.asarray(points).reshape(-1, 3), dtype=np.float32))
@@ -67,8 +70,9 @@ class MeshScene:
         bary = np.clip(np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1), 0.0, 1.0)
         bary /= np.maximum(bary.sum(1, keepdims=True), 1e-12)
         d = q - p
-        return Closest(point=p, face=tri, bary=bary, normal=n, distance=np.linalg.norm(d, axis=1),
-                       side=np.einsum("ij,ij->i", d, n))
+        return Closest(
+            point=p, face=tri, bary=bary, normal=n, distance=np.linalg.norm(d, axis=1), side=np.einsum("ij,ij->i", d, n)
+        )
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """(N,) signed distance, negative inside (open3d's winding-robust inside test: the mesh
@@ -111,7 +115,7 @@ class MeshScene:
         return ray[order], t[order], prim[order], uv[order, 0], uv[order, 1]
 
 
-_SCENES: "OrderedDict[bytes, MeshScene]" = OrderedDict()
+_SCENES: OrderedDict[bytes, MeshScene] = OrderedDict()
 _CACHE_SIZE = 8
 
 

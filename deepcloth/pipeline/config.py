@@ -6,6 +6,7 @@ The resolved configuration is a plain dict {section: {key: value}} with every ke
 is what the cache keys and the run folder's ``config.yaml`` are made of, so key order and writing a
 default explicitly change nothing.
 """
+
 from __future__ import annotations
 
 import ast
@@ -13,9 +14,10 @@ import dataclasses
 import inspect
 import textwrap
 import typing
+from collections.abc import Iterable
 from importlib import resources
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import yaml
 
@@ -44,11 +46,7 @@ def _own_field_docs(cls: type) -> dict[str, str]:
     body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
     for node, nxt in zip(body, body[1:] + [None]):
         if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
-            if (
-                isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant)
-                and isinstance(nxt.value.value, str)
-            ):
+            if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str):
                 docs[node.target.id] = " ".join(nxt.value.value.split())
     return docs
 
@@ -121,9 +119,7 @@ def build_section(cls: type, values: dict[str, Any], section: str) -> Any:
     names = {f.name for f in dataclasses.fields(cls)}
     for key in values:
         if key not in names:
-            raise ConfigError(
-                f"unknown config key {section}.{key} (known keys: {', '.join(sorted(names))})."
-            )
+            raise ConfigError(f"unknown config key {section}.{key} (known keys: {', '.join(sorted(names))}).")
     kwargs = {k: _coerce(v, _type_of(cls, k), f"{section}.{k}") for k, v in values.items()}
     try:
         obj = cls(**kwargs)
@@ -137,10 +133,12 @@ def build_section(cls: type, values: dict[str, Any], section: str) -> Any:
 
 def section_dict(obj: Any) -> dict[str, Any]:
     """A config dataclass as a JSON-able dict (tuples become lists)."""
+
     def conv(v):
         if isinstance(v, tuple):
             return [conv(x) for x in v]
         return v
+
     return {f.name: conv(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
 
 
@@ -200,9 +198,7 @@ def resolve(
     raw = merge(raw, parse_set(sets))
     for section in raw:
         if section not in section_classes:
-            raise ConfigError(
-                f"unknown config section {section!r} (known: {', '.join(section_classes)})."
-            )
+            raise ConfigError(f"unknown config section {section!r} (known: {', '.join(section_classes)}).")
     return {name: build_section(cls, raw.get(name, {}) or {}, name) for name, cls in section_classes.items()}
 
 
@@ -212,8 +208,11 @@ def to_plain(resolved: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 def render_default_yaml(section_classes: dict[str, type]) -> str:
     """The documented default configuration (every key with its docstring as a comment)."""
-    lines = ["# deepcloth default configuration: every key, its default and what it means.",
-             "# Override with --config FILE (same layout, any subset) or --set section.key=value.", ""]
+    lines = [
+        "# deepcloth default configuration: every key, its default and what it means.",
+        "# Override with --config FILE (same layout, any subset) or --set section.key=value.",
+        "",
+    ]
     for name, cls in section_classes.items():
         doc = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
         if doc and not doc.startswith(cls.__name__ + "("):

@@ -3,6 +3,7 @@
 ``STAGE_ORDER`` is the one chain of the product; a stage module that does not exist yet (a later
 issue) is simply not registered. Every stage input must be the output of an earlier stage (checked
 here and by a test)."""
+
 from __future__ import annotations
 
 import functools
@@ -81,8 +82,7 @@ def section_classes() -> dict[str, type]:
 def upstream(name: str) -> list[str]:
     """Stages whose outputs ``name`` reads directly."""
     mod = get(name)
-    return sorted({src.split(".")[0] for src in mod.INPUTS.values() if src != "user"},
-                  key=STAGE_ORDER.index)
+    return sorted({src.split(".")[0] for src in mod.INPUTS.values() if src != "user"}, key=STAGE_ORDER.index)
 
 
 def downstream_closure(names: set[str]) -> set[str]:

@@ -3,15 +3,17 @@
 The same functions serve ``deepcloth run`` (a range of stages), ``deepcloth stage`` (one stage,
 for debugging and for Snakemake) and ``deepcloth status`` (keys computed without running).
 """
+
 from __future__ import annotations
 
 import dataclasses
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import yaml
 
@@ -37,7 +39,7 @@ class RunInfo:
     created: str = ""
 
     @staticmethod
-    def read(run_dir: Path) -> "RunInfo | None":
+    def read(run_dir: Path) -> RunInfo | None:
         try:
             d = json.loads((run_dir / RUN_JSON).read_text())
             return RunInfo(d["scan"], d["scan_sha256"], d.get("created", ""))
@@ -80,8 +82,9 @@ def prepare_run_dir(run_dir: Path, scan: Path | None) -> RunInfo:
     return info
 
 
-def resolve_config(run_dir: Path | None, config_file: Path | None, sets: tuple[str, ...] | list[str],
-                   reuse_saved: bool) -> dict[str, Any]:
+def resolve_config(
+    run_dir: Path | None, config_file: Path | None, sets: tuple[str, ...] | list[str], reuse_saved: bool
+) -> dict[str, Any]:
     """Defaults ← (the run folder's saved config, if ``reuse_saved``) ← --config ← --set."""
     classes = registry.section_classes()
     layers: list[str] = []
@@ -90,8 +93,11 @@ def resolve_config(run_dir: Path | None, config_file: Path | None, sets: tuple[s
         # keep only sections that still exist; keys are validated below
         for section, values in saved.items():
             if section in classes and isinstance(values, dict):
-                layers.extend(f"{section}.{k}={json.dumps(v)}" for k, v in values.items()
-                              if k in {f.name for f in dataclasses.fields(classes[section])})
+                layers.extend(
+                    f"{section}.{k}={json.dumps(v)}"
+                    for k, v in values.items()
+                    if k in {f.name for f in dataclasses.fields(classes[section])}
+                )
     return cfgmod.resolve(classes, config_file, [*layers, *sets])
 
 
@@ -163,8 +169,7 @@ def status(run_dir: Path, resolved: dict[str, Any] | None = None) -> list[StageS
             continue
         state = "done" if entry.key == keys[name] and upstream_ok else "stale"
         upstream_ok = upstream_ok and state == "done"
-        out.append(StageStatus(name, state, keys[name], entry.key, entry.timings.get("wall_s"),
-                               entry.metrics))
+        out.append(StageStatus(name, state, keys[name], entry.key, entry.timings.get("wall_s"), entry.metrics))
     return out
 
 
@@ -193,8 +198,9 @@ def select(from_stage: str | None, until_stage: str | None) -> list[str]:
     return names[lo : hi + 1]
 
 
-def _run_one(run_dir: Path, name: str, resolved: dict[str, Any], key: str,
-             progress_factory, force: bool) -> StageResult:
+def _run_one(
+    run_dir: Path, name: str, resolved: dict[str, Any], key: str, progress_factory, force: bool
+) -> StageResult:
     mod = registry.get(name)
     stage_dir = run_dir / name
     entry = store.read_entry(stage_dir, name, mod.OUTPUTS)
@@ -219,8 +225,11 @@ def _run_one(run_dir: Path, name: str, resolved: dict[str, Any], key: str,
                 f"run it first (deepcloth run … --until {up})."
             )
         inputs[inp] = run_dir / up / up_mod.OUTPUTS[output]
-    ctx = Context(sections={s: resolved[s] for s in getattr(mod, "SECTIONS", ())},
-                  progress_factory=progress_factory, run_dir=run_dir)
+    ctx = Context(
+        sections={s: resolved[s] for s in getattr(mod, "SECTIONS", ())},
+        progress_factory=progress_factory,
+        run_dir=run_dir,
+    )
     tmp = store.new_temp_dir(run_dir, name)
     t0 = time.perf_counter()
     started = time.strftime("%Y-%m-%dT%H:%M:%S")
@@ -229,12 +238,19 @@ def _run_one(run_dir: Path, name: str, resolved: dict[str, Any], key: str,
         metrics = mod.run(inputs, resolved[name], tmp, ctx) or {}
         wall = time.perf_counter() - t0
         entry = store.commit(
-            run_dir, name, tmp, mod.OUTPUTS, key, metrics,
-            {"wall_s": round(wall, 4), "started": started,
-             "finished": time.strftime("%Y-%m-%dT%H:%M:%S")},
-            {"version": mod.VERSION, "package_version": deepcloth.__version__,
-             "config": cfgmod.section_dict(resolved[name]),
-             "inputs": {k: str(v) for k, v in inputs.items()}},
+            run_dir,
+            name,
+            tmp,
+            mod.OUTPUTS,
+            key,
+            metrics,
+            {"wall_s": round(wall, 4), "started": started, "finished": time.strftime("%Y-%m-%dT%H:%M:%S")},
+            {
+                "version": mod.VERSION,
+                "package_version": deepcloth.__version__,
+                "config": cfgmod.section_dict(resolved[name]),
+                "inputs": {k: str(v) for k, v in inputs.items()},
+            },
         )
     except DeepclothError:
         store.remove_tree(tmp)
@@ -253,9 +269,16 @@ def _run_one(run_dir: Path, name: str, resolved: dict[str, Any], key: str,
     return StageResult(name, "computed", wall, entry.metrics, key)
 
 
-def run_stages(run_dir: Path, names: list[str], resolved: dict[str, Any], *, force: bool = False,
-               progress_factory=None, lock_timeout: float = 0.0,
-               on_result: Callable[[StageResult], None] | None = None) -> list[StageResult]:
+def run_stages(
+    run_dir: Path,
+    names: list[str],
+    resolved: dict[str, Any],
+    *,
+    force: bool = False,
+    progress_factory=None,
+    lock_timeout: float = 0.0,
+    on_result: Callable[[StageResult], None] | None = None,
+) -> list[StageResult]:
     """Run ``names`` (in pipeline order) in ``run_dir``; earlier stages must be done."""
     info = RunInfo.read(run_dir)
     if info is None:

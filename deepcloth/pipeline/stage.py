@@ -15,15 +15,17 @@ A stage is a module in ``deepcloth/stages/`` with:
   short strings) for the manifest and ``deepcloth status``. It raises deepcloth errors, never
   prints or exits; heavy logic lives in the library packages.
 """
+
 from __future__ import annotations
 
 import contextlib
 import dataclasses
 import logging
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
-from typing import Any, Callable, Iterator
+from typing import Any
 
 log = logging.getLogger("deepcloth")
 

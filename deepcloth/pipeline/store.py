@@ -13,6 +13,7 @@ lists exists with the recorded size and sha256. Anything else is a miss: it is r
 recomputed. Writing goes to ``<run>/.tmp-<stage>-<uuid>/``; outputs are validated (present,
 non-empty, finite), the manifest is written last, then the folder is renamed into place.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -26,9 +27,10 @@ import shutil
 import signal
 import time
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from deepcloth.errors import StageError, StorageError
 
@@ -76,6 +78,7 @@ def maybe_fault(stage: str, point: str) -> None:
 def _finite_json(path: Path) -> None:
     def bad_constant(name: str):
         raise ValueError(f"non-finite number {name}")
+
     json.loads(path.read_text(), parse_constant=bad_constant)
 
 
@@ -146,8 +149,7 @@ def read_entry(stage_dir: Path, stage: str, outputs: dict[str, str]) -> Entry | 
                 return None
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    return Entry(stage, manifest["key"], files, manifest.get("metrics", {}),
-                 manifest.get("timings", {}), manifest)
+    return Entry(stage, manifest["key"], files, manifest.get("metrics", {}), manifest.get("timings", {}), manifest)
 
 
 def remove_tree(path: Path) -> None:
@@ -187,8 +189,16 @@ def _json_safe(metrics: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def commit(run_dir: Path, stage: str, tmp: Path, outputs: dict[str, str], key: str,
-           metrics: dict[str, Any], timings: dict[str, float], extra: dict[str, Any]) -> Entry:
+def commit(
+    run_dir: Path,
+    stage: str,
+    tmp: Path,
+    outputs: dict[str, str],
+    key: str,
+    metrics: dict[str, Any],
+    timings: dict[str, float],
+    extra: dict[str, Any],
+) -> Entry:
     """Validate the outputs in ``tmp``, write the manifest last, move the folder into place."""
     maybe_fault(stage, "after-outputs")
     files = {}
@@ -196,9 +206,7 @@ def commit(run_dir: Path, stage: str, tmp: Path, outputs: dict[str, str], key: s
         p = tmp / fname
         validate_output(p)
         files[name] = {"path": fname, "bytes": p.stat().st_size, "sha256": sha256_file(p)}
-    unexpected = sorted(
-        q.name for q in tmp.iterdir() if q.name not in set(outputs.values()) and q.name != MANIFEST
-    )
+    unexpected = sorted(q.name for q in tmp.iterdir() if q.name not in set(outputs.values()) and q.name != MANIFEST)
     manifest = {
         "stage": stage,
         "key": key,

@@ -6,6 +6,7 @@ the bi-distance field (blue outside, red inside, white at the border), the norma
 (body atlas; viridis, mm scale in the label) or the radial distance from the axis (cylinder), and
 optionally the three channels of a shift map.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -92,7 +93,9 @@ def save_map_png(maps, path: str | Path, valid: np.ndarray | None = None, shift:
     return p
 
 
-def save_garment_over_body_png(garment_mesh, body_mesh, path: str | Path, views=("front", "side", "back"), size: int = 400) -> Path:
+def save_garment_over_body_png(
+    garment_mesh, body_mesh, path: str | Path, views=("front", "side", "back"), size: int = 400
+) -> Path:
     """Render a garment (blue) over the body (skin) from ``views`` into one PNG."""
     from deepcloth.render.offscreen import render_views
     from deepcloth.render.palette import PALETTE

@@ -10,20 +10,26 @@ This is deepcloth's one renderer: stage pictures (``deepcloth show``), map pictu
 (``deepcloth.render.maps``) and the pictures and videos of the training data
 (``deepcloth.render.sheets``) all draw through :func:`render_array`.
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
 from deepcloth.errors import StageError
 from deepcloth.render.palette import PALETTE
 
-VIEWS = {"front": np.array([0.0, -1.0, 0.0]), "side": np.array([1.0, 0.0, 0.0]),
-         "back": np.array([0.0, 1.0, 0.0]), "left": np.array([-1.0, 0.0, 0.0]),
-         "three_quarter": np.array([0.7, -0.7, 0.0]), "top": np.array([0.0, -0.01, 1.0]),
-         "front34": np.array([-np.sin(np.pi / 5), -np.cos(np.pi / 5), 0.0])}
+VIEWS = {
+    "front": np.array([0.0, -1.0, 0.0]),
+    "side": np.array([1.0, 0.0, 0.0]),
+    "back": np.array([0.0, 1.0, 0.0]),
+    "left": np.array([-1.0, 0.0, 0.0]),
+    "three_quarter": np.array([0.7, -0.7, 0.0]),
+    "top": np.array([0.0, -0.01, 1.0]),
+    "front34": np.array([-np.sin(np.pi / 5), -np.cos(np.pi / 5), 0.0]),
+}
 """View directions (from the scene to the eye) by name; Z is up and a body faces -Y."""
 
 
@@ -39,10 +45,14 @@ def _face_colors(mesh, color) -> np.ndarray:
     return np.broadcast_to(c[:3], (len(faces), 3))
 
 
-def render_views(meshes: Sequence[tuple[object, object]], path: Path,
-                 views: Sequence[str] = ("front", "side"), size: int = 480,
-                 points: Sequence[tuple[np.ndarray, Sequence[float]]] = (),
-                 background: float = 1.0) -> Path:
+def render_views(
+    meshes: Sequence[tuple[object, object]],
+    path: Path,
+    views: Sequence[str] = ("front", "side"),
+    size: int = 480,
+    points: Sequence[tuple[np.ndarray, Sequence[float]]] = (),
+    background: float = 1.0,
+) -> Path:
     """Render meshes (anything with ``.vertices``/``.faces``), each with a colour (RGB, per-vertex
     RGB array, or None for its own vertex colours), from the named views side by side into one
     PNG. Z is up; 'front' looks along +Y at a body that faces -Y."""
@@ -71,8 +81,12 @@ def view_frame(vertices, direction, margin: float = 1.06) -> tuple[np.ndarray, f
     """The tightest square window (centre (3,), half width) around ``vertices`` (a (N, 3) array or a
     list of them, e.g. every frame of a sequence) seen from ``direction``, widened by ``margin``:
     pass it as ``render_array(frame=...)`` to frame several pictures alike (a video)."""
-    v = np.concatenate([np.asarray(x, dtype=np.float64).reshape(-1, 3) for x in
-                        (vertices if isinstance(vertices, (list, tuple)) else [vertices])])
+    v = np.concatenate(
+        [
+            np.asarray(x, dtype=np.float64).reshape(-1, 3)
+            for x in (vertices if isinstance(vertices, (list, tuple)) else [vertices])
+        ]
+    )
     d, right, up = view_basis(direction)
     u, w, z = v @ right, v @ up, v @ d
     cu, cw, cz = (u.min() + u.max()) / 2, (w.min() + w.max()) / 2, (z.min() + z.max()) / 2
@@ -80,8 +94,9 @@ def view_frame(vertices, direction, margin: float = 1.06) -> tuple[np.ndarray, f
     return right * cu + up * cw + d * cz, float(half)
 
 
-def render_array(meshes, direction, size=480, points=(), background=1.0,
-                 frame: tuple[np.ndarray, float] | None = None) -> np.ndarray:
+def render_array(
+    meshes, direction, size=480, points=(), background=1.0, frame: tuple[np.ndarray, float] | None = None
+) -> np.ndarray:
     """One view as an (size, size, 3) uint8 image; ``direction`` points from the scene to the eye.
     ``frame`` (centre, half width) fixes the window (``view_frame``); by default it is the sphere
     around the scene's bounding box."""
@@ -158,9 +173,11 @@ class MeshView:
         self.faces = faces
 
 
-def render_rows(rows: Sequence[Sequence[tuple[object, object]]], views: Sequence[str] = ("front", "side", "back"),
-                size: int = 360) -> np.ndarray:
+def render_rows(
+    rows: Sequence[Sequence[tuple[object, object]]], views: Sequence[str] = ("front", "side", "back"), size: int = 360
+) -> np.ndarray:
     """One (rows × views) picture: each row a list of (mesh, colour) rendered together from every
     view (colours as in ``render_views``); returns an RGB uint8 array."""
-    return np.concatenate([np.concatenate([render_array(row, VIEWS[v], size) for v in views], axis=1)
-                           for row in rows], axis=0)
+    return np.concatenate(
+        [np.concatenate([render_array(row, VIEWS[v], size) for v in views], axis=1) for row in rows], axis=0
+    )

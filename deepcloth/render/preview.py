@@ -1,4 +1,5 @@
 """``deepcloth show``: a PNG of a stage's artefacts."""
+
 from __future__ import annotations
 
 import shutil

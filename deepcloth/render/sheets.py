@@ -4,6 +4,7 @@ Drawn by the one renderer (``deepcloth.render.offscreen``: open3d ray casting, o
 shading), so it works headless on any machine. A mesh list is ``[(vertices (N, 3), faces (F, 3),
 rgb)]``; views are the names of ``offscreen.VIEWS`` ('front', 'front34', 'side', 'back', ...).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -18,8 +19,9 @@ def _scene(meshes):
     return [(MeshView(np.asarray(v), np.asarray(f)), rgb) for v, f, rgb in meshes]
 
 
-def render(meshes, size: int = 320, view: str = "front", frame: tuple[np.ndarray, float] | None = None,
-           title: str = "") -> np.ndarray:
+def render(
+    meshes, size: int = 320, view: str = "front", frame: tuple[np.ndarray, float] | None = None, title: str = ""
+) -> np.ndarray:
     """RGB image (size, size, 3) uint8 of ``meshes`` seen from ``view``, tightly framed (or in
     ``frame``, ``offscreen.view_frame``, e.g. one window for every frame of a video), with an
     optional title in the top left corner."""
@@ -42,12 +44,13 @@ def contact_sheet(items, path: str | Path, cols: int = 5, view: str = "front", c
     sheet = np.full((rows * cell, cols * cell, 3), 255, np.uint8)
     for i, (title, meshes) in enumerate(items):
         r, c = divmod(i, cols)
-        sheet[r * cell:(r + 1) * cell, c * cell:(c + 1) * cell] = render(meshes, cell, view, title=title)
+        sheet[r * cell : (r + 1) * cell, c * cell : (c + 1) * cell] = render(meshes, cell, view, title=title)
     return write_png(path, sheet)
 
 
 def render_frames(frames, size: int = 480, view: str = "front34", titles=None) -> list[np.ndarray]:
     """RGB images of a list of mesh lists, all framed by one window (for a video)."""
     frame = view_frame([v for meshes in frames for v, _, _ in meshes], VIEWS[view])
-    return [render(meshes, size, view, frame=frame, title=titles[i] if titles else "")
-            for i, meshes in enumerate(frames)]
+    return [
+        render(meshes, size, view, frame=frame, title=titles[i] if titles else "") for i, meshes in enumerate(frames)
+    ]

@@ -1,5 +1,6 @@
 """Picture and video files: PNG (``write_png``) and MP4 (``write_video``, OpenCV's VideoWriter,
 mp4v) from RGB uint8 arrays."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -17,6 +17,7 @@ Detection, both overridable from the config:
   hull area of the lowest vs the highest 8 % slab), and the shoulders are wider than the head
   while the shins are not wider than the feet (the same comparison one band inward at both ends).
 """
+
 from __future__ import annotations
 
 import json
@@ -39,10 +40,10 @@ TYPICAL_HEIGHT_M = (1.0, 2.2)
 _ROTATIONS = {
     "+z": np.eye(3),
     "-z": np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]]),
-    "+y": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),    # (x, y, z) -> (x, -z, y)
-    "-y": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),    # (x, y, z) -> (x, z, -y)
-    "+x": np.array([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]]),    # (x, y, z) -> (-z, y, x)
-    "-x": np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]),    # (x, y, z) -> (z, y, -x)
+    "+y": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),  # (x, y, z) -> (x, -z, y)
+    "-y": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),  # (x, y, z) -> (x, z, -y)
+    "+x": np.array([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]]),  # (x, y, z) -> (-z, y, x)
+    "-x": np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]),  # (x, y, z) -> (z, y, -x)
 }
 
 
@@ -107,15 +108,23 @@ class Frame:
         """Directions (N, 3) user -> pipeline (rotation only)."""
         return np.asarray(normals, dtype=np.float64) @ _ROTATIONS[self.up].T
 
-    def anchored(self, pipeline_points: np.ndarray) -> "Frame":
+    def anchored(self, pipeline_points: np.ndarray) -> Frame:
         """The same frame with its translation moved so that ``pipeline_points`` (already in this
         frame) get bbox centre x/y = 0 and lowest z = 0."""
         p = np.asarray(pipeline_points, dtype=np.float64)
         lo, hi = p.min(axis=0), p.max(axis=0)
         shift = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
         t = np.asarray(self.translation) + shift
-        return Frame(self.units, self.up, tuple(float(x) for x in t), self.units_confidence, self.up_confidence,
-                     self.units_source, self.up_source, float(hi[2] - lo[2]))
+        return Frame(
+            self.units,
+            self.up,
+            tuple(float(x) for x in t),
+            self.units_confidence,
+            self.up_confidence,
+            self.units_source,
+            self.up_source,
+            float(hi[2] - lo[2]),
+        )
 
     def to_dict(self) -> dict:
         """The JSON form written to cleanup's ``frame.json`` (both 4x4 matrices included)."""
@@ -135,7 +144,7 @@ class Frame:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Frame":
+    def from_dict(cls, d: dict) -> Frame:
         """Inverse of :meth:`to_dict` (the matrices are recomputed, not read); InputError if malformed."""
         try:
             units, up = d["units"], d["up"]
@@ -144,8 +153,16 @@ class Frame:
             t = tuple(float(x) for x in d["translation"])
             if len(t) != 3 or not np.isfinite(t).all():
                 raise ValueError
-            return cls(units, up, t, float(d.get("units_confidence", 1.0)), float(d.get("up_confidence", 1.0)),
-                       str(d.get("units_source", "auto")), str(d.get("up_source", "auto")), float(d.get("height_m", 0.0)))
+            return cls(
+                units,
+                up,
+                t,
+                float(d.get("units_confidence", 1.0)),
+                float(d.get("up_confidence", 1.0)),
+                str(d.get("units_source", "auto")),
+                str(d.get("up_source", "auto")),
+                float(d.get("height_m", 0.0)),
+            )
         except (KeyError, TypeError, ValueError):
             raise InputError("The frame description is malformed (needs units, up and a finite translation).") from None
 
@@ -159,7 +176,7 @@ class Frame:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "Frame":
+    def load(cls, path: str | Path) -> Frame:
         """The typed reader of a ``frame.json`` (cleanup's ``frame`` output): stages read it with this,
         not by parsing the JSON. InputError if it is missing, not JSON or malformed."""
         path = Path(path)
@@ -211,8 +228,14 @@ def detect_up(points: np.ndarray) -> tuple[str, float]:
     return sign + "xyz"[axis], float(np.sqrt(axis_conf * sign_conf))
 
 
-def detect_frame(vertices: np.ndarray, faces: np.ndarray | None = None, units: str = "auto",
-                 up: str = "auto", samples: int = 50_000, seed: int = 0) -> Frame:
+def detect_frame(
+    vertices: np.ndarray,
+    faces: np.ndarray | None = None,
+    units: str = "auto",
+    up: str = "auto",
+    samples: int = 50_000,
+    seed: int = 0,
+) -> Frame:
     """Detect (or take from the overrides) units and up axis; anchor the pipeline origin.
 
     ``vertices`` are in the user's frame; ``faces`` (optional) make the up-axis cues area-weighted
@@ -315,5 +338,6 @@ def _sign_score(p: np.ndarray, axis: int) -> float:
     s1 = np.log((bottom + eps) / (top + eps))
     # cue 2: shoulders wider than the head; shins not wider than the feet (one band inward)
     s2 = np.log((band(0.78, 0.86) + eps) / (band(0.90, 0.98) + eps)) - np.log(
-        (band(0.14, 0.22) + eps) / (band(0.02, 0.10) + eps))
+        (band(0.14, 0.22) + eps) / (band(0.02, 0.10) + eps)
+    )
     return float(np.clip(s1, -5, 5) + np.clip(s2, -5, 5))

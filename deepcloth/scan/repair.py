@@ -10,13 +10,15 @@ same mesh repair. Every input reaching these libraries has been validated by ``s
 
 Every option is a field of :class:`CleanConfig` (the ``cleanup`` section of the pipeline config).
 """
+
 from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import dataclass, field
-from typing import Any, Callable, Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -64,8 +66,7 @@ class CleanConfig:
         if not 0 <= self.merge_distance_mm <= 100:
             raise ConfigError(f"cleanup.merge_distance_mm must be in [0, 100]; got {self.merge_distance_mm}.")
         if not 0 <= self.min_component_fraction < 1:
-            raise ConfigError(
-                f"cleanup.min_component_fraction must be in [0, 1); got {self.min_component_fraction}.")
+            raise ConfigError(f"cleanup.min_component_fraction must be in [0, 1); got {self.min_component_fraction}.")
         if self.outlier_nb_neighbors < 0 or self.outlier_std_ratio <= 0:
             raise ConfigError("cleanup.outlier_nb_neighbors must be >= 0 and cleanup.outlier_std_ratio > 0.")
         if self.normal_neighbors < 3:
@@ -74,7 +75,8 @@ class CleanConfig:
             raise ConfigError(f"cleanup.poisson_depth must be in [5, 12]; got {self.poisson_depth}.")
         if not 0 <= self.poisson_density_quantile < 0.5:
             raise ConfigError(
-                f"cleanup.poisson_density_quantile must be in [0, 0.5); got {self.poisson_density_quantile}.")
+                f"cleanup.poisson_density_quantile must be in [0, 0.5); got {self.poisson_density_quantile}."
+            )
         if self.max_points < 1000:
             raise ConfigError(f"cleanup.max_points must be at least 1000; got {self.max_points}.")
 
@@ -104,8 +106,9 @@ def _step(progress: ProgressFactory | None, name: str):
     return progress(name, None) if progress is not None else nullcontext()
 
 
-def clean(scan: Scan, config: CleanConfig | None = None, *, progress: ProgressFactory | None = None,
-          **overrides: Any) -> Cleaned:
+def clean(
+    scan: Scan, config: CleanConfig | None = None, *, progress: ProgressFactory | None = None, **overrides: Any
+) -> Cleaned:
     """Frame detection + repair (meshes) or reconstruction + repair (point clouds).
 
     ``config`` defaults to ``CleanConfig()``; keyword ``overrides`` replace single fields of it
@@ -118,8 +121,12 @@ def clean(scan: Scan, config: CleanConfig | None = None, *, progress: ProgressFa
     cfg.validate()
     t_all = time.perf_counter()
     report: dict[str, Any] = {
-        "source": str(scan.source), "format": scan.format, "kind": scan.kind,
-        "input_vertices": scan.n_vertices, "input_faces": scan.n_faces, "read_notes": dict(scan.notes),
+        "source": str(scan.source),
+        "format": scan.format,
+        "kind": scan.kind,
+        "input_vertices": scan.n_vertices,
+        "input_faces": scan.n_faces,
+        "read_notes": dict(scan.notes),
         "steps": {},
     }
     steps = report["steps"]
@@ -127,8 +134,14 @@ def clean(scan: Scan, config: CleanConfig | None = None, *, progress: ProgressFa
     if scan.kind == "points":
         with _step(progress, "removing outlier points"):
             v, normals_in, colors = filter_points(
-                v, normals_in, colors, steps, outlier_nb_neighbors=cfg.outlier_nb_neighbors,
-                outlier_std_ratio=cfg.outlier_std_ratio, max_points=cfg.max_points)
+                v,
+                normals_in,
+                colors,
+                steps,
+                outlier_nb_neighbors=cfg.outlier_nb_neighbors,
+                outlier_std_ratio=cfg.outlier_std_ratio,
+                max_points=cfg.max_points,
+            )
     t = time.perf_counter()
     with _step(progress, "detecting units and up axis"):
         frame = detect_frame(v, faces if scan.kind == "mesh" else None, units=cfg.units, up=cfg.up)
@@ -139,25 +152,45 @@ def clean(scan: Scan, config: CleanConfig | None = None, *, progress: ProgressFa
         with _step(progress, "reconstructing a surface from points"):
             # thinning and outlier removal are done: only normals and Poisson remain
             v, faces, colors = reconstruct_points(
-                v, normals_in, colors, steps, normal_neighbors=cfg.normal_neighbors,
-                poisson_depth=cfg.poisson_depth, poisson_density_quantile=cfg.poisson_density_quantile,
-                prefiltered=True)
+                v,
+                normals_in,
+                colors,
+                steps,
+                normal_neighbors=cfg.normal_neighbors,
+                poisson_depth=cfg.poisson_depth,
+                poisson_density_quantile=cfg.poisson_density_quantile,
+                prefiltered=True,
+            )
     with _step(progress, "repairing the mesh"):
         v, faces, normals, colors = repair_mesh(
-            v, faces, colors, steps, merge_distance=cfg.merge_distance_mm * 1e-3,
-            min_component_fraction=cfg.min_component_fraction, target_faces=cfg.target_faces)
+            v,
+            faces,
+            colors,
+            steps,
+            merge_distance=cfg.merge_distance_mm * 1e-3,
+            min_component_fraction=cfg.min_component_fraction,
+            target_faces=cfg.target_faces,
+        )
     anchored = frame.anchored(v)
     v = v + (np.asarray(anchored.translation) - np.asarray(frame.translation))
     frame = anchored
     lo, hi = v.min(axis=0), v.max(axis=0)
-    report.update({
-        "output_vertices": int(len(v)), "output_faces": int(len(faces)),
-        "bbox_min": [round(float(x), 6) for x in lo], "bbox_max": [round(float(x), 6) for x in hi],
-        "height_m": round(float(hi[2] - lo[2]), 6),
-        "units": frame.units, "units_confidence": round(frame.units_confidence, 4), "units_source": frame.units_source,
-        "up": frame.up, "up_confidence": round(frame.up_confidence, 4), "up_source": frame.up_source,
-        "seconds": round(time.perf_counter() - t_all, 4),
-    })
+    report.update(
+        {
+            "output_vertices": int(len(v)),
+            "output_faces": int(len(faces)),
+            "bbox_min": [round(float(x), 6) for x in lo],
+            "bbox_max": [round(float(x), 6) for x in hi],
+            "height_m": round(float(hi[2] - lo[2]), 6),
+            "units": frame.units,
+            "units_confidence": round(frame.units_confidence, 4),
+            "units_source": frame.units_source,
+            "up": frame.up,
+            "up_confidence": round(frame.up_confidence, 4),
+            "up_source": frame.up_source,
+            "seconds": round(time.perf_counter() - t_all, 4),
+        }
+    )
     return Cleaned(v, faces, normals, colors, frame, report)
 
 
@@ -172,8 +205,11 @@ def _ms_from(v: np.ndarray, f: np.ndarray, colors: np.ndarray | None):
     if colors is not None:
         kw["v_color_matrix"] = np.concatenate([colors, np.ones((len(colors), 1))], axis=1).astype(np.float64)
     ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(v, np.float64),
-                               face_matrix=np.ascontiguousarray(f, np.int32), **kw))
+    ms.add_mesh(
+        pymeshlab.Mesh(
+            vertex_matrix=np.ascontiguousarray(v, np.float64), face_matrix=np.ascontiguousarray(f, np.int32), **kw
+        )
+    )
     return ms
 
 
@@ -223,9 +259,16 @@ def small_components(v: np.ndarray, f: np.ndarray, min_fraction: float) -> tuple
     return small[inv], int(small.sum())
 
 
-def repair_mesh(v: np.ndarray, f: np.ndarray, colors: np.ndarray | None, steps: dict | None = None, *,
-                merge_distance: float = 1e-4, min_component_fraction: float = 0.01,
-                target_faces: int = 200_000) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+def repair_mesh(
+    v: np.ndarray,
+    f: np.ndarray,
+    colors: np.ndarray | None,
+    steps: dict | None = None,
+    *,
+    merge_distance: float = 1e-4,
+    min_component_fraction: float = 0.01,
+    target_faces: int = 200_000,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Repair a triangle mesh (meters). Returns (vertices, faces, vertex normals, colours) and
     fills ``steps`` with per-step counts and seconds."""
     import pymeshlab
@@ -237,8 +280,13 @@ def repair_mesh(v: np.ndarray, f: np.ndarray, colors: np.ndarray | None, steps: 
     ms = _ms_from(v, f, colors)
     _run(ms, steps, "merge_close_vertices", "meshing_remove_duplicate_vertices")
     if merge_distance > 0:
-        _run(ms, steps, "merge_close_vertices", "meshing_merge_close_vertices",
-             threshold=pymeshlab.PureValue(float(merge_distance)))
+        _run(
+            ms,
+            steps,
+            "merge_close_vertices",
+            "meshing_merge_close_vertices",
+            threshold=pymeshlab.PureValue(float(merge_distance)),
+        )
     _run(ms, steps, "duplicate_faces", "meshing_remove_duplicate_faces")
     _run(ms, steps, "degenerate_faces", "meshing_remove_null_faces")
     _run(ms, steps, "degenerate_faces", "meshing_remove_unreferenced_vertices")
@@ -246,8 +294,7 @@ def repair_mesh(v: np.ndarray, f: np.ndarray, colors: np.ndarray | None, steps: 
     t = time.perf_counter()
     vv, ff, cc = _extract(ms, with_colors)
     drop, n_small = small_components(vv, ff, min_component_fraction)
-    steps["small_components"] = {"components_removed": n_small, "faces_removed": int(drop.sum()),
-                                 "seconds": 0.0}
+    steps["small_components"] = {"components_removed": n_small, "faces_removed": int(drop.sum()), "seconds": 0.0}
     if drop.any():
         ms = _ms_from(vv, ff[~drop], cc)
         before = len(vv)
@@ -263,8 +310,17 @@ def repair_mesh(v: np.ndarray, f: np.ndarray, colors: np.ndarray | None, steps: 
     if nf == 0:
         raise InputError("The scan has no usable faces left after repair (all were degenerate or non-manifold).")
     if target_faces and nf > target_faces:
-        _run(ms, steps, "decimate", "meshing_decimation_quadric_edge_collapse", targetfacenum=int(target_faces),
-             preservenormal=True, optimalplacement=True, autoclean=True, qualitythr=0.3)
+        _run(
+            ms,
+            steps,
+            "decimate",
+            "meshing_decimation_quadric_edge_collapse",
+            targetfacenum=int(target_faces),
+            preservenormal=True,
+            optimalplacement=True,
+            autoclean=True,
+            qualitythr=0.3,
+        )
         _run(ms, steps, "decimate", "meshing_repair_non_manifold_edges", method="Remove Faces")
         _run(ms, steps, "decimate", "meshing_remove_unreferenced_vertices")
     else:
@@ -364,9 +420,16 @@ def _oriented_normals(pcd, normal_neighbors: int) -> np.ndarray:
     return sub_n
 
 
-def filter_points(points: np.ndarray, normals: np.ndarray | None, colors: np.ndarray | None,
-                  steps: dict | None = None, *, outlier_nb_neighbors: int = 20, outlier_std_ratio: float = 2.0,
-                  max_points: int = 300_000) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+def filter_points(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    colors: np.ndarray | None,
+    steps: dict | None = None,
+    *,
+    outlier_nb_neighbors: int = 20,
+    outlier_std_ratio: float = 2.0,
+    max_points: int = 300_000,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Even thinning to ``max_points`` and statistical outlier removal (open3d). Both are
     scale-free, so this runs in the user's units, before the frame is detected (stray points
     would otherwise distort the extents used for units and up axis)."""
@@ -383,12 +446,17 @@ def filter_points(points: np.ndarray, normals: np.ndarray | None, colors: np.nda
     t = time.perf_counter()
     n1 = len(pcd.points)
     if outlier_nb_neighbors > 0 and n1 > outlier_nb_neighbors + 1:
-        pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=int(outlier_nb_neighbors), std_ratio=float(outlier_std_ratio))
+        pcd, _ = pcd.remove_statistical_outlier(
+            nb_neighbors=int(outlier_nb_neighbors), std_ratio=float(outlier_std_ratio)
+        )
     steps["outliers"] = {"points_removed": n1 - len(pcd.points), "seconds": round(time.perf_counter() - t, 4)}
     if len(pcd.points) < MIN_POINTS:
         raise InputError(f"The point cloud has only {len(pcd.points)} usable points; at least {MIN_POINTS} are needed.")
-    return (np.asarray(pcd.points).copy(), np.asarray(pcd.normals).copy() if pcd.has_normals() else None,
-            np.asarray(pcd.colors).copy() if pcd.has_colors() else None)
+    return (
+        np.asarray(pcd.points).copy(),
+        np.asarray(pcd.normals).copy() if pcd.has_normals() else None,
+        np.asarray(pcd.colors).copy() if pcd.has_colors() else None,
+    )
 
 
 def _pcd(points, normals, colors):
@@ -402,11 +470,20 @@ def _pcd(points, normals, colors):
     return pcd
 
 
-def reconstruct_points(points: np.ndarray, normals: np.ndarray | None, colors: np.ndarray | None,
-                       steps: dict | None = None, *, outlier_nb_neighbors: int = 20, outlier_std_ratio: float = 2.0,
-                       normal_neighbors: int = 30, poisson_depth: int = 9, poisson_density_quantile: float = 0.02,
-                       max_points: int = 300_000, prefiltered: bool = False,
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def reconstruct_points(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    colors: np.ndarray | None,
+    steps: dict | None = None,
+    *,
+    outlier_nb_neighbors: int = 20,
+    outlier_std_ratio: float = 2.0,
+    normal_neighbors: int = 30,
+    poisson_depth: int = 9,
+    poisson_density_quantile: float = 0.02,
+    max_points: int = 300_000,
+    prefiltered: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Point cloud (meters, Z up) -> triangle mesh (vertices, faces, colours) with open3d:
     :func:`filter_points` (skipped when ``prefiltered``), normals (estimated and oriented when
     missing), screened Poisson, density trimming and a crop to the points' bounding box."""
@@ -415,13 +492,22 @@ def reconstruct_points(points: np.ndarray, normals: np.ndarray | None, colors: n
     steps = {} if steps is None else steps
     if not prefiltered:
         points, normals, colors = filter_points(
-            points, normals, colors, steps, outlier_nb_neighbors=outlier_nb_neighbors,
-            outlier_std_ratio=outlier_std_ratio, max_points=max_points)
+            points,
+            normals,
+            colors,
+            steps,
+            outlier_nb_neighbors=outlier_nb_neighbors,
+            outlier_std_ratio=outlier_std_ratio,
+            max_points=max_points,
+        )
     pcd = _pcd(points, normals, colors)
     t = time.perf_counter()
     pts = np.asarray(pcd.points)
-    estimated = not pcd.has_normals() or not np.isfinite(np.asarray(pcd.normals)).all() or (
-        np.linalg.norm(np.asarray(pcd.normals), axis=1) < 1e-6).any()
+    estimated = (
+        not pcd.has_normals()
+        or not np.isfinite(np.asarray(pcd.normals)).all()
+        or (np.linalg.norm(np.asarray(pcd.normals), axis=1) < 1e-6).any()
+    )
     if estimated:
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=int(normal_neighbors)))
         pcd.normals = o3d.utility.Vector3dVector(_oriented_normals(pcd, normal_neighbors))
@@ -447,8 +533,13 @@ def reconstruct_points(points: np.ndarray, normals: np.ndarray | None, colors: n
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.triangles, dtype=np.int64)
     c = np.clip(np.asarray(mesh.vertex_colors, dtype=np.float64), 0, 1) if mesh.has_vertex_colors() else None
-    steps["poisson"] = {"vertices": int(len(v)), "faces": int(len(f)), "vertices_trimmed": int(nv - len(v)),
-                        "depth": int(poisson_depth), "seconds": round(time.perf_counter() - t, 4)}
+    steps["poisson"] = {
+        "vertices": int(len(v)),
+        "faces": int(len(f)),
+        "vertices_trimmed": int(nv - len(v)),
+        "depth": int(poisson_depth),
+        "seconds": round(time.perf_counter() - t, 4),
+    }
     if len(f) == 0:
         raise InputError("Poisson reconstruction of the point cloud left no faces after density trimming.")
     return v, f, c

@@ -35,6 +35,7 @@ Potts weight of an edge falls where the distance to the body steps (a hem) or th
 so borders follow hems. Components of a label smaller than ``min_component`` vertices are merged
 into the label around them, so regions come out clean.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -43,12 +44,11 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import maximum_flow
 
-from deepcloth.body.base import REGIONS, tpose_joints
 from deepcloth import geometry
-from deepcloth.geometry import closest_points, components, vertex_normals
+from deepcloth.body.base import REGIONS, tpose_joints
 from deepcloth.errors import InputError
-from deepcloth.garment.types import HAIR, LOWER, SHOES, SKIN, SKIRT, UPPER
-from deepcloth.garment.types import SCAN_LABELS
+from deepcloth.garment.types import HAIR, LOWER, SCAN_LABELS, SHOES, SKIN, SKIRT, UPPER
+from deepcloth.geometry import closest_points, components, vertex_normals
 
 _R = {name: i for i, name in enumerate(REGIONS)}
 
@@ -112,8 +112,7 @@ class Segmentation:
     """The top and the skirt were found to be one garment (labelled ``skirt``)."""
 
 
-def nearest_body(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
-                 barycentric: bool = False):
+def nearest_body(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, barycentric: bool = False):
     """For each point: signed distance to the body surface (+ outside), the nearest body vertex
     (largest barycentric weight of the closest triangle), and the body normal there; with
     ``barycentric`` also the closest triangle and the point's barycentric weights in it."""
@@ -124,8 +123,9 @@ def nearest_body(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.n
     return cl.signed(), vid, cl.normal
 
 
-def _expansion(unary: np.ndarray, edges: np.ndarray, w: np.ndarray, labels: np.ndarray,
-               alpha: int, scale: float = 1000.0) -> np.ndarray:
+def _expansion(
+    unary: np.ndarray, edges: np.ndarray, w: np.ndarray, labels: np.ndarray, alpha: int, scale: float = 1000.0
+) -> np.ndarray:
     """One alpha-expansion move of a Potts MRF (Boykov, Veksler, Zabih 2001) by a minimum s-t cut.
 
     Binary variable x_v: 0 keeps the label (source side), 1 takes ``alpha`` (sink side). The Potts
@@ -229,9 +229,15 @@ def _ring_ids(rest_points: np.ndarray, region: np.ndarray, step: float = 0.025) 
     return np.unique(key, return_inverse=True)[1]
 
 
-def _hem_prior(key: np.ndarray, evidence: np.ndarray, step: float,
-               lip: np.ndarray | None = None, min_fraction: float = 0.10,
-               beyond: np.ndarray | None = None, near: float = 0.05) -> np.ndarray:
+def _hem_prior(
+    key: np.ndarray,
+    evidence: np.ndarray,
+    step: float,
+    lip: np.ndarray | None = None,
+    min_fraction: float = 0.10,
+    beyond: np.ndarray | None = None,
+    near: float = 0.05,
+) -> np.ndarray:
     """Signed prior (m of body distance) per point of a limb chain: + before the hem, - after it.
 
     ``key`` orders the points from the trunk outwards; ``evidence`` > 0 means cloth-like. The hem
@@ -256,8 +262,9 @@ def _hem_prior(key: np.ndarray, evidence: np.ndarray, step: float,
             # (the hem of a long top over trousers lies over the thighs too)
             inner = key < band + 0.02
             after = ~inner if beyond is None else ~inner & ~beyond
-            ok = ((after.sum() < 20 or np.median(evidence[after]) < 0)
-                  and (inner.sum() < 20 or np.median(evidence[inner]) > 0))
+            ok = (after.sum() < 20 or np.median(evidence[after]) < 0) and (
+                inner.sum() < 20 or np.median(evidence[inner]) > 0
+            )
             # it refines the evidence's cut nearby, or ends a garment the evidence ran to the
             # limb's end (trousers over shoes)
             if ok and (abs(band + 0.02 - cut) <= near or cut >= key.max()):
@@ -320,8 +327,15 @@ def limb_axes(rest: np.ndarray, posed: np.ndarray, regions: np.ndarray) -> np.nd
     return out
 
 
-def find_hem(height: np.ndarray, lip: np.ndarray, lo: float, hi: float, step: float = 0.01,
-             min_fraction: float = 0.10, contrast: float = 0.5) -> float | None:
+def find_hem(
+    height: np.ndarray,
+    lip: np.ndarray,
+    lo: float,
+    hi: float,
+    step: float = 0.01,
+    min_fraction: float = 0.10,
+    contrast: float = 0.5,
+) -> float | None:
     """Height of a hem that runs round the trunk, or None.
 
     ``height``: rest-pose height of the body point under each candidate scan point (cloth over
@@ -344,7 +358,7 @@ def find_hem(height: np.ndarray, lip: np.ndarray, lo: float, hi: float, step: fl
     for i in np.argsort(-pair):
         if pair[i] < min_fraction:
             break
-        around = np.r_[frac[max(i - 5, 0):max(i - 2, 0)], frac[i + 4:i + 7]]
+        around = np.r_[frac[max(i - 5, 0) : max(i - 2, 0)], frac[i + 4 : i + 7]]
         if len(around) and around.max() < contrast * pair[i]:
             best, where = pair[i], i
             break
@@ -353,8 +367,9 @@ def find_hem(height: np.ndarray, lip: np.ndarray, lo: float, hi: float, step: fl
     return lo + where * step
 
 
-def _fill_enclosed(labels: np.ndarray, edges: np.ndarray, inside: np.ndarray, hole: int,
-                   fill: int, share: float = 0.8) -> np.ndarray:
+def _fill_enclosed(
+    labels: np.ndarray, edges: np.ndarray, inside: np.ndarray, hole: int, fill: int, share: float = 0.8
+) -> np.ndarray:
     """Pieces of label ``hole`` within ``inside`` (connected over edges inside it) whose border is
     mostly (``share``) label ``fill`` take label ``fill``: a garment has no hole in its middle."""
     n = len(labels)
@@ -386,9 +401,15 @@ def _sigmoid(x):
     return 1.0 / (1.0 + np.exp(-np.clip(x, -40, 40)))
 
 
-def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray, body,
-                 shape: np.ndarray | None = None, colours: np.ndarray | None = None,
-                 cfg: SegmentConfig = SegmentConfig()) -> Segmentation:
+def segment_scan(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    body_vertices: np.ndarray,
+    body,
+    shape: np.ndarray | None = None,
+    colours: np.ndarray | None = None,
+    cfg: SegmentConfig = SegmentConfig(),
+) -> Segmentation:
     """Label every scan vertex with one of ``SCAN_LABELS``, given the fitted, posed body
     (``body_vertices`` in the scan's frame, the topology of ``body``) and its ``shape``."""
     v = np.asarray(vertices, np.float64)
@@ -402,7 +423,8 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     if np.median(np.abs(d)) * 1000 > cfg.max_body_distance_mm:
         raise InputError(
             f"The scan lies {np.median(np.abs(d)) * 1000:.0f} mm from the fitted body on median: "
-            "it is not the person the body was fitted to.")
+            "it is not the person the body was fitted to."
+        )
     region = np.asarray(body.regions)[vid]
     rest = body.tpose_vertices(shape)
     sj = body.semantic_joints()
@@ -418,13 +440,15 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     # own normal there), over cloth on the trunk and thighs, in a band of rest heights
     rest_closest = np.einsum("ij,ijk->ik", bary, rest[np.asarray(body.faces)[tri]])
     trunk_legs = np.isin(region, [_R["torso"], _R["thigh"]])
-    axis = body_axis(rest, np.asarray(body_vertices, np.float64),
-                     np.asarray(body.regions) == _R["torso"])
+    axis = body_axis(rest, np.asarray(body_vertices, np.float64), np.asarray(body.regions) == _R["torso"])
     bn = vertex_normals(np.asarray(body_vertices, np.float64), body.faces)[vid]
     lip = (sn @ axis - bn @ axis) < -cfg.hem_lip_tilt
     cand = trunk_legs & (d > 0.0)
-    hem_z = find_hem(rest_closest[cand, 2], lip[cand], z_pelvis - 0.10, z_spine + 0.05,
-                     min_fraction=cfg.hem_min_fraction) if cand.sum() > 200 else None
+    hem_z = (
+        find_hem(rest_closest[cand, 2], lip[cand], z_pelvis - 0.10, z_spine + 0.05, min_fraction=cfg.hem_min_fraction)
+        if cand.sum() > 200
+        else None
+    )
     # the top edge of a skirt's waistband that stands over a top tucked into it faces up along
     # the body; on the trunk above the hip joints (looked for with skirts only: the blousing of a
     # shirt sewn to trousers, or bunched at a belt, looks the same)
@@ -432,8 +456,7 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     up = cand & (region == _R["torso"]) & (rest_closest[:, 2] > z_pelvis)
     if skirt and hem_z is None and up.sum() > 200:
         lip_up = (sn @ axis - bn @ axis) > cfg.hem_lip_tilt
-        band_up = find_hem(rest_closest[up, 2], lip_up[up], z_pelvis, z_spine + 0.05,
-                           min_fraction=cfg.hem_min_fraction)
+        band_up = find_hem(rest_closest[up, 2], lip_up[up], z_pelvis, z_spine + 0.05, min_fraction=cfg.hem_min_fraction)
         if band_up is not None:
             hem_z = band_up + 0.02  # the waistband's edge belongs to the garment below
     # the face (front of the head below the crown): skin, not hair
@@ -451,7 +474,6 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
             d = d.copy()
             d[skull] -= body_n[skull] @ shift
     floor = 0.0  # the fit passes through bare skin on average (its two-way energy)
-
 
     K = len(SCAN_LABELS)
     big = 8.0
@@ -473,8 +495,7 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
         # wrinkles: the spread of the body distance over a vertex's two-ring
         rough = _ring_spread(d, edges, len(v))
         rough = _group_median(rough, ring)
-        evidence = evidence + cfg.roughness_weight * np.clip(
-            rough - cfg.roughness_mm / 1000, -0.002, 0.002)
+        evidence = evidence + cfg.roughness_weight * np.clip(rough - cfg.roughness_mm / 1000, -0.002, 0.002)
     mid = floor + cfg.cloth_threshold_mm / 1000
     width = cfg.cloth_ramp_mm / 1000
     # garments run continuously along a limb from the trunk to a hem: find the hem of the legs
@@ -492,8 +513,9 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
     lip_out = (np.einsum("ij,ij->i", sn - bn, out_axis) > cfg.hem_lip_tilt) & (d > 0.0)
     for sel, key in ((leg_hem, -rest[vid, 2]), (arm_chain, np.abs(rest[vid, 0]))):
         if sel.sum() > 50:
-            chain_prior[sel] = _hem_prior(key[sel], ring_med[sel] - mid, cfg.chain_step,
-                                          lip_out[sel], cfg.hem_min_fraction, shoe_zone[sel])
+            chain_prior[sel] = _hem_prior(
+                key[sel], ring_med[sel] - mid, cfg.chain_step, lip_out[sel], cfg.hem_min_fraction, shoe_zone[sel]
+            )
     # legwear reaches the hips: covered thigh tops mean covered hips and buttocks (a strong prior)
     if leg_chain.sum() > 50:
         top = leg_chain & (rest[vid, 2] > np.percentile(rest[vid[leg_chain], 2], 85))
@@ -547,7 +569,7 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
         c = np.asarray(colours, np.float64)
         c = c / 255.0 if c.max() > 1.5 else c
         dc = np.linalg.norm(c[edges[:, 0]] - c[edges[:, 1]], axis=1)
-        w = w * np.exp(-(dc / 0.1) ** 2)
+        w = w * np.exp(-((dc / 0.1) ** 2))
     labels = mrf_labels(U, edges, w)
     if has_colour:
         # one Gaussian colour model per class, from the first labelling; then re-solve
@@ -575,15 +597,15 @@ def segment_scan(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndar
         labels = _fill_enclosed(labels, edges, region == _R["torso"], SKIN, SKIRT)
     frac = np.bincount(labels, minlength=K) / len(labels)
     metrics = {f"fraction_{SCAN_LABELS[k]}": float(frac[k]) for k in range(K)}
-    metrics.update({"skirt": int(skirt), "dress": int(dress), "colour": int(has_colour),
-                    "hem": int(hem_z is not None)})
+    metrics.update({"skirt": int(skirt), "dress": int(dress), "colour": int(has_colour), "hem": int(hem_z is not None)})
     if hem_z is not None:  # rest-pose height of the top / legwear border above the pelvis joint
         metrics["hem_height"] = float(hem_z - z_pelvis)
     return Segmentation(labels, d, region, skirt, metrics, dress)
 
 
-def garment_meshes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray,
-                   min_faces: int = 50) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def garment_meshes(
+    vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, min_faces: int = 50
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """One (vertices, faces) mesh per label present, skin excepted: the faces whose three vertices
     carry the label."""
     out = {}

@@ -2,6 +2,7 @@
 
 Library code: ``deepcloth.body.fit`` (robust multi-start, coarse-to-fine fit with torch on the CPU).
 The body model is the ``body:`` config section (Anny by default, SMPL / SMPL-X from user files)."""
+
 from __future__ import annotations
 
 import json
@@ -32,11 +33,13 @@ def preview(scan_v, scan_f, body_v, body_f, res) -> np.ndarray:
     or more outside, blue where the body pokes out); bottom row: the scan in grey with the body in
     skin colour wherever it reaches the surface."""
     t = np.clip(res / 0.03, -1, 1)[:, None]
-    colour = np.where(t >= 0, (1 - t) * np.ones(3) + t * np.array([0.85, 0.1, 0.1]),
-                      (1 + t) * np.ones(3) - t * np.array([0.1, 0.2, 0.9]))
+    colour = np.where(
+        t >= 0,
+        (1 - t) * np.ones(3) + t * np.array([0.85, 0.1, 0.1]),
+        (1 + t) * np.ones(3) - t * np.array([0.1, 0.2, 0.9]),
+    )
     scan = MeshView(scan_v, scan_f)
-    return render_rows([[(scan, colour)],
-                        [(scan, (0.6, 0.65, 0.75)), (MeshView(body_v, body_f), (0.93, 0.62, 0.5))]])
+    return render_rows([[(scan, colour)], [(scan, (0.6, 0.65, 0.75)), (MeshView(body_v, body_f), (0.93, 0.62, 0.5))]])
 
 
 def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[str, float | str]:

@@ -4,6 +4,7 @@ frame that maps the user's coordinates to it and back, and a report of every rep
 Library code: ``deepcloth.scan.io`` (read and validate), ``deepcloth.scan.frame`` (units, up axis),
 ``deepcloth.scan.repair`` (mesh repair, point-cloud reconstruction; its ``CleanConfig`` is this
 stage's config)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -35,11 +36,19 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
     cleaned = repair.clean(scan, cfg, progress=ctx.progress)
     fr = cleaned.frame
     if fr.units_source == "auto" and fr.units_confidence < LOW_CONFIDENCE:
-        ctx.log.warning("cleanup: the scan's units are uncertain (read as %s, confidence %.2f); "
-                        "set cleanup.units if the person is not %.2f m tall.", fr.units, fr.units_confidence, fr.height_m)
+        ctx.log.warning(
+            "cleanup: the scan's units are uncertain (read as %s, confidence %.2f); "
+            "set cleanup.units if the person is not %.2f m tall.",
+            fr.units,
+            fr.units_confidence,
+            fr.height_m,
+        )
     if fr.up_source == "auto" and fr.up_confidence < LOW_CONFIDENCE:
-        ctx.log.warning("cleanup: the scan's up axis is uncertain (read as %s, confidence %.2f); "
-                        "set cleanup.up if that is wrong.", fr.up, fr.up_confidence)
+        ctx.log.warning(
+            "cleanup: the scan's up axis is uncertain (read as %s, confidence %.2f); set cleanup.up if that is wrong.",
+            fr.up,
+            fr.up_confidence,
+        )
     t = time.perf_counter()
     io.write_mesh(out / OUTPUTS["mesh"], cleaned.vertices, cleaned.faces, cleaned.normals, cleaned.colors)
     cleaned.frame.save(out / OUTPUTS["frame"])

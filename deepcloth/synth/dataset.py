@@ -19,6 +19,7 @@ Splits (by garment, body and motion): every garment has its own body; garment ``
 ``i % 10 == 9``, ``val`` when ``i % 10 == 8``, else ``train``; the plan's ``test_motions`` are used by
 test garments only (unseen motions), test garments also get the training motions (the k-th test garment starts with the k-th unseen motion).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -83,8 +84,15 @@ class Plan:
     fps: float = 30.0
     """Frames per second of the sequences."""
     train_motions: tuple[str, ...] = (
-        "cmu_131_01", "cmu_01_01", "deepmimic_walk", "deepmimic_run", "deepmimic_jog",
-        "procedural:arm_raise", "procedural:arms_forward", "procedural:squat", "procedural:leg_raise",
+        "cmu_131_01",
+        "cmu_01_01",
+        "deepmimic_walk",
+        "deepmimic_run",
+        "deepmimic_jog",
+        "procedural:arm_raise",
+        "procedural:arms_forward",
+        "procedural:squat",
+        "procedural:leg_raise",
     )
     """Motions of the training and validation garments."""
     test_motions: tuple[str, ...] = ("cmu_131_03", "deepmimic_dance_a", "procedural:torso_twist")
@@ -104,7 +112,7 @@ class Plan:
         return d
 
     @staticmethod
-    def from_json(d: dict) -> "Plan":
+    def from_json(d: dict) -> Plan:
         names = {f.name for f in fields(Plan)}
         unknown = set(d) - names - {"format_version"}
         if unknown:
@@ -177,8 +185,7 @@ def sequence_specs(plan: Plan, i: int) -> list[SequenceSpec]:
     out = []
     for j in range(plan.sequences_per_garment):
         motion = first[j] if j < len(first) else pool[int(rng.integers(len(pool)))]
-        out.append(SequenceSpec(garment=i, index=j, motion=motion, start_seconds=float(rng.uniform(0, 1)),
-                                split=split))
+        out.append(SequenceSpec(garment=i, index=j, motion=motion, start_seconds=float(rng.uniform(0, 1)), split=split))
     return out
 
 
@@ -296,8 +303,10 @@ def init_dataset(root: str | Path, plan: Plan) -> Path:
         old = Plan.from_json(rec) if rec is not None else None
         if old is not None and old != plan:
             if item_plan(old) != item_plan(plan) or plan.garments < old.garments:
-                raise ConfigError(f"{str(root)!r} holds a different plan; use another folder or the same settings "
-                                  f"(only the garment count may grow, from {old.garments}).")
+                raise ConfigError(
+                    f"{str(root)!r} holds a different plan; use another folder or the same settings "
+                    f"(only the garment count may grow, from {old.garments})."
+                )
             write_record(p, plan.to_json())
     else:
         write_record(p, plan.to_json())
@@ -307,7 +316,9 @@ def init_dataset(root: str | Path, plan: Plan) -> Path:
 def load_plan(root: str | Path) -> Plan:
     p = Path(root) / "plan.json"
     if not p.is_file():
-        raise MissingInputError(f"{str(root)!r} has no plan.json; run `deepcloth synth init` or `deepcloth synth garments` first.")
+        raise MissingInputError(
+            f"{str(root)!r} has no plan.json; run `deepcloth synth init` or `deepcloth synth garments` first."
+        )
     rec = read_record(p)
     if rec is None:
         raise InputError(f"{str(root)!r} has no readable plan.json; run `deepcloth synth garments` first.")
@@ -327,14 +338,23 @@ def _body():
 def _sim_config(plan: Plan, **kw):
     from deepcloth.synth.simulate import SimConfig
 
-    return SimConfig(fps=plan.fps, substeps=plan.substeps, iterations=plan.iterations,
-                     drape_seconds=plan.drape_seconds, **kw)
+    return SimConfig(
+        fps=plan.fps, substeps=plan.substeps, iterations=plan.iterations, drape_seconds=plan.drape_seconds, **kw
+    )
 
 
 def garment_key(plan: Plan, i: int, drape_frames: int | None = None) -> str:
     """The cache key of garment i: its spec, the plan without the garment count, the sim settings."""
-    return spec_hash(dict(spec=asdict(garment_spec(plan, i)), plan=item_plan(plan), drape_frames=drape_frames,
-                          v=FORMAT_VERSION, build=GARMENT_VERSION, sim=asdict(_sim_config(plan))))
+    return spec_hash(
+        dict(
+            spec=asdict(garment_spec(plan, i)),
+            plan=item_plan(plan),
+            drape_frames=drape_frames,
+            v=FORMAT_VERSION,
+            build=GARMENT_VERSION,
+            sim=asdict(_sim_config(plan)),
+        )
+    )
 
 
 def sequence_key(plan: Plan, i: int, j: int, garment_record: dict, frames: int | None = None) -> str:
@@ -343,16 +363,25 @@ def sequence_key(plan: Plan, i: int, j: int, garment_record: dict, frames: int |
     from deepcloth.synth.simulate import CheckConfig
 
     g = garment_record
-    return spec_hash(dict(spec=asdict(sequence_specs(plan, i)[j]), garment=g.get("sha256", g.get("spec_hash")),
-                          plan=item_plan(plan), frames=frames, v=FORMAT_VERSION, checks=CHECKS_VERSION,
-                          sim=asdict(_sim_config(plan)), check_config=asdict(CheckConfig()),
-                          motion=dict(arm_clearance=ARM_CLEARANCE, version=MOTION_VERSION)))
+    return spec_hash(
+        dict(
+            spec=asdict(sequence_specs(plan, i)[j]),
+            garment=g.get("sha256", g.get("spec_hash")),
+            plan=item_plan(plan),
+            frames=frames,
+            v=FORMAT_VERSION,
+            checks=CHECKS_VERSION,
+            sim=asdict(_sim_config(plan)),
+            check_config=asdict(CheckConfig()),
+            motion=dict(arm_clearance=ARM_CLEARANCE, version=MOTION_VERSION),
+        )
+    )
 
 
 def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None = None) -> dict:
     """Build and drape garment i; writes garments/gNNNNN.npz (+ .json); skips it when done."""
-    from deepcloth.synth.garments import Landmarks, build_garment, manifold_report
     from deepcloth.geometry import edge_lengths, edges
+    from deepcloth.synth.garments import Landmarks, build_garment, manifold_report
     from deepcloth.synth.simulate import drape, frame_checks
 
     root = Path(root)
@@ -376,32 +405,57 @@ def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None 
     e = edges(g.faces)
     rl = edge_lengths(g.vertices, e)
     chk = frame_checks(rest, g.faces, bv, body.faces, e, rl)
-    record = dict(name=spec.name, index=i, kind=spec.kind, label=g.label, split=spec.split, style=spec.style,
-                  body_shape=spec.body_shape, spec_hash=key, vertices=int(len(g.vertices)),
-                  faces=int(len(g.faces)), manifold=rep, physical=g.physical, drape_checks=chk,
-                  build_seconds=t_build, drape_seconds=res.seconds, drape_frames=int(len(res.vertices)))
+    record = dict(
+        name=spec.name,
+        index=i,
+        kind=spec.kind,
+        label=g.label,
+        split=spec.split,
+        style=spec.style,
+        body_shape=spec.body_shape,
+        spec_hash=key,
+        vertices=int(len(g.vertices)),
+        faces=int(len(g.faces)),
+        manifold=rep,
+        physical=g.physical,
+        drape_checks=chk,
+        build_seconds=t_build,
+        drape_seconds=res.seconds,
+        drape_frames=int(len(res.vertices)),
+    )
     ok = res.stable and chk["depth_max"] <= 0.002 and chk["stretch_p99"] <= 1.1 and rep["manifold"]
     if not ok:
-        record.update(status="rejected", reason=res.reason or ("not_manifold" if not rep["manifold"] else
-                      "penetration" if chk["depth_max"] > 0.002 else "stretch"))
+        record.update(
+            status="rejected",
+            reason=res.reason
+            or ("not_manifold" if not rep["manifold"] else "penetration" if chk["depth_max"] > 0.002 else "stretch"),
+        )
         write_record(rec_path, record)
         _log_rejected(root, record)
         return record
     names = list(STYLE_PARAMS[spec.kind])
     arrays = dict(
-        kind=np.array(spec.kind), label=np.array(g.label), split=np.array(spec.split),
-        style_names=np.array(names), style_values=np.array([spec.style[k] for k in names], dtype=np.float64),
-        body_shape=np.asarray(shape, dtype=np.float64), body_shape_names=np.array(body.shape_labels),
-        built_vertices=g.vertices.astype(np.float32), rest_vertices=rest.astype(np.float32),
-        faces=g.faces.astype(np.int32), pinned=g.pinned.astype(np.int32), seed=np.array([plan.seed, i], np.int64),
+        kind=np.array(spec.kind),
+        label=np.array(g.label),
+        split=np.array(spec.split),
+        style_names=np.array(names),
+        style_values=np.array([spec.style[k] for k in names], dtype=np.float64),
+        body_shape=np.asarray(shape, dtype=np.float64),
+        body_shape_names=np.array(body.shape_labels),
+        built_vertices=g.vertices.astype(np.float32),
+        rest_vertices=rest.astype(np.float32),
+        faces=g.faces.astype(np.int32),
+        pinned=g.pinned.astype(np.int32),
+        seed=np.array([plan.seed, i], np.int64),
     )
     record.update(status="accepted", sha256=write_shard(rec_path.with_suffix(".npz"), arrays))
     write_record(rec_path, record)
     return record
 
 
-def simulate_spec(plan: Plan, spec: SequenceSpec, garment: dict, body, sim=None, checks=None,
-                  frames: int | None = None, progress=None):
+def simulate_spec(
+    plan: Plan, spec: SequenceSpec, garment: dict, body, sim=None, checks=None, frames: int | None = None, progress=None
+):
     """Simulate one sequence spec on a garment shard (``read_shard`` of garments/gNNNNN.npz): the
     plan's motion excerpt on the garment's body, retargeted, arm-cleared and blended from rest, then
     the garment over it. ``sim`` / ``checks`` default to the plan's settings; ``frames`` cuts the
@@ -410,15 +464,32 @@ def simulate_spec(plan: Plan, spec: SequenceSpec, garment: dict, body, sim=None,
     from deepcloth.synth.simulate import CheckConfig, simulate_sequence
 
     shape = garment["body_shape"].astype(np.float64)
-    m = load_motion(spec.motion, body, shape, fps=plan.fps, seconds=plan.seconds, start_seconds=spec.start_seconds,
-                    blend_seconds=plan.blend_seconds, hold_seconds=2.0 / plan.fps, clearance=ARM_CLEARANCE)
+    m = load_motion(
+        spec.motion,
+        body,
+        shape,
+        fps=plan.fps,
+        seconds=plan.seconds,
+        start_seconds=spec.start_seconds,
+        blend_seconds=plan.blend_seconds,
+        hold_seconds=2.0 / plan.fps,
+        clearance=ARM_CLEARANCE,
+    )
     if frames is not None:
         m = m.slice(0, min(frames + 1, m.num_frames))
     out = body.forward(m.pose, shape, m.translation)
-    res = simulate_sequence(garment["rest_vertices"].astype(np.float64), garment["faces"].astype(np.int64),
-                            garment["pinned"].astype(np.int64), out.vertices, body.faces, out.skinning[:, 0],
-                            sim or _sim_config(plan), checks or CheckConfig(), progress=progress,
-                            body_regions=body.regions)
+    res = simulate_sequence(
+        garment["rest_vertices"].astype(np.float64),
+        garment["faces"].astype(np.int64),
+        garment["pinned"].astype(np.int64),
+        out.vertices,
+        body.faces,
+        out.skinning[:, 0],
+        sim or _sim_config(plan),
+        checks or CheckConfig(),
+        progress=progress,
+        body_regions=body.regions,
+    )
     return m, res
 
 
@@ -434,8 +505,16 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
     done = _done(rec_path, key)
     if done is not None:
         return done
-    record = dict(name=spec.name, garment=i, index=j, kind=g_rec["kind"], motion=spec.motion, split=spec.split,
-                  spec_hash=key, start_seconds=spec.start_seconds)
+    record = dict(
+        name=spec.name,
+        garment=i,
+        index=j,
+        kind=g_rec["kind"],
+        motion=spec.motion,
+        split=spec.split,
+        spec_hash=key,
+        start_seconds=spec.start_seconds,
+    )
     if g_rec.get("status") != "accepted":
         record.update(status="rejected", reason="garment_rejected")
         write_record(rec_path, record)
@@ -445,20 +524,37 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
     t0 = time.perf_counter()
     m, res = simulate_spec(plan, spec, g, body, frames=frames, progress=progress)
     record.update(arm_clearance=m.meta.get("arm_clearance"))
-    record.update(frames=int(len(res.vertices)), sim_seconds=res.seconds, build_seconds=res.build_seconds,
-                  wall_seconds=time.perf_counter() - t0, checks=res.stats, rest_frames=int(m.rest_frames))
+    record.update(
+        frames=int(len(res.vertices)),
+        sim_seconds=res.seconds,
+        build_seconds=res.build_seconds,
+        wall_seconds=time.perf_counter() - t0,
+        checks=res.stats,
+        rest_frames=int(m.rest_frames),
+    )
     if not res.stable:
         record.update(status="rejected", reason=res.reason)
         write_record(rec_path, record)
         _log_rejected(root, record)
         return record
     arrays = dict(
-        kind=g["kind"], label=g["label"], split=np.array(spec.split), motion=np.array(spec.motion),
-        style_names=g["style_names"], style_values=g["style_values"], body_shape=g["body_shape"],
-        body_shape_names=g["body_shape_names"], pose=m.pose.astype(np.float32),
-        translation=m.translation.astype(np.float32), fps=np.array(float(plan.fps)), rest_frames=np.array(m.rest_frames),
-        garment_rest=g["rest_vertices"], faces=g["faces"], pinned=g["pinned"],
-        garment_vertices=res.vertices.astype(np.float32), seed=np.array([plan.seed, i, j], np.int64),
+        kind=g["kind"],
+        label=g["label"],
+        split=np.array(spec.split),
+        motion=np.array(spec.motion),
+        style_names=g["style_names"],
+        style_values=g["style_values"],
+        body_shape=g["body_shape"],
+        body_shape_names=g["body_shape_names"],
+        pose=m.pose.astype(np.float32),
+        translation=m.translation.astype(np.float32),
+        fps=np.array(float(plan.fps)),
+        rest_frames=np.array(m.rest_frames),
+        garment_rest=g["rest_vertices"],
+        faces=g["faces"],
+        pinned=g["pinned"],
+        garment_vertices=res.vertices.astype(np.float32),
+        seed=np.array([plan.seed, i, j], np.int64),
         bone_names=np.array(body.bone_names),
     )
     record.update(status="accepted", sha256=write_shard(rec_path.with_suffix(".npz"), arrays))
@@ -491,7 +587,8 @@ def current_records(root: str | Path, plan: Plan | None = None) -> tuple[dict[st
                 else:
                     g = garments.get(int(rec["garment"]))
                     current = g is not None and rec.get("spec_hash") == sequence_key(
-                        plan, int(rec["garment"]), int(rec["index"]), g)
+                        plan, int(rec["garment"]), int(rec["index"]), g
+                    )
             except (KeyError, ValueError, IndexError, TypeError):
                 current = False
             if current:
@@ -510,15 +607,32 @@ def build_manifest(root: str | Path) -> dict:
     for sub, recs in records.items():
         for rec in recs:
             if rec.get("status") == "accepted":
-                shards.append(dict(path=f"{sub}/{rec['name']}.npz", sha256=rec["sha256"], type=sub[:-1],
-                                   kind=rec.get("kind"), split=rec.get("split"), motion=rec.get("motion"),
-                                   frames=rec.get("frames", rec.get("drape_frames")), garment=rec.get("garment", rec.get("index"))))
+                shards.append(
+                    dict(
+                        path=f"{sub}/{rec['name']}.npz",
+                        sha256=rec["sha256"],
+                        type=sub[:-1],
+                        kind=rec.get("kind"),
+                        split=rec.get("split"),
+                        motion=rec.get("motion"),
+                        frames=rec.get("frames", rec.get("drape_frames")),
+                        garment=rec.get("garment", rec.get("index")),
+                    )
+                )
             else:
                 rejected.append(dict(name=rec.get("name"), reason=rec.get("reason")))
-    man = dict(format_version=FORMAT_VERSION, plan=plan.to_json(), shards=shards, rejected=rejected, stale=stale,
-               totals=dict(garments=sum(s["type"] == "garment" for s in shards),
-                           sequences=sum(s["type"] == "sequence" for s in shards),
-                           frames=int(sum((s["frames"] or 0) for s in shards if s["type"] == "sequence"))))
+    man = dict(
+        format_version=FORMAT_VERSION,
+        plan=plan.to_json(),
+        shards=shards,
+        rejected=rejected,
+        stale=stale,
+        totals=dict(
+            garments=sum(s["type"] == "garment" for s in shards),
+            sequences=sum(s["type"] == "sequence" for s in shards),
+            frames=int(sum((s["frames"] or 0) for s in shards if s["type"] == "sequence")),
+        ),
+    )
     write_record(root / "manifest.json", man)
     return man
 
@@ -529,5 +643,8 @@ def verify_manifest(root: str | Path) -> list[str]:
     man = read_record(root / "manifest.json")
     if man is None:
         raise InputError(f"{str(root)!r} has no manifest.json.")
-    return [s["path"] for s in man["shards"] if not (root / s["path"]).is_file()
-            or sha256_file(root / s["path"]) != s["sha256"]]
+    return [
+        s["path"]
+        for s in man["shards"]
+        if not (root / s["path"]).is_file() or sha256_file(root / s["path"]) != s["sha256"]
+    ]

@@ -25,6 +25,7 @@ Kinds and their style parameters (all in [0, 1]):
 - dress: sleeve, neck_depth, neck_width, length, flare, looseness
 - jumpsuit: sleeve, neck_depth, neck_width, leg, looseness, opening
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -73,14 +74,22 @@ class Landmarks:
     """Natural waist height (between pelvis and spine joint)."""
 
     @staticmethod
-    def from_body(body, shape=None) -> "Landmarks":
+    def from_body(body, shape=None) -> Landmarks:
         sj = body.semantic_joints()
         tj = tpose_joints(body, shape)
         g = lambda k: np.asarray(tj[sj[k]], dtype=np.float64)  # noqa: E731
         side = lambda k: {"l": g("l_" + k), "r": g("r_" + k)}  # noqa: E731
-        return Landmarks(pelvis=g("pelvis"), neck=g("neck"), head=g("head"), shoulder=side("shoulder"),
-                         wrist=side("wrist"), hip=side("hip"), knee=side("knee"), ankle=side("ankle"),
-                         waist_z=float(0.6 * g("spine")[2] + 0.4 * g("pelvis")[2]))
+        return Landmarks(
+            pelvis=g("pelvis"),
+            neck=g("neck"),
+            head=g("head"),
+            shoulder=side("shoulder"),
+            wrist=side("wrist"),
+            hip=side("hip"),
+            knee=side("knee"),
+            ankle=side("ankle"),
+            waist_z=float(0.6 * g("spine")[2] + 0.4 * g("pelvis")[2]),
+        )
 
 
 @dataclass
@@ -195,8 +204,16 @@ def _leg_hem(lm: Landmarks, t: float) -> float:
     return float(_lerp(thigh, lm.ankle["l"][2] + 0.04, t))
 
 
-def _cone_radius(body_v, lm: Landmarks, z_top: float, z_bottom: float, flare: float, margin: float,
-                 n_theta: int = 72, dz: float = 0.01):
+def _cone_radius(
+    body_v,
+    lm: Landmarks,
+    z_top: float,
+    z_bottom: float,
+    flare: float,
+    margin: float,
+    n_theta: int = 72,
+    dz: float = 0.01,
+):
     """R(theta, z) of a skirt around the body below ``z_top``: the body's widest extent from the top
     down to each height (per angle), plus a margin, plus the flare, smoothed. Returns a lookup
     function (theta, z) → R and the axis centre."""
@@ -285,8 +302,9 @@ def clip_mesh(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray) -> tu
     return remove_unused(all_v, all_f)
 
 
-def collapse_short_edges(vertices: np.ndarray, faces: np.ndarray, min_length: float,
-                         passes: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def collapse_short_edges(
+    vertices: np.ndarray, faces: np.ndarray, min_length: float, passes: int = 4
+) -> tuple[np.ndarray, np.ndarray]:
     """Collapse edges shorter than ``min_length`` (the slivers the level-set cut leaves where it
     passes close to a vertex: edges of 0–1 mm on a 15 mm mesh, which the remesher keeps because it
     does not move border vertices). An edge is collapsed only when the link condition holds (its
@@ -367,9 +385,13 @@ def manifold_report(vertices: np.ndarray, faces: np.ndarray) -> dict:
     if len(boundary):
         _, lab = components(len(vertices), edge_index=boundary)
         loops = len(np.unique(lab[np.unique(boundary)]))
-    return dict(nonmanifold_edges=bad_edges, nonmanifold_vertices=bad_vertices,
-                degenerate_faces=int((area2 < 1e-12).sum()), boundary_loops=int(loops),
-                manifold=bad_edges == 0 and bad_vertices == 0)
+    return dict(
+        nonmanifold_edges=bad_edges,
+        nonmanifold_vertices=bad_vertices,
+        degenerate_faces=int((area2 < 1e-12).sum()),
+        boundary_loops=int(loops),
+        manifold=bad_edges == 0 and bad_vertices == 0,
+    )
 
 
 def remesh(vertices: np.ndarray, faces: np.ndarray, edge: float, iterations: int = 6) -> tuple[np.ndarray, np.ndarray]:
@@ -378,8 +400,9 @@ def remesh(vertices: np.ndarray, faces: np.ndarray, edge: float, iterations: int
 
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int32)))
-    ms.meshing_isotropic_explicit_remeshing(iterations=iterations, targetlen=pymeshlab.PureValue(edge),
-                                            featuredeg=180.0, checksurfdist=False)
+    ms.meshing_isotropic_explicit_remeshing(
+        iterations=iterations, targetlen=pymeshlab.PureValue(edge), featuredeg=180.0, checksurfdist=False
+    )
     ms.meshing_repair_non_manifold_edges()
     ms.meshing_repair_non_manifold_vertices()
     ms.meshing_remove_unreferenced_vertices()
@@ -405,9 +428,16 @@ def push_out(vertices: np.ndarray, body: MeshScene, clearance: float) -> np.ndar
 # The builder
 
 
-def build_garment(kind: str, style: dict, body_vertices: np.ndarray, body_faces: np.ndarray,
-                  landmarks: Landmarks, target_vertices: int = 3000, voxel: float = 0.012,
-                  clearance: float = 0.004) -> Garment:
+def build_garment(
+    kind: str,
+    style: dict,
+    body_vertices: np.ndarray,
+    body_faces: np.ndarray,
+    landmarks: Landmarks,
+    target_vertices: int = 3000,
+    voxel: float = 0.012,
+    clearance: float = 0.004,
+) -> Garment:
     """Build one garment of ``kind`` with normalised ``style`` around the T-posed body."""
     from scipy.ndimage import gaussian_filter
     from skimage.measure import marching_cubes
@@ -465,7 +495,7 @@ def build_garment(kind: str, style: dict, body_vertices: np.ndarray, body_faces:
     field_ = gaussian_filter(sd, blur) - offset
     if kind == "pants" and st["flare"] > 0:
         legz = np.clip((lm.hip["l"][2] - pts[:, 2]) / (lm.hip["l"][2] - lm.ankle["l"][2]), 0, 1)
-        field_ = field_ - (0.04 * st["flare"] * legz ** 1.5).reshape(shape)
+        field_ = field_ - (0.04 * st["flare"] * legz**1.5).reshape(shape)
     if kind in ("skirt", "dress"):
         z_top = lm.waist_z if kind == "dress" else top - 0.02
         lookup, c = _cone_radius(bv, lm, z_top, bottom, st["flare"], margin=offset + 0.008)
@@ -503,7 +533,7 @@ def build_garment(kind: str, style: dict, body_vertices: np.ndarray, body_faces:
     # outward orientation: normals away from the body
     cp = body.closest(verts).point
     fn = face_normals(verts, faces, unit=False)
-    away = (verts[faces].mean(axis=1) - cp[faces].mean(axis=1))
+    away = verts[faces].mean(axis=1) - cp[faces].mean(axis=1)
     if np.sum(np.einsum("ij,ij->i", fn, away)) < 0:
         faces = faces[:, ::-1].copy()
     pinned = np.zeros(0, np.int64)
@@ -511,9 +541,15 @@ def build_garment(kind: str, style: dict, body_vertices: np.ndarray, body_faces:
         pinned = waistband(verts, faces)
     phys["edge_length"] = edge
     phys["area_m2"] = area
-    return Garment(kind=kind, style={k: float(style[k]) for k in STYLE_PARAMS[kind]}, vertices=verts,
-                   faces=faces, pinned=pinned, physical={k: float(v) for k, v in phys.items()},
-                   label=garment_label(kind, st))
+    return Garment(
+        kind=kind,
+        style={k: float(style[k]) for k in STYLE_PARAMS[kind]},
+        vertices=verts,
+        faces=faces,
+        pinned=pinned,
+        physical={k: float(v) for k, v in phys.items()},
+        label=garment_label(kind, st),
+    )
 
 
 def waistband(vertices: np.ndarray, faces: np.ndarray, band: float = 0.012) -> np.ndarray:

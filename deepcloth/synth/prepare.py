@@ -16,12 +16,13 @@ Each item is keyed by its source shard's sha256, the config and ``PREPARE_VERSIO
 prepared with the same key are skipped, so the step is resumable, and changing the representation
 config prepares into another folder and leaves the old one intact.
 """
+
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -53,33 +54,59 @@ def _garment_mesh(shard: dict):
 
 def garment_maps(shard: dict, body, cfg: RepresentationConfig) -> GarmentMaps:
     """The T-pose maps (with correspondence) of a garment shard's draped rest mesh on its body."""
-    return tpose_maps(_garment_mesh(shard), body, shard["body_shape"].astype(np.float64), kind=str(shard["kind"]),
-                      config=cfg)
+    return tpose_maps(
+        _garment_mesh(shard), body, shard["body_shape"].astype(np.float64), kind=str(shard["kind"]), config=cfg
+    )
 
 
 def garment_tensors(maps: GarmentMaps, shard: dict) -> dict[str, np.ndarray]:
     """What a prepared garment file holds."""
     out = maps_arrays(maps)
-    out.update(kind=np.array(maps.garment_type), layout=np.array(maps.layout), split=shard["split"],
-               body_shape=shard["body_shape"], style_names=shard["style_names"], style_values=shard["style_values"])
+    out.update(
+        kind=np.array(maps.garment_type),
+        layout=np.array(maps.layout),
+        split=shard["split"],
+        body_shape=shard["body_shape"],
+        style_names=shard["style_names"],
+        style_values=shard["style_values"],
+    )
     return out
 
 
 def sequence_tensors(maps: GarmentMaps, seq: dict, body, cfg: RepresentationConfig) -> dict[str, np.ndarray]:
     """What a prepared sequence file holds: shift and posed-body maps of every frame."""
     if "bone_names" in seq and list(seq["bone_names"]) != list(getattr(body, "bone_names", seq["bone_names"])):
-        raise InputError("The sequence was simulated on another skeleton than the body model's rig "
-                         f"({getattr(body, 'name', 'body')}); prepare it with the rig it was made on.")
+        raise InputError(
+            "The sequence was simulated on another skeleton than the body model's rig "
+            f"({getattr(body, 'name', 'body')}); prepare it with the rig it was made on."
+        )
     shape = seq["body_shape"].astype(np.float64)
     pose, trans = seq["pose"].astype(np.float64), seq["translation"].astype(np.float64)
     out = body.forward(pose, shape, trans)
     root = np.asarray(out.joints, dtype=np.float64)[:, 0, :]
-    shift = shift_maps(maps, seq["garment_vertices"].astype(np.float64), body, pose, shape, trans,
-                       garment_faces=seq["faces"].astype(np.int64), body_output=out)
-    return dict(shift=shift_to_tensor(shift).numpy(), body=body_arrays(body, out.vertices, root, cfg),
-                root=root.astype(np.float32), pose=seq["pose"], translation=seq["translation"], fps=seq["fps"],
-                rest_frames=seq["rest_frames"], split=seq["split"], motion=seq["motion"], kind=np.array(maps.garment_type),
-                layout=np.array(maps.layout))
+    shift = shift_maps(
+        maps,
+        seq["garment_vertices"].astype(np.float64),
+        body,
+        pose,
+        shape,
+        trans,
+        garment_faces=seq["faces"].astype(np.int64),
+        body_output=out,
+    )
+    return dict(
+        shift=shift_to_tensor(shift).numpy(),
+        body=body_arrays(body, out.vertices, root, cfg),
+        root=root.astype(np.float32),
+        pose=seq["pose"],
+        translation=seq["translation"],
+        fps=seq["fps"],
+        rest_frames=seq["rest_frames"],
+        split=seq["split"],
+        motion=seq["motion"],
+        kind=np.array(maps.garment_type),
+        layout=np.array(maps.layout),
+    )
 
 
 def _done(rec_path: Path, key: str) -> dict | None:
@@ -90,8 +117,12 @@ def _done(rec_path: Path, key: str) -> dict | None:
     return rec
 
 
-def prepare_dataset(root: str | Path, cfg: RepresentationConfig = DEFAULT_REPRESENTATION, body=None,
-                    progress: Callable[[str], None] | None = None) -> dict:
+def prepare_dataset(
+    root: str | Path,
+    cfg: RepresentationConfig = DEFAULT_REPRESENTATION,
+    body=None,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
     """Prepare every accepted shard of the manifest of ``root``; returns (and writes) the index.
     ``progress(name)`` is called after each item."""
     root = Path(root)
@@ -127,17 +158,28 @@ def prepare_dataset(root: str | Path, cfg: RepresentationConfig = DEFAULT_REPRES
             if rec is None:
                 shard_path = root / s["path"]
                 if not shard_path.is_file() or sha256_file(shard_path) != s["sha256"]:
-                    raise InputError(f"The shard {s['path']} does not match the manifest; rebuild it with "
-                                     "`deepcloth synth manifest`.")
+                    raise InputError(
+                        f"The shard {s['path']} does not match the manifest; rebuild it with "
+                        "`deepcloth synth manifest`."
+                    )
                 shard = read_shard(shard_path)
                 if maps is None:
                     gshard = shard if sub == "garments" else read_shard(root / entry["garment"]["path"])
                     maps = garment_maps(gshard, body, cfg)
                 arrays = garment_tensors(maps, shard) if sub == "garments" else sequence_tensors(maps, shard, body, cfg)
-                rec = dict(name=name, key=key, source=s["path"], source_sha256=s["sha256"], split=s.get("split"),
-                           kind=s.get("kind"), layout=str(arrays["layout"]), motion=s.get("motion"),
-                           frames=int(arrays["shift"].shape[0]) if "shift" in arrays else None, garment=gi,
-                           texels=int(maps.mask.sum()))
+                rec = dict(
+                    name=name,
+                    key=key,
+                    source=s["path"],
+                    source_sha256=s["sha256"],
+                    split=s.get("split"),
+                    kind=s.get("kind"),
+                    layout=str(arrays["layout"]),
+                    motion=s.get("motion"),
+                    frames=int(arrays["shift"].shape[0]) if "shift" in arrays else None,
+                    garment=gi,
+                    texels=int(maps.mask.sum()),
+                )
                 rec["sha256"] = write_shard(rec_path.with_suffix(".npz"), arrays)
                 write_record(rec_path, rec)
             index[sub].append(dict(rec, path=f"{sub}/{name}.npz"))
@@ -168,13 +210,16 @@ class PreparedSet:
         self.config = RepresentationConfig(**index["representation"])
 
     @classmethod
-    def of(cls, root: str | Path, cfg: RepresentationConfig = DEFAULT_REPRESENTATION) -> "PreparedSet":
+    def of(cls, root: str | Path, cfg: RepresentationConfig = DEFAULT_REPRESENTATION) -> PreparedSet:
         return cls(prepared_dir(root, cfg))
 
     def items(self, kind: str = "sequences", split: str | None = None, layout: str | None = None) -> list[dict]:
         """Index entries of ``kind`` ('garments' or 'sequences') in a split and layout family."""
-        return [e for e in self.index[kind] if (split is None or e["split"] == split)
-                and (layout is None or e["layout"] == layout)]
+        return [
+            e
+            for e in self.index[kind]
+            if (split is None or e["split"] == split) and (layout is None or e["layout"] == layout)
+        ]
 
     def load(self, entry: dict) -> dict:
         """The tensors of one index entry (float arrays as torch tensors, the rest as numpy)."""
@@ -186,12 +231,15 @@ class PreparedSet:
     def summary(self) -> str:
         g, s = self.index["garments"], self.index["sequences"]
         frames = sum(e["frames"] or 0 for e in s)
-        return (f"{len(g)} garments, {len(s)} sequences, {frames} frames at R = {self.config.resolution} "
-                f"(key {self.index['key']})")
+        return (
+            f"{len(g)} garments, {len(s)} sequences, {frames} frames at R = {self.config.resolution} "
+            f"(key {self.index['key']})"
+        )
 
 
 def describe(index: dict) -> str:
     """One line for the CLI."""
     frames = sum(e["frames"] or 0 for e in index["sequences"])
-    return json.dumps(dict(garments=len(index["garments"]), sequences=len(index["sequences"]), frames=frames,
-                           key=index["key"]))
+    return json.dumps(
+        dict(garments=len(index["garments"]), sequences=len(index["sequences"]), frames=frames, key=index["key"])
+    )

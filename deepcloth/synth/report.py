@@ -1,5 +1,6 @@
 """Figures and pictures of a generated dataset: throughput, rejections, penetration / stretch of the
 accepted sequences, style coverage; garment contact sheets and sequence videos."""
+
 from __future__ import annotations
 
 import json
@@ -25,8 +26,10 @@ def _by_motion(plan, seq: list[dict]) -> dict:
     for r in seq:
         if r.get("reason") == "garment_rejected":
             continue
-        m = out.setdefault(r["motion"], dict(simulated=0, accepted=0, rejected={}, accepted_splits={},
-                                             unseen=r["motion"] in plan.test_motions))
+        m = out.setdefault(
+            r["motion"],
+            dict(simulated=0, accepted=0, rejected={}, accepted_splits={}, unseen=r["motion"] in plan.test_motions),
+        )
         m["simulated"] += 1
         if r.get("status") == "accepted":
             m["accepted"] += 1
@@ -54,10 +57,16 @@ def dataset_stats(root: str | Path) -> dict:
         rs = [r for r in g_ok if r["kind"] == kind]
         if not rs:
             continue
-        coverage[kind] = {n: dict(min=min(r["style"][n] for r in rs), max=max(r["style"][n] for r in rs),
-                                  mean=float(np.mean([r["style"][n] for r in rs]))) for n in names}
+        coverage[kind] = {
+            n: dict(
+                min=min(r["style"][n] for r in rs),
+                max=max(r["style"][n] for r in rs),
+                mean=float(np.mean([r["style"][n] for r in rs])),
+            )
+            for n in names
+        }
     body = {}
-    for k in (gar[0]["body_shape"] if gar else {}):
+    for k in gar[0]["body_shape"] if gar else {}:
         vals = [r["body_shape"][k] for r in g_ok]
         body[k] = dict(min=min(vals), max=max(vals)) if vals else {}
 
@@ -67,29 +76,46 @@ def dataset_stats(root: str | Path) -> dict:
     return dict(
         machine=dict(cpu=cpu_name(), python=platform.python_version()),
         plan=plan.to_json(),
-        garments=dict(total=len(gar), accepted=len(g_ok),
-                      rejected=dict(Counter(r.get("reason") for r in gar if r.get("status") != "accepted")),
-                      kinds=dict(Counter(r["kind"] for r in g_ok)), labels=dict(Counter(r.get("label") for r in g_ok)),
-                      vertices_median=float(np.median([r["vertices"] for r in g_ok])) if g_ok else 0.0,
-                      build_seconds_median=float(np.median([r["build_seconds"] for r in gar])) if gar else 0.0,
-                      drape_seconds_per_frame=drape_secs / max(drape_frames, 1),
-                      drape_wall_seconds_median=float(np.median([r["drape_seconds"] for r in gar])) if gar else 0.0,
-                      manifold=sum(r["manifold"]["manifold"] for r in gar),
-                      splits=dict(Counter(r["split"] for r in g_ok))),
-        sequences=dict(total=len(seq), accepted=len(s_ok),
-                       rejected=dict(Counter(r.get("reason") for r in seq if r.get("status") != "accepted")),
-                       motions=dict(Counter(r["motion"] for r in s_ok)), splits=dict(Counter(r["split"] for r in s_ok)),
-                       frames_accepted=int(sum(r["frames"] for r in s_ok)),
-                       simulated_frames=int(frames_sim), simulation_seconds=float(sim_secs),
-                       frames_per_second=frames_sim / sim_secs if sim_secs else 0.0,
-                       wall_seconds_per_sequence_median=float(np.median([r["wall_seconds"] for r in s_sim])) if s_sim else 0.0,
-                       stretch_p99_max=dict(median=_pct(seq_metric("stretch_p99_max"), 50), max=_pct(seq_metric("stretch_p99_max"), 100)),
-                       depth_max_mm=dict(median=1000 * _pct(seq_metric("depth_max_max"), 50), max=1000 * _pct(seq_metric("depth_max_max"), 100)),
-                       poke_count_max=dict(median=_pct(seq_metric("poke_count_max"), 50), max=_pct(seq_metric("poke_count_max"), 100)),
-                       max_speed=dict(median=_pct(seq_metric("max_speed"), 50), max=_pct(seq_metric("max_speed"), 100)),
-                       pinched_max=dict(median=_pct(seq_metric("pinched_max"), 50), max=_pct(seq_metric("pinched_max"), 100)),
-                       pinched_depth_mm=dict(median=1000 * _pct(seq_metric("pinched_depth_max_max"), 50),
-                                             max=1000 * _pct(seq_metric("pinched_depth_max_max"), 100))),
+        garments=dict(
+            total=len(gar),
+            accepted=len(g_ok),
+            rejected=dict(Counter(r.get("reason") for r in gar if r.get("status") != "accepted")),
+            kinds=dict(Counter(r["kind"] for r in g_ok)),
+            labels=dict(Counter(r.get("label") for r in g_ok)),
+            vertices_median=float(np.median([r["vertices"] for r in g_ok])) if g_ok else 0.0,
+            build_seconds_median=float(np.median([r["build_seconds"] for r in gar])) if gar else 0.0,
+            drape_seconds_per_frame=drape_secs / max(drape_frames, 1),
+            drape_wall_seconds_median=float(np.median([r["drape_seconds"] for r in gar])) if gar else 0.0,
+            manifold=sum(r["manifold"]["manifold"] for r in gar),
+            splits=dict(Counter(r["split"] for r in g_ok)),
+        ),
+        sequences=dict(
+            total=len(seq),
+            accepted=len(s_ok),
+            rejected=dict(Counter(r.get("reason") for r in seq if r.get("status") != "accepted")),
+            motions=dict(Counter(r["motion"] for r in s_ok)),
+            splits=dict(Counter(r["split"] for r in s_ok)),
+            frames_accepted=int(sum(r["frames"] for r in s_ok)),
+            simulated_frames=int(frames_sim),
+            simulation_seconds=float(sim_secs),
+            frames_per_second=frames_sim / sim_secs if sim_secs else 0.0,
+            wall_seconds_per_sequence_median=float(np.median([r["wall_seconds"] for r in s_sim])) if s_sim else 0.0,
+            stretch_p99_max=dict(
+                median=_pct(seq_metric("stretch_p99_max"), 50), max=_pct(seq_metric("stretch_p99_max"), 100)
+            ),
+            depth_max_mm=dict(
+                median=1000 * _pct(seq_metric("depth_max_max"), 50), max=1000 * _pct(seq_metric("depth_max_max"), 100)
+            ),
+            poke_count_max=dict(
+                median=_pct(seq_metric("poke_count_max"), 50), max=_pct(seq_metric("poke_count_max"), 100)
+            ),
+            max_speed=dict(median=_pct(seq_metric("max_speed"), 50), max=_pct(seq_metric("max_speed"), 100)),
+            pinched_max=dict(median=_pct(seq_metric("pinched_max"), 50), max=_pct(seq_metric("pinched_max"), 100)),
+            pinched_depth_mm=dict(
+                median=1000 * _pct(seq_metric("pinched_depth_max_max"), 50),
+                max=1000 * _pct(seq_metric("pinched_depth_max_max"), 100),
+            ),
+        ),
         stale=len(stale),
         by_motion=_by_motion(plan, seq),
         style_coverage=coverage,
@@ -121,8 +147,10 @@ def format_stats(st: dict) -> str:
     lines.append("  by motion (accepted / simulated; * = unseen, test garments only):")
     for name, m in st.get("by_motion", {}).items():
         rej = ", ".join(f"{k} {v}" for k, v in m["rejected"].items()) or "-"
-        lines.append(f"    {name}{'*' if m['unseen'] else ''}: {m['accepted']}/{m['simulated']}, rejected: {rej}; "
-                     f"accepted splits {m['accepted_splits'] or '-'}")
+        lines.append(
+            f"    {name}{'*' if m['unseen'] else ''}: {m['accepted']}/{m['simulated']}, rejected: {rej}; "
+            f"accepted splits {m['accepted_splits'] or '-'}"
+        )
     for kind, cov in st["style_coverage"].items():
         lines.append(f"  {kind}: " + ", ".join(f"{n} [{c['min']:.2f}, {c['max']:.2f}]" for n, c in cov.items()))
     return "\n".join(lines)
@@ -152,8 +180,12 @@ def garment_sheet(root: str | Path, picture: str | Path, which: str = "rest", co
         if which not in keys:
             raise InputError(f"Unknown sheet kind {which!r}: use rest, built or both.")
         for k in keys[which]:
-            items.append((f"{rec['name']} {rec['label']}" + (" (built)" if k == "built_vertices" and which == "both" else ""),
-                          [(bv, body.faces, BODY_COLOR), (g[k], g["faces"], color)]))
+            items.append(
+                (
+                    f"{rec['name']} {rec['label']}" + (" (built)" if k == "built_vertices" and which == "both" else ""),
+                    [(bv, body.faces, BODY_COLOR), (g[k], g["faces"], color)],
+                )
+            )
         if len(items) >= limit:
             break
     if not items:
@@ -176,8 +208,10 @@ def sequence_video(root: str | Path, name: str, out: str | Path, size: int = 480
     shape = s["body_shape"].astype(np.float64)
     bo = body.forward(s["pose"].astype(np.float64), shape, s["translation"].astype(np.float64))
     color = GARMENT_COLORS[str(s["kind"])]
-    frames = [[(bo.vertices[t], body.faces, BODY_COLOR), (s["garment_vertices"][t], s["faces"], color)]
-              for t in range(len(bo.vertices))]
+    frames = [
+        [(bo.vertices[t], body.faces, BODY_COLOR), (s["garment_vertices"][t], s["faces"], color)]
+        for t in range(len(bo.vertices))
+    ]
     out = Path(out)
     if out.suffix.lower() == ".png":
         idx = np.linspace(0, len(frames) - 1, 8).astype(int)
@@ -211,9 +245,9 @@ GALLERY: tuple[tuple[str, dict], ...] = (
 
 def style_gallery(picture: str | Path, target_vertices: int = 2500, shape: dict | None = None) -> Path:
     """Contact sheet of garments as built (before the drape) at the style extremes of ``GALLERY``."""
-    from deepcloth.synth.garments import Landmarks, build_garment
     from deepcloth.render.palette import BODY_COLOR, GARMENT_COLORS
     from deepcloth.render.sheets import contact_sheet
+    from deepcloth.synth.garments import Landmarks, build_garment
 
     body = _body()
     s = body.shape_from_dict(shape or {})
@@ -225,5 +259,7 @@ def style_gallery(picture: str | Path, target_vertices: int = 2500, shape: dict 
         style.update(part)
         g = build_garment(kind, style, bv, body.faces, lm, target_vertices=target_vertices)
         short = ",".join(f"{k[:4]}={v:g}" for k, v in part.items())
-        items.append((f"{g.label}: {short}", [(bv, body.faces, BODY_COLOR), (g.vertices, g.faces, GARMENT_COLORS[kind])]))
+        items.append(
+            (f"{g.label}: {short}", [(bv, body.faces, BODY_COLOR), (g.vertices, g.faces, GARMENT_COLORS[kind])])
+        )
     return contact_sheet(items, picture, cols=7, cell=280)

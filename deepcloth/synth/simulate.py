@@ -10,6 +10,7 @@ the pelvis bone's rigid transform (nearest-vertex skinning stretches waistbands 
 Warp runs CPU kernels on one thread; run one simulation process per core (the Snakemake workflow
 does). A CUDA device, where one exists, is used by passing ``device="cuda"``.
 """
+
 from __future__ import annotations
 
 import os
@@ -19,7 +20,6 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from deepcloth.geometry import boundary_vertices, edge_lengths, edges, scene_for
-
 
 os.environ.setdefault("WARP_QUIET", "1")
 
@@ -107,9 +107,16 @@ class ClothSim:
     """One garment against one moving body. Call ``step(body_vertices_next, pin_next)`` per output
     frame; positions come back with ``positions()``."""
 
-    def __init__(self, garment_vertices: np.ndarray, garment_faces: np.ndarray, body_vertices: np.ndarray,
-                 body_faces: np.ndarray, cfg: SimConfig, pinned: np.ndarray | None = None,
-                 bounds: tuple[np.ndarray, np.ndarray] | None = None):
+    def __init__(
+        self,
+        garment_vertices: np.ndarray,
+        garment_faces: np.ndarray,
+        body_vertices: np.ndarray,
+        body_faces: np.ndarray,
+        cfg: SimConfig,
+        pinned: np.ndarray | None = None,
+        bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    ):
         t0 = time.perf_counter()
         wp = _wp()
         import newton
@@ -126,14 +133,24 @@ class ClothSim:
         shape_cfg.ke = cfg.contact_ke
         shape_cfg.kd = cfg.contact_kd
         shape_cfg.density = 0.0
-        self.body_mesh = newton.Mesh(bv.astype(np.float32), np.asarray(body_faces, np.int32).ravel(),
-                                     compute_inertia=False, is_solid=True)
+        self.body_mesh = newton.Mesh(
+            bv.astype(np.float32), np.asarray(body_faces, np.int32).ravel(), compute_inertia=False, is_solid=True
+        )
         self.shape = builder.add_shape_mesh(-1, mesh=self.body_mesh, cfg=shape_cfg)
         builder.add_cloth_mesh(
-            pos=wp.vec3(0.0, 0.0, 0.0), rot=wp.quat_identity(), scale=1.0, vel=wp.vec3(0.0, 0.0, 0.0),
-            vertices=[wp.vec3(*p) for p in gv], indices=np.asarray(garment_faces, np.int64).ravel().tolist(),
-            density=cfg.density, tri_ke=cfg.tri_ke, tri_ka=cfg.tri_ka, tri_kd=cfg.tri_kd,
-            edge_ke=cfg.edge_ke, edge_kd=cfg.edge_kd, particle_radius=cfg.particle_radius,
+            pos=wp.vec3(0.0, 0.0, 0.0),
+            rot=wp.quat_identity(),
+            scale=1.0,
+            vel=wp.vec3(0.0, 0.0, 0.0),
+            vertices=[wp.vec3(*p) for p in gv],
+            indices=np.asarray(garment_faces, np.int64).ravel().tolist(),
+            density=cfg.density,
+            tri_ke=cfg.tri_ke,
+            tri_ka=cfg.tri_ka,
+            tri_kd=cfg.tri_kd,
+            edge_ke=cfg.edge_ke,
+            edge_kd=cfg.edge_kd,
+            particle_radius=cfg.particle_radius,
         )
         builder.color(include_bending=True)
         self.model = builder.finalize(device=self.device)
@@ -157,8 +174,7 @@ class ClothSim:
             flags = m.particle_flags.numpy()
             flags[self.pinned] &= ~int(newton.ParticleFlags.ACTIVE)
             m.particle_flags.assign(flags)
-        self.solver = newton.solvers.SolverVBD(model=m, iterations=cfg.iterations,
-                                               particle_enable_self_contact=False)
+        self.solver = newton.solvers.SolverVBD(model=m, iterations=cfg.iterations, particle_enable_self_contact=False)
         self.pipeline = newton.CollisionPipeline(m, soft_contact_gap=cfg.contact_gap)
         self.contacts = self.pipeline.contacts()
         self.state0, self.state1 = m.state(), m.state()
@@ -170,7 +186,9 @@ class ClothSim:
         self.rest_lengths = edge_lengths(gv, self.rest_edges)
         w = np.ones(len(gv), dtype=np.float32)  # inverse masses of the strain limit (pins do not move)
         w[self.pinned] = 0.0
-        self.strain = StrainLimit(self.rest_edges, self.rest_lengths, w, cfg.strain_limit) if cfg.strain_limit > 0 else None
+        self.strain = (
+            StrainLimit(self.rest_edges, self.rest_lengths, w, cfg.strain_limit) if cfg.strain_limit > 0 else None
+        )
         self.build_seconds = time.perf_counter() - t0
 
     def positions(self) -> np.ndarray:
@@ -216,9 +234,12 @@ class ClothSim:
                     self.state0.particle_q.assign(q + dq)
                     self.state0.particle_qd.assign(self.state0.particle_qd.numpy() + dq / dt)
             if cfg.push_out > 0:  # every vertex, pins too: a waistband held in the pelvis frame rides on the belly
-                self.wp.launch(_push_out_kernel(), dim=self.model.particle_count, device=self.device,
-                               inputs=[self.wmesh.id, self.state0.particle_q, self.state0.particle_qd,
-                                       float(cfg.push_out), 0.05])
+                self.wp.launch(
+                    _push_out_kernel(),
+                    dim=self.model.particle_count,
+                    device=self.device,
+                    inputs=[self.wmesh.id, self.state0.particle_q, self.state0.particle_qd, float(cfg.push_out), 0.05],
+                )
         self.body_now = b1
         if p1 is not None:
             self.pin_now = p1
@@ -234,8 +255,9 @@ def _push_out_kernel():
     wp = _wp()
 
     @wp.kernel
-    def push_out(mesh: wp.uint64, q: wp.array(dtype=wp.vec3), qd: wp.array(dtype=wp.vec3), margin: float,
-                 max_dist: float):
+    def push_out(
+        mesh: wp.uint64, q: wp.array(dtype=wp.vec3), qd: wp.array(dtype=wp.vec3), margin: float, max_dist: float
+    ):
         i = wp.tid()
         p = q[i]
         hit = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
@@ -343,8 +365,14 @@ class CheckConfig:
     the record keeps the checks up to there and the frame it stopped at)."""
 
 
-def pinch_zones(body_v: np.ndarray, body_rest: np.ndarray, radius: float = 0.025, apart: float = 0.06,
-                which: np.ndarray | None = None, tree=None) -> np.ndarray:
+def pinch_zones(
+    body_v: np.ndarray,
+    body_rest: np.ndarray,
+    radius: float = 0.025,
+    apart: float = 0.06,
+    which: np.ndarray | None = None,
+    tree=None,
+) -> np.ndarray:
     """(V,) bool: body vertices in self-contact — within ``radius`` of a body vertex that was more
     than ``apart`` away in the rest pose (armpits with the arms down, the crotch, the back of a bent
     knee). Linear-blend skinning interpenetrates there, so "inside the body" is ill-defined and cloth
@@ -372,8 +400,13 @@ def pinch_zones(body_v: np.ndarray, body_rest: np.ndarray, radius: float = 0.025
     return out
 
 
-def covered_vertices(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, reach: float = 0.06,
-                     boundary: np.ndarray | None = None) -> np.ndarray:
+def covered_vertices(
+    garment_v: np.ndarray,
+    garment_f: np.ndarray,
+    body_v: np.ndarray,
+    reach: float = 0.06,
+    boundary: np.ndarray | None = None,
+) -> np.ndarray:
     """(V,) bool: body vertices the garment covers in its rest pose — on the inner side of a garment
     triangle within ``reach`` that is not on the garment's border. Only these can poke through."""
     near = scene_for(garment_v, garment_f).closest(np.asarray(body_v, np.float32))
@@ -383,10 +416,19 @@ def covered_vertices(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.nd
     return out
 
 
-def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body_f: np.ndarray,
-                 rest_edges: np.ndarray, rest_lengths: np.ndarray, boundary: np.ndarray | None = None,
-                 body_rest: np.ndarray | None = None, covered: np.ndarray | None = None,
-                 exempt: np.ndarray | None = None, fold_radius: float = 0.025) -> dict:
+def frame_checks(
+    garment_v: np.ndarray,
+    garment_f: np.ndarray,
+    body_v: np.ndarray,
+    body_f: np.ndarray,
+    rest_edges: np.ndarray,
+    rest_lengths: np.ndarray,
+    boundary: np.ndarray | None = None,
+    body_rest: np.ndarray | None = None,
+    covered: np.ndarray | None = None,
+    exempt: np.ndarray | None = None,
+    fold_radius: float = 0.025,
+) -> dict:
     """Stretch, garment-in-body depth and body-through-garment counts of one frame. With
     ``body_rest`` (the T-posed body), garment vertices within 2 cm of a body self-contact zone
     (``pinch_zones``) and body vertices in such a zone are left out of the depth and poke tests and
@@ -435,14 +477,21 @@ def frame_checks(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarra
     if body_rest is not None and poke.any():
         idx = np.flatnonzero(poke)
         poke[idx[in_fold(idx)]] = False
-    return dict(stretch_p99=float(np.percentile(stretch, 99)), stretch_max=float(stretch.max()),
-                depth_max=float(max(depth.max(), 0.0)), inside_count=int((depth > 0.002).sum()),
-                poke_count=int(poke.sum()), poke_max=float(side[poke].max()) if poke.any() else 0.0,
-                pinched=int((pinched_g & (inside > 0.002)).sum()),
-                pinched_depth_max=float(max(np.where(pinched_g, inside, 0.0).max(), 0.0)))
+    return dict(
+        stretch_p99=float(np.percentile(stretch, 99)),
+        stretch_max=float(stretch.max()),
+        depth_max=float(max(depth.max(), 0.0)),
+        inside_count=int((depth > 0.002).sum()),
+        poke_count=int(poke.sum()),
+        poke_max=float(side[poke].max()) if poke.any() else 0.0,
+        pinched=int((pinched_g & (inside > 0.002)).sum()),
+        pinched_depth_max=float(max(np.where(pinched_g, inside, 0.0).max(), 0.0)),
+    )
 
 
-def judge(stats_per_frame: list[dict], speeds: np.ndarray, positions_finite: bool, chk: CheckConfig) -> tuple[bool, str]:
+def judge(
+    stats_per_frame: list[dict], speeds: np.ndarray, positions_finite: bool, chk: CheckConfig
+) -> tuple[bool, str]:
     """Accept or reject a run from its per-frame checks; the reason names the first failed test."""
     if not positions_finite:
         return False, "nan"
@@ -478,8 +527,15 @@ def pelvis_frames(skinning: np.ndarray, bone: int = 0) -> np.ndarray:
     return np.asarray(skinning)[:, bone]
 
 
-def drape(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body_f: np.ndarray,
-          cfg: SimConfig, pinned: np.ndarray | None = None, frames: int | None = None) -> SimResult:
+def drape(
+    garment_v: np.ndarray,
+    garment_f: np.ndarray,
+    body_v: np.ndarray,
+    body_f: np.ndarray,
+    cfg: SimConfig,
+    pinned: np.ndarray | None = None,
+    frames: int | None = None,
+) -> SimResult:
     """Settle a garment under gravity on the static T-posed body (real folds); returns the
     trajectory (the last frame is the draped rest shape)."""
     n = frames if frames is not None else max(1, int(round(cfg.drape_seconds * cfg.fps)))
@@ -499,10 +555,19 @@ def drape(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body
     return res
 
 
-def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.ndarray, body_frames: np.ndarray,
-                      body_f: np.ndarray, pin_frames: np.ndarray | None, cfg: SimConfig,
-                      chk: CheckConfig | None = None, check_every: int = 1, progress=None,
-                      body_regions: np.ndarray | None = None) -> SimResult:
+def simulate_sequence(
+    garment_v: np.ndarray,
+    garment_f: np.ndarray,
+    pinned: np.ndarray,
+    body_frames: np.ndarray,
+    body_f: np.ndarray,
+    pin_frames: np.ndarray | None,
+    cfg: SimConfig,
+    chk: CheckConfig | None = None,
+    check_every: int = 1,
+    progress=None,
+    body_regions: np.ndarray | None = None,
+) -> SimResult:
     """Simulate a draped garment (T-pose rest) on the body moving through ``body_frames`` (T, V, 3)
     (frame 0 = the drape pose). ``pin_frames`` (T, 4, 4): body-attached frames of the pinned
     vertices. Checks every ``check_every``-th frame; stops early at NaN or explosion.
@@ -543,9 +608,21 @@ def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.n
             reason = "explosive_speed"
             break
         if f % check_every == 0 or f == len(body_frames) - 1:
-            stats.append(frame_checks(q, garment_f, body_frames[f], body_f, sim.rest_edges, sim.rest_lengths,
-                                      boundary, body_rest=body_frames[0] if chk.pinch_exempt else None,
-                                      covered=covered, exempt=exempt, fold_radius=chk.fold_radius))
+            stats.append(
+                frame_checks(
+                    q,
+                    garment_f,
+                    body_frames[f],
+                    body_f,
+                    sim.rest_edges,
+                    sim.rest_lengths,
+                    boundary,
+                    body_rest=body_frames[0] if chk.pinch_exempt else None,
+                    covered=covered,
+                    exempt=exempt,
+                    fold_radius=chk.fold_radius,
+                )
+            )
             if chk.stop_early:
                 ok, why = judge(stats[-1:], np.array(speeds[-1:]), True, chk)
                 if not ok:
@@ -560,9 +637,13 @@ def simulate_sequence(garment_v: np.ndarray, garment_f: np.ndarray, pinned: np.n
     else:
         ok, reason = judge(stats, np.array(speeds), bool(np.all(np.isfinite(traj))), chk)
     st = summarize(stats)
-    st.update(frames=len(traj) - 1, stopped_at=len(traj) - 1 if reason else None,
-              seconds_per_frame=secs / max(1, len(traj) - 1),
-              max_speed=float(max(speeds)) if speeds else 0.0, vertices=int(len(garment_v)))
+    st.update(
+        frames=len(traj) - 1,
+        stopped_at=len(traj) - 1 if reason else None,
+        seconds_per_frame=secs / max(1, len(traj) - 1),
+        max_speed=float(max(speeds)) if speeds else 0.0,
+        vertices=int(len(garment_v)),
+    )
     return SimResult(vertices=traj, seconds=secs, build_seconds=sim.build_seconds, stable=ok, reason=reason, stats=st)
 
 

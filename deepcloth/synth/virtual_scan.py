@@ -25,6 +25,7 @@ vertex of the default body (where the piece was bound) lies in the torso, upper-
 region, else ``lower`` (so the trouser top over the hips, nearest the torso, counts as ``upper``);
 each face takes the label most of its corners have.
 """
+
 from __future__ import annotations
 
 import json
@@ -39,7 +40,6 @@ from deepcloth.errors import InputError, StorageError
 from deepcloth.garment import makehuman as _mh
 from deepcloth.garment.types import SCAN_LABELS
 from deepcloth.geometry import face_normals, remove_unused, scene_for, vertex_normals
-
 
 _R = {name: i for i, name in enumerate(REGIONS)}
 
@@ -200,8 +200,16 @@ def _offset_part(name, label, mask, posed, normals, faces, offset) -> Part:
     return Part(name, label, verts, sub)
 
 
-def _hull_grid(posed: np.ndarray, regions: np.ndarray, top_z: float, bottom_z: float,
-               margin: float, flare: float, n_theta: int = 48, n_z: int = 24):
+def _hull_grid(
+    posed: np.ndarray,
+    regions: np.ndarray,
+    top_z: float,
+    bottom_z: float,
+    margin: float,
+    flare: float,
+    n_theta: int = 48,
+    n_z: int = 24,
+):
     """Radii of a closed-around, open-ended A-line tube enclosing hips and legs between two
     heights (a skirt): (centre (2,), heights (n_z,), radii (n_z, n_theta))."""
     legs = np.isin(regions, [_R["torso"], _R["thigh"], _R["shin"]])
@@ -236,8 +244,7 @@ def _hull_radius(centre: np.ndarray, zs: np.ndarray, r: np.ndarray, points: np.n
     s0 = np.floor(ang).astype(int) % n_theta
     s1 = (s0 + 1) % n_theta
     ti, ts = zi - i0, ang - np.floor(ang)
-    rr = ((1 - ti) * ((1 - ts) * r[i0, s0] + ts * r[i0, s1])
-          + ti * ((1 - ts) * r[i0 + 1, s0] + ts * r[i0 + 1, s1]))
+    rr = (1 - ti) * ((1 - ts) * r[i0, s0] + ts * r[i0, s1]) + ti * ((1 - ts) * r[i0 + 1, s0] + ts * r[i0 + 1, s1])
     return rr, np.linalg.norm(rel, axis=1)
 
 
@@ -264,15 +271,28 @@ def _hull_part(name: str, centre: np.ndarray, zs: np.ndarray, r: np.ndarray) -> 
     return Part(name, SCAN_LABELS.index("skirt"), verts, np.asarray(faces, dtype=np.int64))
 
 
-def _skirt_hull(posed: np.ndarray, regions: np.ndarray, top_z: float, bottom_z: float,
-                margin: float, flare: float, n_theta: int = 48, n_z: int = 24) -> Part:
+def _skirt_hull(
+    posed: np.ndarray,
+    regions: np.ndarray,
+    top_z: float,
+    bottom_z: float,
+    margin: float,
+    flare: float,
+    n_theta: int = 48,
+    n_z: int = 24,
+) -> Part:
     """A closed-around, open-ended tube enclosing hips and legs between two heights (a skirt)."""
-    return _hull_part("skirt", *_hull_grid(posed, regions, top_z, bottom_z, margin, flare,
-                                           n_theta, n_z))
+    return _hull_part("skirt", *_hull_grid(posed, regions, top_z, bottom_z, margin, flare, n_theta, n_z))
 
 
-def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: np.ndarray,
-               outfit: Outfit, rng: np.random.Generator) -> list[Part]:
+def dress_body(
+    posed: np.ndarray,
+    faces: np.ndarray,
+    regions: np.ndarray,
+    rest: np.ndarray,
+    outfit: Outfit,
+    rng: np.random.Generator,
+) -> list[Part]:
     """The body and its garments as labelled parts. ``posed``/``rest``: (V, 3) posed and rest-pose
     vertices of the same body; ``regions``: (V,) index into ``REGIONS``.
 
@@ -297,8 +317,7 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
         knee = np.flatnonzero(regions == _R["shin"])
         knee_z = float(posed[knee, 2].max()) if len(knee) else top_z - 0.5
         length = rng.uniform(0.75, 1.05) * (top_z - knee_z)
-        hull = _hull_grid(posed, regions, top_z, top_z - length, margin=base + 0.004,
-                          flare=rng.uniform(0.02, 0.08))
+        hull = _hull_grid(posed, regions, top_z, top_z - length, margin=base + 0.004, flare=rng.uniform(0.02, 0.08))
 
     if outfit.upper:
         off = base + outfit.looseness * (0.6 * field_ + 0.8 * hem) + 0.004
@@ -313,12 +332,17 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
             rr, rad = _hull_radius(centre, zs, r, top.vertices)
             if outfit.tucked:  # inside the skirt below its waistband, which stands 5 mm off it
                 inside = top.vertices[:, 2] < zs[0]
-                top.vertices = _set_radius(top.vertices, centre, rad,
-                                           np.where(inside, np.minimum(rad, rr - 0.004), rad))
+                top.vertices = _set_radius(
+                    top.vertices, centre, rad, np.where(inside, np.minimum(rad, rr - 0.004), rad)
+                )
                 rt, radt = _hull_radius(centre, zs, r, top.vertices[inside])
                 n_z, n_theta = r.shape
-                s = np.floor(np.arctan2(*(top.vertices[inside, :2] - centre).T[::-1]) % (2 * np.pi)
-                             / (2 * np.pi) * n_theta).astype(int) % n_theta
+                s = (
+                    np.floor(
+                        np.arctan2(*(top.vertices[inside, :2] - centre).T[::-1]) % (2 * np.pi) / (2 * np.pi) * n_theta
+                    ).astype(int)
+                    % n_theta
+                )
                 need = np.zeros(n_theta)
                 np.maximum.at(need, s, radt + 0.005)
                 need = np.maximum(need, np.roll(need, 1))
@@ -330,13 +354,13 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
             else:  # over the waistband: 8-14 mm outside the skirt, blending in 5 cm above it
                 gap = rng.uniform(0.008, 0.014)
                 w = np.clip(1 - (top.vertices[:, 2] - zs[0]) / 0.05, 0, 1)
-                top.vertices = _set_radius(top.vertices, centre, rad,
-                                           rad + w * np.maximum(rr + gap - rad, 0))
+                top.vertices = _set_radius(top.vertices, centre, rad, rad + w * np.maximum(rr + gap - rad, 0))
         parts.append(top)
     if outfit.lower:
         off = base + outfit.looseness * 0.6 * field_
-        parts.append(_offset_part(outfit.lower, SCAN_LABELS.index("lower"), masks[outfit.lower],
-                                  posed, normals, faces, off))
+        parts.append(
+            _offset_part(outfit.lower, SCAN_LABELS.index("lower"), masks[outfit.lower], posed, normals, faces, off)
+        )
     if hull is not None:
         centre, zs, r = hull
         if outfit.skirt == "dress":
@@ -345,8 +369,7 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
             off = base + 0.004 + outfit.looseness * 0.6 * field_ * (1 - hem)
             mask = masks["tank"] | (torso & (rest[:, 2] >= waist_rest - 0.03))
             mask &= ~(torso & (rest[:, 2] > rest[torso, 2].max() - 0.07 * np.ptp(rest[torso, 2])))
-            bodice = _offset_part("dress_bodice", SCAN_LABELS.index("skirt"), mask, posed, normals,
-                                  faces, off)
+            bodice = _offset_part("dress_bodice", SCAN_LABELS.index("skirt"), mask, posed, normals, faces, off)
             rr, rad = _hull_radius(centre, zs, r, bodice.vertices)
             w = np.clip(1 - (bodice.vertices[:, 2] - zs[0]) / 0.08, 0, 1) ** 2
             bodice.vertices = _set_radius(bodice.vertices, centre, rad, rad + w * (rr - rad))
@@ -358,12 +381,10 @@ def dress_body(posed: np.ndarray, faces: np.ndarray, regions: np.ndarray, rest: 
         off = np.full(len(posed), 0.008)
         sole = masks["shoes"] & (normals[:, 2] < -0.5)
         off[sole] = 0.018
-        parts.append(_offset_part("shoes", SCAN_LABELS.index("shoes"), masks["shoes"], posed, normals,
-                                  faces, off))
+        parts.append(_offset_part("shoes", SCAN_LABELS.index("shoes"), masks["shoes"], posed, normals, faces, off))
     if outfit.hair:
         off = 0.012 + 0.01 * field_
-        parts.append(_offset_part("hair", SCAN_LABELS.index("hair"), masks["hair"], posed, normals, faces,
-                                  off))
+        parts.append(_offset_part("hair", SCAN_LABELS.index("hair"), masks["hair"], posed, normals, faces, off))
     return parts
 
 
@@ -389,8 +410,9 @@ def makehuman_pieces(body, outfit: str) -> list[tuple[object, np.ndarray]]:
             lab = np.full(len(g.rest_vertices), SCAN_LABELS.index("lower"))
         else:  # a jumpsuit: by the body region under each vertex on the default body
             _, near = tree.query(g.rest_vertices)
-            lab = np.where(np.isin(regions[near], _UPPER_REGIONS), SCAN_LABELS.index("upper"),
-                           SCAN_LABELS.index("lower"))
+            lab = np.where(
+                np.isin(regions[near], _UPPER_REGIONS), SCAN_LABELS.index("upper"), SCAN_LABELS.index("lower")
+            )
         pieces.append((g, lab.astype(np.int64)))
     _MH_CACHE[key] = (body, pieces)
     return pieces
@@ -403,8 +425,11 @@ def makehuman_parts(body, outfit: str, posed: np.ndarray) -> list[Part]:
     for g, lab in makehuman_pieces(body, outfit):
         verts = g.binding.apply(np.asarray(posed, np.float64))
         piece = g.name.split("/")[-1]
-        face_lab = np.where((lab[g.faces] == SCAN_LABELS.index("upper")).sum(1) >= 2,
-                            SCAN_LABELS.index("upper"), SCAN_LABELS.index("lower"))
+        face_lab = np.where(
+            (lab[g.faces] == SCAN_LABELS.index("upper")).sum(1) >= 2,
+            SCAN_LABELS.index("upper"),
+            SCAN_LABELS.index("lower"),
+        )
         present = np.unique(face_lab)
         for k in present:
             pv, pf = remove_unused(verts, g.faces[face_lab == k])
@@ -420,12 +445,11 @@ def makehuman_parts(body, outfit: str, posed: np.ndarray) -> list[Part]:
 def _cameras(center: np.ndarray, height: float, cfg: ScanConfig, rng: np.random.Generator):
     """(eye, target) pairs on rings around the vertical axis through ``center``."""
     cams = []
-    for k, h in enumerate(cfg.ring_heights):
+    for _k, h in enumerate(cfg.ring_heights):
         phase = rng.uniform(0, 2 * np.pi)
         for i in range(cfg.cameras_per_ring):
             a = phase + 2 * np.pi * i / cfg.cameras_per_ring
-            eye = np.array([center[0] + cfg.distance * np.cos(a), center[1] + cfg.distance * np.sin(a),
-                            h * height])
+            eye = np.array([center[0] + cfg.distance * np.cos(a), center[1] + cfg.distance * np.sin(a), h * height])
             target = np.array([center[0], center[1], np.clip(h * height, 0.3 * height, 0.7 * height)])
             cams.append((eye, target))
     return cams
@@ -486,8 +510,9 @@ def scan_parts(parts: list[Part], cfg: ScanConfig, rng: np.random.Generator):
     return points, normals, labels
 
 
-def reconstruct(points: np.ndarray, normals: np.ndarray, depth: int = 8,
-                trim_quantile: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+def reconstruct(
+    points: np.ndarray, normals: np.ndarray, depth: int = 8, trim_quantile: float = 0.03
+) -> tuple[np.ndarray, np.ndarray]:
     """Screened Poisson surface of an oriented point cloud; low-density vertices trimmed and pieces
     under 2 % of the largest one dropped. Returns (vertices, faces)."""
     import open3d as o3d
@@ -522,8 +547,9 @@ class VirtualScan:
     """Body parameters and truth arrays (``body_vertices``, ``joints``), JSON-able except arrays."""
 
 
-def virtual_scan(parts: list[Part], cfg: ScanConfig = ScanConfig(), seed: int = 0,
-                 truth: dict | None = None) -> VirtualScan:
+def virtual_scan(
+    parts: list[Part], cfg: ScanConfig = ScanConfig(), seed: int = 0, truth: dict | None = None
+) -> VirtualScan:
     """Scan a scene of labelled parts into a fused, noisy, holed, reconstructed mesh with labels."""
     rng = np.random.default_rng(seed)
     points, normals, labels = scan_parts(parts, cfg, rng)
@@ -540,22 +566,21 @@ def virtual_scan(parts: list[Part], cfg: ScanConfig = ScanConfig(), seed: int = 
 # Scenes
 
 
-def to_pipeline_frame(parts: list[Part], truth_points: dict[str, np.ndarray] | None = None,
-                      yaw: float = 0.0):
+def to_pipeline_frame(parts: list[Part], truth_points: dict[str, np.ndarray] | None = None, yaw: float = 0.0):
     """Rotate a Z-up scene by ``yaw`` about Z, then put its lowest point at z=0 and centre it in XY
     (the frame ``cleanup`` hands on). Applies the same motion to the arrays in ``truth_points``."""
     c, s = np.cos(yaw), np.sin(yaw)
     R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
     allv = np.concatenate([p.vertices for p in parts]) @ R.T
-    shift = np.array([-0.5 * (allv[:, 0].min() + allv[:, 0].max()),
-                      -0.5 * (allv[:, 1].min() + allv[:, 1].max()), -allv[:, 2].min()])
+    shift = np.array(
+        [-0.5 * (allv[:, 0].min() + allv[:, 0].max()), -0.5 * (allv[:, 1].min() + allv[:, 1].max()), -allv[:, 2].min()]
+    )
     out = [Part(p.name, p.label, p.vertices @ R.T + shift, p.faces) for p in parts]
     moved = {k: np.asarray(v) @ R.T + shift for k, v in (truth_points or {}).items()}
     return out, moved, R, shift
 
 
-def anny_scene(body, shape: np.ndarray, pose: np.ndarray, outfit: Outfit, seed: int = 0,
-               yaw: float = 0.0):
+def anny_scene(body, shape: np.ndarray, pose: np.ndarray, outfit: Outfit, seed: int = 0, yaw: float = 0.0):
     """Pose ``body`` (a BodyModel), dress it in ``outfit`` (procedural, or MakeHuman garments when
     ``outfit.makehuman`` is set; those need Anny) and move it into the pipeline frame.
 
@@ -567,8 +592,7 @@ def anny_scene(body, shape: np.ndarray, pose: np.ndarray, outfit: Outfit, seed: 
     parts = dress_body(out.vertices, body.faces, body.regions, rest, outfit, rng)
     if outfit.makehuman:  # artist garments between the body and the procedural shoes and hair
         parts[1:1] = makehuman_parts(body, outfit.makehuman, out.vertices)
-    parts, moved, R, shift = to_pipeline_frame(
-        parts, {"body_vertices": out.vertices, "joints": out.joints}, yaw)
+    parts, moved, R, shift = to_pipeline_frame(parts, {"body_vertices": out.vertices, "joints": out.joints}, yaw)
     truth = {
         "source": "anny",
         "body": getattr(body, "name", "body"),
@@ -629,8 +653,13 @@ def composite_scene(obj_path: Path, labels_path: Path, yaw: float = 0.0):
             name = {0: "body", 1: "outfit", 2: "shoes"}[raw]
             parts.append(Part(name, target, pv, pf))
     parts, _, R, shift = to_pipeline_frame(parts, None, yaw)
-    return parts, {"source": "composite", "file": Path(obj_path).name, "yaw": float(yaw),
-                   "frame_rotation": R.tolist(), "frame_shift": shift.tolist()}
+    return parts, {
+        "source": "composite",
+        "file": Path(obj_path).name,
+        "yaw": float(yaw),
+        "frame_rotation": R.tolist(),
+        "frame_shift": shift.tolist(),
+    }
 
 
 def write_virtual_scan(scan: VirtualScan, folder: Path) -> dict[str, Path]:
@@ -640,8 +669,12 @@ def write_virtual_scan(scan: VirtualScan, folder: Path) -> dict[str, Path]:
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    files = {"scan": folder / "scan.ply", "labels": folder / "labels.npy",
-             "truth": folder / "truth.json", "arrays": folder / "truth.npz"}
+    files = {
+        "scan": folder / "scan.ply",
+        "labels": folder / "labels.npy",
+        "truth": folder / "truth.json",
+        "arrays": folder / "truth.npz",
+    }
     trimesh.Trimesh(scan.vertices, scan.faces, process=False).export(files["scan"])
     np.save(files["labels"], scan.labels)
     arrays = {k: np.asarray(v) for k, v in scan.truth.items() if isinstance(v, np.ndarray)}
@@ -667,8 +700,12 @@ def read_virtual_scan(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     truth = json.loads((folder / "truth.json").read_text())
     with np.load(folder / "truth.npz", allow_pickle=False) as z:
         truth.update({k: z[k] for k in z.files})
-    return (np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64),
-            np.load(folder / "labels.npy", allow_pickle=False), truth)
+    return (
+        np.asarray(m.vertices, np.float64),
+        np.asarray(m.faces, np.int64),
+        np.load(folder / "labels.npy", allow_pickle=False),
+        truth,
+    )
 
 
 def random_pose(body, rng: np.random.Generator, arms: str | None = None) -> np.ndarray:
@@ -679,8 +716,11 @@ def random_pose(body, rng: np.random.Generator, arms: str | None = None) -> np.n
     arms = arms or rng.choice(["down", "down", "out", "up"])
     lift = {"down": rng.uniform(0.9, 1.25), "out": rng.uniform(0.2, 0.6), "up": rng.uniform(-0.9, -0.5)}[arms]
     for side, sgn in (("l", 1.0), ("r", -1.0)):
-        pose[sj[f"{side}_shoulder"]] = [rng.uniform(-0.25, 0.25), sgn * (lift + rng.normal(0, 0.08)),
-                                        rng.uniform(-0.2, 0.2)]
+        pose[sj[f"{side}_shoulder"]] = [
+            rng.uniform(-0.25, 0.25),
+            sgn * (lift + rng.normal(0, 0.08)),
+            rng.uniform(-0.2, 0.2),
+        ]
         pose[sj[f"{side}_elbow"]] = [0.0, 0.0, sgn * rng.uniform(0.0, 0.8)]
         pose[sj[f"{side}_hip"]] = [rng.uniform(-0.25, 0.15), sgn * rng.uniform(0.0, 0.12), 0.0]
         pose[sj[f"{side}_knee"]] = [rng.uniform(0.0, 0.3), 0.0, 0.0]
@@ -697,8 +737,15 @@ def random_shape(body, rng: np.random.Generator) -> np.ndarray:
     return s + rng.normal(0, 0.8, size=len(s))
 
 
-def make_scan_set(body, out: Path, count: int, seed: int = 0, outfits: tuple[str, ...] | None = None,
-                  cfg: ScanConfig = ScanConfig(), progress=None) -> list[Path]:
+def make_scan_set(
+    body,
+    out: Path,
+    count: int,
+    seed: int = 0,
+    outfits: tuple[str, ...] | None = None,
+    cfg: ScanConfig = ScanConfig(),
+    progress=None,
+) -> list[Path]:
     """Write ``count`` virtual scans of random Anny shapes and poses, cycling through ``outfits``
     (names of ``OUTFITS`` or ``MAKEHUMAN_OUTFITS``; default: all of ``OUTFITS``), into
     ``out/scan_XXX/``. Existing complete folders are kept."""
@@ -706,8 +753,7 @@ def make_scan_set(body, out: Path, count: int, seed: int = 0, outfits: tuple[str
     names = list(outfits or OUTFITS)
     unknown = [n for n in names if n not in OUTFITS and n not in MAKEHUMAN_OUTFITS]
     if unknown:
-        raise InputError(f"Unknown outfit(s) {unknown}; known: "
-                         f"{', '.join([*OUTFITS, *MAKEHUMAN_OUTFITS])}.")
+        raise InputError(f"Unknown outfit(s) {unknown}; known: {', '.join([*OUTFITS, *MAKEHUMAN_OUTFITS])}.")
     folders = []
     for i in range(count):
         folder = out / f"scan_{i:03d}"
@@ -720,8 +766,7 @@ def make_scan_set(body, out: Path, count: int, seed: int = 0, outfits: tuple[str
         outfit = outfit_named(names[i % len(names)])
         shape = random_shape(body, rng)
         pose = random_pose(body, rng)
-        parts, truth = anny_scene(body, shape, pose, outfit, seed=seed * 1000 + i,
-                                  yaw=float(rng.uniform(0, 2 * np.pi)))
+        parts, truth = anny_scene(body, shape, pose, outfit, seed=seed * 1000 + i, yaw=float(rng.uniform(0, 2 * np.pi)))
         scan = virtual_scan(parts, cfg, seed=seed * 1000 + i, truth=truth)
         write_virtual_scan(scan, folder)
         if progress is not None:

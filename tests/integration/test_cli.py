@@ -1,5 +1,6 @@
 """The command line as a user drives it: exit codes, one-sentence errors, crash safety, status,
 show, Snakemake."""
+
 from __future__ import annotations
 
 import json
@@ -20,8 +21,9 @@ DEEPCLOTH = [sys.executable, "-m", "deepcloth.cli"]
 
 def dc(*args, env=None, cwd=None, timeout=600):
     e = {**os.environ, "WARP_QUIET": "1", **(env or {})}
-    return subprocess.run([*DEEPCLOTH, *map(str, args)], capture_output=True, text=True,
-                          env=e, cwd=cwd or REPO, timeout=timeout)
+    return subprocess.run(
+        [*DEEPCLOTH, *map(str, args)], capture_output=True, text=True, env=e, cwd=cwd or REPO, timeout=timeout
+    )
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +35,22 @@ def small_scan(tmp_path_factory) -> Path:
 
 
 # ------------------------------------------------------------------ help and usage
-@pytest.mark.parametrize("cmd", [[], ["run"], ["stage"], ["status"], ["show"], ["config"], ["doctor"], ["garment"], ["garment", "maps"],
-                                 ["body"], ["body", "convert"]])
+@pytest.mark.parametrize(
+    "cmd",
+    [
+        [],
+        ["run"],
+        ["stage"],
+        ["status"],
+        ["show"],
+        ["config"],
+        ["doctor"],
+        ["garment"],
+        ["garment", "maps"],
+        ["body"],
+        ["body", "convert"],
+    ],
+)
 def test_help_of_every_command(cmd):
     r = dc(*cmd, "--help")
     assert r.returncode == 0, r.stderr
@@ -97,8 +113,17 @@ def test_sigkill_while_writing_never_leaves_a_readable_partial_entry(point, tmp_
     run_dir = tmp_path / "run"
     if point == "mid-swap":  # a good entry exists; the forced rewrite dies between the renames
         assert dc("-q", "run", small_scan, "--out", run_dir, "--until", "cleanup").returncode == 0
-    r = dc("-q", "run", small_scan, "--out", run_dir, "--until", "cleanup", "--force",
-           env={"DEEPCLOTH_FAULT": f"cleanup:{point}"})
+    r = dc(
+        "-q",
+        "run",
+        small_scan,
+        "--out",
+        run_dir,
+        "--until",
+        "cleanup",
+        "--force",
+        env={"DEEPCLOTH_FAULT": f"cleanup:{point}"},
+    )
     assert r.returncode == -9, (r.returncode, r.stderr)
     st = dc("status", run_dir, "--json")
     assert st.returncode == 0, st.stderr
@@ -181,8 +206,14 @@ def test_status_of_a_folder_that_is_no_run():
 # ------------------------------------------------------------------ snakemake
 def _snakemake(*args, cwd):
     exe = shutil.which("snakemake") or str(Path(sys.executable).parent / "snakemake")
-    return subprocess.run([exe, "-s", str(REPO / "Snakefile"), *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=600, env={**os.environ, "WARP_QUIET": "1"})
+    return subprocess.run(
+        [exe, "-s", str(REPO / "Snakefile"), *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=600,
+        env={**os.environ, "WARP_QUIET": "1"},
+    )
 
 
 def test_snakefile_dry_run_lists_one_job_per_stage_and_scan(tmp_path, small_scan):

@@ -9,6 +9,7 @@ unusual but valid: the pipeline must handle it).
 ``person_mesh()`` builds a watertight, person-like mesh of human proportions (meters, Z up, feet at
 z = 0, facing -Y) from capsules, boxes and a sphere, united with manifold3d.
 """
+
 from __future__ import annotations
 
 import struct
@@ -47,17 +48,17 @@ def person_mesh(pose: str = "A", height: float = 1.75, union: bool = True) -> tr
     s = height / 1.75
     parts = []
     for side in (-1, 1):
-        parts.append(_capsule([0.1 * side, 0, 0.12], [0.1 * side, 0, 0.85], 0.07))      # leg
+        parts.append(_capsule([0.1 * side, 0, 0.12], [0.1 * side, 0, 0.85], 0.07))  # leg
         foot = trimesh.creation.box(extents=[0.1, 0.26, 0.08])
         foot.apply_translation([0.1 * side, -0.06, 0.04])
         parts.append(foot)
         shoulder = np.array([0.2 * side, 0.0, 1.42])
         hand = np.array([0.45 * side, 0.0, 0.85]) if pose == "A" else np.array([0.86 * side, 0.0, 1.42])
-        parts.append(_capsule(shoulder, hand, 0.045))                                  # arm
+        parts.append(_capsule(shoulder, hand, 0.045))  # arm
     torso = _capsule([0, 0, 0.92], [0, 0, 1.38], 0.16)
     torso.vertices[:, 1] *= 0.7
     parts.append(torso)
-    parts.append(_capsule([0, 0, 1.4], [0, 0, 1.56], 0.05))                           # neck
+    parts.append(_capsule([0, 0, 1.4], [0, 0, 1.56], 0.05))  # neck
     head = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
     head.apply_translation([0, 0, 1.65])
     parts.append(head)
@@ -191,8 +192,9 @@ def write_points_only_ply(path: Path) -> Path:
     m = person_mesh()
     pts, fi = trimesh.sample.sample_surface_even(m, 6000, seed=3)
     nrm = m.face_normals[fi]
-    header = _ply_header("binary_little_endian", len(pts), None,
-                         "property float nx\nproperty float ny\nproperty float nz\n")
+    header = _ply_header(
+        "binary_little_endian", len(pts), None, "property float nx\nproperty float ny\nproperty float nz\n"
+    )
     p.write_bytes(header + np.concatenate([pts, nrm], axis=1).astype("<f4").tobytes())
     return p
 

@@ -1,5 +1,6 @@
 """Library-level robustness: every bad scan ends in the right typed error with one sentence, and no
 other exception type ever escapes ``read_scan`` (the CLI-level test reuses ``corpus.CASES``)."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -73,7 +74,7 @@ def test_points_only_ply_takes_point_route_and_yields_mesh(tmp_path):
 
 def test_mm_scan_detected_and_converted(tmp_path):
     scan = read_scan(corpus.write_mm_scan(tmp_path))
-    assert scan.vertices[:, 2].max() > 1000          # the file really is in millimetres
+    assert scan.vertices[:, 2].max() > 1000  # the file really is in millimetres
     out = clean(scan)
     assert out.frame.units == "mm" and out.frame.up == "+z"
     assert abs(out.vertices[:, 2].max() - 1.75) < 1e-3 and abs(out.vertices[:, 2].min()) < 1e-9
@@ -172,7 +173,7 @@ def test_crafted_glb_files(tmp_path):
         "bad json": b"glTF" + struct.pack("<II", 2, 28) + struct.pack("<II", 8, 0x4E4F534A) + b"{not js}",
         "wrong length": _glb(_triangle_doc(), tri)[:-4],
     }
-    for name, blob in crafted.items():
+    for _name, blob in crafted.items():
         p.write_bytes(blob)
         with pytest.raises(InputError) as info:
             read_scan(p)

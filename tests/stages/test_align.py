@@ -1,5 +1,6 @@
 """Stage align: runs by the stage contract on a synthetic body, writes every declared output, its
 fit.json reproduces body.ply through the body model, and a cube is refused."""
+
 from __future__ import annotations
 
 import json
@@ -53,8 +54,9 @@ def test_align_writes_outputs_that_reproduce_the_body(body, tmp_path):
     assert metrics["residual_mean_mm"] < 8.0
     fit = json.loads((out / "fit.json").read_text())
     fitted = io.read_scan(out / "body.ply").vertices
-    again = body.forward(pose=np.array(fit["pose"]), shape=np.array(fit["shape"]),
-                         translation=np.array(fit["translation"])).vertices
+    again = body.forward(
+        pose=np.array(fit["pose"]), shape=np.array(fit["shape"]), translation=np.array(fit["translation"])
+    ).vertices
     assert fit["scale"] == 1.0
     assert np.abs(again - fitted).max() < 1e-5
     assert np.linalg.norm(fitted - v, axis=1).mean() < 0.02

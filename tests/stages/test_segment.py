@@ -1,5 +1,6 @@
 """Stage segment: runs by the stage contract on a body wearing an analytic torso shell, writes every
 declared output and one mesh per garment listed in garments.json, and refuses a plane."""
+
 from __future__ import annotations
 
 import json
@@ -24,11 +25,20 @@ def _run(tmp_path, v, f, body_v, shape, body):
     mesh = io.write_mesh(tmp_path / "mesh.ply", v, f)
     bply = io.write_mesh(tmp_path / "body.ply", body_v, body.faces)
     fit = tmp_path / "fit.json"
-    fit.write_text(json.dumps({"pose": np.zeros((len(body.bone_names), 3)).tolist(), "shape": list(map(float, shape)), "translation": [0.0, 0.0, 0.0]}))
+    fit.write_text(
+        json.dumps(
+            {
+                "pose": np.zeros((len(body.bone_names), 3)).tolist(),
+                "shape": list(map(float, shape)),
+                "translation": [0.0, 0.0, 0.0],
+            }
+        )
+    )
     out = tmp_path / "out"
     out.mkdir()
-    m = segment.run({"mesh": mesh, "fit": fit, "body": bply}, segment.Config(), out,
-                    Context(sections={"body": BodyConfig()}))
+    m = segment.run(
+        {"mesh": mesh, "fit": fit, "body": bply}, segment.Config(), out, Context(sections={"body": BodyConfig()})
+    )
     return out, m
 
 

@@ -1,6 +1,7 @@
 """The layering of docs/architecture.md, checked on the source: library packages never import a
 stage or the CLI, nobody imports another module's private helper, the geometry module depends on
 nothing of deepcloth but its errors, and its helpers have no second implementation elsewhere."""
+
 from __future__ import annotations
 
 import ast
@@ -44,16 +45,20 @@ def test_no_module_imports_a_private_helper_of_another():
     for path in _modules(PKG, ROOT / "bench"):
         for module, names, line in _imports(path):
             if module.startswith("deepcloth"):
-                bad += [f"{path.relative_to(ROOT)}:{line} imports {module}.{n}" for n in names
-                        if n.startswith("_") and not n.startswith("__")]
+                bad += [
+                    f"{path.relative_to(ROOT)}:{line} imports {module}.{n}"
+                    for n in names
+                    if n.startswith("_") and not n.startswith("__")
+                ]
     assert not bad, bad
 
 
 def test_geometry_depends_on_nothing_of_deepcloth_but_errors():
     for path in _modules(PKG / "geometry"):
         for module, _, line in _imports(path):
-            assert not module.startswith("deepcloth.") or module.startswith(("deepcloth.geometry", "deepcloth.errors")), (
-                f"{path.name}:{line} imports {module}")
+            assert not module.startswith("deepcloth.") or module.startswith(
+                ("deepcloth.geometry", "deepcloth.errors")
+            ), f"{path.name}:{line} imports {module}"
 
 
 def test_geometry_helpers_have_one_implementation():

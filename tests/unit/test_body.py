@@ -1,5 +1,6 @@
 """Body-model layer: the Anny adapter against Anny itself, T-pose, UV atlas, regions, skinning, batching,
 and the SMPL adapter on a tiny synthetic model file written here."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -195,6 +196,7 @@ def test_anny_forward_torch_gradients(anny_body):
     loss.backward()
     for g in (pose.grad, shape.grad, trans.grad):
         assert torch.isfinite(g).all() and g.abs().sum() > 0
+
     # The shape gradient matches a central finite difference.
     def energy(s):
         return (b.forward_torch(pose.detach(), s, trans.detach())["vertices"][:, :, 2] ** 2).mean()
@@ -259,12 +261,34 @@ def test_load_body_errors():
 
 _SMPL_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
 # Stick-figure joints in SMPL's frame (Y up, facing +Z, left at +X), T-pose.
-_SMPL_JOINTS = np.array([
-    [0, 0, 0], [0.1, -0.08, 0], [-0.1, -0.08, 0], [0, 0.1, 0], [0.11, -0.45, 0], [-0.11, -0.45, 0],
-    [0, 0.22, 0], [0.12, -0.85, 0], [-0.12, -0.85, 0], [0, 0.3, 0], [0.12, -0.9, 0.1], [-0.12, -0.9, 0.1],
-    [0, 0.5, 0], [0.08, 0.42, 0], [-0.08, 0.42, 0], [0, 0.6, 0], [0.18, 0.45, 0], [-0.18, 0.45, 0],
-    [0.45, 0.45, 0], [-0.45, 0.45, 0], [0.7, 0.45, 0], [-0.7, 0.45, 0], [0.8, 0.45, 0], [-0.8, 0.45, 0],
-])
+_SMPL_JOINTS = np.array(
+    [
+        [0, 0, 0],
+        [0.1, -0.08, 0],
+        [-0.1, -0.08, 0],
+        [0, 0.1, 0],
+        [0.11, -0.45, 0],
+        [-0.11, -0.45, 0],
+        [0, 0.22, 0],
+        [0.12, -0.85, 0],
+        [-0.12, -0.85, 0],
+        [0, 0.3, 0],
+        [0.12, -0.9, 0.1],
+        [-0.12, -0.9, 0.1],
+        [0, 0.5, 0],
+        [0.08, 0.42, 0],
+        [-0.08, 0.42, 0],
+        [0, 0.6, 0],
+        [0.18, 0.45, 0],
+        [-0.18, 0.45, 0],
+        [0.45, 0.45, 0],
+        [-0.45, 0.45, 0],
+        [0.7, 0.45, 0],
+        [-0.7, 0.45, 0],
+        [0.8, 0.45, 0],
+        [-0.8, 0.45, 0],
+    ]
+)
 
 
 def _tiny_smpl(rng) -> dict[str, np.ndarray]:
@@ -281,8 +305,12 @@ def _tiny_smpl(rng) -> dict[str, np.ndarray]:
     jr[owner, np.arange(n_v)] = 0.5
     faces = np.array([[i, (i + 1) % n_v, (i + 2) % n_v] for i in range(0, n_v, 2)], dtype=np.int64)
     return dict(
-        v_template=v, f=faces.astype(np.uint32), shapedirs=rng.normal(scale=0.01, size=(n_v, 3, 10)),
-        posedirs=rng.normal(scale=0.005, size=(n_v, 3, 9 * (n_j - 1))), J_regressor=jr, weights=w,
+        v_template=v,
+        f=faces.astype(np.uint32),
+        shapedirs=rng.normal(scale=0.01, size=(n_v, 3, 10)),
+        posedirs=rng.normal(scale=0.005, size=(n_v, 3, 9 * (n_j - 1))),
+        J_regressor=jr,
+        weights=w,
         kintree_table=np.stack([np.array([2**32 - 1] + _SMPL_PARENTS[1:], dtype=np.int64), np.arange(n_j)]),
     )
 
@@ -317,8 +345,14 @@ def test_smpl_adapter_matches_smplx_lbs(smpl_file):
     j0 = (a["J_regressor"] @ v_shaped)[0]
     transl_smpl = trans @ C - j0
     ref, ref_j = lbs(
-        t(np.tile(betas, (3, 1))), t(pose_smpl.reshape(3, -1)), t(a["v_template"]), t(a["shapedirs"]),
-        t(a["posedirs"].reshape(-1, 207).T), t(a["J_regressor"]), torch.tensor(_SMPL_PARENTS), t(a["weights"]),
+        t(np.tile(betas, (3, 1))),
+        t(pose_smpl.reshape(3, -1)),
+        t(a["v_template"]),
+        t(a["shapedirs"]),
+        t(a["posedirs"].reshape(-1, 207).T),
+        t(a["J_regressor"]),
+        torch.tensor(_SMPL_PARENTS),
+        t(a["weights"]),
     )
     ref = ref.numpy() + transl_smpl[:, None]
     np.testing.assert_allclose(out.vertices, ref @ C.T, atol=1e-9)
@@ -353,9 +387,11 @@ def test_smpl_uv_files(smpl_file, tmp_path):
     body = SMPLBody(path, uv_path=tmp_path / "uv.npz")
     assert isinstance(body, BodyModel) and isinstance(body, ArticulatedBodyModel)
     np.testing.assert_allclose(body.face_uvs, vt[ft])
-    obj = ["v 0 0 0"] + [f"vt {u} {w}" for u, w in vt] + [
-        "f " + " ".join(f"{fv + 1}/{ftv + 1}" for fv, ftv in zip(fa, fb)) for fa, fb in zip(a["f"], ft)
-    ]
+    obj = (
+        ["v 0 0 0"]
+        + [f"vt {u} {w}" for u, w in vt]
+        + ["f " + " ".join(f"{fv + 1}/{ftv + 1}" for fv, ftv in zip(fa, fb)) for fa, fb in zip(a["f"], ft)]
+    )
     (tmp_path / "uv.obj").write_text("\n".join(obj))
     np.testing.assert_allclose(SMPLBody(path, uv_path=tmp_path / "uv.obj").face_uvs, vt[ft])
     np.savez(tmp_path / "bad_uv.npz", vt=vt, ft=ft[:-1])
@@ -436,8 +472,12 @@ def test_smplx_layout_55_joints(tmp_path):
         for _finger in range(5):
             parents += [wrist, len(parents), len(parents) + 1]
     joints = np.concatenate([_SMPL_JOINTS[:22], _SMPL_JOINTS[[15, 15, 15]] + [0, 0.02, 0.05]])
-    fingers = [_SMPL_JOINTS[w] + [np.sign(_SMPL_JOINTS[w, 0]) * 0.03 * (k + 1), 0, 0.01 * f]
-               for w in (20, 21) for f in range(5) for k in range(3)]
+    fingers = [
+        _SMPL_JOINTS[w] + [np.sign(_SMPL_JOINTS[w, 0]) * 0.03 * (k + 1), 0, 0.01 * f]
+        for w in (20, 21)
+        for f in range(5)
+        for k in range(3)
+    ]
     joints = np.concatenate([joints, np.array(fingers)])
     n_j = 55
     v = np.repeat(joints, 2, axis=0) + np.tile([[0.01, 0.0, 0.01], [-0.01, 0.0, -0.01]], (n_j, 1))
@@ -448,9 +488,14 @@ def test_smplx_layout_55_joints(tmp_path):
     jr[owner, np.arange(len(v))] = 0.5
     rng = np.random.default_rng(8)
     np.savez(
-        tmp_path / "SMPLX_TINY.npz", v_template=v, f=np.array([[0, 1, 2], [2, 3, 4]]),
-        shapedirs=rng.normal(scale=0.01, size=(len(v), 3, 400)), posedirs=np.zeros((len(v), 3, 9 * 54)),
-        J_regressor=jr, weights=w, kintree_table=np.stack([np.array([-1] + parents[1:]), np.arange(n_j)]),
+        tmp_path / "SMPLX_TINY.npz",
+        v_template=v,
+        f=np.array([[0, 1, 2], [2, 3, 4]]),
+        shapedirs=rng.normal(scale=0.01, size=(len(v), 3, 400)),
+        posedirs=np.zeros((len(v), 3, 9 * 54)),
+        J_regressor=jr,
+        weights=w,
+        kintree_table=np.stack([np.array([-1] + parents[1:]), np.arange(n_j)]),
     )
     body = load_body(BodyConfig(model="smplx", model_path=str(tmp_path / "SMPLX_TINY.npz"), num_betas=400))
     assert body.name == "smplx" and len(body.bone_names) == 55 and body.shape_size == 300

@@ -1,5 +1,6 @@
 """The engine on a toy chain of three stages: cache keys, reuse, invalidation, corrupt entries,
 config validation, the registry check."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -187,13 +188,16 @@ def test_lock_prevents_two_writers(toy, tmp_path):
         pass
 
 
-@pytest.mark.parametrize("sets,match", [
-    (["nosuch.key=1"], "unknown config section 'nosuch'"),
-    (["a.nosuch=1"], "unknown config key a.nosuch"),
-    (["a.scale=fast"], "a.scale must be a number"),
-    (["a.label=3"], "a.label must be a string"),
-    (["a_scale"], "section.key=value"),
-])
+@pytest.mark.parametrize(
+    "sets,match",
+    [
+        (["nosuch.key=1"], "unknown config section 'nosuch'"),
+        (["a.nosuch=1"], "unknown config key a.nosuch"),
+        (["a.scale=fast"], "a.scale must be a number"),
+        (["a.label=3"], "a.label must be a string"),
+        (["a_scale"], "section.key=value"),
+    ],
+)
 def test_config_errors_name_the_key(toy, sets, match):
     with pytest.raises(ConfigError, match=match):
         runner.resolve_config(None, None, sets, reuse_saved=False)
@@ -259,8 +263,10 @@ def test_listing_the_stages_imports_no_heavy_library():
     import subprocess
     import sys
 
-    code = ("import sys; from deepcloth.pipeline import registry; registry.section_classes(); "
-            "print(','.join(m for m in ('torch', 'open3d', 'warp', 'newton', 'pymeshlab') if m in sys.modules))")
+    code = (
+        "import sys; from deepcloth.pipeline import registry; registry.section_classes(); "
+        "print(','.join(m for m in ('torch', 'open3d', 'warp', 'newton', 'pymeshlab') if m in sys.modules))"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "", f"imported at registry time: {r.stdout.strip()}"

@@ -1,5 +1,6 @@
 """Body alignment (deepcloth.body.fit): recovery of a known Anny pose and shape, robustness to the
 scan's frame, units, facing and missing surface, and refusal of scans that are not a person."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,8 +27,7 @@ def _known(body, yaw: float):
     shape = np.array([0.3, 0.5, 0.6, 0.4, 0.65, 0.5])
     out = body.forward(pose=pose, shape=shape)
     v = out.vertices.copy()
-    shift = np.array([-0.5 * (v[:, 0].min() + v[:, 0].max()), -0.5 * (v[:, 1].min() + v[:, 1].max()),
-                      -v[:, 2].min()])
+    shift = np.array([-0.5 * (v[:, 0].min() + v[:, 0].max()), -0.5 * (v[:, 1].min() + v[:, 1].max()), -v[:, 2].min()])
     return v + shift, out.joints + shift
 
 
@@ -52,8 +52,7 @@ def test_survives_y_up_millimetres_through_cleanup(body):
     v, _ = _known(body, yaw=-0.8)
     to_user = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # Z up -> Y up
     user = (v @ to_user.T) * 1000.0  # millimetres
-    scan = io.Scan(vertices=user, faces=body.faces.copy(), kind="mesh", source=io.Path("synthetic.ply"),
-                   format="ply")
+    scan = io.Scan(vertices=user, faces=body.faces.copy(), kind="mesh", source=io.Path("synthetic.ply"), format="ply")
     cleaned = repair.clean(scan, target_faces=0)
     assert cleaned.frame.units == "mm" and cleaned.frame.up == "+y"
     truth = cleaned.frame.apply(user)
@@ -92,8 +91,11 @@ def _cube():
 def _plane(vertical: bool):
     n = 30
     a, b = np.meshgrid(np.linspace(-0.85, 0.85, n), np.linspace(0, 1.7, n))
-    pts = np.stack([a.ravel(), np.zeros(n * n), b.ravel()], 1) if vertical else \
-        np.stack([a.ravel(), b.ravel() - 0.85, np.zeros(n * n)], 1)
+    pts = (
+        np.stack([a.ravel(), np.zeros(n * n), b.ravel()], 1)
+        if vertical
+        else np.stack([a.ravel(), b.ravel() - 0.85, np.zeros(n * n)], 1)
+    )
     faces = []
     for i in range(n - 1):
         for j in range(n - 1):
@@ -134,15 +136,19 @@ def test_falls_back_to_the_models_own_forward(body, monkeypatch):
     full = F._FullSkinner(body, idx, body.default_shape())
     pose = np.random.default_rng(0).normal(0, 0.1, (len(body.bone_names), 3))
     with torch.no_grad():
-        pts, joints = full(torch.tensor(pose, dtype=torch.float32),
-                           torch.tensor(body.default_shape(), dtype=torch.float32), torch.zeros(3))
+        pts, joints = full(
+            torch.tensor(pose, dtype=torch.float32),
+            torch.tensor(body.default_shape(), dtype=torch.float32),
+            torch.zeros(3),
+        )
     ref = body.forward(pose=pose, shape=body.default_shape())
     assert np.abs(pts.numpy() - ref.vertices[idx]).max() < 1e-4
     assert np.abs(joints.numpy() - ref.joints).max() < 1e-4
 
     fast_call = F._Skinner.__call__
-    monkeypatch.setattr(F._Skinner, "__call__", lambda self, *a: (fast_call(self, *a)[0] + 0.01,
-                                                                   fast_call(self, *a)[1]))
+    monkeypatch.setattr(
+        F._Skinner, "__call__", lambda self, *a: (fast_call(self, *a)[0] + 0.01, fast_call(self, *a)[1])
+    )
     v, _ = _known(body, yaw=0.3)
     fit = fit_body(body, v, body.faces, FitConfig(steps=(3, 3, 3), init_steps=3, max_residual_mm=1e3))
     assert fit.metrics["skinning"] == "full"
@@ -170,16 +176,33 @@ def test_fit_result_reads_back_what_it_writes(body, tmp_path):
         assert back.metrics == {"residual_mean_mm": 3.5}
 
 
-@pytest.mark.parametrize("case", ["missing", "not json", "a list", "no pose", "short shape", "text pose",
-                                  "other skeleton", "other model", "bad scale"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "missing",
+        "not json",
+        "a list",
+        "no pose",
+        "short shape",
+        "text pose",
+        "other skeleton",
+        "other model",
+        "bad scale",
+    ],
+)
 def test_fit_result_refuses_a_bad_fit_json(body, tmp_path, case):
     import json
 
     from deepcloth.body.fit import FitResult
 
-    doc = {"body": body.name, "pose": np.zeros((len(body.bone_names), 3)).tolist(),
-           "shape": list(map(float, body.default_shape())), "translation": [0.0, 0.0, 0.0], "scale": 1.0,
-           "bone_names": list(body.bone_names)}
+    doc = {
+        "body": body.name,
+        "pose": np.zeros((len(body.bone_names), 3)).tolist(),
+        "shape": list(map(float, body.default_shape())),
+        "translation": [0.0, 0.0, 0.0],
+        "scale": 1.0,
+        "bone_names": list(body.bone_names),
+    }
     path = tmp_path / "fit.json"
     text = {"not json": "{ pose: [", "a list": "[1, 2]"}.get(case)
     if case == "no pose":

@@ -1,5 +1,6 @@
 """Up-axis detection on Anny bodies in poses that fool a convex-hull cue: arms raised (two hands
 far apart make the top slab's hull wider than the feet), in every axis orientation."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -37,8 +38,9 @@ def test_up_axis_of_a_person_in_a_skirt_with_raised_arms(anny, seed):
     from deepcloth.synth.virtual_scan import OUTFITS, anny_scene, random_pose, random_shape
 
     rng = np.random.default_rng(seed)
-    parts, _ = anny_scene(anny, random_shape(anny, rng), random_pose(anny, rng, arms="up"),
-                          OUTFITS["tank_skirt"], seed=seed)
+    parts, _ = anny_scene(
+        anny, random_shape(anny, rng), random_pose(anny, rng, arms="up"), OUTFITS["tank_skirt"], seed=seed
+    )
     offsets = np.cumsum([0] + [len(p.vertices) for p in parts])
     v = np.concatenate([p.vertices for p in parts])
     f = np.concatenate([p.faces + o for p, o in zip(parts, offsets)])

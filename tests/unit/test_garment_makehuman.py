@@ -1,4 +1,5 @@
 """Real MakeHuman garments: import, binding to Anny, and the representation's round trip on them."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,9 +9,9 @@ import pytest
 import trimesh
 
 from deepcloth.errors import InputError, MissingInputError
-from deepcloth.garment import maps_to_mesh, maps_to_arrays, shift_maps, tpose_maps
 from deepcloth.garment import makehuman as mh
-from deepcloth.garment.layout import texel_spacing, BodyAtlasLayout
+from deepcloth.garment import maps_to_arrays, maps_to_mesh, shift_maps, tpose_maps
+from deepcloth.garment.layout import BodyAtlasLayout, texel_spacing
 from deepcloth.garment.metrics import roundtrip_error, seam_tears
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
@@ -116,7 +117,9 @@ def test_posed_makehuman_garment_shift_map_roundtrip(body, garments):
     f1, v1, uv1 = maps_to_arrays(maps, body, pose=pose, shift=shift)
     assert np.array_equal(f0, f1) and v1.shape == (2,) + v0.shape
     for k in range(2):
-        err = roundtrip_error(trimesh.Trimesh(posed[k], g.faces, process=False), trimesh.Trimesh(v1[k], f1, process=False))
+        err = roundtrip_error(
+            trimesh.Trimesh(posed[k], g.faces, process=False), trimesh.Trimesh(v1[k], f1, process=False)
+        )
         assert err["to_orig_mean"] < 1.0 and err["mean"] < 5.0, err
 
 

@@ -1,11 +1,12 @@
 """Pictures of maps and reconstructed garments (deepcloth/render/maps.py)."""
+
 from __future__ import annotations
 
 import numpy as np
 import trimesh
 from PIL import Image
 
-from deepcloth.garment import shift_maps, tpose_maps, maps_to_mesh
+from deepcloth.garment import maps_to_mesh, shift_maps, tpose_maps
 from deepcloth.garment.maps import maps_layout
 from deepcloth.garment.procedural_simple import CylinderBody, cylinder_shell
 from deepcloth.render.maps import field_image, map_images, save_garment_over_body_png, save_map_png
@@ -24,7 +25,13 @@ def test_map_png_has_one_panel_per_map(tmp_path):
     p = save_map_png(maps, tmp_path / "maps.png", valid, shift)
     im = np.asarray(Image.open(p))
     assert im.shape[1] > 6 * 256 and im.shape[0] == 256 + 22
-    q = save_garment_over_body_png(maps_to_mesh(maps, body), trimesh.Trimesh(body.tpose_vertices(), body.faces, process=False), tmp_path / "g.png", views=("front",), size=96)
+    q = save_garment_over_body_png(
+        maps_to_mesh(maps, body),
+        trimesh.Trimesh(body.tpose_vertices(), body.faces, process=False),
+        tmp_path / "g.png",
+        views=("front",),
+        size=96,
+    )
     g = np.asarray(Image.open(q))
     assert g.shape[:2] == (96, 96) and (g < 250).any()
 
@@ -45,7 +52,10 @@ def test_contact_sheets_and_videos_use_the_one_renderer(tmp_path):
     from deepcloth.render.video import write_png, write_video
 
     ball = trimesh.creation.icosphere(2)
-    meshes = [(ball.vertices, ball.faces, BODY_COLOR), (ball.vertices * 0.5 + [1.5, 0, 0], ball.faces, GARMENT_COLORS["upper"])]
+    meshes = [
+        (ball.vertices, ball.faces, BODY_COLOR),
+        (ball.vertices * 0.5 + [1.5, 0, 0], ball.faces, GARMENT_COLORS["upper"]),
+    ]
     img = render(meshes, 120, "front", title="two balls")
     assert img.shape == (120, 120, 3) and (img < 250).any()
     # tight framing: both balls (3 m wide together) fill the width
@@ -54,7 +64,9 @@ def test_contact_sheets_and_videos_use_the_one_renderer(tmp_path):
     p = contact_sheet([("a", meshes), ("b", meshes[:1]), ("c", meshes[1:])], tmp_path / "sheet.png", cols=2, cell=100)
     assert np.asarray(Image.open(p)).shape == (200, 200, 3)
     # a video's frames share one window: a ball moving right moves in the picture
-    frames = render_frames([[(ball.vertices + [x, 0, 0], ball.faces, BODY_COLOR)] for x in (0.0, 2.0)], size=80, view="front")
+    frames = render_frames(
+        [[(ball.vertices + [x, 0, 0], ball.faces, BODY_COLOR)] for x in (0.0, 2.0)], size=80, view="front"
+    )
     centre = [np.flatnonzero((f < 250).any(axis=(0, 2))).mean() for f in frames]
     assert centre[1] > centre[0] + 20
     v = write_video(frames, tmp_path / "v.mp4", fps=10)

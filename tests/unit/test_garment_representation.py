@@ -1,27 +1,28 @@
 """The garment representation on analytic cases with known answers (a cylinder 'body')."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import trimesh
 
-from deepcloth.errors import ConfigError, InputError
+from deepcloth.errors import ConfigError, InputError, ModelError
 from deepcloth.garment import (
     DEFAULT_REPRESENTATION,
     GarmentType,
     bidistance,
-    maps_to_mesh,
-    maps_to_arrays,
-    shift_maps,
-    tpose_maps,
     load_maps,
+    maps_to_arrays,
+    maps_to_mesh,
     mask_from_field,
     save_maps,
+    shift_maps,
+    tpose_maps,
 )
 from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout, rasterize_atlas, texel_uv
-from deepcloth.geometry import boundary_edges
 from deepcloth.garment.metrics import roundtrip_error, seam_tears
 from deepcloth.garment.procedural_simple import CylinderBody, _rodrigues, cylinder_shell, tube_faces
+from deepcloth.geometry import boundary_edges
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +72,7 @@ def test_body_surface_maps_are_the_cylinder(body):
 def test_bad_resolution_and_uvs_raise(body):
     with pytest.raises(ConfigError):
         BodyAtlasLayout(body).rasterize(8)
-    with pytest.raises(Exception):
+    with pytest.raises(ModelError):
         rasterize_atlas(body.faces, body.face_uvs[:-1], 64)
 
 
@@ -122,7 +123,9 @@ def test_correspondence_is_fixed_across_poses(body, shell):
     poses = np.array([[[0.3, -0.5, 0.8]], [[1.2, 0.1, 0.0]]])
     trans = np.array([[0.1, 0.2, -0.3], [0.0, -0.5, 1.0]])
     posed = np.stack([np.asarray(shell.vertices) @ _rodrigues(p[0]).T + t for p, t in zip(poses, trans)])
-    shifts = np.stack([shift_maps(maps, g, body, p, None, t, garment_faces=shell.faces) for g, p, t in zip(posed, poses, trans)])
+    shifts = np.stack(
+        [shift_maps(maps, g, body, p, None, t, garment_faces=shell.faces) for g, p, t in zip(posed, poses, trans)]
+    )
     # in the body's local frame a rigidly moved shell has the same shift everywhere: (0, 0, 2 cm)
     s = shifts[:, maps.mask]
     assert np.abs(s - np.array([0, 0, 0.02])).max() < 5e-4
@@ -139,7 +142,9 @@ def test_vertex_uv_is_the_sub_vertex(body, shell):
     lay = BodyAtlasLayout(body)
     uv = lay.point_uv(maps.correspondence.vertex_body_face, maps.correspondence.vertex_body_bary)
     assert np.allclose(uv, maps.correspondence.vertex_uv)
-    p, fr = lay.surface(body.tpose_vertices(), maps.correspondence.vertex_body_face, maps.correspondence.vertex_body_bary)
+    p, fr = lay.surface(
+        body.tpose_vertices(), maps.correspondence.vertex_body_face, maps.correspondence.vertex_body_bary
+    )
     off = np.asarray(shell.vertices) - p
     assert np.abs(np.linalg.norm(off, axis=1) - 0.02).max() < 5e-4
 
@@ -153,7 +158,9 @@ def test_unreached_vertices_fall_back_to_nearest_point(body):
     assert maps.correspondence.vertex_reached[z < 0.45].all()
     # the fallback: the nearest body point (the rim of the top) for the unreached ones
     lay = BodyAtlasLayout(body)
-    p, _ = lay.surface(body.tpose_vertices(), maps.correspondence.vertex_body_face, maps.correspondence.vertex_body_bary)
+    p, _ = lay.surface(
+        body.tpose_vertices(), maps.correspondence.vertex_body_face, maps.correspondence.vertex_body_bary
+    )
     top = z > 0.51
     assert np.allclose(p[top, 2], 0.5, atol=1e-6) and np.allclose(np.hypot(p[top, 0], p[top, 1]), 0.15, atol=1e-3)
     # what it costs: the map holds only what the rays reach (here up to the rim's tilted rays)
@@ -296,7 +303,10 @@ def test_dress_on_the_cylinder_reaches_above_the_waist(body):
     f = tube_faces(39, 96)
     dress = trimesh.Trimesh(v, f, process=False)
     maps = tpose_maps(dress, body, kind=GarmentType.DRESS, resolution=128)
-    assert maps.layout == "cylinder" and maps.y0 == DEFAULT_REPRESENTATION.y0(GarmentType.DRESS) == DEFAULT_REPRESENTATION.dress_y0
+    assert (
+        maps.layout == "cylinder"
+        and maps.y0 == DEFAULT_REPRESENTATION.y0(GarmentType.DRESS) == DEFAULT_REPRESENTATION.dress_y0
+    )
     rec = maps_to_mesh(maps, body)
     zr = np.asarray(rec.vertices)[:, 2]
     assert zr.max() > 0.42 and zr.min() < -0.47 and rec.euler_number == 0

@@ -1,5 +1,6 @@
 """Motions: BVH / DeepMimic parsing of the real files, retargeting onto Anny's cmu_mb rig,
 procedural clips, resampling and the blend from the rest pose."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -63,9 +64,11 @@ def test_bvh_rejects_malformed_text():
 
 
 def test_bvh_channel_order_and_positions():
-    text = ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n"
-            "JOINT Knee\n{\nOFFSET 0 -1 0\nCHANNELS 3 Zrotation Xrotation Yrotation\nEnd Site\n{\nOFFSET 0 -1 0\n}\n}\n}\n"
-            "MOTION\nFrames: 1\nFrame Time: 0.1\n1 2 3 90 0 0 0 0 0\n")
+    text = (
+        "HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n"
+        "JOINT Knee\n{\nOFFSET 0 -1 0\nCHANNELS 3 Zrotation Xrotation Yrotation\nEnd Site\n{\nOFFSET 0 -1 0\n}\n}\n}\n"
+        "MOTION\nFrames: 1\nFrame Time: 0.1\n1 2 3 90 0 0 0 0 0\n"
+    )
     c = M.parse_bvh(text)
     assert c.root_positions[0].tolist() == [1, 2, 3]
     _, pos = c.world()
@@ -81,7 +84,9 @@ def test_deepmimic_reader():
     longer = M.loop_clip(clip, 5.0)
     assert (longer.num_frames - 1) / longer.fps >= 5.0
     # the root keeps advancing over the repeats (a walk goes somewhere)
-    assert abs(longer.root_positions[-1, 0] - longer.root_positions[0, 0]) > 2 * abs(clip.root_positions[-1, 0] - clip.root_positions[0, 0])
+    assert abs(longer.root_positions[-1, 0] - longer.root_positions[0, 0]) > 2 * abs(
+        clip.root_positions[-1, 0] - clip.root_positions[0, 0]
+    )
 
 
 def _joint(body, name):
@@ -132,7 +137,7 @@ def test_resample_and_blend(body):
     # the clip's first 15, then the clip at normal speed
     assert b.rest_frames == 36 and b.num_frames == r.num_frames + 21
     assert np.allclose(b.pose[:6], 0) and np.allclose(b.translation[:6], 0)
-    assert np.allclose(b.pose[b.rest_frames:], r.pose[15:], atol=1e-6)
+    assert np.allclose(b.pose[b.rest_frames :], r.pose[15:], atol=1e-6)
     step = np.abs(np.diff(b.pose[: b.rest_frames + 1], axis=0)).max()
     assert step < 0.2  # smooth blend, no jump into the clip
 
@@ -173,7 +178,9 @@ def test_motion_show_writes_a_contact_sheet_and_a_video(tmp_path):
 
     runner = CliRunner()
     png, mp4 = tmp_path / "walk.png", tmp_path / "walk.mp4"
-    r = runner.invoke(app, ["show", "deepmimic_walk", "--out", str(png), "--seconds", "0.5", "--frames", "3", "--size", "120"])
+    r = runner.invoke(
+        app, ["show", "deepmimic_walk", "--out", str(png), "--seconds", "0.5", "--frames", "3", "--size", "120"]
+    )
     assert r.exit_code == 0, r.output
     img = cv2.imread(str(png))
     assert img.shape == (120, 360, 3) and (img < 250).any()  # three frames with a body drawn

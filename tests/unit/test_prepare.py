@@ -2,6 +2,7 @@
 hand-made dataset (a T-shirt shell skinned over three frames) becomes map tensors that decode back
 to the posed garment without touching its mesh; prepared items are reused and re-keyed by the
 representation config."""
+
 from __future__ import annotations
 
 import json
@@ -41,18 +42,49 @@ def _dataset(root, body):
     trans = np.tile([0.0, 0.0, 0.02], (t, 1)) * np.arange(t)[:, None]
     out = body.forward(pose, shape, trans)
     posed = np.stack([skin_points(shell.vertices, weights, out.skinning[k]) for k in range(t)])
-    common = dict(kind=np.array("upper"), split=np.array("train"), style_names=np.array(["sleeve"]),
-                  style_values=np.array([0.5]), body_shape=shape, body_shape_names=np.array(["x"] * len(shape)))
-    g = dict(common, rest_vertices=shell.vertices.astype(np.float32), faces=shell.faces.astype(np.int32),
-             built_vertices=shell.vertices.astype(np.float32), pinned=np.zeros(0, np.int32))
-    s = dict(common, motion=np.array("test"), pose=pose.astype(np.float32), translation=trans.astype(np.float32),
-             fps=np.array(30.0), rest_frames=np.array(0), garment_rest=g["rest_vertices"], faces=g["faces"],
-             pinned=g["pinned"], garment_vertices=posed.astype(np.float32), bone_names=np.array(body.bone_names))
+    common = dict(
+        kind=np.array("upper"),
+        split=np.array("train"),
+        style_names=np.array(["sleeve"]),
+        style_values=np.array([0.5]),
+        body_shape=shape,
+        body_shape_names=np.array(["x"] * len(shape)),
+    )
+    g = dict(
+        common,
+        rest_vertices=shell.vertices.astype(np.float32),
+        faces=shell.faces.astype(np.int32),
+        built_vertices=shell.vertices.astype(np.float32),
+        pinned=np.zeros(0, np.int32),
+    )
+    s = dict(
+        common,
+        motion=np.array("test"),
+        pose=pose.astype(np.float32),
+        translation=trans.astype(np.float32),
+        fps=np.array(30.0),
+        rest_frames=np.array(0),
+        garment_rest=g["rest_vertices"],
+        faces=g["faces"],
+        pinned=g["pinned"],
+        garment_vertices=posed.astype(np.float32),
+        bone_names=np.array(body.bone_names),
+    )
     shards = []
     for sub, name, arrays in (("garments", "g00000", g), ("sequences", "g00000_s00", s)):
         sha = write_shard(root / sub / f"{name}.npz", arrays)
-        shards.append(dict(path=f"{sub}/{name}.npz", sha256=sha, type=sub[:-1], kind="upper", split="train",
-                           motion="test" if sub == "sequences" else None, frames=t, garment=0))
+        shards.append(
+            dict(
+                path=f"{sub}/{name}.npz",
+                sha256=sha,
+                type=sub[:-1],
+                kind="upper",
+                split="train",
+                motion="test" if sub == "sequences" else None,
+                frames=t,
+                garment=0,
+            )
+        )
     write_record(root / "manifest.json", dict(shards=shards))
     return shell, posed, pose, trans, shape
 
@@ -102,11 +134,28 @@ def test_cli_prepare_takes_the_representation_section(tmp_path, body):
     import sys
 
     _dataset(tmp_path, body)
-    r = subprocess.run([sys.executable, "-m", "deepcloth.cli", "synth", "prepare", str(tmp_path),
-                        "--set", "representation.resolution=32"], capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "deepcloth.cli",
+            "synth",
+            "prepare",
+            str(tmp_path),
+            "--set",
+            "representation.resolution=32",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr
     idx = json.loads((prepared_dir(tmp_path, RepresentationConfig(resolution=32)) / "index.json").read_text())
     assert idx["representation"]["resolution"] == 32 and len(idx["sequences"]) == 1
-    bad = subprocess.run([sys.executable, "-m", "deepcloth.cli", "synth", "prepare", str(tmp_path / "nowhere")],
-                         capture_output=True, text=True, timeout=600)
+    bad = subprocess.run(
+        [sys.executable, "-m", "deepcloth.cli", "synth", "prepare", str(tmp_path / "nowhere")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert bad.returncode == 66 and "manifest.json" in bad.stderr and "Traceback" not in bad.stderr

@@ -1,5 +1,6 @@
 """scan.repair: floating pieces, duplicate and degenerate faces, close vertices, non-manifold
 edges, decimation, point-cloud reconstruction, the report; and the cleanup stage end to end."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -16,10 +17,8 @@ from deepcloth.pipeline.stage import Context, check_stage_module
 from deepcloth.scan.io import Scan, read_scan
 from deepcloth.scan.repair import CleanConfig, clean, reconstruct_points, repair_mesh, small_components
 from deepcloth.stages import cleanup
-
-from tests.robustness import corpus  # noqa: E402
-
 from tests.conftest import SHARED_DATA as SHARED  # noqa: E402
+from tests.robustness import corpus  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -33,25 +32,27 @@ def _scan(v, f, kind="mesh"):
 
 def test_floating_piece_and_duplicate_faces_removed(person):
     blob = trimesh.creation.icosphere(subdivisions=1, radius=0.02)
-    blob.apply_translation([0.6, 0.3, 1.0])                      # a floating bit of scanner noise
+    blob.apply_translation([0.6, 0.3, 1.0])  # a floating bit of scanner noise
     v = np.concatenate([person.vertices, blob.vertices])
-    f = np.concatenate([person.faces, blob.faces + len(person.vertices), person.faces[:25]])   # 25 duplicates
+    f = np.concatenate([person.faces, blob.faces + len(person.vertices), person.faces[:25]])  # 25 duplicates
     steps: dict = {}
     vv, ff, nn, cc = repair_mesh(v, f, None, steps)
     assert steps["duplicate_faces"]["faces_removed"] == 25
     assert steps["small_components"]["components_removed"] == 1
     assert steps["small_components"]["faces_removed"] == len(blob.faces)
     assert len(ff) <= len(person.faces)
-    assert vv[:, 0].max() < 0.55                                 # the blob at x = 0.6 is gone
+    assert vv[:, 0].max() < 0.55  # the blob at x = 0.6 is gone
     assert cc is None and nn.shape == vv.shape
     np.testing.assert_allclose(np.linalg.norm(nn, axis=1), 1.0, atol=1e-9)
 
 
 def test_close_vertices_merged_and_zero_area_faces_dropped():
     # two triangles sharing an edge whose shared vertices are duplicated 0.01 mm apart
-    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1.00001, 0, 0], [0, 1.00001, 0], [1, 1, 0],
-                  [2, 2, 0], [3, 3, 0], [4, 4, 0]], float)
-    f = np.array([[0, 1, 2], [3, 5, 4], [6, 7, 8]])               # the last one has zero area
+    v = np.array(
+        [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1.00001, 0, 0], [0, 1.00001, 0], [1, 1, 0], [2, 2, 0], [3, 3, 0], [4, 4, 0]],
+        float,
+    )
+    f = np.array([[0, 1, 2], [3, 5, 4], [6, 7, 8]])  # the last one has zero area
     steps: dict = {}
     vv, ff, _, _ = repair_mesh(v, f, None, steps, merge_distance=1e-4, min_component_fraction=0.0)
     assert steps["merge_close_vertices"]["vertices_removed"] == 2
@@ -77,7 +78,7 @@ def test_small_components_by_area():
     b.apply_translation([3, 0, 0])
     m = trimesh.util.concatenate([a, b])
     drop, n = small_components(np.asarray(m.vertices), np.asarray(m.faces), 0.01)
-    assert n == 1 and drop.sum() == 12 and drop[len(a.faces):].all()
+    assert n == 1 and drop.sum() == 12 and drop[len(a.faces) :].all()
     drop, n = small_components(np.asarray(m.vertices), np.asarray(m.faces), 0.001)
     assert n == 0
 
@@ -112,7 +113,7 @@ def test_colours_survive_repair(person):
 def test_point_cloud_reconstruction_with_outliers_and_no_normals(person):
     pts, _ = trimesh.sample.sample_surface_even(person, 8000, seed=4)
     rng = np.random.default_rng(5)
-    noise = rng.uniform([-1, -1, 0], [1, 1, 2], size=(40, 3))      # stray points in the room
+    noise = rng.uniform([-1, -1, 0], [1, 1, 2], size=(40, 3))  # stray points in the room
     steps: dict = {}
     v, f, _ = reconstruct_points(np.concatenate([pts, noise]), None, None, steps, poisson_depth=7)
     assert steps["outliers"]["points_removed"] >= 30
@@ -134,18 +135,31 @@ def test_too_few_points_refused():
 
 
 def test_clean_report_fields(person):
-    user = corpus.to_user_frame(person, "-x", 100.0)                # cm, -X up
+    user = corpus.to_user_frame(person, "-x", 100.0)  # cm, -X up
     out = clean(_scan(user.vertices, user.faces))
     r = out.report
-    for key in ("input_vertices", "input_faces", "output_vertices", "output_faces", "bbox_min", "bbox_max",
-                "units", "up", "units_confidence", "up_confidence", "steps", "seconds", "height_m"):
+    for key in (
+        "input_vertices",
+        "input_faces",
+        "output_vertices",
+        "output_faces",
+        "bbox_min",
+        "bbox_max",
+        "units",
+        "up",
+        "units_confidence",
+        "up_confidence",
+        "steps",
+        "seconds",
+        "height_m",
+    ):
         assert key in r
     assert (r["units"], r["up"]) == ("cm", "-x")
     assert r["bbox_min"][2] == 0.0 and abs(r["bbox_min"][0] + r["bbox_max"][0]) < 1e-9
     # the recorded frame maps the user's file onto the cleaned mesh
     np.testing.assert_allclose(out.frame.apply(user.vertices).min(axis=0), out.vertices.min(axis=0), atol=1e-3)
     np.testing.assert_allclose(out.frame.invert(out.vertices).max(axis=0), user.vertices.max(axis=0), atol=0.1)
-    json.dumps(r)                                                  # the report is JSON-able
+    json.dumps(r)  # the report is JSON-able
 
 
 def test_bad_options_are_config_errors(person):
@@ -168,7 +182,7 @@ def test_stage_contract():
     assert cleanup.OUTPUTS == {"mesh": "mesh.ply", "frame": "frame.json", "report": "report.json"}
     docs = field_docs(cleanup.Config)
     assert set(docs) == {f.name for f in dataclasses.fields(cleanup.Config)}
-    assert cleanup.Config is CleanConfig       # the stage reuses the library's config
+    assert cleanup.Config is CleanConfig  # the stage reuses the library's config
 
 
 def test_stage_run_writes_outputs(tmp_path):
@@ -208,7 +222,7 @@ def test_stage_on_composite_y_up(tmp_path):
     metrics = cleanup.run({"scan": path}, cleanup.Config(), tmp_path, Context())
     assert metrics["units"] == "m" and metrics["up"] == "+y"
     assert abs(metrics["height_m"] - 1.673) < 0.005
-    assert metrics["faces"] == 35308                              # a clean input loses nothing
+    assert metrics["faces"] == 35308  # a clean input loses nothing
 
 
 def test_clean_point_cloud_with_room_clutter_in_mm_y_up(person):
@@ -221,11 +235,11 @@ def test_clean_point_cloud_with_room_clutter_in_mm_y_up(person):
     assert (out.frame.units, out.frame.up) == ("mm", "+y")
     assert out.report["steps"]["outliers"]["points_removed"] >= 190
     assert abs(out.report["height_m"] - 1.75) < 0.03
-    assert np.abs(out.vertices[:, :2]).max() < 0.6               # no clutter left in the mesh
+    assert np.abs(out.vertices[:, :2]).max() < 0.6  # no clutter left in the mesh
 
 
 def test_stage_warns_on_uncertain_units(tmp_path, caplog):
-    odd = corpus.to_user_frame(corpus.person_mesh(), "+z", 2.0)      # 3.5 units tall: no unit fits
+    odd = corpus.to_user_frame(corpus.person_mesh(), "+z", 2.0)  # 3.5 units tall: no unit fits
     path = tmp_path / "odd.ply"
     odd.export(path, file_type="ply", encoding="binary")
     out = tmp_path / "out"

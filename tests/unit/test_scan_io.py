@@ -1,5 +1,6 @@
 """scan.io readers (every format, round trips against trimesh/open3d/pycolmap writers) and
 scan.frame (units, up axis on rotated bodies, transform round trip, frame.json)."""
+
 from __future__ import annotations
 
 import json
@@ -13,10 +14,8 @@ import trimesh
 from deepcloth.errors import ConfigError, InputError
 from deepcloth.scan.frame import UP_AXES, Frame, detect_frame, detect_units
 from deepcloth.scan.io import read_scan, write_mesh
-
-from tests.robustness import corpus  # noqa: E402
-
 from tests.conftest import SHARED_DATA as SHARED  # noqa: E402
+from tests.robustness import corpus  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -48,12 +47,14 @@ def _handmade_ply(fmt: str, order: str = "<") -> bytes:
     """Two faces (a triangle and a quad), uchar colours, normals, an extra element."""
     v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1]], float)
     rgb = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255], [10, 20, 30], [255, 255, 255]], np.uint8)
-    header = (f"ply\nformat {fmt} 1.0\ncomment made in a test\nelement vertex 5\n"
-              "property double x\nproperty double y\nproperty double z\n"
-              "property float nx\nproperty float ny\nproperty float nz\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-              "element face 2\nproperty list uchar uint vertex_indices\nproperty int flags\n"
-              "element edge 1\nproperty int vertex1\nproperty int vertex2\nend_header\n").encode()
+    header = (
+        f"ply\nformat {fmt} 1.0\ncomment made in a test\nelement vertex 5\n"
+        "property double x\nproperty double y\nproperty double z\n"
+        "property float nx\nproperty float ny\nproperty float nz\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+        "element face 2\nproperty list uchar uint vertex_indices\nproperty int flags\n"
+        "element edge 1\nproperty int vertex1\nproperty int vertex2\nend_header\n"
+    ).encode()
     faces = [[0, 1, 4], [0, 1, 2, 3]]
     if fmt == "ascii":
         rows = [" ".join(map(str, [*v[i], 0, 0, 1, *rgb[i]])) for i in range(5)]
@@ -70,7 +71,7 @@ def test_ply_handmade_mixed_polygons(tmp_path, fmt, order):
     p = tmp_path / "h.ply"
     p.write_bytes(_handmade_ply(fmt, order))
     scan = read_scan(p)
-    assert scan.n_vertices == 5 and scan.n_faces == 3          # quad fan-triangulated
+    assert scan.n_vertices == 5 and scan.n_faces == 3  # quad fan-triangulated
     np.testing.assert_array_equal(scan.faces, [[0, 1, 4], [0, 1, 2], [0, 2, 3]])
     np.testing.assert_allclose(scan.colors[0], [1, 0, 0])
     np.testing.assert_allclose(scan.colors[3], [10 / 255, 20 / 255, 30 / 255])
@@ -88,9 +89,11 @@ def test_ply_degenerate_faces_dropped_and_reported(tmp_path):
 
 def test_obj_quads_slashes_negative_indices_colours(tmp_path):
     p = tmp_path / "q.obj"
-    p.write_text("# test\nmtllib nothing.mtl\no thing\n"
-                 "v 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 1 1 0 0 0 1\nv 0 1 0 1 1 1\n"
-                 "vt 0 0\nvn 0 0 1\nf 1/1/1 2/1/1 3/1/1 4/1/1\nf -4//1 -3//1 -1//1\nl 1 2\n")
+    p.write_text(
+        "# test\nmtllib nothing.mtl\no thing\n"
+        "v 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 1 1 0 0 0 1\nv 0 1 0 1 1 1\n"
+        "vt 0 0\nvn 0 0 1\nf 1/1/1 2/1/1 3/1/1 4/1/1\nf -4//1 -3//1 -1//1\nl 1 2\n"
+    )
     scan = read_scan(p)
     np.testing.assert_array_equal(scan.faces, [[0, 1, 2], [0, 2, 3], [0, 1, 3]])
     np.testing.assert_allclose(scan.colors[1], [0, 1, 0])
@@ -101,7 +104,7 @@ def test_obj_composite_from_shared_data():
     if not path.exists():
         pytest.skip("shared data (../shared/data/composites) is not present beside the checkout")
     scan = read_scan(path)
-    assert scan.n_vertices == 17854 and scan.n_faces == 35308   # 17,654 quads and triangles, fanned
+    assert scan.n_vertices == 17854 and scan.n_faces == 35308  # 17,654 quads and triangles, fanned
     ref = trimesh.load(path, process=False)
     np.testing.assert_allclose(scan.vertices, ref.vertices, atol=1e-9)
 
@@ -135,8 +138,9 @@ def test_glb_scene_transform_applied():
     assert np.argmax(ext) == 1 and 1.4 < ext[1] < 1.6
 
 
-@pytest.mark.parametrize("ext,ascii_", [("pcd", True), ("pcd", False), ("ply", False), ("xyz", True),
-                                        ("xyzn", True), ("xyzrgb", True)])
+@pytest.mark.parametrize(
+    "ext,ascii_", [("pcd", True), ("pcd", False), ("ply", False), ("xyz", True), ("xyzn", True), ("xyzrgb", True)]
+)
 def test_point_clouds_via_open3d(tmp_path, person, ext, ascii_):
     import open3d as o3d
 
@@ -160,8 +164,10 @@ def test_point_clouds_via_open3d(tmp_path, person, ext, ascii_):
 def test_pcd_nan_points_of_organised_cloud_dropped(tmp_path):
     p = tmp_path / "o.pcd"
     rows = "\n".join(f"{x} {x * 2} 1" for x in range(5)) + "\nnan nan nan\n"
-    p.write_text("VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 6\nHEIGHT 1\n"
-                 "POINTS 6\nDATA ascii\n" + rows)
+    p.write_text(
+        "VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 6\nHEIGHT 1\n"
+        "POINTS 6\nDATA ascii\n" + rows
+    )
     scan = read_scan(p)
     assert scan.n_vertices == 5 and scan.notes["invalid_points_dropped"] == 1
 
@@ -233,7 +239,7 @@ def test_up_axis_detected_on_rotated_bodies(pose, up):
     v = frame.apply(user.vertices)
     assert abs(v[:, 2].min()) < 1e-9 and abs(v[:, 2].max() - 1.75) < 1e-6
     head = v[v[:, 2] > 1.6]
-    assert np.abs(head[:, 0]).max() < 0.15          # the head (not a foot) is at the top
+    assert np.abs(head[:, 0]).max() < 0.15  # the head (not a foot) is at the top
 
 
 @pytest.mark.parametrize("unit,scale", [("m", 1.0), ("dm", 10.0), ("cm", 100.0), ("mm", 1000.0)])
@@ -245,9 +251,9 @@ def test_units_detected(unit, scale):
 
 
 def test_units_for_child_and_odd_sizes():
-    pts = np.array([[0, 0, 0], [0.3, 0.2, 90.0]])        # a 0.9 m child in cm
+    pts = np.array([[0, 0, 0], [0.3, 0.2, 90.0]])  # a 0.9 m child in cm
     assert detect_units(pts)[0] == "cm"
-    unit, conf = detect_units(np.array([[0, 0, 0], [0, 0, 3.5]]))   # 3.5 units: nothing fits
+    unit, conf = detect_units(np.array([[0, 0, 0], [0, 0, 3.5]]))  # 3.5 units: nothing fits
     assert unit == "m" and conf < 0.5
 
 
@@ -267,7 +273,7 @@ def test_transform_roundtrip(tmp_path, up, unit):
     frame = Frame(unit, up, (0.3, -0.2, 1.1))
     np.testing.assert_allclose(frame.to_user @ frame.to_pipeline, np.eye(4), atol=1e-12)
     np.testing.assert_allclose(frame.to_pipeline @ frame.to_user, np.eye(4), atol=1e-12)
-    assert np.isclose(np.linalg.det(frame.to_pipeline[:3, :3]), frame.scale ** 3)   # proper rotation
+    assert np.isclose(np.linalg.det(frame.to_pipeline[:3, :3]), frame.scale**3)  # proper rotation
     pts = np.random.default_rng(0).normal(size=(50, 3))
     np.testing.assert_allclose(frame.invert(frame.apply(pts)), pts, atol=1e-9)
     homog = np.c_[pts, np.ones(len(pts))] @ frame.to_pipeline.T
@@ -289,8 +295,11 @@ def test_up_axis_and_units_on_anny_body():
     anny = pytest.importorskip("anny")
     model = anny.Anny()
     out = model()
-    body = trimesh.Trimesh(out["vertices"][0].detach().cpu().numpy().astype(np.float64),
-                           np.asarray(model.get_triangular_faces(), dtype=np.int64), process=False)
+    body = trimesh.Trimesh(
+        out["vertices"][0].detach().cpu().numpy().astype(np.float64),
+        np.asarray(model.get_triangular_faces(), dtype=np.int64),
+        process=False,
+    )
     for up in UP_AXES:
         for unit, scale in (("m", 1.0), ("cm", 100.0)):
             user = corpus.to_user_frame(body, up, scale)

@@ -1,5 +1,6 @@
 """Garment segmentation (deepcloth.segment.labels): an analytic shell over the torso is separated
 exactly, the MRF solver lowers the energy and removes speckle, non-persons are refused."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -7,10 +8,10 @@ import pytest
 
 from deepcloth.body import load_body
 from deepcloth.body.base import REGIONS
-from deepcloth.geometry import vertex_normals
 from deepcloth.errors import InputError
 from deepcloth.garment.types import SKIN, UPPER
 from deepcloth.geometry import edges as mesh_edges
+from deepcloth.geometry import vertex_normals
 from deepcloth.segment.labels import (
     accuracy,
     clean_components,
@@ -192,12 +193,12 @@ def _skirt_scan(body, outfit, seed):
     from deepcloth.synth import virtual_scan as V
 
     rng = np.random.default_rng(seed)
-    parts, truth = V.anny_scene(body, V.random_shape(body, rng), V.random_pose(body, rng, "down"),
-                                outfit, seed=seed, yaw=0.5)
+    parts, truth = V.anny_scene(
+        body, V.random_shape(body, rng), V.random_pose(body, rng, "down"), outfit, seed=seed, yaw=0.5
+    )
     cfg = V.ScanConfig(cameras_per_ring=6, resolution=(80, 130), poisson_depth=7)
     scan = V.virtual_scan(parts, cfg, seed=seed, truth=truth)
-    seg = segment_scan(scan.vertices, scan.faces, truth["body_vertices"], body,
-                       np.asarray(truth["shape"]))
+    seg = segment_scan(scan.vertices, scan.faces, truth["body_vertices"], body, np.asarray(truth["shape"]))
     return seg, scan.labels
 
 

@@ -1,5 +1,6 @@
 """Procedural garments: every kind is a manifold surface outside the body; style parameters change
 the topology (sleeves, front opening); mesh clipping; plan determinism and splits; shard round trip."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -45,7 +46,9 @@ def test_each_kind_is_manifold_and_outside_the_body(body, kind):
         assert g.vertices[g.pinned, 2].min() > g.vertices[:, 2].max() - 0.05  # pins at the waistband
     # outward orientation: face normals point away from the body
     c = g.vertices[g.faces].mean(axis=1)
-    fn = np.cross(g.vertices[g.faces[:, 1]] - g.vertices[g.faces[:, 0]], g.vertices[g.faces[:, 2]] - g.vertices[g.faces[:, 0]])
+    fn = np.cross(
+        g.vertices[g.faces[:, 1]] - g.vertices[g.faces[:, 0]], g.vertices[g.faces[:, 2]] - g.vertices[g.faces[:, 0]]
+    )
     cp = MeshScene(v, b.faces).closest(c).point
     assert np.mean(np.einsum("ij,ij->i", fn, c - cp) > 0) > 0.9
 
@@ -108,8 +111,12 @@ def test_unknown_kind_and_missing_style(body):
 
 
 def test_shards_round_trip(tmp_path):
-    arrays = dict(a=np.arange(12, dtype=np.float32).reshape(3, 4), kind=np.array("skirt"),
-                  names=np.array(["x", "yy"]), i=np.array([1, 2], np.int64))
+    arrays = dict(
+        a=np.arange(12, dtype=np.float32).reshape(3, 4),
+        kind=np.array("skirt"),
+        names=np.array(["x", "yy"]),
+        i=np.array([1, 2], np.int64),
+    )
     h1 = D.write_shard(tmp_path / "s.npz", arrays)
     h2 = D.write_shard(tmp_path / "t.npz", arrays)
     assert h1 == h2 == D.sha256_file(tmp_path / "s.npz")  # deterministic bytes
@@ -171,8 +178,10 @@ def test_collapse_short_edges_keeps_a_manifold_and_its_border():
     # a 6 x 6 grid whose border vertex 1 sits 0.5 mm from vertex 0 (the sliver a level-set cut leaves)
     n = 6
     v = np.array([[x, y, 0.0] for y in range(n) for x in range(n)], dtype=np.float64) * 0.01
-    f = np.array([[y * n + x, y * n + x + 1, (y + 1) * n + x + 1] for y in range(n - 1) for x in range(n - 1)]
-                 + [[y * n + x, (y + 1) * n + x + 1, (y + 1) * n + x] for y in range(n - 1) for x in range(n - 1)])
+    f = np.array(
+        [[y * n + x, y * n + x + 1, (y + 1) * n + x + 1] for y in range(n - 1) for x in range(n - 1)]
+        + [[y * n + x, (y + 1) * n + x + 1, (y + 1) * n + x] for y in range(n - 1) for x in range(n - 1)]
+    )
     v[1] = [0.0005, 0.0, 0.0]
     v2, f2 = G.collapse_short_edges(v, f, 0.003)
     e = edges(f2)

@@ -1,5 +1,6 @@
 """Simulation: a short newton run on a coarse garment stays stable; the checks catch penetration
 and stretch; a resumed dataset run writes the same shards as an uninterrupted one."""
+
 from __future__ import annotations
 
 import json
@@ -13,9 +14,21 @@ from deepcloth.synth import dataset as D
 from deepcloth.synth import garments as G
 from deepcloth.synth import simulate as S
 
-TINY = dict(seed=5, garments=1, kinds=("skirt",), sequences_per_garment=1, seconds=0.1, blend_seconds=0.1, fps=30.0,
-            garment_vertices=900, drape_seconds=0.07, substeps=20, iterations=5,
-            train_motions=("procedural:leg_raise",), test_motions=("procedural:squat",))
+TINY = dict(
+    seed=5,
+    garments=1,
+    kinds=("skirt",),
+    sequences_per_garment=1,
+    seconds=0.1,
+    blend_seconds=0.1,
+    fps=30.0,
+    garment_vertices=900,
+    drape_seconds=0.07,
+    substeps=20,
+    iterations=5,
+    train_motions=("procedural:leg_raise",),
+    test_motions=("procedural:squat",),
+)
 
 
 @pytest.fixture(scope="module")
@@ -28,8 +41,9 @@ def body():
 
 def test_short_simulation_is_stable(body):
     b, v, lm = body
-    g = G.build_garment("upper", {p: 0.5 for p in G.STYLE_PARAMS["upper"]}, v, b.faces, lm,
-                        target_vertices=350, voxel=0.016)
+    g = G.build_garment(
+        "upper", {p: 0.5 for p in G.STYLE_PARAMS["upper"]}, v, b.faces, lm, target_vertices=350, voxel=0.016
+    )
     cfg = S.SimConfig()
     dr = S.drape(g.vertices, g.faces, v, b.faces, cfg, frames=2)
     assert dr.stable and dr.vertices.shape == (2, len(g.vertices), 3)
@@ -38,8 +52,9 @@ def test_short_simulation_is_stable(body):
 
     m = load_motion("procedural:arm_raise", b, fps=30, seconds=0.1, blend_seconds=0)
     frames = b.forward(m.pose[:3], None, m.translation[:3]).vertices
-    res = S.simulate_sequence(dr.vertices[-1].astype(np.float64), g.faces, np.zeros(0, np.int64), frames, b.faces,
-                              None, cfg)
+    res = S.simulate_sequence(
+        dr.vertices[-1].astype(np.float64), g.faces, np.zeros(0, np.int64), frames, b.faces, None, cfg
+    )
     assert res.stable, res.reason
     assert res.vertices.shape == (3, len(g.vertices), 3) and np.all(np.isfinite(res.vertices))
     assert res.stats["stretch_p99_max"] < 1.1 and res.stats["depth_max_max"] < 0.002
@@ -108,8 +123,9 @@ def test_resumed_run_matches_uninterrupted(tmp_path):
     from deepcloth.synth.report import dataset_stats, format_stats
 
     st = dataset_stats(full)
-    assert st["by_motion"] == {"procedural:leg_raise": dict(simulated=1, accepted=1, rejected={},
-                                                             accepted_splits={"train": 1}, unseen=False)}
+    assert st["by_motion"] == {
+        "procedural:leg_raise": dict(simulated=1, accepted=1, rejected={}, accepted_splits={"train": 1}, unseen=False)
+    }
     assert "procedural:leg_raise: 1/1" in format_stats(st)
     # a record made under other settings or code is stale: left out of the manifest and the stats
     rec_path = full / "sequences" / "g00000_s00.json"
@@ -138,8 +154,9 @@ def test_pinch_zones_find_the_armpits_only_when_the_arms_are_down(body):
 
 def test_failed_sequence_stops_at_the_first_failing_frame(body):
     b, v, lm = body
-    g = G.build_garment("upper", {p: 0.5 for p in G.STYLE_PARAMS["upper"]}, v, b.faces, lm,
-                        target_vertices=350, voxel=0.016)
+    g = G.build_garment(
+        "upper", {p: 0.5 for p in G.STYLE_PARAMS["upper"]}, v, b.faces, lm, target_vertices=350, voxel=0.016
+    )
     from deepcloth.body.motion import load_motion
 
     m = load_motion("procedural:arm_raise", b, fps=30, seconds=0.2, blend_seconds=0)
@@ -148,8 +165,16 @@ def test_failed_sequence_stops_at_the_first_failing_frame(body):
     res = S.simulate_sequence(g.vertices, g.faces, np.zeros(0, np.int64), frames, b.faces, None, S.SimConfig(), strict)
     assert not res.stable and res.reason == "stretch"
     assert len(res.vertices) == 2 and res.stats["stopped_at"] == 1
-    full = S.simulate_sequence(g.vertices, g.faces, np.zeros(0, np.int64), frames, b.faces, None, S.SimConfig(),
-                               S.CheckConfig(max_stretch_p99=0.5, stop_early=False))
+    full = S.simulate_sequence(
+        g.vertices,
+        g.faces,
+        np.zeros(0, np.int64),
+        frames,
+        b.faces,
+        None,
+        S.SimConfig(),
+        S.CheckConfig(max_stretch_p99=0.5, stop_early=False),
+    )
     assert not full.stable and full.reason == "stretch" and len(full.vertices) == 5
 
 

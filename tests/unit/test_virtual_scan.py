@@ -1,5 +1,6 @@
 """Virtual scanner (deepcloth.synth.virtual_scan): dressed bodies, depth cameras with noise and holes,
 Poisson reconstruction, truth labels, and the saved scan folder."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -34,8 +35,9 @@ def test_dressed_parts_sit_off_the_body(body, scene):
     for p in parts[1:]:
         d, _ = tree.query(p.vertices)
         assert np.median(d) > 0.005, p.name  # garments stand off the skin
-        assert p.label == SCAN_LABELS.index({"tshirt": "upper", "pants": "lower", "shoes": "shoes",
-                                          "hair": "hair"}[p.name])
+        assert p.label == SCAN_LABELS.index(
+            {"tshirt": "upper", "pants": "lower", "shoes": "shoes", "hair": "hair"}[p.name]
+        )
     # the pipeline frame: feet on z=0, centred in XY; truth moved with the scene
     allv = np.concatenate([p.vertices for p in parts])
     assert abs(allv[:, 2].min()) < 1e-9
@@ -44,8 +46,9 @@ def test_dressed_parts_sit_off_the_body(body, scene):
 
 def test_skirt_bridges_the_legs(body):
     rng = np.random.default_rng(0)
-    parts, _ = V.anny_scene(body, body.default_shape(), V.random_pose(body, rng, "down"),
-                            V.OUTFITS["tank_skirt"], seed=0)
+    parts, _ = V.anny_scene(
+        body, body.default_shape(), V.random_pose(body, rng, "down"), V.OUTFITS["tank_skirt"], seed=0
+    )
     skirt = [p for p in parts if p.name == "skirt"][0]
     legs = parts[0].vertices[np.isin(body.regions, [4, 5])]
     # the skirt's hem is wider than both legs together at that height
@@ -115,8 +118,9 @@ def test_makehuman_outfit_parts_are_labelled_and_off_the_body(body):
     rng = np.random.default_rng(5)
     outfit = V.outfit_named("mh_male_casualsuit01")  # the jumpsuit: split into upper and lower
     assert outfit.makehuman == "male_casualsuit01" and set(V.MAKEHUMAN_OUTFITS) >= {"mh_male_casualsuit02"}
-    parts, truth = V.anny_scene(body, V.random_shape(body, rng), V.random_pose(body, rng, "out"),
-                                outfit, seed=5, yaw=2.0)
+    parts, truth = V.anny_scene(
+        body, V.random_shape(body, rng), V.random_pose(body, rng, "out"), outfit, seed=5, yaw=2.0
+    )
     assert truth["outfit"] == "mh_male_casualsuit01"
     names = [p.name for p in parts]
     assert names == ["body", "mh_jumpsuit_upper", "mh_jumpsuit_lower", "shoes", "hair"]
@@ -133,19 +137,21 @@ def test_makehuman_outfit_parts_are_labelled_and_off_the_body(body):
     mid = z_body.min() + 0.5 * np.ptp(z_body)
     assert np.median(up[:, 2]) > mid > np.median(low[:, 2])
     # a top and trousers: one label each; the ray caster sees both garments
-    parts2, _ = V.anny_scene(body, body.default_shape(), V.random_pose(body, rng, "down"),
-                             V.outfit_named("mh_female_sportsuit01"), seed=1)
+    parts2, _ = V.anny_scene(
+        body, body.default_shape(), V.random_pose(body, rng, "down"), V.outfit_named("mh_female_sportsuit01"), seed=1
+    )
     assert [(p.name, SCAN_LABELS[p.label]) for p in parts2[1:3]] == [("mh_upper", "upper"), ("mh_pants", "lower")]
-    _, _, labels = V.scan_parts(parts2, V.ScanConfig(cameras_per_ring=4, resolution=(60, 100)),
-                                np.random.default_rng(0))
+    _, _, labels = V.scan_parts(
+        parts2, V.ScanConfig(cameras_per_ring=4, resolution=(60, 100)), np.random.default_rng(0)
+    )
     seen = np.bincount(labels, minlength=len(SCAN_LABELS)) / len(labels)
     assert seen[SCAN_LABELS.index("upper")] > 0.1 and seen[SCAN_LABELS.index("lower")] > 0.1
 
 
 def test_cli_help_names_every_outfit():
-    from deepcloth.commands.scans import scans
-
     import inspect
+
+    from deepcloth.commands.scans import scans
 
     help_text = inspect.signature(scans).parameters["outfits"].default.help
     for name in [*V.OUTFITS, *V.MAKEHUMAN_OUTFITS]:
@@ -154,8 +160,7 @@ def test_cli_help_names_every_outfit():
 
 def _skirt_scene(body, outfit, seed=0):
     rng = np.random.default_rng(seed)
-    return V.anny_scene(body, V.random_shape(body, rng), V.random_pose(body, rng, "down"), outfit,
-                        seed=seed)[0]
+    return V.anny_scene(body, V.random_shape(body, rng), V.random_pose(body, rng, "down"), outfit, seed=seed)[0]
 
 
 def _radius(points, centre):

@@ -18,6 +18,7 @@ arm clearance), ``readers`` (BVH, DeepMimic), ``retargeting`` (joint maps, ``ret
 importable from ``deepcloth.body.motion``. Motions play on Anny's ``cmu_mb`` rig, the default rig
 (docs/body.md, "One rig").
 """
+
 from __future__ import annotations
 
 from deepcloth.body.motion.clips import (

@@ -4,6 +4,7 @@ rotations and the adapter's pose, resampling, trimming, sampling at fractional f
 from the rest pose, looping, and the arm clearance that lifts arms out of the torso. See the package
 docstring (``deepcloth.body.motion``) for the frames.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -98,9 +99,13 @@ class Motion:
     def duration(self) -> float:
         return (self.num_frames - 1) / self.fps
 
-    def slice(self, start: int, stop: int) -> "Motion":
-        return replace(self, pose=self.pose[start:stop].copy(), translation=self.translation[start:stop].copy(),
-                       rest_frames=max(0, min(self.rest_frames, stop) - start))
+    def slice(self, start: int, stop: int) -> Motion:
+        return replace(
+            self,
+            pose=self.pose[start:stop].copy(),
+            translation=self.translation[start:stop].copy(),
+            rest_frames=max(0, min(self.rest_frames, stop) - start),
+        )
 
 
 def world_deltas_to_pose(deltas: np.ndarray, parents: np.ndarray) -> np.ndarray:
@@ -156,8 +161,14 @@ def _subtree(parents: np.ndarray, root: int) -> np.ndarray:
     return np.array(sorted(out))
 
 
-def arm_clearance(motion: Motion, body, shape: np.ndarray | None = None, clearance: float = 0.02,
-                  max_degrees: float = 30.0, step: float = 3.0) -> Motion:
+def arm_clearance(
+    motion: Motion,
+    body,
+    shape: np.ndarray | None = None,
+    clearance: float = 0.02,
+    max_degrees: float = 30.0,
+    step: float = 3.0,
+) -> Motion:
     """Lift the arms away from the torso where a clip presses them into it (another subject's
     proportions: a heavier body's hanging arms go through its hips and waist). Per frame and side,
     the smallest abduction about the chest's forward axis (``step`` degrees at a time, at most
@@ -207,8 +218,10 @@ def arm_clearance(motion: Motion, body, shape: np.ndarray | None = None, clearan
     if not need.any():
         return motion
     need = gaussian_filter1d(maximum_filter1d(need, size=5, axis=1, mode="nearest"), 1.5, axis=1, mode="nearest")
-    meta = dict(motion.meta or {}, arm_clearance=dict(clearance=clearance, max_degrees=float(need.max()),
-                                                      mean_degrees=float(need.mean())))
+    meta = dict(
+        motion.meta or {},
+        arm_clearance=dict(clearance=clearance, max_degrees=float(need.max()), mean_degrees=float(need.mean())),
+    )
     return replace(motion, pose=posed(need), meta=meta)
 
 
@@ -252,7 +265,11 @@ def sample_frames(motion: Motion, u: np.ndarray) -> tuple[np.ndarray, np.ndarray
     """Pose (len(u), J, 3) and root translation (len(u), 3) of a clip at fractional frame indices
     ``u`` (per-joint slerp and a lerp between neighbouring frames; clamped to the clip)."""
     u = np.clip(np.asarray(u, dtype=np.float64), 0.0, motion.num_frames - 1)
-    i0 = np.minimum(np.floor(u).astype(np.int64), motion.num_frames - 2) if motion.num_frames > 1 else np.zeros(len(u), np.int64)
+    i0 = (
+        np.minimum(np.floor(u).astype(np.int64), motion.num_frames - 2)
+        if motion.num_frames > 1
+        else np.zeros(len(u), np.int64)
+    )
     i1 = np.minimum(i0 + 1, motion.num_frames - 1)
     a = (u - i0)[:, None]
     j = motion.pose.shape[1]
@@ -290,8 +307,12 @@ def blend_from_rest(motion: Motion, seconds: float = 0.5, hold_seconds: float = 
     trans = trans * w[:, None]
     pose = np.concatenate([np.zeros((n_hold,) + pose.shape[1:]), pose])
     trans = np.concatenate([np.zeros((n_hold, 3)), trans])
-    return replace(motion, pose=pose, translation=trans,
-                   rest_frames=n_hold + n_blend + max(0, motion.rest_frames - int(u_blend[-1])))
+    return replace(
+        motion,
+        pose=pose,
+        translation=trans,
+        rest_frames=n_hold + n_blend + max(0, motion.rest_frames - int(u_blend[-1])),
+    )
 
 
 def loop_clip(clip: SourceClip, min_seconds: float) -> SourceClip:

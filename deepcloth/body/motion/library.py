@@ -2,6 +2,7 @@
 real clips committed under ``deepcloth/data/motions`` by name, and ``load_motion``, which turns a
 name or a file into a ready-to-simulate clip (retargeted, resampled, trimmed, blended from rest).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -33,8 +34,9 @@ PROCEDURAL = ("arm_raise", "arms_forward", "squat", "torso_twist", "leg_raise")
 """Names of the procedural clips (coverage of poses real clips rarely reach)."""
 
 
-def procedural(name: str, body, shape: np.ndarray | None = None, fps: float = 30.0,
-               seconds: float = 4.0, amplitude: float = 1.0) -> Motion:
+def procedural(
+    name: str, body, shape: np.ndarray | None = None, fps: float = 30.0, seconds: float = 4.0, amplitude: float = 1.0
+) -> Motion:
     """A procedural clip on ``body``'s CMU-named rig: 'arm_raise' (arms down to the sides then up),
     'arms_forward' (arms swing to the front), 'squat', 'torso_twist', 'leg_raise' (alternating
     forward leg raises). ``amplitude`` scales the joint angles."""
@@ -54,7 +56,7 @@ def procedural(name: str, body, shape: np.ndarray | None = None, fps: float = 30
     if name == "arm_raise":
         phase = np.sin(2 * np.pi * t / seconds) ** 2  # 0 → 1 → 0 twice
         lift = np.where(t < seconds / 2, -75 * a * phase, 60 * a * phase)
-        local[bi("LeftArm")] = rot(Y, -lift)   # +X arm: rotation about -Y lifts it
+        local[bi("LeftArm")] = rot(Y, -lift)  # +X arm: rotation about -Y lifts it
         local[bi("RightArm")] = rot(Y, lift)
         local[bi("LeftForeArm")] = rot(Z, -20 * a * np.abs(np.sin(np.pi * t / seconds)))
         local[bi("RightForeArm")] = rot(Z, 20 * a * np.abs(np.sin(np.pi * t / seconds)))
@@ -84,7 +86,7 @@ def procedural(name: str, body, shape: np.ndarray | None = None, fps: float = 30
         local[bi("LeftArm")] = rot(Y, drop)
         local[bi("RightArm")] = rot(Y, -drop)
     elif name == "leg_raise":
-        half = (t < seconds / 2)
+        half = t < seconds / 2
         lift = 70 * a * np.sin(2 * np.pi * t / seconds) ** 2
         local[bi("LeftUpLeg")] = rot(X, -lift * half)
         local[bi("RightUpLeg")] = rot(X, -lift * (~half))
@@ -98,8 +100,7 @@ def procedural(name: str, body, shape: np.ndarray | None = None, fps: float = 30
         e = Rotation.from_rotvec(local[k]).as_matrix() if k in local else np.tile(np.eye(3), (n, 1, 1))
         deltas[:, k] = e if parents[k] < 0 else deltas[:, parents[k]] @ e
     root = np.zeros((n, 3))
-    return finish_motion(body, shape, name, fps, deltas, root, dict(source="procedural", amplitude=a),
-                   ground="frame")
+    return finish_motion(body, shape, name, fps, deltas, root, dict(source="procedural", amplitude=a), ground="frame")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -124,10 +125,18 @@ def motion_names() -> list[str]:
     return sorted(builtin_clips()) + [f"procedural:{n}" for n in PROCEDURAL]
 
 
-def load_motion(spec: str, body, shape: np.ndarray | None = None, fps: float = 30.0,
-                seconds: float | None = None, start_seconds: float = 0.0,
-                blend_seconds: float = 0.5, hold_seconds: float = 0.0, amplitude: float = 1.0,
-                clearance: float | None = None) -> Motion:
+def load_motion(
+    spec: str,
+    body,
+    shape: np.ndarray | None = None,
+    fps: float = 30.0,
+    seconds: float | None = None,
+    start_seconds: float = 0.0,
+    blend_seconds: float = 0.5,
+    hold_seconds: float = 0.0,
+    amplitude: float = 1.0,
+    clearance: float | None = None,
+) -> Motion:
     """A ready-to-simulate clip: a built-in name, ``procedural:NAME`` or a file path; retargeted,
     resampled to ``fps``, trimmed and blended from the rest pose (``blend_seconds`` 0: no blend).
     The excerpt is ``blend_seconds / 2 + seconds`` of the clip from ``start_seconds``: the blend
@@ -147,7 +156,8 @@ def load_motion(spec: str, body, shape: np.ndarray | None = None, fps: float = 3
         path = clips.get(spec, Path(spec))
         if spec not in clips and not Path(spec).is_file():
             raise MissingInputError(
-                f"No motion {spec!r}: give a .bvh / DeepMimic file or one of {', '.join(motion_names())}.")
+                f"No motion {spec!r}: give a .bvh / DeepMimic file or one of {', '.join(motion_names())}."
+            )
         clip = loop_clip(read_clip(path), start_seconds + (seconds or 0.0) + lead)
         m = resample(retarget(clip, body, shape), fps)
         if seconds is not None or start_seconds:

@@ -2,6 +2,7 @@
 character file), each into a ``SourceClip`` in the file's own units and axes plus the rotation
 ``to_world`` into deepcloth's (Z up, the person faces -Y, the left side at +X).
 """
+
 from __future__ import annotations
 
 import json
@@ -84,7 +85,7 @@ def parse_bvh(text: str, name: str = "clip", source: str = "<text>") -> SourceCl
                     in_end = False
                 i += 1
             elif tok == "OFFSET":
-                vals = [float(v) for v in tokens[i + 1:i + 4]]
+                vals = [float(v) for v in tokens[i + 1 : i + 4]]
                 if stack and stack[-1] == -2:
                     end_offsets[stack[-2]] = vals
                 else:
@@ -92,7 +93,7 @@ def parse_bvh(text: str, name: str = "clip", source: str = "<text>") -> SourceCl
                 i += 4
             elif tok == "CHANNELS":
                 n = int(tokens[i + 1])
-                channels[stack[-1]] = tokens[i + 2:i + 2 + n]
+                channels[stack[-1]] = tokens[i + 2 : i + 2 + n]
                 i += 2 + n
             else:
                 raise ValueError(f"unexpected token {tok!r}")
@@ -109,7 +110,7 @@ def parse_bvh(text: str, name: str = "clip", source: str = "<text>") -> SourceCl
     frame_time = float(m_time.group(1))
     if not frame_time > 0:
         raise InputError(f"{source} has a non-positive frame time {frame_time}.")
-    body = motion[m_time.end():]
+    body = motion[m_time.end() :]
     n_ch = sum(len(c) for c in channels)
     try:
         data = np.array(body.split(), dtype=np.float64)
@@ -150,9 +151,16 @@ def parse_bvh(text: str, name: str = "clip", source: str = "<text>") -> SourceCl
     except InputError:
         scheme = "unknown"  # readable, but retargeting will say it cannot map the joints
     clip = SourceClip(
-        name=name, joint_names=names, parents=np.array(parents, dtype=np.int64), offsets=offs,
-        end_offsets=np.array(end_offsets), local_rotations=local, root_positions=root_pos,
-        fps=1.0 / frame_time, to_world=BVH_TO_WORLD.copy(), scheme=scheme,
+        name=name,
+        joint_names=names,
+        parents=np.array(parents, dtype=np.int64),
+        offsets=offs,
+        end_offsets=np.array(end_offsets),
+        local_rotations=local,
+        root_positions=root_pos,
+        fps=1.0 / frame_time,
+        to_world=BVH_TO_WORLD.copy(),
+        scheme=scheme,
     )
     clip.unit_m = _guess_unit(clip)
     return clip
@@ -175,13 +183,27 @@ def _guess_unit(clip: SourceClip) -> float:
 
 # DeepMimic humanoid3d: the frame layout after dt, root position (3) and root quaternion (4).
 _DM_LAYOUT = (
-    ("chest", 4), ("neck", 4), ("right_hip", 4), ("right_knee", 1), ("right_ankle", 4),
-    ("right_shoulder", 4), ("right_elbow", 1), ("left_hip", 4), ("left_knee", 1), ("left_ankle", 4),
-    ("left_shoulder", 4), ("left_elbow", 1),
+    ("chest", 4),
+    ("neck", 4),
+    ("right_hip", 4),
+    ("right_knee", 1),
+    ("right_ankle", 4),
+    ("right_shoulder", 4),
+    ("right_elbow", 1),
+    ("left_hip", 4),
+    ("left_knee", 1),
+    ("left_ankle", 4),
+    ("left_shoulder", 4),
+    ("left_elbow", 1),
 )
 # End sites DeepMimic's skeleton file does not carry (metres, its axes): the foot points forward (+X).
-_DM_ENDS = {"right_ankle": (0.16, -0.06, 0.0), "left_ankle": (0.16, -0.06, 0.0),
-            "right_wrist": (0.0, -0.09, 0.0), "left_wrist": (0.0, -0.09, 0.0), "neck": (0.0, 0.2, 0.0)}
+_DM_ENDS = {
+    "right_ankle": (0.16, -0.06, 0.0),
+    "left_ankle": (0.16, -0.06, 0.0),
+    "right_wrist": (0.0, -0.09, 0.0),
+    "left_wrist": (0.0, -0.09, 0.0),
+    "neck": (0.0, 0.2, 0.0),
+}
 
 
 def read_deepmimic(path: str | Path, character: str | Path | None = None, name: str | None = None) -> SourceClip:
@@ -227,7 +249,7 @@ def read_deepmimic(path: str | Path, character: str | Path | None = None, name: 
         if jn not in index:
             raise InputError(f"The DeepMimic character has no joint {jn!r}.")
         if n == 4:
-            local[:, index[jn]] = quat(frames[:, col:col + 4])
+            local[:, index[jn]] = quat(frames[:, col : col + 4])
         else:  # revolute about the joint's local Z
             local[:, index[jn]] = Rotation.from_rotvec(np.outer(frames[:, col], [0, 0, 1.0])).as_matrix()
         col += n
@@ -235,9 +257,17 @@ def read_deepmimic(path: str | Path, character: str | Path | None = None, name: 
     if not dt > 0:
         raise InputError(f"{path.name} has a non-positive frame duration.")
     return SourceClip(
-        name=name or path.stem.replace("humanoid3d_", ""), joint_names=names, parents=parents,
-        offsets=offsets, end_offsets=ends, local_rotations=local, root_positions=frames[:, 1:4].copy(),
-        fps=1.0 / dt, to_world=DEEPMIMIC_TO_WORLD.copy(), scheme="deepmimic", unit_m=1.0,
+        name=name or path.stem.replace("humanoid3d_", ""),
+        joint_names=names,
+        parents=parents,
+        offsets=offsets,
+        end_offsets=ends,
+        local_rotations=local,
+        root_positions=frames[:, 1:4].copy(),
+        fps=1.0 / dt,
+        to_world=DEEPMIMIC_TO_WORLD.copy(),
+        scheme="deepmimic",
+        unit_m=1.0,
         loop=str(mot.get("Loop", "")).lower() == "wrap",
     )
 

@@ -9,6 +9,7 @@ ASF-derived files and DeepMimic do, still drives a T-posed target). Unmapped tar
 their parents. The root translation is scaled by the ratio of leg lengths and the clip is put on the
 floor (the lowest foot joint over the clip at its T-pose height above the floor).
 """
+
 from __future__ import annotations
 
 import re
@@ -32,7 +33,8 @@ def _sided(table: dict[str, str]) -> dict[str, str]:
         if "{S}" in k:
             for big, small, low in _SIDES:
                 out[k.replace("{S}", big).replace("{s}", small)] = (
-                    v.replace("{S}", big).replace("{s}", small).replace("{l}", low))
+                    v.replace("{S}", big).replace("{s}", small).replace("{l}", low)
+                )
         else:
             out[k] = v
     return out
@@ -40,25 +42,64 @@ def _sided(table: dict[str, str]) -> dict[str, str]:
 
 JOINT_MAPS: dict[str, dict[str, str]] = {
     # cgspeed's MotionBuilder-friendly CMU conversion (01_01): names as Anny's cmu_mb rig.
-    "cmu_mb": _sided({
-        "Hips": "Hips", "LowerBack": "LowerBack", "Spine": "Spine", "Spine1": "Spine1", "Neck": "Neck",
-        "Neck1": "Neck1", "Head": "Head", "{s}HipJoint": "{s}HipJoint", "{S}UpLeg": "{S}UpLeg",
-        "{S}Leg": "{S}Leg", "{S}Foot": "{S}Foot", "{S}ToeBase": "{S}ToeBase",
-        "{S}Shoulder": "{S}Shoulder", "{S}Arm": "{S}Arm", "{S}ForeArm": "{S}ForeArm", "{S}Hand": "{S}Hand",
-        "{S}FingerBase": "{S}FingerBase", "{S}HandFinger1": "{s}Fingers",
-    }),
+    "cmu_mb": _sided(
+        {
+            "Hips": "Hips",
+            "LowerBack": "LowerBack",
+            "Spine": "Spine",
+            "Spine1": "Spine1",
+            "Neck": "Neck",
+            "Neck1": "Neck1",
+            "Head": "Head",
+            "{s}HipJoint": "{s}HipJoint",
+            "{S}UpLeg": "{S}UpLeg",
+            "{S}Leg": "{S}Leg",
+            "{S}Foot": "{S}Foot",
+            "{S}ToeBase": "{S}ToeBase",
+            "{S}Shoulder": "{S}Shoulder",
+            "{S}Arm": "{S}Arm",
+            "{S}ForeArm": "{S}ForeArm",
+            "{S}Hand": "{S}Hand",
+            "{S}FingerBase": "{S}FingerBase",
+            "{S}HandFinger1": "{s}Fingers",
+        }
+    ),
     # CMU ASF-derived names (131_xx): LeftHip/LeftKnee/..., LeftCollar, lowerback, Chest.
-    "cmu_asf": _sided({
-        "Hips": "Hips", "LowerBack": "lowerback", "Spine": "Chest", "Spine1": "Chest2", "Neck": "lowerneck",
-        "Neck1": "Neck", "Head": "Head", "{s}HipJoint": "{s}HipJoint", "{S}UpLeg": "{S}Hip",
-        "{S}Leg": "{S}Knee", "{S}Foot": "{S}Ankle", "{S}ToeBase": "{S}Toe",
-        "{S}Shoulder": "{S}Collar", "{S}Arm": "{S}Shoulder", "{S}ForeArm": "{S}Elbow", "{S}Hand": "{S}Wrist",
-        "{S}FingerBase": "{s}hand", "{S}HandFinger1": "{s}Fingers",
-    }),
-    "deepmimic": _sided({
-        "Hips": "root", "Spine": "chest", "Neck": "neck", "{S}UpLeg": "{l}_hip", "{S}Leg": "{l}_knee",
-        "{S}Foot": "{l}_ankle", "{S}Arm": "{l}_shoulder", "{S}ForeArm": "{l}_elbow", "{S}Hand": "{l}_wrist",
-    }),
+    "cmu_asf": _sided(
+        {
+            "Hips": "Hips",
+            "LowerBack": "lowerback",
+            "Spine": "Chest",
+            "Spine1": "Chest2",
+            "Neck": "lowerneck",
+            "Neck1": "Neck",
+            "Head": "Head",
+            "{s}HipJoint": "{s}HipJoint",
+            "{S}UpLeg": "{S}Hip",
+            "{S}Leg": "{S}Knee",
+            "{S}Foot": "{S}Ankle",
+            "{S}ToeBase": "{S}Toe",
+            "{S}Shoulder": "{S}Collar",
+            "{S}Arm": "{S}Shoulder",
+            "{S}ForeArm": "{S}Elbow",
+            "{S}Hand": "{S}Wrist",
+            "{S}FingerBase": "{s}hand",
+            "{S}HandFinger1": "{s}Fingers",
+        }
+    ),
+    "deepmimic": _sided(
+        {
+            "Hips": "root",
+            "Spine": "chest",
+            "Neck": "neck",
+            "{S}UpLeg": "{l}_hip",
+            "{S}Leg": "{l}_knee",
+            "{S}Foot": "{l}_ankle",
+            "{S}Arm": "{l}_shoulder",
+            "{S}ForeArm": "{l}_elbow",
+            "{S}Hand": "{l}_wrist",
+        }
+    ),
 }
 """Target bone → source joint per naming scheme; lowercase 'l'/'r' prefixes as in the files."""
 
@@ -127,15 +168,24 @@ def finish_motion(body, shape, name, fps, deltas, root, meta, ground: str = "cli
         rest_lowest = tj[feet, 2].min()
         root[:, 2] += rest_lowest - (lowest if ground == "frame" else lowest.min())
     pose = world_deltas_to_pose(deltas, parents)
-    return Motion(name=name, fps=float(fps), pose=pose, translation=root, bone_names=list(body.bone_names),
-                  floor_z=floor, meta=meta)
+    return Motion(
+        name=name,
+        fps=float(fps),
+        pose=pose,
+        translation=root,
+        bone_names=list(body.bone_names),
+        floor_z=floor,
+        meta=meta,
+    )
 
 
 def retarget(clip: SourceClip, body, shape: np.ndarray | None = None) -> Motion:
     """Retarget a source clip onto ``body`` (a BodyModel with the CMU-named rig: the default body,
     ``load_body(BodyConfig())``, Anny's ``cmu_mb`` rig) for one shape."""
     if clip.scheme not in JOINT_MAPS:
-        raise InputError(f"The motion {clip.name!r} uses joint names deepcloth cannot map (CMU or DeepMimic names expected).")
+        raise InputError(
+            f"The motion {clip.name!r} uses joint names deepcloth cannot map (CMU or DeepMimic names expected)."
+        )
     table = JOINT_MAPS[clip.scheme]
     src_index = {n: k for k, n in enumerate(clip.joint_names)}
     pairs = {}
@@ -192,16 +242,20 @@ def retarget(clip: SourceClip, body, shape: np.ndarray | None = None) -> Motion:
             deltas[:, k] = d @ q
         else:
             deltas[:, k] = deltas[:, p] if p >= 0 else np.eye(3)
+
     # Root translation: scale by leg length ratio.
     def leg(pos_fn, hip, knee, ankle):
         return np.linalg.norm(pos_fn(knee) - pos_fn(hip)) + np.linalg.norm(pos_fn(ankle) - pos_fn(knee))
 
-    s_leg = np.mean([leg(lambda n: rest[src_index[table[n]]], f"{sd}UpLeg", f"{sd}Leg", f"{sd}Foot")
-                     for sd in ("Left", "Right")])
-    t_leg = np.mean([leg(lambda n: tj[bone_index(body, n)], f"{sd}UpLeg", f"{sd}Leg", f"{sd}Foot")
-                     for sd in ("Left", "Right")])
+    s_leg = np.mean(
+        [leg(lambda n: rest[src_index[table[n]]], f"{sd}UpLeg", f"{sd}Leg", f"{sd}Foot") for sd in ("Left", "Right")]
+    )
+    t_leg = np.mean(
+        [leg(lambda n: tj[bone_index(body, n)], f"{sd}UpLeg", f"{sd}Leg", f"{sd}Foot") for sd in ("Left", "Right")]
+    )
     scale = t_leg / s_leg
     root = (src_pos[:, pairs[bone_index(body, "Hips")]] @ c.T) * scale
-    meta = dict(source=clip.name, scheme=clip.scheme, scale=float(scale), source_fps=float(clip.fps),
-                unit_m=float(clip.unit_m))
+    meta = dict(
+        source=clip.name, scheme=clip.scheme, scale=float(scale), source_fps=float(clip.fps), unit_m=float(clip.unit_m)
+    )
     return finish_motion(body, shape, clip.name, clip.fps, deltas, root, meta)

@@ -14,6 +14,7 @@ module per format family does the reading: ``ply``, ``obj``, ``stl_off``, ``glb`
 XYZ) and ``colmap``, all ending in the shared validation of ``common`` (the :class:`Scan` type, the
 limits, :func:`~deepcloth.scan.io.common.finish`).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -22,16 +23,36 @@ import numpy as np
 
 from deepcloth.errors import InputError, MissingInputError, StorageError
 from deepcloth.scan.io.colmap import read_colmap
-from deepcloth.scan.io.common import (MAX_DIAGONAL, MAX_FACES, MAX_FILE_BYTES, MAX_POLYGON, MAX_VERTICES,
-                                        MIN_DIAGONAL, Scan)
+from deepcloth.scan.io.common import (
+    MAX_DIAGONAL,
+    MAX_FACES,
+    MAX_FILE_BYTES,
+    MAX_POLYGON,
+    MAX_VERTICES,
+    MIN_DIAGONAL,
+    Scan,
+)
 from deepcloth.scan.io.glb import read_glb
 from deepcloth.scan.io.obj import read_obj
 from deepcloth.scan.io.ply import parse_ply_header, read_ply
 from deepcloth.scan.io.points import read_pcd, read_xyz
 from deepcloth.scan.io.stl_off import read_off, read_stl
 
-__all__ = ["MAX_DIAGONAL", "MAX_FACES", "MAX_FILE_BYTES", "MAX_POLYGON", "MAX_VERTICES", "MESH_SUFFIXES",
-           "MIN_DIAGONAL", "POINT_SUFFIXES", "SUFFIXES", "Scan", "parse_ply_header", "read_scan", "write_mesh"]
+__all__ = [
+    "MAX_DIAGONAL",
+    "MAX_FACES",
+    "MAX_FILE_BYTES",
+    "MAX_POLYGON",
+    "MAX_VERTICES",
+    "MESH_SUFFIXES",
+    "MIN_DIAGONAL",
+    "POINT_SUFFIXES",
+    "SUFFIXES",
+    "Scan",
+    "parse_ply_header",
+    "read_scan",
+    "write_mesh",
+]
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb")
 POINT_SUFFIXES = (".pcd", ".xyz", ".xyzn", ".xyzrgb")
@@ -78,8 +99,13 @@ def read_scan(path: str | Path) -> Scan:
     return _READERS[suffix](data, path)
 
 
-def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray,
-               normals: np.ndarray | None = None, colors: np.ndarray | None = None) -> Path:
+def write_mesh(
+    path: str | Path,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray | None = None,
+    colors: np.ndarray | None = None,
+) -> Path:
     """Write a triangle mesh as binary little-endian PLY (via trimesh); colours in [0, 1]."""
     import trimesh
 
@@ -90,8 +116,9 @@ def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray,
     if colors is not None:
         rgb = np.clip(np.round(np.asarray(colors, dtype=np.float64) * 255.0), 0, 255).astype(np.uint8)
         kwargs["vertex_colors"] = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], axis=1)
-    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64),
-                           process=False, **kwargs)
+    mesh = trimesh.Trimesh(
+        np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), process=False, **kwargs
+    )
     try:
         blob = mesh.export(file_type="ply", encoding="binary", include_attributes=False)
         path.write_bytes(blob)

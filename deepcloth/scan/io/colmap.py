@@ -1,5 +1,6 @@
 """COLMAP: a workspace folder (``dense/fused.ply`` if present) or a sparse model folder
 (cameras, images, points3D as .bin or .txt), checked in Python before pycolmap reads it."""
+
 from __future__ import annotations
 
 import shutil
@@ -9,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deepcloth.extras import require
 from deepcloth.errors import InputError
+from deepcloth.extras import require
 from deepcloth.scan.io.common import MAX_FILE_BYTES, Scan, finish, is_text
 
 _COLMAP_FILES = ("cameras", "images", "points3D")
@@ -20,7 +21,8 @@ _INVALID_POINT3D = (1 << 64) - 1
 def _find_sparse(folder: Path) -> Path | None:
     def is_model(p: Path) -> bool:
         return all((p / f"{n}.bin").is_file() for n in _COLMAP_FILES) or all(
-            (p / f"{n}.txt").is_file() for n in _COLMAP_FILES)
+            (p / f"{n}.txt").is_file() for n in _COLMAP_FILES
+        )
 
     for cand in (folder, folder / "sparse" / "0", folder / "sparse", folder / "0"):
         if cand.is_dir() and is_model(cand):
@@ -90,8 +92,15 @@ def read_colmap(folder: Path) -> Scan:
             raise InputError(f"Scan {model} is a COLMAP sparse model without any 3D points.")
         v = np.array([p.xyz for p in pts], dtype=np.float64)
         c = np.array([p.color for p in pts], dtype=np.float64) / 255.0
-    return finish(model, "colmap", v, None, c, None, {"colmap": "sparse model", "colmap_cameras": len(cams),
-                                                       "colmap_images": len(imgs)})
+    return finish(
+        model,
+        "colmap",
+        v,
+        None,
+        c,
+        None,
+        {"colmap": "sparse model", "colmap_cameras": len(cams), "colmap_images": len(imgs)},
+    )
 
 
 def _camera_param_counts() -> dict[int, int]:

@@ -1,5 +1,6 @@
 """What every scan reader shares: the :class:`Scan` type, the limits a user file must stay within
 and the final validation (:func:`finish`) every format ends in, plus small parsing helpers."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -61,8 +62,7 @@ class Scan:
 # common validation
 
 
-def finish(path: Path, fmt: str, vertices, faces=None, colors=None, normals=None,
-            notes: dict | None = None) -> Scan:
+def finish(path: Path, fmt: str, vertices, faces=None, colors=None, normals=None, notes: dict | None = None) -> Scan:
     """Checks shared by every format; builds the Scan."""
     notes = dict(notes or {})
     v = np.asarray(vertices, dtype=np.float64)
@@ -176,4 +176,3 @@ def is_number(tok: str) -> bool:
         return True
     except ValueError:
         return False
-

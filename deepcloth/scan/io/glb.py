@@ -1,5 +1,6 @@
 """GLB (binary glTF 2.0): the container and every accessor are checked here, textures and
 materials are stripped, and trimesh decodes what is left."""
+
 from __future__ import annotations
 
 import io as _io
@@ -34,7 +35,7 @@ def read_glb(data: bytes, path: Path) -> Scan:
         clen, ctype = struct.unpack_from("<II", data, pos)
         if pos + 8 + clen > n:
             raise InputError(f"Scan {path} has a GLB chunk of {clen:,} bytes running past the end of the file.")
-        chunk = data[pos + 8: pos + 8 + clen]
+        chunk = data[pos + 8 : pos + 8 + clen]
         if ctype == 0x4E4F534A and doc is None:
             try:
                 doc = json.loads(chunk.decode("utf-8"))
@@ -90,8 +91,9 @@ def read_glb(data: bytes, path: Path) -> Scan:
         raise InputError(f"Scan {path} is a malformed GLB ({type(err).__name__}: {str(err)[:80]}).") from None
     if verts:
         colors = np.concatenate(cols) if all(c is not None for c in cols) else None
-        return finish(path, "glb", np.concatenate(verts), np.concatenate(faces), colors, None,
-                       {"glb_meshes": len(verts)})
+        return finish(
+            path, "glb", np.concatenate(verts), np.concatenate(faces), colors, None, {"glb_meshes": len(verts)}
+        )
     if points:
         return finish(path, "glb", np.concatenate(points), None, None, None, {"glb_point_sets": len(points)})
     raise InputError(f"Scan {path} holds no triangle mesh or points in its glTF scene.")
@@ -114,7 +116,9 @@ def _check_gltf(doc: dict, binlen: int, path: Path) -> None:
         if not isinstance(b, dict):
             bad(f"has a malformed glTF buffer {i}")
         if "uri" in b:
-            bad(f"references an external or embedded buffer URI in buffer {i}; a GLB must carry its data in its BIN chunk")
+            bad(
+                f"references an external or embedded buffer URI in buffer {i}; a GLB must carry its data in its BIN chunk"
+            )
         length = b.get("byteLength")
         if not isinstance(length, int) or length < 0 or length > binlen:
             bad(f"declares glTF buffer {i} of {length} bytes but its BIN chunk holds {binlen:,}")
@@ -190,8 +194,11 @@ def _check_gltf(doc: dict, binlen: int, path: Path) -> None:
             if not (isinstance(c, int) and 0 <= c < len(nodes)) or c == ni:
                 bad(f"has glTF node {ni} with a bad child index")
         mat = node.get("matrix")
-        if mat is not None and (not isinstance(mat, list) or len(mat) != 16
-                                or not all(isinstance(x, (int, float)) and np.isfinite(x) for x in mat)):
+        if mat is not None and (
+            not isinstance(mat, list)
+            or len(mat) != 16
+            or not all(isinstance(x, (int, float)) and np.isfinite(x) for x in mat)
+        ):
             bad(f"has glTF node {ni} with a malformed matrix")
     _check_gltf_tree(nodes, path)
 

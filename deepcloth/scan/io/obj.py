@@ -1,5 +1,6 @@
 """OBJ (text): ``v`` lines (optionally with colours) and ``f`` lines (polygons, fan-triangulated);
 everything else is ignored."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -78,4 +79,3 @@ def read_obj(data: bytes, path: Path) -> Scan:
     else:
         faces = None
     return finish(path, "obj", v, faces, colors, None, {})
-

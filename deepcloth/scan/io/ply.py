@@ -1,5 +1,6 @@
 """PLY: an own strict reader (ascii, binary little and big endian) of vertices (positions,
 normals, colours) and faces (polygons, fan-triangulated)."""
+
 from __future__ import annotations
 
 import struct
@@ -9,22 +10,43 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.errors import InputError
-from deepcloth.scan.io.common import (MAX_FACES, MAX_HEADER, MAX_POLYGON, MAX_VERTICES, Scan, fan,
-                                        finish, floats, triangulate)
+from deepcloth.scan.io.common import (
+    MAX_FACES,
+    MAX_HEADER,
+    MAX_POLYGON,
+    MAX_VERTICES,
+    Scan,
+    fan,
+    finish,
+    floats,
+    triangulate,
+)
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 
 @dataclass
 class _PlyProp:
     name: str
-    dtype: str            # numpy code of the value (items for lists)
-    count_dtype: str | None = None   # numpy code of the list count, None for scalars
+    dtype: str  # numpy code of the value (items for lists)
+    count_dtype: str | None = None  # numpy code of the list count, None for scalars
 
 
 @dataclass
@@ -42,9 +64,9 @@ def parse_ply_header(data: bytes, path: Path) -> tuple[str, list[_PlyElement], i
     if end < 0:
         raise InputError(f"Scan {path} has no 'end_header' line in its first {MAX_HEADER // 1024} KiB.")
     body = end + len(b"end_header")
-    if data[body:body + 2] == b"\r\n":
+    if data[body : body + 2] == b"\r\n":
         body += 2
-    elif data[body:body + 1] in (b"\n", b"\r"):
+    elif data[body : body + 1] in (b"\n", b"\r"):
         body += 1
     elif body != len(data):
         raise InputError(f"Scan {path} has a malformed 'end_header' line.")
@@ -182,11 +204,9 @@ def _ply_ascii(tokens: list[str], elements: list[_PlyElement], path: Path) -> di
         if all(p.count_dtype is None for p in el.props):
             k = len(el.props)
             if pos + el.count * k > nt:
-                raise InputError(
-                    f"Scan {path} is truncated: its ASCII PLY body ends inside the '{el.name}' element."
-                )
+                raise InputError(f"Scan {path} is truncated: its ASCII PLY body ends inside the '{el.name}' element.")
             if keep:
-                arr = floats(tokens[pos:pos + el.count * k], path, f"PLY {el.name} data").reshape(el.count, k)
+                arr = floats(tokens[pos : pos + el.count * k], path, f"PLY {el.name} data").reshape(el.count, k)
                 out[el.name] = {p.name: _cast_ascii(arr[:, i], p, path, el) for i, p in enumerate(el.props)}
             pos += el.count * k
             continue
@@ -194,7 +214,7 @@ def _ply_ascii(tokens: list[str], elements: list[_PlyElement], path: Path) -> di
         row_len = _ascii_fixed_row(tokens, pos, el, path)
         table = None
         if row_len is not None and pos + el.count * row_len <= nt:
-            arr = floats(tokens[pos:pos + el.count * row_len], path, f"PLY {el.name} data").reshape(el.count, row_len)
+            arr = floats(tokens[pos : pos + el.count * row_len], path, f"PLY {el.name} data").reshape(el.count, row_len)
             table, ok = _ascii_fixed_table(arr, el, path)
             if ok:
                 pos += el.count * row_len
@@ -249,7 +269,7 @@ def _ascii_fixed_table(arr: np.ndarray, el: _PlyElement, path: Path):
             if (counts != c0).any():
                 return None, False
             _ply_check_counts(counts.astype(np.int64), el, p, path)
-            items = arr[:, col + 1: col + 1 + c0]
+            items = arr[:, col + 1 : col + 1 + c0]
             if np.dtype(p.dtype).kind in "iu" and (items != np.round(items)).any():
                 raise InputError(f"Scan {path} has non-integer list items in PLY {el.name} property '{p.name}'.")
             if el.name == "face" and p.name in ("vertex_indices", "vertex_index"):
@@ -280,7 +300,7 @@ def _ascii_walk(tokens, pos, el, path):
                     _ply_check_counts(np.array([c]), el, p, path)
                     if pos + 1 + c > nt:
                         raise InputError(f"Scan {path} is truncated: its ASCII PLY body ends inside {el.name} {row}.")
-                    items = [float(t) for t in tokens[pos + 1: pos + 1 + c]]
+                    items = [float(t) for t in tokens[pos + 1 : pos + 1 + c]]
                     if any(x != int(x) for x in items) and np.dtype(p.dtype).kind in "iu":
                         raise InputError(f"Scan {path} has non-integer list items in PLY {el.name} {row}.")
                     polys[p.name].append([int(x) for x in items] if np.dtype(p.dtype).kind in "iu" else items)
@@ -357,15 +377,20 @@ def _ply_binary_lists(body: memoryview, pos: int, el: _PlyElement, order: str, p
                     break
                 items = arr[f"p{i}"].astype(np.int64 if np.dtype(p.dtype).kind in "iu" else np.float64)
                 items = items.reshape(el.count, -1)
-                table[p.name] = fan(items) if el.name == "face" and p.name in ("vertex_indices", "vertex_index") else items
+                table[p.name] = (
+                    fan(items) if el.name == "face" and p.name in ("vertex_indices", "vertex_index") else items
+                )
         if fixed:
             return table, pos + el.count * dt.itemsize
     # slow path: walk row by row (variable-length lists, e.g. mixed triangles and quads)
     scal: dict[str, list] = {p.name: [] for p in el.props if p.count_dtype is None}
     polys: dict[str, list] = {p.name: [] for p in el.props if p.count_dtype is not None}
     fmts = {p.name: (order + struct_code(p.dtype), np.dtype(p.dtype).itemsize) for p in el.props}
-    cfmts = {p.name: (order + struct_code(p.count_dtype), np.dtype(p.count_dtype).itemsize)
-             for p in el.props if p.count_dtype is not None}
+    cfmts = {
+        p.name: (order + struct_code(p.count_dtype), np.dtype(p.count_dtype).itemsize)
+        for p in el.props
+        if p.count_dtype is not None
+    }
     for row in range(el.count):
         for p in el.props:
             if p.count_dtype is None:
@@ -380,8 +405,14 @@ def _ply_binary_lists(body: memoryview, pos: int, el: _PlyElement, order: str, p
                     raise InputError(f"Scan {path} is truncated: its body ends inside PLY {el.name} {row}.")
                 c = struct.unpack_from(cf, body, pos)[0]
                 pos += cs
-                if c < 0 or c > 1 << 16 or (
-                    el.name == "face" and p.name in ("vertex_indices", "vertex_index") and (c < 3 or c > MAX_POLYGON)
+                if (
+                    c < 0
+                    or c > 1 << 16
+                    or (
+                        el.name == "face"
+                        and p.name in ("vertex_indices", "vertex_index")
+                        and (c < 3 or c > MAX_POLYGON)
+                    )
                 ):
                     raise InputError(
                         f"Scan {path} has a bad list length {c} in PLY {el.name} {row} (property '{p.name}')."

@@ -1,5 +1,6 @@
 """Point clouds: XYZ (text rows ``x y z [nx ny nz | r g b] [...]``) and PCD (ascii and binary;
 binary_compressed is refused)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -50,8 +51,18 @@ def read_xyz(data: bytes, path: Path) -> Scan:
 # ----------------------------------------------------------------------------------------------
 # PCD (ascii and binary; binary_compressed is refused)
 
-_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
-              ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
+_PCD_TYPES = {
+    ("F", 4): "f4",
+    ("F", 8): "f8",
+    ("I", 1): "i1",
+    ("I", 2): "i2",
+    ("I", 4): "i4",
+    ("I", 8): "i8",
+    ("U", 1): "u1",
+    ("U", 2): "u2",
+    ("U", 4): "u4",
+    ("U", 8): "u8",
+}
 
 
 def read_pcd(data: bytes, path: Path) -> Scan:
@@ -121,14 +132,16 @@ def read_pcd(data: bytes, path: Path) -> Scan:
         tok = text.split()
         if len(tok) < npts * per:
             raise InputError(f"Scan {path} is truncated: it declares {npts:,} points but holds {len(tok) // per:,}.")
-        flat = floats(tok[:npts * per], path, "point data").reshape(npts, per)
+        flat = floats(tok[: npts * per], path, "point data").reshape(npts, per)
         arr = {}
         col = 0
         for name, c in zip(fields, counts_i):
-            arr[name] = flat[:, col] if c == 1 else flat[:, col:col + c]
+            arr[name] = flat[:, col] if c == 1 else flat[:, col : col + c]
             col += c
     elif mode == "binary_compressed":
-        raise InputError(f"Scan {path} is a binary_compressed PCD, which is not supported; save it as binary or ascii PCD.")
+        raise InputError(
+            f"Scan {path} is a binary_compressed PCD, which is not supported; save it as binary or ascii PCD."
+        )
     else:
         raise InputError(f"Scan {path} has the unknown PCD DATA mode '{mode[:20]}'.")
     for k in ("x", "y", "z"):
@@ -160,5 +173,3 @@ def read_pcd(data: bytes, path: Path) -> Scan:
     normals = normals[keep] if normals is not None else None
     colors = colors[keep] if colors is not None and len(colors) == len(keep) else None
     return finish(path, "pcd", v, None, colors, normals, notes)
-
-

@@ -1,5 +1,6 @@
 """STL (binary or ASCII triangle soup; identical corners are welded) and OFF (text polygons,
 optionally coloured)."""
+
 from __future__ import annotations
 
 import re
@@ -9,8 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.errors import InputError
-from deepcloth.scan.io.common import (MAX_FACES, MAX_POLYGON, MAX_VERTICES, Scan, finish, floats,
-                                        is_text, triangulate)
+from deepcloth.scan.io.common import MAX_FACES, MAX_POLYGON, MAX_VERTICES, Scan, finish, floats, is_text, triangulate
 
 # ----------------------------------------------------------------------------------------------
 # STL (binary or ASCII triangle soup; identical corners are welded)
@@ -93,16 +93,16 @@ def read_off(data: bytes, path: Path) -> Scan:
     if key.startswith("C"):
         start = 6 if key == "CNOFF" else 3
         if all(len(r) >= start + 3 for r in vrows):
-            colors = floats([x for r in vrows for x in r[start:start + 3]], path, "vertex colours").reshape(-1, 3)
+            colors = floats([x for r in vrows for x in r[start : start + 3]], path, "vertex colours").reshape(-1, 3)
             if colors.size and colors.max() > 1.0:
                 colors = colors / 255.0
     polys = []
-    for i, r in enumerate(rest[nv:nv + nf]):
+    for i, r in enumerate(rest[nv : nv + nf]):
         try:
             k = int(r[0])
             if k < 3 or k > MAX_POLYGON or len(r) < 1 + k:
                 raise InputError(f"Scan {path} has a bad corner count in face {i}.")
-            polys.append([int(t) for t in r[1:1 + k]])
+            polys.append([int(t) for t in r[1 : 1 + k]])
         except ValueError:
             raise InputError(f"Scan {path} has a non-integer index in face {i}.") from None
     faces = triangulate(polys, path) if polys else None
