@@ -29,6 +29,7 @@ import numpy as np
 
 from deepcloth.body.base import (
     REGIONS,
+    SEMANTIC_JOINTS,
     BodyOutput,
     KinematicTree,
     lbs_premultiply,
@@ -43,27 +44,6 @@ from deepcloth.geometry import vertex_normals
 RIGS = ("default", "cmu_mb")
 """Rigs the adapter knows (T-pose recipe and semantic joints): Anny's default rig and the CMU-like one
 (``cmu_mb``, the one rig deepcloth fits, animates and trains on: ``deepcloth.body.RIG``)."""
-
-SEMANTIC_JOINTS: tuple[str, ...] = (
-    "pelvis",
-    "spine",
-    "neck",
-    "head",
-    "l_shoulder",
-    "r_shoulder",
-    "l_elbow",
-    "r_elbow",
-    "l_wrist",
-    "r_wrist",
-    "l_hip",
-    "r_hip",
-    "l_knee",
-    "r_knee",
-    "l_ankle",
-    "r_ankle",
-)
-"""Semantic joints every body model maps to one of its bones (align and retargeting use them);
-``l_`` is the person's left (+X)."""
 
 # Per rig: bone names of the semantic joints, the arm/leg chains for the T-pose and the hand's
 # across-knuckles pair (index → little finger), '{s}' being the side suffix.

@@ -34,6 +34,27 @@ REGIONS: tuple[str, ...] = (
 )
 
 
+SEMANTIC_JOINTS: tuple[str, ...] = (
+    "pelvis",
+    "spine",
+    "neck",
+    "head",
+    "l_shoulder",
+    "r_shoulder",
+    "l_elbow",
+    "r_elbow",
+    "l_wrist",
+    "r_wrist",
+    "l_hip",
+    "r_hip",
+    "l_knee",
+    "r_knee",
+    "l_ankle",
+    "r_ankle",
+)
+"""Semantic joints every body model maps to one of its bones (align and retargeting use them);
+``l_`` is the person's left (+X)."""
+
 @dataclass
 class BodyOutput:
     """Result of one forward pass (a single pose or a batch of T poses)."""

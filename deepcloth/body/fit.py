@@ -59,27 +59,6 @@ from deepcloth.geometry import area_sample, boundary_vertices, scene_for, vertex
 
 log = logging.getLogger("deepcloth.fit")
 
-SEMANTIC_JOINTS = (
-    "pelvis",
-    "spine",
-    "neck",
-    "head",
-    "l_shoulder",
-    "r_shoulder",
-    "l_elbow",
-    "r_elbow",
-    "l_wrist",
-    "r_wrist",
-    "l_hip",
-    "r_hip",
-    "l_knee",
-    "r_knee",
-    "l_ankle",
-    "r_ankle",
-)
-"""The joints errors are measured on (the body layer's semantic joints)."""
-
-
 @dataclass(frozen=True)
 class FitConfig:
     """The body fit: point sampling, optimisation steps, energy weights, refusal of what is not a person."""
