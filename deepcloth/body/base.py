@@ -55,6 +55,7 @@ SEMANTIC_JOINTS: tuple[str, ...] = (
 """Semantic joints every body model maps to one of its bones (align and retargeting use them);
 ``l_`` is the person's left (+X)."""
 
+
 @dataclass
 class BodyOutput:
     """Result of one forward pass (a single pose or a batch of T poses)."""

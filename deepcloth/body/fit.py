@@ -59,6 +59,7 @@ from deepcloth.geometry import area_sample, boundary_vertices, scene_for, vertex
 
 log = logging.getLogger("deepcloth.fit")
 
+
 @dataclass(frozen=True)
 class FitConfig:
     """The body fit: point sampling, optimisation steps, energy weights, refusal of what is not a person."""
