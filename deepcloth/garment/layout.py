@@ -18,13 +18,11 @@ import weakref
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from deepcloth.errors import ConfigError, ModelError
 from deepcloth.garment.config import DEFAULT_REPRESENTATION
-from deepcloth.geometry import one_ring_average, one_ring_matrix, vertex_normals
+from deepcloth.geometry import components, one_ring_average, one_ring_matrix, vertex_normals
 
 RESOLUTIONS = (64, 128, 256)
 """Resolutions the representation is tested and benchmarked at (any R >= 16 works)."""
@@ -163,8 +161,7 @@ def uv_islands(faces: np.ndarray, face_uvs: np.ndarray) -> tuple[np.ndarray, np.
     si, so = inv[order], owner[order]
     same = si[1:] == si[:-1]
     a, b = so[:-1][same], so[1:][same]
-    g = coo_matrix((np.ones(len(a)), (a, b)), shape=(nf, nf))
-    _, island = connected_components(g, directed=False)
+    _, island = components(nf, edge_index=np.stack([a, b], axis=1))
     single = cnt[inv] == 1
     fe = np.nonzero(single)[0]
     border = np.stack([fe // 3, fe % 3], axis=1)

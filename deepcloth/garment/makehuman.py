@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.errors import InputError, MissingInputError
-from deepcloth.geometry import components, vertex_normals
+from deepcloth.geometry import closest_points, components, edge_lengths, edges, signed_distance, vertex_normals
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "makehuman"
 """Garments committed with the package (CC0, see LICENSE.ASSETS_CC0.md there)."""
@@ -296,17 +296,13 @@ def bind_to_surface(
     """Bind points to the body surface: the closest point (weight 1) plus the ``neighbours`` - 1
     nearest body vertices, weighted by a Gaussian of their distance to the closest point
     (``radius`` m). Exact on the body it was made on, for any K."""
-    import trimesh
     from scipy.spatial import cKDTree
 
     f = np.asarray(body_faces, dtype=np.int64)
     bv = np.asarray(body_vertices, dtype=np.float64)
     p = np.asarray(points, dtype=np.float64)
-    m = trimesh.Trimesh(bv, f, process=False)
-    cp, _, tri = trimesh.proximity.closest_point(m, p)
-    bc = trimesh.triangles.points_to_barycentric(m.triangles[tri], cp)
-    bc = np.clip(bc, 0.0, 1.0)
-    bc /= np.maximum(bc.sum(1, keepdims=True), 1e-12)
+    cl = closest_points(bv, f, p)
+    cp, tri, bc = cl.point, cl.face, cl.bary
     faces_k = [tri[:, None].astype(np.int64)]
     bary_k = [bc[:, None]]
     w_k = [np.ones((len(p), 1))]
@@ -458,22 +454,17 @@ def follow_quality(
     garment vertices inside the body and their mean depth, mm) and stretch (|edge length ratio - 1|
     of the garment between the two states: p99 and max) beside that of the body surface under the
     garment (``body_stretch_p99`` / ``_max``: the skinning's own stretch the garment inherits)."""
-    import trimesh
-
     gv = garment.binding.apply(body_vertices)
     g0 = garment.binding.apply(rest_body_vertices)
-    body = trimesh.Trimesh(body_vertices, body_faces, process=False)
-    sd = trimesh.proximity.signed_distance(body, gv)  # > 0 inside
+    sd = -signed_distance(body_vertices, body_faces, gv)  # > 0 inside
     inside = sd > 1e-4
-    e = np.concatenate([garment.faces[:, [0, 1]], garment.faces[:, [1, 2]], garment.faces[:, [2, 0]]])
-    l0 = np.linalg.norm(g0[e[:, 0]] - g0[e[:, 1]], axis=1)
-    l1 = np.linalg.norm(gv[e[:, 0]] - gv[e[:, 1]], axis=1)
+    e = edges(garment.faces)
+    l0, l1 = edge_lengths(g0, e), edge_lengths(gv, e)
     ok = l0 > 1e-6
     st = np.abs(l1[ok] / l0[ok] - 1.0)
     under = np.asarray(body_faces)[np.unique(garment.binding.face[:, 0])]  # body faces under the garment
-    be = np.concatenate([under[:, [0, 1]], under[:, [1, 2]], under[:, [2, 0]]])
-    b0 = np.linalg.norm(rest_body_vertices[be[:, 0]] - rest_body_vertices[be[:, 1]], axis=1)
-    b1 = np.linalg.norm(body_vertices[be[:, 0]] - body_vertices[be[:, 1]], axis=1)
+    be = edges(under)
+    b0, b1 = edge_lengths(rest_body_vertices, be), edge_lengths(body_vertices, be)
     bok = b0 > 1e-6
     return {
         "penetrating_fraction": float(inside.mean()),

@@ -39,6 +39,7 @@ from deepcloth.geometry import (
     MeshScene,
     boundary_loops,
     components,
+    edge_lengths,
     edges,
     face_areas,
     face_normals,
@@ -315,7 +316,7 @@ def collapse_short_edges(
     f = np.asarray(faces, dtype=np.int64).copy()
     for _ in range(passes):
         e, count = edges(f, counts=True)
-        length = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+        length = edge_lengths(v, e)
         short = np.flatnonzero(length < min_length)
         if not len(short):
             break
