@@ -13,6 +13,7 @@ from typing import Optional
 import typer
 
 from deepcloth.errors import InputError, MissingInputError
+from deepcloth.garment.types import GarmentType
 
 app = typer.Typer(
     help="Garment UV maps (paper sections 4, 5, 9): make them from garment meshes and picture them.",
@@ -43,7 +44,7 @@ def maps_command(
         "upper",
         "--type",
         "-t",
-        help="tshirt, shirt, long_sleeve, front_open, upper, pants, shorts, jumpsuit, skirt, dress.",
+        help=", ".join(t.value for t in GarmentType) + ".",
     ),
     makehuman: list[str] = typer.Option(
         [], "--makehuman", "-m", help="Use the bundled CC0 MakeHuman outfit(s) instead (e.g. male_casualsuit02)."
