@@ -236,6 +236,7 @@ def main(argv=None) -> int:
         "--groups", default="virtual,makehuman,composite,garmentcode", help="comma-separated case groups to run"
     )
     ap.add_argument("--json", type=Path, help="write the records here")
+    ap.add_argument("--rig", default=None, help="Anny rig to fit (default: the one rig, deepcloth.body.RIG)")
     ap.add_argument(
         "--out",
         type=Path,
@@ -253,10 +254,10 @@ def main(argv=None) -> int:
     known = {"virtual", "makehuman", "composite", "garmentcode"}
     if not groups <= known:
         ap.error(f"unknown group(s) {sorted(groups - known)}; known: {', '.join(sorted(known))}")
-    from deepcloth.body import load_body
+    from deepcloth.body import BodyConfig, load_body
     from deepcloth.synth.virtual_scan import MAKEHUMAN_OUTFITS
 
-    body = load_body("anny")
+    body = load_body(BodyConfig(rig=args.rig) if args.rig else BodyConfig())
     cases = []
     if "virtual" in groups:
         cases += virtual_cases(body, 2 if args.quick else args.count, args.out)

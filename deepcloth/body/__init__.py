@@ -28,9 +28,9 @@ MODELS = ("anny", "smpl", "smplx")
 
 GENDERS = ("neutral", "female", "male")
 
-RIG = "cmu_mb"
+RIG = "default"
 """The one rig: align fits it, motions are retargeted to it and training data are simulated on it
-(Anny's CMU-like skeleton; docs/body.md, "One rig")."""
+(Anny's own 104-bone skeleton, with twist bones and fingers; docs/body.md, "One rig")."""
 
 
 @dataclass(frozen=True)
@@ -43,8 +43,8 @@ class BodyConfig:
     """"neutral", "female" or "male": Anny's default gender phenotype (0.5, 1.0, 0.0); for SMPL the
     gender of the supplied file (informational, the file decides)."""
     rig: str = RIG
-    """Anny skeleton: "cmu_mb" (default: CMU-like bone names; align fits it and BVH / DeepMimic motions
-    and the training data use it) or "default" (Anny's own rig, which motions cannot drive)."""
+    """Anny skeleton: "default" (Anny's own rig: align fits it, BVH / DeepMimic motions are retargeted to
+    it and the training data use it) or "cmu_mb" (Anny's CMU-named 31-bone rig; motions play on it too)."""
     uv_path: str = ""
     """SMPL / SMPL-X only: UV atlas file (.npz with `vt`, `ft`, or an .obj with vt/f) for the body UV layout."""
     tpose: bool = True

@@ -42,8 +42,8 @@ from deepcloth.errors import ConfigError, ModelError
 from deepcloth.geometry import vertex_normals
 
 RIGS = ("default", "cmu_mb")
-"""Rigs the adapter knows (T-pose recipe and semantic joints): Anny's default rig and the CMU-like one
-(``cmu_mb``, the one rig deepcloth fits, animates and trains on: ``deepcloth.body.RIG``)."""
+"""Rigs the adapter knows (T-pose recipe, semantic joints, CMU bone table): Anny's own rig (``default``,
+the one rig deepcloth fits, animates and trains on: ``deepcloth.body.RIG``) and the CMU-named one."""
 
 # Per rig: bone names of the semantic joints, the arm/leg chains for the T-pose and the hand's
 # across-knuckles pair (index → little finger), '{s}' being the side suffix.
@@ -64,6 +64,26 @@ _RIG_TABLES = {
         ),
         hand_tip="finger3-1{s}",
         knuckles=("finger2-1{s}", "finger5-1{s}"),
+        # CMU bone name → the bones of this rig that play it (motions are written in CMU names;
+        # Anny's twist bones, extra spine and neck bones and fingers follow their parents)
+        cmu={
+            "Hips": ("root",),
+            "LowerBack": ("spine05",),
+            "Spine": ("spine03",),
+            "Spine1": ("spine01",),
+            "Neck": ("neck01",),
+            "Neck1": ("neck02",),
+            "Head": ("head",),
+            "{c}HipJoint": ("pelvis{s}",),
+            "{S}UpLeg": ("upperleg01{s}",),
+            "{S}Leg": ("lowerleg01{s}",),
+            "{S}Foot": ("foot{s}",),
+            "{S}ToeBase": tuple(f"toe{k}-1{{s}}" for k in (3, 1, 2, 4, 5)),  # the middle toe aims the foot
+            "{S}Shoulder": ("clavicle{s}",),
+            "{S}Arm": ("upperarm01{s}",),
+            "{S}ForeArm": ("lowerarm01{s}",),
+            "{S}Hand": ("wrist{s}",),
+        },
     ),
     "cmu_mb": dict(
         side=lambda s: "Left" if s == "L" else "Right",
@@ -81,6 +101,7 @@ _RIG_TABLES = {
         ),
         hand_tip="{s}HandFinger1",
         knuckles=None,
+        cmu=None,  # the rig's own names are CMU names
     ),
 }
 
@@ -129,7 +150,7 @@ class AnnyBody:
 
     name = "anny"
 
-    def __init__(self, rig: str = "cmu_mb", tpose: bool = True, gender: float = 0.5):
+    def __init__(self, rig: str = "default", tpose: bool = True, gender: float = 0.5):
         if rig not in RIGS:
             raise ConfigError(f"Unknown Anny rig {rig!r}; choose one of {', '.join(RIGS)}.")
         import torch
@@ -190,6 +211,21 @@ class AnnyBody:
             return self.bone_names.index(name)
         except ValueError:
             raise ModelError(f"The Anny {self.rig} rig has no bone named {name!r}.") from None
+
+    @property
+    def cmu_bones(self) -> dict[str, tuple[int, ...]]:
+        """CMU bone name (``Hips``, ``LeftArm``, ...) → indices of the bones of this rig that play it
+        (retargeting and the built-in motions are written in CMU names)."""
+        table = self._table["cmu"]
+        if table is None:
+            return {n: (i,) for i, n in enumerate(self.bone_names)}
+        out = {}
+        for key, bones in table.items():  # {S}: Left / Right, {c}: L / R in the CMU name
+            sided = "{S}" in key or "{c}" in key
+            for side, big in (("L", "Left"), ("R", "Right")) if sided else ((None, None),):
+                name = key.replace("{S}", big).replace("{c}", side) if side else key
+                out[name] = tuple(self.bone_index(b.format(s=self._table["side"](side)) if side else b) for b in bones)
+        return out
 
     def _side_name(self, template: str, side: str) -> str:
         return template.format(s=self._table["side"](side))

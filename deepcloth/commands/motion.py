@@ -111,7 +111,7 @@ def export(
     shape: Optional[str] = typer.Option(None, help="Body phenotype, e.g. gender=1,weight=0.7."),
     blend: float = typer.Option(0.5, help="Blend from the T-pose over this many seconds first (0: none)."),
 ) -> None:
-    """Retarget onto the Anny cmu_mb rig and save pose / translation per frame."""
+    """Retarget onto the one rig (Anny's own) and save pose / translation per frame."""
     import numpy as np
 
     from deepcloth.body.motion import load_motion

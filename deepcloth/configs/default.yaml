@@ -9,9 +9,10 @@ body:
   # "neutral", "female" or "male": Anny's default gender phenotype (0.5, 1.0, 0.0); for SMPL the
   # gender of the supplied file (informational, the file decides).
   gender: neutral
-  # Anny skeleton: "cmu_mb" (default: CMU-like bone names; align fits it and BVH / DeepMimic motions
-  # and the training data use it) or "default" (Anny's own rig, which motions cannot drive).
-  rig: cmu_mb
+  # Anny skeleton: "default" (Anny's own rig: align fits it, BVH / DeepMimic motions are retargeted
+  # to it and the training data use it) or "cmu_mb" (Anny's CMU-named 31-bone rig; motions play on
+  # it too).
+  rig: default
   # SMPL / SMPL-X only: UV atlas file (.npz with `vt`, `ft`, or an .obj with vt/f) for the body UV
   # layout.
   uv_path: ''

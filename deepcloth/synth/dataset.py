@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deepcloth.body import RIG
 from deepcloth.errors import ConfigError, InputError, MissingInputError, StorageError
 from deepcloth.garment.types import SYNTH_KINDS
 from deepcloth.synth.garments import STYLE_PARAMS
@@ -353,6 +354,7 @@ def garment_key(plan: Plan, i: int, drape_frames: int | None = None) -> str:
             v=FORMAT_VERSION,
             build=GARMENT_VERSION,
             sim=asdict(_sim_config(plan)),
+            rig=RIG,
         )
     )
 
@@ -374,6 +376,7 @@ def sequence_key(plan: Plan, i: int, j: int, garment_record: dict, frames: int |
             sim=asdict(_sim_config(plan)),
             check_config=asdict(CheckConfig()),
             motion=dict(arm_clearance=ARM_CLEARANCE, version=MOTION_VERSION),
+            rig=RIG,
         )
     )
 

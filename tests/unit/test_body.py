@@ -231,9 +231,10 @@ def test_one_rig_is_the_default():
     """Align fits, motions drive and the training data use one skeleton (docs/body.md, "One rig")."""
     from deepcloth.body import RIG
 
-    assert RIG == "cmu_mb" and BodyConfig().rig == RIG
-    assert load_body("anny") is load_body(BodyConfig(rig="cmu_mb"))
-    assert "Hips" in load_body("anny").bone_names
+    assert RIG == "default" and BodyConfig().rig == RIG
+    body = load_body("anny")
+    assert body is load_body(BodyConfig(rig="default"))
+    assert {"LeftArm", "Hips", "RightToeBase"} <= set(body.cmu_bones)  # motions (CMU names) play on it
 
 
 def test_anny_cmu_rig():

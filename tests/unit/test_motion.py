@@ -1,4 +1,4 @@
-"""Motions: BVH / DeepMimic parsing of the real files, retargeting onto Anny's cmu_mb rig,
+"""Motions: BVH / DeepMimic parsing of the real files, retargeting onto the one rig (Anny's own),
 procedural clips, resampling and the blend from the rest pose."""
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def _shared(rel: str) -> Path:
 def body():
     from deepcloth.body import BodyConfig, load_body
 
-    return load_body(BodyConfig(rig="cmu_mb"))
+    return load_body(BodyConfig())  # the one rig
 
 
 @pytest.mark.parametrize("name,frames", [("01_01", 2752), ("131_01", 994), ("131_03", 1102)])
@@ -89,8 +89,14 @@ def test_deepmimic_reader():
     )
 
 
+def _feet(body):
+    """Every bone playing a CMU foot or toe bone (Anny's rig has five toes a foot)."""
+    bones = M.cmu_bones(body)
+    return sorted({k for n in ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase") for k in bones[n]})
+
+
 def _joint(body, name):
-    return body.bone_names.index(name)
+    return M.bone_index(body, name)  # CMU names, played by the one rig's bones
 
 
 @pytest.mark.parametrize("spec", ["cmu_131_01", "cmu_01_01", "deepmimic_walk"])
@@ -103,7 +109,7 @@ def test_retarget_keeps_bone_lengths_and_feet_on_the_floor(body, spec):
         rest = np.linalg.norm(tj[ia] - tj[ib])
         posed = np.linalg.norm(out.joints[:, ia] - out.joints[:, ib], axis=1)
         assert np.allclose(posed, rest, atol=1e-6)
-    feet = [_joint(body, n) for n in ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase")]
+    feet = _feet(body)
     lowest = out.joints[:, feet, 2].min(axis=1)
     rest_foot = tj[feet, 2].min()
     assert lowest.min() == pytest.approx(rest_foot, abs=0.03)  # grounded (over the whole clip, exactly)
@@ -158,7 +164,7 @@ def test_procedural_clips(body, name):
     assert m.num_frames == 31 and np.all(np.isfinite(m.pose))
     assert np.abs(m.pose).max() > 0.3  # it moves
     out = body.forward(m.pose, None, m.translation)
-    feet = [_joint(body, n) for n in ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase")]
+    feet = _feet(body)
     lowest = out.joints[:, feet, 2].min(axis=1)
     assert np.allclose(lowest, body.tpose_joints()[feet, 2].min(), atol=1e-6)  # stands on the floor every frame
 
@@ -277,10 +283,41 @@ def test_a_fitted_body_plays_a_cmu_clip():
 
 
 def test_retargeting_names_the_rig_it_needs():
-    from deepcloth.body import BodyConfig, load_body
+    from types import SimpleNamespace
+
     from deepcloth.errors import ModelError
 
-    anny_rig = load_body(BodyConfig(rig="default"))  # Anny's own rig has no CMU bones
+    smpl_like = SimpleNamespace(bone_names=["pelvis", "left_hip", "right_hip"], bone_parents=np.array([-1, 0, 0]))
     clip = M.read_bvh(M.builtin_clips()["cmu_01_01"])
-    with pytest.raises(ModelError, match=r"no bone 'Hips'.*'cmu_mb' rig, the default \(body.rig: cmu_mb\)"):
-        M.retarget(clip, anny_rig)
+    with pytest.raises(ModelError, match=r"no bone for the CMU bone 'Hips'.*Anny's rigs"):
+        M.retarget(clip, smpl_like)
+
+
+@pytest.mark.parametrize("name", ["cmu_01_01", "cmu_131_01", "deepmimic_run", "deepmimic_dance_a"])
+def test_both_anny_rigs_follow_the_source_limbs(name):
+    """Anny's own rig (the one rig) plays CMU-named motions through its CMU bone table as faithfully as
+    the CMU-named rig: every mapped limb bone and the trunk tilt as the source's do."""
+    from deepcloth.body import BodyConfig, load_body
+
+    clip = M.read_clip(M.builtin_clips()[name])
+    src_pos = clip.world()[1] @ clip.to_world.T
+    table = M.JOINT_MAPS[clip.scheme]
+    src = {n: i for i, n in enumerate(clip.joint_names)}
+    pairs = [
+        (s + a, s + b) for s in ("Left", "Right") for a, b in (("UpLeg", "Leg"), ("Leg", "Foot"), ("Arm", "ForeArm"))
+    ]
+    trunk = ("Hips", "Neck")
+    pairs.append(trunk)
+    for rig in ("default", "cmu_mb"):
+        body = load_body(BodyConfig(rig=rig))
+        m = M.retarget(clip, body)
+        out = body.forward(m.pose, None, m.translation)
+        for a, b in pairs:
+            t = out.joints[:, M.bone_index(body, b)] - out.joints[:, M.bone_index(body, a)]
+            s = src_pos[:, src[table[b]]] - src_pos[:, src[table[a]]]
+            tilt = np.degrees(
+                np.arcsin(t[:, 2] / np.linalg.norm(t, axis=1)) - np.arcsin(s[:, 2] / np.linalg.norm(s, axis=1))
+            )
+            # limbs to 2 degrees; the trunk runs through bones no source joint maps (Anny's rig has five
+            # spine bones, CMU three), so its tilt may differ by a few degrees on either rig
+            assert np.abs(tilt).mean() < (8.0 if (a, b) == trunk else 2.0), (rig, a, b, np.abs(tilt).mean())

@@ -17,7 +17,7 @@ from deepcloth.synth import garments as G
 def body():
     from deepcloth.body import BodyConfig, load_body
 
-    b = load_body(BodyConfig(rig="cmu_mb"))
+    b = load_body(BodyConfig())  # the one rig
     return b, b.tpose_vertices(), G.Landmarks.from_body(b)
 
 

@@ -35,7 +35,7 @@ TINY = dict(
 def body():
     from deepcloth.body import BodyConfig, load_body
 
-    b = load_body(BodyConfig(rig="cmu_mb"))
+    b = load_body(BodyConfig())  # the one rig
     return b, b.tpose_vertices(), G.Landmarks.from_body(b)
 
 

@@ -15,8 +15,8 @@ Two levels:
 Modules: ``clips`` (the two clip types, pose conversions, resampling / trimming / blending, looping,
 arm clearance), ``readers`` (BVH, DeepMimic), ``retargeting`` (joint maps, ``retarget``) and
 ``library`` (procedural clips, the built-in clips by name, ``load_motion``). Every public name is
-importable from ``deepcloth.body.motion``. Motions play on Anny's ``cmu_mb`` rig, the default rig
-(docs/body.md, "One rig").
+importable from ``deepcloth.body.motion``. Motions are written in CMU bone names and play on any rig
+that maps them (``cmu_bones``): Anny's own rig, the one rig (docs/body.md, "One rig"), and ``cmu_mb``.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from deepcloth.body.motion.clips import (
     arm_clearance,
     blend_from_rest,
     bone_index,
+    cmu_bones,
     fk_joints,
     loop_clip,
     pose_to_world_deltas,
@@ -66,6 +67,7 @@ __all__ = [
     "arm_clearance",
     "blend_from_rest",
     "bone_index",
+    "cmu_bones",
     "builtin_clips",
     "detect_scheme",
     "finish_motion",

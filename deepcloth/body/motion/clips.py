@@ -139,14 +139,25 @@ def fk_joints(deltas: np.ndarray, parents: np.ndarray, tpose_joints: np.ndarray,
     return out
 
 
+def cmu_bones(body) -> dict[str, tuple[int, ...]]:
+    """CMU bone name → the indices of ``body``'s bones that play it: the body's own table
+    (``AnnyBody.cmu_bones``: Anny's rig maps each CMU bone to its counterpart), or its bone names
+    themselves when they are CMU names."""
+    table = getattr(body, "cmu_bones", None)
+    if table is not None:
+        return table
+    return {n: (i,) for i, n in enumerate(body.bone_names)}
+
+
 def bone_index(body, name: str) -> int:
-    """Index of a CMU-named bone of ``body``; ModelError naming the rig to use if it has none."""
-    try:
-        return list(body.bone_names).index(name)
-    except ValueError:
+    """Index of the (first) bone of ``body`` that plays the CMU bone ``name``; ModelError if none."""
+    bones = cmu_bones(body).get(name)
+    if not bones:
         raise ModelError(
-            f"The body rig has no bone {name!r}: motions play on Anny's 'cmu_mb' rig, the default (body.rig: cmu_mb)."
-        ) from None
+            f"The body rig has no bone for the CMU bone {name!r}: motions play on Anny's rigs "
+            f"('default', 'cmu_mb'); SMPL bodies cannot be retargeted yet."
+        )
+    return bones[0]
 
 
 def _subtree(parents: np.ndarray, root: int) -> np.ndarray:

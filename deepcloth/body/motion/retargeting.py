@@ -1,4 +1,5 @@
-"""Retargeting a ``SourceClip`` onto a body model with CMU-named bones (Anny's ``cmu_mb`` rig):
+"""Retargeting a ``SourceClip`` onto a body model whose bones play the CMU bones (``clips.cmu_bones``:
+Anny's own rig maps each CMU bone to its counterpart, Anny's ``cmu_mb`` rig has the CMU names):
 the joint maps per naming scheme (CMU MotionBuilder, CMU ASF, DeepMimic), scheme detection, the
 world-rotation transfer with limb alignment, and ``finish_motion`` (heading, root anchor, floor).
 
@@ -18,11 +19,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from deepcloth.body.base import tpose_joints
-from deepcloth.body.motion.clips import Motion, SourceClip, bone_index, fk_joints, world_deltas_to_pose
+from deepcloth.body.motion.clips import Motion, SourceClip, bone_index, cmu_bones, fk_joints, world_deltas_to_pose
 from deepcloth.errors import InputError
 
 # ------------------------------------------------------------------------------------------------
-# Joint maps: target bone (Anny's cmu_mb rig names) → source joint name, per naming scheme.
+# Joint maps: target bone (CMU names, see ``clips.cmu_bones``) → source joint name, per naming scheme.
 
 _SIDES = (("Left", "L", "left"), ("Right", "R", "right"))
 
@@ -142,7 +143,7 @@ def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _feet(body) -> list[int]:
-    return [i for i, n in enumerate(body.bone_names) if re.search(r"(Foot|ToeBase)$", n)]
+    return sorted({i for n, ks in cmu_bones(body).items() if re.search(r"(Foot|ToeBase)$", n) for i in ks})
 
 
 def _floor_z(body, shape) -> float:
@@ -180,27 +181,34 @@ def finish_motion(body, shape, name, fps, deltas, root, meta, ground: str = "cli
 
 
 def retarget(clip: SourceClip, body, shape: np.ndarray | None = None) -> Motion:
-    """Retarget a source clip onto ``body`` (a BodyModel with the CMU-named rig: the default body,
-    ``load_body(BodyConfig())``, Anny's ``cmu_mb`` rig) for one shape."""
+    """Retarget a source clip onto ``body`` (a BodyModel whose bones play the CMU bones: the one rig,
+    ``load_body(BodyConfig())``, or Anny's ``cmu_mb``) for one shape. A source joint played by several
+    bones (the five toes of Anny's rig) drives them all; bones no CMU bone maps to (twist bones, the
+    extra spine and neck bones, fingers) follow their parents."""
     if clip.scheme not in JOINT_MAPS:
         raise InputError(
             f"The motion {clip.name!r} uses joint names deepcloth cannot map (CMU or DeepMimic names expected)."
         )
     table = JOINT_MAPS[clip.scheme]
     src_index = {n: k for k, n in enumerate(clip.joint_names)}
-    pairs = {}
+    bones = cmu_bones(body)
+    pairs, cmu_name = {}, {}
     for tgt, src in table.items():
-        if src in src_index and tgt in body.bone_names:
-            pairs[bone_index(body, tgt)] = src_index[src]
+        if src in src_index and tgt in bones:
+            for k in bones[tgt]:
+                pairs[k] = src_index[src]
+                cmu_name[k] = tgt
     for need in ("Hips", "LeftUpLeg", "LeftLeg", "LeftFoot", "RightUpLeg", "RightLeg", "RightFoot"):
-        if bone_index(body, need) not in pairs:
+        if bone_index(body, need) not in pairs:  # ModelError when the body has no such bone
             raise InputError(f"The motion {clip.name!r} has no joint for the body's {need} bone.")
     parents = np.asarray(body.bone_parents)
     tj = tpose_joints(body, shape)
     c = clip.to_world
     src_rot, src_pos = clip.world()
     rest = clip.rest_positions()
-    src_of = {s: t for t, s in pairs.items()}
+    src_of: dict[int, int] = {}
+    for t, s in pairs.items():  # a source joint played by several bones (toes): the first one aims
+        src_of.setdefault(s, t)
     children_src = {k: [i for i, p in enumerate(clip.parents) if p == k] for k in range(len(clip.joint_names))}
 
     def src_tip(s):
@@ -235,7 +243,7 @@ def retarget(clip: SourceClip, body, shape: np.ndarray | None = None) -> Motion:
             d = np.einsum("ab,tbc,cd->tad", c, src_rot[:, s], c_inv)
             # world rotation relative to the source's rest orientation (identity rest rotations)
             q = np.eye(3)
-            if _ALIGNED.search(body.bone_names[k]):
+            if _ALIGNED.search(cmu_name[k]):
                 tip = src_tip(s)
                 if tip is not None:
                     q = _min_rotation(tip[1], tip[0])
