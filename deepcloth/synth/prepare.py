@@ -75,11 +75,6 @@ def garment_tensors(maps: GarmentMaps, shard: dict) -> dict[str, np.ndarray]:
 
 def sequence_tensors(maps: GarmentMaps, seq: dict, body, cfg: RepresentationConfig) -> dict[str, np.ndarray]:
     """What a prepared sequence file holds: shift and posed-body maps of every frame."""
-    if "bone_names" in seq and list(seq["bone_names"]) != list(getattr(body, "bone_names", seq["bone_names"])):
-        raise InputError(
-            "The sequence was simulated on another skeleton than the body model's rig "
-            f"({getattr(body, 'name', 'body')}); prepare it with the rig it was made on."
-        )
     shape = seq["body_shape"].astype(np.float64)
     pose, trans = seq["pose"].astype(np.float64), seq["translation"].astype(np.float64)
     out = body.forward(pose, shape, trans)
@@ -163,6 +158,11 @@ def prepare_dataset(
                         "`deepcloth synth manifest`."
                     )
                 shard = read_shard(shard_path)
+                if "bone_names" in shard and list(shard["bone_names"]) != list(body.bone_names):
+                    raise InputError(
+                        f"{s['path']} was simulated on another skeleton than the body model's rig; "
+                        "regrow the dataset on the one rig (docs/body.md) or prepare it with the rig it was made on."
+                    )
                 if maps is None:
                     gshard = shard if sub == "garments" else read_shard(root / entry["garment"]["path"])
                     maps = garment_maps(gshard, body, cfg)

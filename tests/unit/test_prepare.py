@@ -159,3 +159,17 @@ def test_cli_prepare_takes_the_representation_section(tmp_path, body):
         timeout=600,
     )
     assert bad.returncode == 66 and "manifest.json" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_prepare_refuses_a_sequence_made_on_another_skeleton(tmp_path, body):
+    from deepcloth.errors import InputError
+    from deepcloth.synth.dataset import read_record, read_shard
+
+    _dataset(tmp_path, body)
+    man = read_record(tmp_path / "manifest.json")
+    seq = read_shard(tmp_path / "sequences" / "g00000_s00.npz")
+    seq["bone_names"] = np.array(["Hips"] + list(body.bone_names[1:]))  # another rig's names
+    man["shards"][1]["sha256"] = write_shard(tmp_path / "sequences" / "g00000_s00.npz", seq)
+    write_record(tmp_path / "manifest.json", man)
+    with pytest.raises(InputError, match="another skeleton"):
+        prepare_dataset(tmp_path, CFG, body=body)
