@@ -102,6 +102,10 @@ class Cleaned:
 ProgressFactory = Callable[[str, int | None], Any]
 
 
+_DEFAULTS = CleanConfig()
+"""The defaults, written once (the point-cloud helpers below take theirs from here)."""
+
+
 def _step(progress: ProgressFactory | None, name: str):
     return progress(name, None) if progress is not None else nullcontext()
 
@@ -426,9 +430,9 @@ def filter_points(
     colors: np.ndarray | None,
     steps: dict | None = None,
     *,
-    outlier_nb_neighbors: int = 20,
-    outlier_std_ratio: float = 2.0,
-    max_points: int = 300_000,
+    outlier_nb_neighbors: int = _DEFAULTS.outlier_nb_neighbors,
+    outlier_std_ratio: float = _DEFAULTS.outlier_std_ratio,
+    max_points: int = _DEFAULTS.max_points,
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Even thinning to ``max_points`` and statistical outlier removal (open3d). Both are
     scale-free, so this runs in the user's units, before the frame is detected (stray points
@@ -476,12 +480,12 @@ def reconstruct_points(
     colors: np.ndarray | None,
     steps: dict | None = None,
     *,
-    outlier_nb_neighbors: int = 20,
-    outlier_std_ratio: float = 2.0,
-    normal_neighbors: int = 30,
-    poisson_depth: int = 9,
-    poisson_density_quantile: float = 0.02,
-    max_points: int = 300_000,
+    outlier_nb_neighbors: int = _DEFAULTS.outlier_nb_neighbors,
+    outlier_std_ratio: float = _DEFAULTS.outlier_std_ratio,
+    normal_neighbors: int = _DEFAULTS.normal_neighbors,
+    poisson_depth: int = _DEFAULTS.poisson_depth,
+    poisson_density_quantile: float = _DEFAULTS.poisson_density_quantile,
+    max_points: int = _DEFAULTS.max_points,
     prefiltered: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Point cloud (meters, Z up) -> triangle mesh (vertices, faces, colours) with open3d:
