@@ -5,17 +5,24 @@
 #   snakemake -n                                     # dry run: list the jobs
 #   snakemake --executor slurm -j 100 ...            # cluster (pip install snakemake-executor-plugin-slurm)
 #
-# Each rule is one stage and shells out to `deepcloth stage <name>`; its `params` hold that stage's
-# resolved config section (and the shared sections it reads), so a config change reruns exactly
-# the affected jobs and those after them. The cache inside each stage folder is the same one
-# `deepcloth run` uses.
+# Each rule is one stage and shells out to `deepcloth stage <name>`. Its `params` hold what that
+# stage's cache key is made of and nothing else: the stage's RESOLVED config section, the shared
+# sections it declares in SECTIONS, its VERSION, the package version and its weights' hashes. So a
+# config change reruns exactly the affected jobs and those after them, a config file that restates
+# the defaults reruns nothing, and a bumped VERSION reruns the stage (Snakemake deletes a job's
+# outputs before it reruns it, so params that change for any other reason would throw cached
+# results away). The resolved config reaches the job through the environment, never as a path in
+# params or in the command (Snakemake tracks both). The cache inside each stage folder is the same
+# one `deepcloth run` uses.
 import glob
 import json
+import os
 import shlex
 import shutil
 import sys
 from pathlib import Path
 
+import deepcloth
 from deepcloth.pipeline import config as dc_config
 from deepcloth.pipeline import registry, runner
 
@@ -24,26 +31,56 @@ RESULTS = config.get("results", "results")
 DC_FILE = config.get("deepcloth_config", "")
 DC_SETS = list(config.get("set", []))
 UNTIL = config.get("until", list(registry.stages())[-1])
+SCAN_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".pcd", ".xyz")
 
-_paths = sorted(glob.glob(SCANS_GLOB)) or ([SCANS_GLOB] if Path(SCANS_GLOB).is_dir() else [])
 if Path(SCANS_GLOB).is_dir():
-    _paths = sorted(str(p) for p in Path(SCANS_GLOB).iterdir()
-                    if p.suffix.lower() in (".ply", ".obj", ".stl", ".off", ".glb", ".pcd", ".xyz"))
+    _paths = sorted(str(p) for p in Path(SCANS_GLOB).iterdir() if p.suffix.lower() in SCAN_SUFFIXES)
+else:
+    _paths = sorted(glob.glob(SCANS_GLOB))
 SCANS = {Path(p).stem: p for p in _paths}
 STAGES = runner.select(None, UNTIL)
-RESOLVED = dc_config.to_plain(runner.resolve_config(None, Path(DC_FILE) if DC_FILE else None, DC_SETS, reuse_saved=False))
+RESOLVED_SECTIONS = dc_config.resolve(registry.section_classes(), Path(DC_FILE) if DC_FILE else None, DC_SETS)
+RESOLVED = dc_config.to_plain(RESOLVED_SECTIONS)
+# every job reads the whole resolved config from here (`--config /dev/stdin`), so its cache keys are
+# the ones `deepcloth run` computes; a cluster job re-reads this Snakefile and sets it again
+CONFIG_ENV = "DEEPCLOTH_SNAKEMAKE_CONFIG"
+os.environ[CONFIG_ENV] = json.dumps(RESOLVED, sort_keys=True)
 # the deepcloth of this environment: on PATH, else the interpreter running Snakemake
 DEEPCLOTH = config.get("deepcloth") or shutil.which("deepcloth") or f"{shlex.quote(sys.executable)} -m deepcloth.cli"
-CFG_ARGS = " ".join([f"--config {DC_FILE}" if DC_FILE else ""] + [f"--set '{s}'" for s in DC_SETS])
 
 
-def stage_params(stage):
+def stage_config(stage):
+    """The resolved values the stage reads: its own section and the shared ones in its SECTIONS."""
     mod = registry.get(stage)
     return json.dumps({s: RESOLVED[s] for s in (stage, *getattr(mod, "SECTIONS", ()))}, sort_keys=True)
 
 
+def stage_key_parts(stage):
+    """The parts of the stage's cache key (runner.stage_keys) that are not its config or its inputs."""
+    mod = registry.get(stage)
+    sections = {s: RESOLVED_SECTIONS[s] for s in (stage, *getattr(mod, "SECTIONS", ()))}
+    parts = {
+        "scheme": runner.KEY_SCHEME,
+        "version": mod.VERSION,
+        "package": deepcloth.__version__,
+        "weights": runner.weights_hashes(mod, RESOLVED_SECTIONS[stage]),
+        "files": runner.file_hashes(sections),
+    }
+    return json.dumps(parts, sort_keys=True)
+
+
 def upstream_manifests(stage):
     return [f"{RESULTS}/{{scan}}/{up}/manifest.json" for up in registry.upstream(stage)]
+
+
+def stage_shell(stage, extra=""):
+    # Snakemake makes the output's folder before the job; deepcloth refuses a run folder holding
+    # anything it did not write, so the (still empty) stage folder goes first
+    return (
+        'rmdir "$(dirname {output:q})" 2>/dev/null || true; '
+        f'printf %s "${CONFIG_ENV}" | {DEEPCLOTH} -q stage {stage} --run {{params.run:q}}{extra} '
+        "--no-saved-config --config /dev/stdin > {log:q} 2>&1"
+    )
 
 
 wildcard_constraints:
@@ -61,16 +98,15 @@ rule cleanup:
     output:
         f"{RESULTS}/{{scan}}/cleanup/manifest.json",
     params:
-        section=stage_params("cleanup"),
-        cfg=CFG_ARGS,
+        config=stage_config("cleanup"),
+        key=stage_key_parts("cleanup"),
         run=lambda wc: f"{RESULTS}/{wc.scan}",
     log:
-        f"{RESULTS}/{{scan}}/logs/snakemake-cleanup.log",
+        f"{RESULTS}/logs/{{scan}}/cleanup.log",
     conda:
         "workflow/envs/deepcloth.yaml"
     shell:
-        f"{DEEPCLOTH} -q stage cleanup --run {{params.run}} --scan {{input.scan}} "
-        "--no-saved-config {params.cfg} > {log} 2>&1"
+        stage_shell("cleanup", " --scan {input.scan:q}")
 
 
 if "align" in STAGES:
@@ -81,15 +117,15 @@ if "align" in STAGES:
         output:
             f"{RESULTS}/{{scan}}/align/manifest.json",
         params:
-            section=stage_params("align"),
-            cfg=CFG_ARGS,
+            config=stage_config("align"),
+            key=stage_key_parts("align"),
             run=lambda wc: f"{RESULTS}/{wc.scan}",
         log:
-            f"{RESULTS}/{{scan}}/logs/snakemake-align.log",
+            f"{RESULTS}/logs/{{scan}}/align.log",
         conda:
             "workflow/envs/deepcloth.yaml"
         shell:
-            f"{DEEPCLOTH} -q stage align --run {{params.run}} --no-saved-config {{params.cfg}} > {{log}} 2>&1"
+            stage_shell("align")
 
 
 if "segment" in STAGES:
@@ -100,12 +136,12 @@ if "segment" in STAGES:
         output:
             f"{RESULTS}/{{scan}}/segment/manifest.json",
         params:
-            section=stage_params("segment"),
-            cfg=CFG_ARGS,
+            config=stage_config("segment"),
+            key=stage_key_parts("segment"),
             run=lambda wc: f"{RESULTS}/{wc.scan}",
         log:
-            f"{RESULTS}/{{scan}}/logs/snakemake-segment.log",
+            f"{RESULTS}/logs/{{scan}}/segment.log",
         conda:
             "workflow/envs/deepcloth.yaml"
         shell:
-            f"{DEEPCLOTH} -q stage segment --run {{params.run}} --no-saved-config {{params.cfg}} > {{log}} 2>&1"
+            stage_shell("segment")

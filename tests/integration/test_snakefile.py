@@ -1,0 +1,121 @@
+"""The Snakefile schedules exactly what `deepcloth run` would recompute: nothing after a complete
+batch when a config file only restates the defaults, the stage and its descendants when a config
+value or a stage's VERSION changes, and paths with spaces work.
+
+One real batch (the bundled scan, cleanup + align, in folders whose names hold spaces) is made once; every
+other check is a dry run (``snakemake -n``) whose job list is read from its "Job stats" table.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deepcloth.body import BodyConfig
+from deepcloth.pipeline import config as cfgmod
+from deepcloth.pipeline import registry, runner
+from deepcloth.stages import align
+from tests.conftest import EXAMPLE_SCAN, REPO
+
+SNAKEFILE = REPO / "Snakefile"
+
+
+def snakemake(*args, cwd: Path, bump: dict[str, int] | None = None) -> subprocess.CompletedProcess:
+    """Snakemake in a fresh interpreter; ``bump`` raises stage VERSIONs there before the Snakefile is
+    read (the same module objects the Snakefile and `deepcloth status` read)."""
+    patch = "".join(
+        f"import deepcloth.stages.{stage} as _m; _m.VERSION += {by}\n" for stage, by in (bump or {}).items()
+    )
+    code = patch + "from snakemake.cli import main\nmain()\n"
+    return subprocess.run(
+        [sys.executable, "-c", code, "-s", str(SNAKEFILE), *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=600,
+        env={**os.environ, "WARP_QUIET": "1"},
+    )
+
+
+def scheduled(r: subprocess.CompletedProcess) -> dict[str, int]:
+    """rule → job count of a dry run (empty when there is nothing to do)."""
+    text = r.stdout + r.stderr
+    assert r.returncode == 0, text
+    if "Nothing to be done" in text:
+        return {}
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("Job stats:"))
+    jobs = {}
+    for line in lines[start + 3 :]:
+        parts = line.split()
+        if len(parts) != 2 or parts[0] == "total":
+            break
+        jobs[parts[0]] = int(parts[1])
+    jobs.pop("all", None)
+    return jobs
+
+
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory):
+    """A complete batch until align of one scan; the scan folder, the scan and the results folder
+    all have a space in their names."""
+    root = tmp_path_factory.mktemp("snake batch")
+    scans = root / "my scans"
+    scans.mkdir()
+    shutil.copy(EXAMPLE_SCAN, scans / "a person.obj")
+    common = ["--config", f"scans={scans}/*.obj", f"results={root / 'the results'}", "until=align"]
+    r = snakemake("-j", "1", *common, cwd=root)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return root, common
+
+
+def test_paths_with_spaces_run(batch):
+    root, _ = batch
+    run = root / "the results" / "a person"
+    for stage in ("cleanup", "align"):
+        assert (run / stage / "manifest.json").is_file()
+    states = {s.stage: s.state for s in runner.status(run)}
+    assert states["cleanup"] == "done" and states["align"] == "done", states
+
+
+def test_nothing_scheduled_after_a_complete_batch(batch):
+    root, common = batch
+    assert scheduled(snakemake("-n", *common, cwd=root)) == {}
+
+
+def test_a_config_file_restating_the_defaults_schedules_nothing(batch, tmp_path):
+    root, common = batch
+    defaults = tmp_path / "defaults.yaml"
+    defaults.write_text(cfgmod.default_yaml_text())
+    assert scheduled(snakemake("-n", *common, f"deepcloth_config={defaults}", cwd=root)) == {}
+    # the same again under another name, with only a few keys restated
+    other = tmp_path / "other name.yaml"
+    other.write_text(f"align:\n  seed: {align.Config().seed}\nbody:\n  gender: {BodyConfig().gender}\n")
+    assert scheduled(snakemake("-n", *common, f"deepcloth_config={other}", cwd=root)) == {}
+
+
+def test_a_config_change_schedules_the_stage_and_its_descendants(batch, tmp_path):
+    root, common = batch
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("align:\n  seed: 12345\n")
+    assert scheduled(snakemake("-n", *common, f"deepcloth_config={cfg}", cwd=root)) == {"align": 1}
+    cfg.write_text("cleanup:\n  poisson_depth: 7\n")
+    assert scheduled(snakemake("-n", *common, f"deepcloth_config={cfg}", cwd=root)) == {"cleanup": 1, "align": 1}
+    # a shared section a stage declares (align reads body)
+    cfg.write_text("body:\n  gender: male\n")
+    assert scheduled(snakemake("-n", *common, f"deepcloth_config={cfg}", cwd=root)) == {"align": 1}
+
+
+def test_a_bumped_version_schedules_the_stage_and_its_descendants(batch, monkeypatch):
+    root, common = batch
+    assert scheduled(snakemake("-n", *common, cwd=root, bump={"cleanup": 1})) == {"cleanup": 1, "align": 1}
+    assert scheduled(snakemake("-n", *common, cwd=root, bump={"align": 1})) == {"align": 1}
+    # and `deepcloth status` agrees
+    monkeypatch.setattr(registry.get("align"), "VERSION", registry.get("align").VERSION + 1)
+    states = {s.stage: s.state for s in runner.status(root / "the results" / "a person")}
+    assert states["cleanup"] == "done" and states["align"] == "stale", states
