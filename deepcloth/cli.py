@@ -8,6 +8,7 @@ Heavy libraries (torch, open3d, warp) are imported only by the commands that nee
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import os
@@ -21,7 +22,7 @@ import typer
 from rich.console import Console
 
 from deepcloth import __version__
-from deepcloth.errors import EXIT_CODES, DeepclothError
+from deepcloth.errors import EXIT_CODES, DeepclothError, StorageError
 
 console = Console(stderr=True)
 out_console = Console()
@@ -70,9 +71,12 @@ def setup_logging(run_dir: Path | None) -> Path | None:
     log.addHandler(h)
     logfile = None
     if run_dir is not None:
-        (run_dir / "logs").mkdir(parents=True, exist_ok=True)
         logfile = run_dir / "logs" / f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
-        fh = logging.FileHandler(logfile)
+        try:
+            logfile.parent.mkdir(parents=True, exist_ok=True)
+            fh = logging.FileHandler(logfile)
+        except OSError as e:
+            raise StorageError(f"cannot write the log file in {logfile.parent} ({e.strerror or e}).") from None
         fh.setLevel(logging.DEBUG)
         fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         log.addHandler(fh)
@@ -270,7 +274,11 @@ def show(
         from deepcloth.errors import MissingInputError
 
         raise MissingInputError(f"stage {stage_name} has no valid results in {run_dir}; run it first.")
-    path = preview_stage(mod, stage_dir, out or (run_dir / f"show-{stage_name}.png"))
+    target = out or (run_dir / f"show-{stage_name}.png")
+    try:
+        path = preview_stage(mod, stage_dir, target)
+    except OSError as e:
+        raise StorageError(f"cannot write the preview {e.filename or target} ({e.strerror or e}).") from None
     out_console.print(str(path))
 
 
@@ -378,14 +386,31 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         console.print("interrupted.")
         return 130
-    except Exception as e:  # noqa: BLE001 - the last line of defence: one sentence, code 70
+    except OSError as e:
+        if e.errno not in _STORAGE_ERRNOS:
+            return _internal_error(e)
         if STATE.debug:
             traceback.print_exc()
-        console.print(
-            f"[bold red]internal error:[/] {type(e).__name__}: {e} (rerun with --debug for the traceback)",
-            highlight=False,
-        )
-        return 70
+        where = f" {e.filename}" if e.filename else ""
+        console.print(f"[bold red]error:[/] cannot read or write{where} ({e.strerror}).", highlight=False)
+        return StorageError.exit_code
+    except Exception as e:  # noqa: BLE001 - the last line of defence: one sentence, code 70
+        return _internal_error(e)
+
+
+_STORAGE_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT}
+"""OSErrors that are the disk's or the permissions' fault, not a bug: exit 74 (StorageError)."""
+
+
+def _internal_error(e: BaseException) -> int:
+    """The last line of defence: one sentence, code 70."""
+    if STATE.debug:
+        traceback.print_exc()
+    console.print(
+        f"[bold red]internal error:[/] {type(e).__name__}: {e} (rerun with --debug for the traceback)",
+        highlight=False,
+    )
+    return 70
 
 
 def entry() -> None:

@@ -52,6 +52,21 @@ class BodyConfig:
     num_betas: int = 10
     """SMPL / SMPL-X only: how many shape coefficients (betas) to use."""
 
+    def validate(self) -> None:
+        """Raise ConfigError naming the ``body`` key of the first value outside its choices or range
+        (run when the config is read, before any stage)."""
+        from deepcloth.body.anny import RIGS
+
+        for key, value, choices in (
+            ("model", self.model, MODELS),
+            ("gender", self.gender, GENDERS),
+            ("rig", self.rig, RIGS),
+        ):
+            if value not in choices:
+                raise ConfigError(f"body.{key} must be one of {', '.join(choices)}; got {value!r}.")
+        if self.num_betas < 1:
+            raise ConfigError(f"body.num_betas must be at least 1; got {self.num_betas}.")
+
 
 def _check(cfg: BodyConfig) -> None:
     if cfg.model not in MODELS:

@@ -54,7 +54,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from deepcloth.errors import InputError, ModelError
+from deepcloth.errors import ConfigError, InputError, ModelError
 from deepcloth.geometry import area_sample, boundary_vertices, scene_for, vertex_normals
 
 log = logging.getLogger("deepcloth.fit")
@@ -104,6 +104,25 @@ class FitConfig:
     farther than this from it (skin and tight clothes must fit; a skirt or a coat may stand off)."""
     seed: int = 0
     """Seed of the random draws (scan and body points, their subsets, the skinning check's pose)."""
+
+    def validate(self) -> None:
+        """Raise ConfigError naming the ``align`` key of the first value outside its range (run
+        when the config is read, before any stage)."""
+        for key in ("scan_points", "body_points"):
+            if getattr(self, key) < 100:
+                raise ConfigError(f"align.{key} must be at least 100; got {getattr(self, key)}.")
+        if min(self.steps) < 0 or sum(self.steps) < 1:
+            raise ConfigError(f"align.steps must be three counts >= 0, not all 0; got {list(self.steps)}.")
+        if self.init_steps < 0:
+            raise ConfigError(f"align.init_steps must be >= 0; got {self.init_steps}.")
+        for key in ("outside_weight", "inside_weight", "scan_weight", "clothes_weight", "pose_prior", "shape_prior"):
+            if not getattr(self, key) >= 0:
+                raise ConfigError(f"align.{key} must be >= 0; got {getattr(self, key)}.")
+        for key in ("robust_sigma", "max_residual_mm"):
+            if not getattr(self, key) > 0:
+                raise ConfigError(f"align.{key} must be > 0; got {getattr(self, key)}.")
+        if not 0 <= self.seed < 2**63:
+            raise ConfigError(f"align.seed must be in [0, 2**63); got {self.seed}.")
 
 
 @dataclass

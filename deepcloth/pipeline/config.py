@@ -1,7 +1,11 @@
 """Configuration: a packaged ``default.yaml``, an optional user file, ``--set section.key=value``.
 
 Every section is a frozen dataclass (a stage's ``Config`` or a shared section such as ``body``);
-validation is strict: unknown sections or keys and wrong types are a ConfigError naming the key.
+validation is strict and happens when the config is read, before any stage runs: unknown sections
+or keys, wrong types, values outside a ``Literal``'s choices and non-finite numbers (unless the
+field's metadata sets ``allow_nonfinite``) are a ConfigError naming the key; then each section's
+``__post_init__`` and optional ``validate()`` check ranges (raising ConfigError naming the key and
+what is allowed).
 The resolved configuration is a plain dict {section: {key: value}} with every key present, which
 is what the cache keys and the run folder's ``config.yaml`` are made of, so key order and writing a
 default explicitly change nothing.
@@ -12,6 +16,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
+import math
 import textwrap
 import typing
 from collections.abc import Iterable
@@ -56,9 +61,10 @@ def _type_of(cls: type, name: str) -> Any:
     return hints[name]
 
 
-def _coerce(value: Any, typ: Any, where: str) -> Any:
+def _coerce(value: Any, typ: Any, where: str, finite: bool = True) -> Any:
     """Check ``value`` against the annotation ``typ`` (ints are accepted for floats, lists for
-    tuples); return the normalised value or raise ConfigError."""
+    tuples; with ``finite`` a float must not be NaN or infinite); return the normalised value or
+    raise ConfigError."""
     origin = typing.get_origin(typ)
     args = typing.get_args(typ)
     if typ is Any:
@@ -71,7 +77,7 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
             if a is type(None):
                 continue
             try:
-                return _coerce(value, a, where)
+                return _coerce(value, a, where, finite)
             except ConfigError as e:
                 errors.append(str(e))
         raise ConfigError(f"config key {where} has the wrong type: got {value!r}, expected {typ}.")
@@ -83,18 +89,24 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"config key {where} must be a list, got {value!r}.")
         if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
-            items = [_coerce(v, args[0], where) for v in value]
+            items = [_coerce(v, args[0], where, finite) for v in value]
         elif origin is tuple and args:
             if len(args) != len(value):
                 raise ConfigError(f"config key {where} must have {len(args)} items, got {len(value)}.")
-            items = [_coerce(v, a, where) for v, a in zip(value, args)]
+            items = [_coerce(v, a, where, finite) for v, a in zip(value, args)]
         else:
-            items = [_coerce(v, args[0], where) if args else v for v in value]
+            items = [_coerce(v, args[0], where, finite) if args else v for v in value]
         return tuple(items)
     if typ is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"config key {where} must be a number, got {value!r}.")
-        return float(value)
+        try:
+            number = float(value)
+        except OverflowError:
+            raise ConfigError(f"config key {where} must be a finite number, got {value!r}.") from None
+        if finite and not math.isfinite(number):
+            raise ConfigError(f"config key {where} must be a finite number, got {value!r}.")
+        return number
     if typ is int:
         if isinstance(value, bool) or not isinstance(value, int):
             if isinstance(value, float) and value.is_integer():
@@ -116,18 +128,21 @@ def build_section(cls: type, values: dict[str, Any], section: str) -> Any:
     """Instantiate the dataclass ``cls`` from ``values``, strictly."""
     if not isinstance(values, dict):
         raise ConfigError(f"config section {section} must be a mapping of keys to values.")
-    names = {f.name for f in dataclasses.fields(cls)}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in values:
-        if key not in names:
-            raise ConfigError(f"unknown config key {section}.{key} (known keys: {', '.join(sorted(names))}).")
-    kwargs = {k: _coerce(v, _type_of(cls, k), f"{section}.{k}") for k, v in values.items()}
+        if key not in fields:
+            raise ConfigError(f"unknown config key {section}.{key} (known keys: {', '.join(sorted(fields))}).")
+    kwargs = {
+        k: _coerce(v, _type_of(cls, k), f"{section}.{k}", not fields[k].metadata.get("allow_nonfinite", False))
+        for k, v in values.items()
+    }
     try:
         obj = cls(**kwargs)
-    except (TypeError, ValueError) as e:
+        validate = getattr(obj, "validate", None)
+        if callable(validate):
+            validate()
+    except (TypeError, ValueError, ArithmeticError) as e:
         raise ConfigError(f"config section {section} is invalid: {e}") from None
-    validate = getattr(obj, "validate", None)
-    if callable(validate):
-        validate()
     return obj
 
 

@@ -38,6 +38,7 @@ into the label around them, so regions come out clean.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,7 +47,7 @@ from scipy.sparse.csgraph import maximum_flow
 
 from deepcloth import geometry
 from deepcloth.body.base import REGIONS, tpose_joints
-from deepcloth.errors import InputError
+from deepcloth.errors import ConfigError, InputError
 from deepcloth.garment.types import HAIR, LOWER, SCAN_LABELS, SHOES, SKIN, SKIRT, UPPER
 from deepcloth.geometry import closest_points, components, vertex_normals
 
@@ -96,6 +97,23 @@ class SegmentConfig:
     """Use vertex colours when the scan has them."""
     max_body_distance_mm: float = 150.0
     """Refuse a scan whose median distance to the fitted body exceeds this (not a fitted person)."""
+
+    def validate(self) -> None:
+        """Raise ConfigError naming the ``segment`` key of the first value outside its range (run
+        when the config is read, before any stage). Every number (here and in a subclass, such as
+        the stage's ``min_garment_faces``) is a distance, weight, fraction or count: >= 0."""
+        for key in ("cloth_ramp_mm", "hem_step_mm", "chain_step", "max_body_distance_mm"):
+            if not getattr(self, key) > 0:
+                raise ConfigError(f"segment.{key} must be > 0; got {getattr(self, key)}.")
+        for key, hi in (("skirt_fraction", 1.0), ("hem_min_fraction", 1.0), ("hem_lip_tilt", 2.0)):
+            if not 0 <= getattr(self, key) <= hi:
+                raise ConfigError(f"segment.{key} must be in [0, {hi:g}]; got {getattr(self, key)}.")
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                continue
+            if not value >= 0:
+                raise ConfigError(f"segment.{f.name} must be >= 0; got {value}.")
 
 
 @dataclass
