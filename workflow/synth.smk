@@ -10,6 +10,7 @@
 # (snakemake re-runs only missing outputs; the commands themselves also skip finished items).
 
 import shlex
+from pathlib import Path
 import shutil
 import sys
 
@@ -19,7 +20,7 @@ OUT = config.get("out", "runs/synth")
 N = int(config.get("garments", 20))
 SEQ = int(config.get("sequences_per_garment", 1))
 PLAN_OPTS = " ".join(
-    f"--{k.replace('_', '-')} {config[k]}"
+    f"--{k.replace('_', '-')} {shlex.quote(str(config[k]))}"
     for k in ("garments", "seed", "kinds", "sequences_per_garment", "seconds", "fps", "vertices",
               "drape_seconds", "substeps")
     if k in config
@@ -39,6 +40,12 @@ def prepared_index():
 
 
 CFG_OPT = f"--config {shlex.quote(config['deepcloth_config'])}" if config.get("deepcloth_config") else ""
+ENV = "envs/deepcloth.yaml"
+
+
+def dataset_folder(path, up=1):
+    """The dataset folder of one of its files (``up`` levels above it)."""
+    return str(Path(path).parents[up - 1])
 
 
 rule all:
@@ -49,8 +56,14 @@ rule all:
 rule plan:
     output:
         f"{OUT}/plan.json",
+    params:
+        out=lambda wc, output: dataset_folder(output[0]),
+    log:
+        f"{OUT}/logs/plan.log",
+    conda:
+        ENV
     shell:
-        f"{DEEPCLOTH} synth init {{OUT}} {PLAN_OPTS}"
+        f"{DEEPCLOTH} synth init {{params.out:q}} {PLAN_OPTS} > {{log:q}} 2>&1"
 
 
 rule garment:
@@ -58,10 +71,14 @@ rule garment:
         f"{OUT}/plan.json",
     output:
         f"{OUT}/garments/g{{i}}.json",
+    params:
+        out=lambda wc, input: dataset_folder(input[0]),
     log:
         f"{OUT}/logs/garment_{{i}}.log",
+    conda:
+        ENV
     shell:
-        f"nice {DEEPCLOTH} synth garments {{OUT}} --only {{wildcards.i}} > {{log}} 2>&1"
+        f"nice {DEEPCLOTH} synth garments {{params.out:q}} --only {{wildcards.i}} > {{log:q}} 2>&1"
 
 
 rule sequences:
@@ -69,10 +86,14 @@ rule sequences:
         f"{OUT}/garments/g{{i}}.json",
     output:
         [f"{OUT}/sequences/g{{i}}_s{j:02d}.json" for j in range(SEQ)],
+    params:
+        out=lambda wc, input: dataset_folder(input[0], 2),
     log:
         f"{OUT}/logs/sequences_{{i}}.log",
+    conda:
+        ENV
     shell:
-        f"nice {DEEPCLOTH} synth sequences {{OUT}} --only {{wildcards.i}} > {{log}} 2>&1"
+        f"nice {DEEPCLOTH} synth sequences {{params.out:q}} --only {{wildcards.i}} > {{log:q}} 2>&1"
 
 
 rule manifest:
@@ -80,8 +101,14 @@ rule manifest:
         expand(f"{OUT}/sequences/g{{i}}_s{{j}}.json", i=IDS, j=[f"{j:02d}" for j in range(SEQ)]),
     output:
         f"{OUT}/manifest.json",
+    params:
+        out=lambda wc, output: dataset_folder(output[0]),
+    log:
+        f"{OUT}/logs/manifest.log",
+    conda:
+        ENV
     shell:
-        f"{DEEPCLOTH} synth manifest {{OUT}}"
+        f"{DEEPCLOTH} synth manifest {{params.out:q}} > {{log:q}} 2>&1"
 
 
 rule prepare:
@@ -89,7 +116,11 @@ rule prepare:
         f"{OUT}/manifest.json",
     output:
         prepared_index(),
+    params:
+        out=lambda wc, input: dataset_folder(input[0]),
     log:
         f"{OUT}/logs/prepare.log",
+    conda:
+        ENV
     shell:
-        f"nice {DEEPCLOTH} synth prepare {{OUT}} {CFG_OPT} > {{log}} 2>&1"
+        f"nice {DEEPCLOTH} synth prepare {{params.out:q}} {CFG_OPT} > {{log:q}} 2>&1"
