@@ -232,3 +232,119 @@ CASES: dict[str, tuple] = {
     "y_up_scan": (write_y_up_scan, 0),
 }
 """case name -> (writer, expected exit code of ``deepcloth run`` / the error's exit_code)."""
+
+
+# ----------------------------------------------------------------------------------------------
+# small valid files of every format (the fuzz seeds) and the one-line mutations of a minimal PLY
+
+TETRA_V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+TETRA_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int64)
+
+MINIMAL_PLY_LINES = [
+    "ply",
+    "format ascii 1.0",
+    "element vertex 4",
+    "property float x",
+    "property float y",
+    "property float z",
+    "element face 4",
+    "property list uchar int vertex_indices",
+    "end_header",
+    "0 0 0",
+    "1 0 0",
+    "0 1 0",
+    "0 0 1",
+    "3 0 2 1",
+    "3 0 1 3",
+    "3 0 3 2",
+    "3 1 2 3",
+]
+"""A minimal valid ASCII PLY tetrahedron, one list entry per line (the mutation corpus edits one)."""
+
+
+def minimal_ply(replace: dict[int, str] | None = None) -> bytes:
+    """``MINIMAL_PLY_LINES`` with the lines at the given 0-based indices replaced."""
+    lines = list(MINIMAL_PLY_LINES)
+    for i, text in (replace or {}).items():
+        lines[i] = text
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def _seed_glb() -> bytes:
+    pos = TETRA_V.astype("<f4").tobytes()
+    idx = TETRA_F.astype("<u4").tobytes()
+    binary = pos + idx
+    doc = {
+        "asset": {"version": "2.0"},
+        "buffers": [{"byteLength": len(binary)}],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": len(pos)},
+            {"buffer": 0, "byteOffset": len(pos), "byteLength": len(idx)},
+        ],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 4, "type": "VEC3", "min": [0, 0, 0], "max": [1, 1, 1]},
+            {"bufferView": 1, "componentType": 5125, "count": 12, "type": "SCALAR"},
+        ],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
+        "nodes": [{"mesh": 0, "children": [1]}, {"matrix": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]}],
+        "scenes": [{"nodes": [0]}],
+        "scene": 0,
+    }
+    import json
+
+    j = json.dumps(doc).encode()
+    j += b" " * (-len(j) % 4)
+    body = struct.pack("<II", len(j), 0x4E4F534A) + j + struct.pack("<II", len(binary), 0x004E4942) + binary
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+
+def seed_files() -> dict[str, list[bytes]]:
+    """Small valid files of every format, keyed by suffix (each reads as the tetrahedron)."""
+    v, f = TETRA_V, TETRA_F
+    vtxt = "".join(f"{a:g} {b:g} {c:g}\n" for a, b, c in v)
+    rgb = (np.arange(12).reshape(4, 3) * 20).astype(np.uint8)
+    ply_bin = _ply_header(
+        "binary_little_endian", 4, 4, "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+    ) + b"".join(struct.pack("<3f3B", *v[i], *rgb[i]) for i in range(4))
+    ply_bin += b"".join(struct.pack("<B3i", 3, *t) for t in f)
+    ply_big = _ply_header("binary_big_endian", 4, 4) + v.astype(">f4").tobytes()
+    ply_big += b"".join(struct.pack(">B3i", 3, *t) for t in f[:3]) + struct.pack(">B4i", 4, 0, 1, 2, 3)
+    ply_mixed = _ply_header("ascii", 4, 3) + (vtxt + "3 0 2 1\n4 0 1 3 2\n3 1 2 3\n").encode()
+    obj = ("".join(f"v {a:g} {b:g} {c:g} 0.5 0.5 0.5\n" for a, b, c in v) + "vn 0 0 1\nvt 0 0\n").encode()
+    obj += "".join(f"f {t[0] + 1}/1/1 {t[1] + 1}//1 {-4 + t[2]}\n" for t in f).encode()
+    stl_ascii = "solid t\n" + "".join(
+        "facet normal 0 0 0\nouter loop\n"
+        + "".join(f"vertex {a:g} {b:g} {c:g}\n" for a, b, c in v[t])
+        + "endloop\nendfacet\n"
+        for t in f
+    )
+    stl_ascii += "endsolid t\n"
+    stl_bin = b"\x00" * 80 + struct.pack("<I", 4)
+    stl_bin += b"".join(struct.pack("<3f9fH", 0, 0, 0, *v[t].ravel(), 0) for t in f)
+    off = ("OFF\n# a comment\n4 4 6\n" + vtxt + "".join(f"3 {a} {b} {c}\n" for a, b, c in f)).encode()
+    coff = ("COFF\n4 2 0\n" + "".join(f"{a:g} {b:g} {c:g} 255 0 0 255\n" for a, b, c in v)).encode()
+    coff += b"3 0 2 1\n4 0 1 3 2\n"
+    pcd_head = "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z rgb\nSIZE 4 4 4 4\nTYPE F F F U\nCOUNT 1 1 1 1\n"
+    pcd_head += "WIDTH 4\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 4\n"
+    pcd_ascii = (pcd_head + "DATA ascii\n" + "".join(f"{a:g} {b:g} {c:g} 16711680\n" for a, b, c in v)).encode()
+    pcd_bin = (pcd_head + "DATA binary\n").encode() + b"".join(struct.pack("<3fI", *p, 0xFF00) for p in v)
+    xyz = vtxt.encode()
+    xyzn = "".join(f"{a:g} {b:g} {c:g} 0 0 1\n" for a, b, c in v).encode()
+    return {
+        ".ply": [minimal_ply(), ply_bin, ply_big, ply_mixed],
+        ".obj": [obj],
+        ".stl": [stl_ascii.encode(), stl_bin],
+        ".off": [off, coff],
+        ".glb": [_seed_glb()],
+        ".pcd": [pcd_ascii, pcd_bin],
+        ".xyz": [xyz, xyzn],
+    }
+
+
+def one_sentence(msg: str) -> None:
+    """Assert ``msg`` is one sentence: one line, ending in a full stop, no second sentence."""
+    assert "\n" not in msg, msg
+    assert msg.endswith("."), msg
+    body = msg[:-1]
+    # no second sentence (a full stop followed by a space and a capital letter)
+    assert not any(body[i] == "." and body[i + 1] == " " and body[i + 2].isupper() for i in range(len(body) - 2)), msg

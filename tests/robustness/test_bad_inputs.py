@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 import struct
 import sys
 from pathlib import Path
@@ -24,12 +25,7 @@ _spec.loader.exec_module(corpus)
 BAD = {name: case for name, case in corpus.CASES.items() if case[1] != 0}
 
 
-def _one_sentence(msg: str) -> None:
-    assert "\n" not in msg
-    assert msg.endswith("."), msg
-    body = msg[:-1]
-    # no second sentence (a full stop followed by a space and a capital letter)
-    assert not any(body[i] == "." and body[i + 1] == " " and body[i + 2].isupper() for i in range(len(body) - 2)), msg
+_one_sentence = corpus.one_sentence
 
 
 @pytest.mark.parametrize("name", sorted(BAD))
@@ -46,21 +42,32 @@ def test_bad_case_raises_typed_error(tmp_path, name):
 
 
 def test_expected_messages(tmp_path):
+    """The exact message of every bad case (a regex matched in full after ``Scan <path> ``)."""
     cases = {
-        "empty": "empty",
-        "header_only": "header-only",
-        "nan_coordinates": "NaN",
-        "face_out_of_range": "vertex 99",
-        "truncated_binary": "truncated",
-        "absurd_count": "2,000,000,000",
-        "bad_list_count": "list length 2 ",
-        "obj_bad_index": "line 5 referring to vertex 7",
-        "unknown_extension": "unknown extension",
+        "empty": r"is empty \(0 bytes\)\.",
+        "header_only": r"is a header-only PLY: it declares 8 vertices but holds no data\.",
+        "random_bytes": r"is not a PLY file \(it does not start with 'ply'\)\.",
+        "nan_coordinates": r"has 1 vertices with NaN or infinite coordinates \(first: vertex 2\)\.",
+        "face_out_of_range": r"has face 1 referring to vertex 99 but only 4 vertices exist\.",
+        "truncated_binary": r"is truncated: its body ends inside PLY face \d+\.",
+        "absurd_count": r"declares 2,000,000,000 vertices, above the limit of 50,000,000\.",
+        "bad_list_count": r"has a bad list length 2 in PLY face 1 \(property 'vertex_indices'\)\.",
+        "obj_bad_index": r"has a face on line 5 referring to vertex 7 but only 3 vertices exist\.",
+        "obj_zero_index": r"has the invalid face index 0 on line 4 \(OBJ counts from 1\)\.",
+        "unknown_extension": r"has the unknown extension '\.fbx' \(accepted: \.ply, \.obj, \.stl, \.off, \.glb, "
+        r"\.pcd, \.xyz, \.xyzn, \.xyzrgb or a COLMAP folder\)\.",
+        "tiny": r"is 0\.000173 units across, too small to be a person in any unit \(m, dm, cm, mm\)\.",
+        "missing": r"does not exist\.",
     }
-    for name, needle in cases.items():
-        with pytest.raises(InputError) as info:
-            read_scan(corpus.CASES[name][0](tmp_path))
-        assert needle in str(info.value), (name, str(info.value))
+    assert set(cases) == set(BAD)
+    for name, pattern in cases.items():
+        case_dir = tmp_path / name
+        case_dir.mkdir()
+        path = corpus.CASES[name][0](case_dir)
+        with pytest.raises(DeepclothError) as info:
+            read_scan(path)
+        msg, prefix = str(info.value), f"Scan {path} "
+        assert msg.startswith(prefix) and re.fullmatch(pattern, msg[len(prefix) :]), (name, msg)
 
 
 def test_points_only_ply_takes_point_route_and_yields_mesh(tmp_path):

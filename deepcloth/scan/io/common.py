@@ -27,6 +27,15 @@ MAX_DIAGONAL = 1e6
 MAX_HEADER = 1 << 20
 """PLY and PCD headers must end within their first MiB."""
 
+MAX_SCAN_BYTES = 6 * 1024**3
+"""The memory (6 GiB) the arrays of one scan may take while it is read, estimated from the counts a
+header declares before anything is allocated (:func:`check_declared`): ``BYTES_PER_VERTEX`` per
+vertex and ``BYTES_PER_FACE`` per triangle. 5 M vertices and 10 M faces need about 0.8 GiB."""
+BYTES_PER_VERTEX = 72
+"""float64 positions, normals and colours of one vertex."""
+BYTES_PER_FACE = 48
+"""int64 corners of one triangle, plus the triangulation's copy."""
+
 
 @dataclass
 class Scan:
@@ -87,19 +96,22 @@ def finish(path: Path, fmt: str, vertices, faces=None, colors=None, normals=None
     if len(f) > MAX_FACES:
         raise InputError(f"Scan {path} has {len(f):,} faces, above the limit of {MAX_FACES:,}.")
     if len(f):
+        if f.dtype.kind not in "iuf":
+            raise InputError(f"Scan {path} has face indices that are not numbers.")
         if f.dtype.kind == "f":
             if not np.isfinite(f).all() or (f != np.round(f)).any():
                 raise InputError(f"Scan {path} has face indices that are not whole numbers.")
-        f = f.astype(np.int64)
-        lo, hi = int(f.min()), int(f.max())
-        if lo < 0:
+        # range checks in the indices' own type, before any cast (1e300 must not wrap to a negative)
+        if f.min() < 0:
             row = int(np.flatnonzero((f < 0).any(axis=1))[0])
             raise InputError(f"Scan {path} has a negative vertex index in face {row}.")
-        if hi >= n:
+        if f.max() >= n:
             row = int(np.flatnonzero((f >= n).any(axis=1))[0])
             raise InputError(
-                f"Scan {path} has face {row} referring to vertex {int(f[row].max())} but only {n:,} vertices exist."
+                f"Scan {path} has face {row} referring to vertex {index_text(f[row].max())} "
+                f"but only {n:,} vertices exist."
             )
+        f = f.astype(np.int64)
         degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
         if degenerate.any():
             notes["degenerate_faces_dropped"] = int(degenerate.sum())
@@ -139,6 +151,33 @@ def finish(path: Path, fmt: str, vertices, faces=None, colors=None, normals=None
     return Scan(vertices=v, faces=f, kind=kind, source=path, format=fmt, colors=c, normals=nrm, notes=notes)
 
 
+def check_declared(path: Path, what: str, count: int, limit: int, room: int | None = None, each: int = 1) -> None:
+    """Refuse a count a header declares before anything is allocated for it: above ``limit``, or
+    more than ``room`` bytes of the file can hold at ``each`` bytes per item at least."""
+    if count > limit:
+        raise InputError(f"Scan {path} declares {count:,} {what}, above the limit of {limit:,}.")
+    if room is not None and count * each > room:
+        raise InputError(
+            f"Scan {path} declares {count:,} {what} but its {room:,} bytes of data can hold at most "
+            f"{room // max(each, 1):,}."
+        )
+
+
+def check_memory(path: Path, n_vertices: int, n_faces: int) -> None:
+    """Refuse declared counts whose arrays would not fit in :data:`MAX_SCAN_BYTES`."""
+    need = n_vertices * BYTES_PER_VERTEX + n_faces * BYTES_PER_FACE
+    if need > MAX_SCAN_BYTES:
+        raise InputError(
+            f"Scan {path} declares {n_vertices:,} vertices and {n_faces:,} faces, which need about "
+            f"{need / 1024**3:.1f} GiB to read, above the limit of {MAX_SCAN_BYTES // 1024**3} GiB."
+        )
+
+
+def is_count(tok: str) -> bool:
+    """A non-negative decimal integer written with ASCII digits only (``str.isdigit`` accepts '²')."""
+    return tok.isascii() and tok.isdigit()
+
+
 def triangulate(polys: list[list[int]], path: Path) -> np.ndarray:
     """Fan-triangulate polygons given as index lists (each already checked to have >= 3 corners)."""
     tris: list[tuple[int, int, int]] = []
@@ -146,12 +185,27 @@ def triangulate(polys: list[list[int]], path: Path) -> np.ndarray:
         a = p[0]
         for i in range(1, len(p) - 1):
             tris.append((a, p[i], p[i + 1]))
-    return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+    if not tris:
+        return np.zeros((0, 3), np.int64)
+    # ints stay int64, floats stay float64 (finish checks they are whole); beyond int64 is refused
+    arr = np.asarray(tris)
+    if arr.dtype.kind not in "iuf":
+        raise InputError(f"Scan {path} has face indices beyond the 64-bit integer range.")
+    return arr.reshape(-1, 3)
+
+
+def index_text(x) -> str:
+    """A vertex index for a message: exact when it is whole and below 1e15, else in short form."""
+    if np.asarray(x).dtype.kind != "f":
+        return str(int(x))
+    return f"{float(x):.0f}" if abs(float(x)) < 1e15 else f"{float(x):.3g}"
 
 
 def fan(faces_fixed: np.ndarray) -> np.ndarray:
     """Fan-triangulate an (F, k) array of k-gons."""
     k = faces_fixed.shape[1]
+    if len(faces_fixed) == 0 or k < 3:
+        return np.zeros((0, 3), faces_fixed.dtype)
     if k == 3:
         return faces_fixed
     parts = [faces_fixed[:, [0, i, i + 1]] for i in range(1, k - 1)]

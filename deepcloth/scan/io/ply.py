@@ -3,6 +3,7 @@ normals, colours) and faces (polygons, fan-triangulated)."""
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,9 +17,12 @@ from deepcloth.scan.io.common import (
     MAX_POLYGON,
     MAX_VERTICES,
     Scan,
+    check_declared,
+    check_memory,
     fan,
     finish,
     floats,
+    is_count,
     triangulate,
 )
 
@@ -86,7 +90,7 @@ def parse_ply_header(data: bytes, path: Path) -> tuple[str, list[_PlyElement], i
                 raise InputError(f"Scan {path} has an unknown PLY format line '{raw.strip()[:60]}'.")
             fmt = tok[1]
         elif key == "element":
-            if len(tok) != 3 or not tok[2].isdigit():
+            if len(tok) != 3 or not is_count(tok[2]):
                 raise InputError(f"Scan {path} has a malformed PLY element line {lineno}: '{raw.strip()[:60]}'.")
             elements.append(_PlyElement(tok[1], int(tok[2])))
         elif key == "property":
@@ -118,11 +122,13 @@ def read_ply(data: bytes, path: Path) -> Scan:
     vert_el = elements[names.index("vertex")]
     if vert_el.count == 0:
         raise InputError(f"Scan {path} declares 0 vertices.")
-    if vert_el.count > MAX_VERTICES:
-        raise InputError(f"Scan {path} declares {vert_el.count:,} vertices, above the limit of {MAX_VERTICES:,}.")
+    check_declared(path, "vertices", vert_el.count, MAX_VERTICES)
+    n_faces = 0
     for el in elements:
-        if el.name == "face" and el.count > MAX_FACES:
-            raise InputError(f"Scan {path} declares {el.count:,} faces, above the limit of {MAX_FACES:,}.")
+        if el.name == "face":
+            check_declared(path, "faces", el.count, MAX_FACES)
+            n_faces += el.count
+    check_memory(path, vert_el.count, n_faces)
     body = memoryview(data)[body_at:]
     nbody = len(body)
     if nbody == 0:
@@ -201,6 +207,10 @@ def _ply_ascii(tokens: list[str], elements: list[_PlyElement], path: Path) -> di
     nt = len(tokens)
     for el in elements:
         keep = el.name in ("vertex", "face")
+        if el.count == 0:
+            if keep:
+                out[el.name] = {}
+            continue
         if all(p.count_dtype is None for p in el.props):
             k = len(el.props)
             if pos + el.count * k > nt:
@@ -224,7 +234,40 @@ def _ply_ascii(tokens: list[str], elements: list[_PlyElement], path: Path) -> di
             table, pos = _ascii_walk(tokens, pos, el, path)
         if keep:
             out[el.name] = table
+    if pos < nt:
+        raise InputError(
+            f"Scan {path} holds {nt - pos:,} value{'s' if nt - pos != 1 else ''} after the last element its PLY "
+            f"header declares (the header's element counts do not match the data)."
+        )
     return out
+
+
+def _ascii_count(tok: str, el: _PlyElement, row: int, path: Path) -> int:
+    """An ASCII list length: a finite whole number (``inf``, ``nan``, ``2.5`` are refused)."""
+    try:
+        c = float(tok)
+    except ValueError:
+        raise InputError(f"Scan {path} has a non-numeric list length '{tok[:20]}' in PLY {el.name} {row}.") from None
+    if not math.isfinite(c) or c != int(c):
+        raise InputError(f"Scan {path} has a non-integer list length '{tok[:20]}' in PLY {el.name} {row}.")
+    return int(c)
+
+
+def _check_items(items: np.ndarray, el: _PlyElement, p: _PlyProp, path: Path, row: int | None = None) -> None:
+    """List items read as floats from ASCII: integer types must hold whole numbers within their
+    range (a face's indices must be whole whatever their declared type)."""
+    if items.size == 0:
+        return
+    where = f"PLY {el.name} {row}" if row is not None else f"PLY {el.name} property '{p.name}'"
+    kind = np.dtype(p.dtype).kind
+    is_index = el.name == "face" and p.name in ("vertex_indices", "vertex_index")
+    if kind in "iu" or is_index:
+        if not np.isfinite(items).all() or (items != np.round(items)).any():
+            raise InputError(f"Scan {path} has non-integer list items in {where}.")
+    if kind in "iu":
+        info = np.iinfo(np.dtype(p.dtype))
+        if items.min() < info.min or items.max() > info.max:
+            raise InputError(f"Scan {path} has list items out of range for type {p.dtype} in {where}.")
 
 
 def _cast_ascii(col: np.ndarray, p: _PlyProp, path: Path, el: _PlyElement) -> np.ndarray:
@@ -246,10 +289,7 @@ def _ascii_fixed_row(tokens, pos, el, path) -> int | None:
         else:
             if pos + n >= len(tokens):
                 return None
-            try:
-                c = int(float(tokens[pos + n]))
-            except ValueError:
-                raise InputError(f"Scan {path} has a non-numeric list length in PLY {el.name} 0.") from None
+            c = _ascii_count(tokens[pos + n], el, 0, path)
             if c < 0 or c > MAX_POLYGON * 64:
                 return None
             n += 1 + c
@@ -270,8 +310,7 @@ def _ascii_fixed_table(arr: np.ndarray, el: _PlyElement, path: Path):
                 return None, False
             _ply_check_counts(counts.astype(np.int64), el, p, path)
             items = arr[:, col + 1 : col + 1 + c0]
-            if np.dtype(p.dtype).kind in "iu" and (items != np.round(items)).any():
-                raise InputError(f"Scan {path} has non-integer list items in PLY {el.name} property '{p.name}'.")
+            _check_items(items, el, p, path)
             if el.name == "face" and p.name in ("vertex_indices", "vertex_index"):
                 table[p.name] = fan(items)
             else:
@@ -293,16 +332,12 @@ def _ascii_walk(tokens, pos, el, path):
                     scal[p.name].append(float(tokens[pos]))
                     pos += 1
                 else:
-                    c = float(tokens[pos])
-                    if c != int(c):
-                        raise InputError(f"Scan {path} has a non-integer list length in PLY {el.name} {row}.")
-                    c = int(c)
+                    c = _ascii_count(tokens[pos], el, row, path)
                     _ply_check_counts(np.array([c]), el, p, path)
                     if pos + 1 + c > nt:
                         raise InputError(f"Scan {path} is truncated: its ASCII PLY body ends inside {el.name} {row}.")
                     items = [float(t) for t in tokens[pos + 1 : pos + 1 + c]]
-                    if any(x != int(x) for x in items) and np.dtype(p.dtype).kind in "iu":
-                        raise InputError(f"Scan {path} has non-integer list items in PLY {el.name} {row}.")
+                    _check_items(np.asarray(items, np.float64), el, p, path, row)
                     polys[p.name].append([int(x) for x in items] if np.dtype(p.dtype).kind in "iu" else items)
                     pos += 1 + c
     except ValueError:
@@ -375,8 +410,11 @@ def _ply_binary_lists(body: memoryview, pos: int, el: _PlyElement, order: str, p
                 if (counts != counts[0]).any():
                     fixed = False
                     break
-                items = arr[f"p{i}"].astype(np.int64 if np.dtype(p.dtype).kind in "iu" else np.float64)
-                items = items.reshape(el.count, -1)
+                if f"p{i}" not in arr.dtype.names:  # every list of this property is empty
+                    items = np.zeros((el.count, 0), np.int64)
+                else:
+                    items = arr[f"p{i}"].astype(np.int64 if np.dtype(p.dtype).kind in "iu" else np.float64)
+                    items = items.reshape(el.count, -1)
                 table[p.name] = (
                     fan(items) if el.name == "face" and p.name in ("vertex_indices", "vertex_index") else items
                 )

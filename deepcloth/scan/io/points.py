@@ -8,7 +8,16 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.errors import InputError
-from deepcloth.scan.io.common import MAX_HEADER, MAX_VERTICES, Scan, finish, floats, is_text
+from deepcloth.scan.io.common import (
+    MAX_HEADER,
+    MAX_VERTICES,
+    Scan,
+    check_declared,
+    check_memory,
+    finish,
+    floats,
+    is_text,
+)
 
 # ----------------------------------------------------------------------------------------------
 # XYZ (whitespace separated rows: x y z [nx ny nz | r g b] [...])
@@ -111,8 +120,8 @@ def read_pcd(data: bytes, path: Path) -> Scan:
     dt = np.dtype(dt_fields)
     if npts <= 0:
         raise InputError(f"Scan {path} declares {npts} points.")
-    if npts > MAX_VERTICES:
-        raise InputError(f"Scan {path} declares {npts:,} points, above the limit of {MAX_VERTICES:,}.")
+    check_declared(path, "points", npts, MAX_VERTICES)
+    check_memory(path, npts, 0)
     mode = hdr["DATA"][0].lower() if hdr["DATA"] else ""
     body = data[pos:]
     if mode == "binary":

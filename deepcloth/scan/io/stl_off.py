@@ -10,7 +10,19 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.errors import InputError
-from deepcloth.scan.io.common import MAX_FACES, MAX_POLYGON, MAX_VERTICES, Scan, finish, floats, is_text, triangulate
+from deepcloth.scan.io.common import (
+    MAX_FACES,
+    MAX_POLYGON,
+    MAX_VERTICES,
+    Scan,
+    check_declared,
+    check_memory,
+    finish,
+    floats,
+    is_count,
+    is_text,
+    triangulate,
+)
 
 # ----------------------------------------------------------------------------------------------
 # STL (binary or ASCII triangle soup; identical corners are welded)
@@ -23,8 +35,8 @@ def read_stl(data: bytes, path: Path) -> Scan:
         if n == 84 + 50 * count:
             if count == 0:
                 raise InputError(f"Scan {path} is a binary STL with 0 triangles.")
-            if count > MAX_FACES:
-                raise InputError(f"Scan {path} has {count:,} triangles, above the limit of {MAX_FACES:,}.")
+            check_declared(path, "triangles", count, MAX_FACES)
+            check_memory(path, count, count)  # corners weld to fewer vertices than triangles
             dt = np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
             tri = np.frombuffer(data, dtype=dt, count=count, offset=84)["v"].astype(np.float64)
             return _weld(tri.reshape(-1, 3), path)
@@ -74,13 +86,14 @@ def read_off(data: bytes, path: Path) -> Scan:
         raise InputError(f"Scan {path} does not start with an OFF header (found '{head[0][:20]}').")
     counts = head[1:] if len(head) > 1 else (lines[1] if len(lines) > 1 else [])
     rest = lines[1:] if len(head) > 1 else lines[2:]
-    if len(counts) < 2 or not all(c.isdigit() for c in counts[:2]):
+    if len(counts) < 2 or not all(is_count(c) for c in counts[:2]):
         raise InputError(f"Scan {path} has no valid 'vertices faces edges' count line.")
     nv, nf = int(counts[0]), int(counts[1])
     if nv == 0:
         raise InputError(f"Scan {path} declares 0 vertices.")
-    if nv > MAX_VERTICES or nf > MAX_FACES:
-        raise InputError(f"Scan {path} declares {nv:,} vertices and {nf:,} faces, above the limits.")
+    check_declared(path, "vertices", nv, MAX_VERTICES)
+    check_declared(path, "faces", nf, MAX_FACES)
+    check_memory(path, nv, nf)
     if len(rest) < nv + nf:
         raise InputError(
             f"Scan {path} is truncated: it declares {nv:,} vertices and {nf:,} faces but holds {len(rest):,} data lines."
@@ -102,9 +115,14 @@ def read_off(data: bytes, path: Path) -> Scan:
             k = int(r[0])
             if k < 3 or k > MAX_POLYGON or len(r) < 1 + k:
                 raise InputError(f"Scan {path} has a bad corner count in face {i}.")
-            polys.append([int(t) for t in r[1 : 1 + k]])
+            idx = [int(t) for t in r[1 : 1 + k]]
         except ValueError:
             raise InputError(f"Scan {path} has a non-integer index in face {i}.") from None
+        if min(idx) < 0:
+            raise InputError(f"Scan {path} has a negative vertex index in face {i}.")
+        if max(idx) >= nv:
+            raise InputError(f"Scan {path} has face {i} referring to vertex {max(idx)} but only {nv:,} vertices exist.")
+        polys.append(idx)
     faces = triangulate(polys, path) if polys else None
     return finish(path, "off", v, faces, colors, None, {})
 
