@@ -428,8 +428,10 @@ def frame_checks(
     covered: np.ndarray | None = None,
     exempt: np.ndarray | None = None,
     fold_radius: float = 0.025,
+    max_poke: float = CheckConfig.max_poke,
 ) -> dict:
-    """Stretch, garment-in-body depth and body-through-garment counts of one frame. With
+    """Stretch, garment-in-body depth and body-through-garment counts of one frame (a body vertex
+    pokes through when it is more than ``max_poke`` outside a garment triangle). With
     ``body_rest`` (the T-posed body), garment vertices within 2 cm of a body self-contact zone
     (``pinch_zones``) and body vertices in such a zone are left out of the depth and poke tests and
     counted as ``pinched``. With ``covered`` (``covered_vertices`` of the rest pose), only body
@@ -471,7 +473,7 @@ def frame_checks(
     if boundary is not None and len(boundary):
         on_edge = np.isin(np.asarray(garment_f)[tri], boundary).any(axis=1)
         near &= ~on_edge
-    poke = near & (side > 0.002) & (side > 0.7 * dist)
+    poke = near & (side > max_poke) & (side > 0.7 * dist)
     if covered is not None:
         poke &= covered
     if body_rest is not None and poke.any():
@@ -621,6 +623,7 @@ def simulate_sequence(
                     covered=covered,
                     exempt=exempt,
                     fold_radius=chk.fold_radius,
+                    max_poke=chk.max_poke,
                 )
             )
             if chk.stop_early:

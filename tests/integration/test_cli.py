@@ -60,9 +60,8 @@ def test_help_of_every_command(cmd):
 def test_sub_apps_help():
     for sub in ("synth", "motion"):
         r = dc(sub, "--help")
-        if "No such command" in r.stderr:
-            pytest.skip(f"deepcloth {sub} is not part of this build")
-        assert r.returncode == 0, r.stderr
+        assert r.returncode == 0, f"deepcloth {sub} --help: {r.stderr}"
+        assert "Usage" in r.stdout, r.stdout
 
 
 def test_usage_errors_exit_64():

@@ -215,3 +215,75 @@ def test_push_out_moves_cloth_out_of_the_body(body):
         sim.step(v)
         out[push] = field.signed_distance(sim.positions()).min()
     assert out[0.002] > 0.0015 and out[0.0] < 0.0
+
+
+# ------------------------------------------------------------------ rejections
+def _poke_scene():
+    """A flat 5x5-vertex patch (10 cm cells, outer side +z) and a fine sphere (r 5 cm) that rises
+    from under one of its inner triangles: at frame 0 it is 1 cm below the patch, at the last frame
+    its top is 1 cm above it, between the patch's vertices (no garment vertex is inside it)."""
+    import trimesh
+
+    xs = np.linspace(-0.2, 0.2, 5)
+    grid = np.array([[x, y, 0.0] for y in xs for x in xs])
+    faces = []
+    for r in range(4):
+        for c in range(4):
+            a, b, d, e = r * 5 + c, r * 5 + c + 1, (r + 1) * 5 + c, (r + 1) * 5 + c + 1
+            faces += [[a, b, e], [a, e, d]]
+    faces = np.array(faces)
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
+    centre = np.array([0.0667, 0.0333, 0.0])
+    frames = np.stack([sphere.vertices + centre + [0, 0, dz] for dz in (-0.06, -0.05, -0.04)])
+    return grid, faces, frames, np.asarray(sphere.faces)
+
+
+def test_frame_checks_count_body_vertices_poking_through_with_the_configured_margin():
+    grid, faces, frames, bf = _poke_scene()
+    e = edges(faces)
+    rl = np.linalg.norm(grid[e[:, 0]] - grid[e[:, 1]], axis=1)
+    below = S.frame_checks(grid, faces, frames[0], bf, e, rl)
+    assert below["poke_count"] == 0 and below["depth_max"] == 0
+    poking = S.frame_checks(grid, faces, frames[-1], bf, e, rl)
+    assert poking["poke_count"] > S.CheckConfig().max_poke_count and poking["depth_max"] == 0
+    assert 0.008 < poking["poke_max"] < 0.011  # the sphere's top, 1 cm out
+    # max_poke is the margin: 1.2 cm tolerates the 1 cm cap, 0.5 cm only part of it
+    assert S.frame_checks(grid, faces, frames[-1], bf, e, rl, max_poke=0.012)["poke_count"] == 0
+    some = S.frame_checks(grid, faces, frames[-1], bf, e, rl, max_poke=0.005)["poke_count"]
+    assert 0 < some < poking["poke_count"]
+    assert S.judge([below], np.array([0.1]), True, S.CheckConfig()) == (True, "")
+    assert S.judge([poking], np.array([0.1]), True, S.CheckConfig()) == (False, "body_poke_through")
+
+
+def test_a_sequence_the_body_pokes_through_is_rejected_and_max_poke_is_read():
+    grid, faces, frames, bf = _poke_scene()
+    pinned = np.arange(len(grid))  # the patch stays put: only the body moves
+    pins = np.repeat(np.eye(4)[None], len(frames), axis=0)
+    cfg = S.SimConfig()
+    res = S.simulate_sequence(grid, faces, pinned, frames, bf, pins, cfg)
+    assert not res.stable and res.reason == "body_poke_through"
+    assert res.stats["poke_count_max"] > S.CheckConfig().max_poke_count
+    # the same sequence with a margin above the 1 cm cap is accepted: CheckConfig.max_poke is used
+    res = S.simulate_sequence(grid, faces, pinned, frames, bf, pins, cfg, S.CheckConfig(max_poke=0.012))
+    assert res.stable, res.reason
+    assert res.stats["poke_count_max"] == 0
+
+
+def test_a_drape_that_sinks_into_the_body_is_rejected_for_penetration(tmp_path, monkeypatch):
+    plan = D.Plan(**TINY)
+    D.init_dataset(tmp_path, plan)
+    real = S.drape
+
+    def sunk(garment_v, garment_f, body_v, body_f, cfg, pinned=None, frames=None):
+        res = real(garment_v, garment_f, body_v, body_f, cfg, pinned=pinned, frames=1)
+        c = res.vertices[-1].mean(0)
+        last = (res.vertices[-1] - c) * 0.6 + c  # shrunk towards its own middle: into the hips
+        return S.SimResult(vertices=np.stack([res.vertices[0], last]), seconds=0.0, build_seconds=0.0)
+
+    monkeypatch.setattr(S, "drape", sunk)
+    rec = D.make_garment(tmp_path, plan, 0)
+    assert rec["status"] == "rejected" and rec["reason"] == "penetration", rec.get("reason")
+    assert rec["drape_checks"]["depth_max"] > 0.002 and rec["drape_checks"]["stretch_p99"] <= 1.1
+    assert not (tmp_path / "garments" / "g00000.npz").exists()
+    lines = (tmp_path / "rejected.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["reason"] == "penetration"
