@@ -170,12 +170,11 @@ def run(
         raise MissingInputError(f"scan {scan} does not exist.")
     resolved = runner.resolve_config(None, config, [*set_, *_body_sets(body, body_model, body_uv)], reuse_saved=False)
     names = runner.select(from_stage, until)
-    info = runner.prepare_run_dir(run_dir, scan)
-    logfile = setup_logging(run_dir)
-    log.info("run folder %s (scan %s)", run_dir, info.scan)
-    results = runner.run_stages(
-        run_dir, names, resolved, force=force, progress_factory=progress_factory(), lock_timeout=lock_timeout
-    )
+    # the lock is held before anything is written (run.json, config.yaml, the log file)
+    with runner.open_run(run_dir, scan, lock_timeout=lock_timeout) as info:
+        logfile = setup_logging(run_dir)
+        log.info("run folder %s (scan %s)", run_dir, info.scan)
+        results = runner.run_stages(run_dir, names, resolved, force=force, progress_factory=progress_factory())
     _print_results(results)
     if not STATE.quiet:
         console.print(f"results in {run_dir}  (log {logfile})")
@@ -213,11 +212,9 @@ def stage(
     registry.get(name)
     run_dir = run_dir.resolve()
     resolved = runner.resolve_config(run_dir, config, set_, reuse_saved=saved_config)
-    runner.prepare_run_dir(run_dir, scan)
-    setup_logging(run_dir)
-    results = runner.run_stages(
-        run_dir, [name], resolved, force=force, progress_factory=progress_factory(), lock_timeout=lock_timeout
-    )
+    with runner.open_run(run_dir, scan, lock_timeout=lock_timeout):  # before anything is written
+        setup_logging(run_dir)
+        results = runner.run_stages(run_dir, [name], resolved, force=force, progress_factory=progress_factory())
     _print_results(results)
 
 

@@ -6,11 +6,12 @@ for debugging and for Snakemake) and ``deepcloth status`` (keys computed without
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,7 @@ from typing import Any
 import yaml
 
 import deepcloth
-from deepcloth.errors import DeepclothError, MissingInputError, StageError, StorageError, UsageError
+from deepcloth.errors import DeepclothError, InputError, MissingInputError, StageError, StorageError, UsageError
 from deepcloth.pipeline import config as cfgmod
 from deepcloth.pipeline import registry, store
 from deepcloth.pipeline.stage import Context
@@ -27,12 +28,21 @@ log = logging.getLogger("deepcloth")
 
 RUN_JSON = "run.json"
 CONFIG_YAML = "config.yaml"
+RUN_SIGNATURE = "deepcloth run folder"
+"""The ``deepcloth`` field of ``run.json``: what makes a folder a run folder deepcloth may write
+into (and clean up in). A folder without it is never written into unless it is empty."""
+RUN_FORMAT = 1
+KEY_SCHEME = 2
+"""Version of how cache keys are computed: bumping it invalidates every stored entry.
+2: the scheme itself, the content of files named by ``*_path`` config fields, COLMAP folders
+hashed by the files the reader reads."""
 
 
 # --------------------------------------------------------------------------- run folder
 @dataclass
 class RunInfo:
-    """What ``run.json`` records: the user's scan, by path and content hash."""
+    """What ``run.json`` records: the user's scan, by path and content hash (plus deepcloth's
+    signature, which is what makes the folder a run folder)."""
 
     scan: str
     scan_sha256: str
@@ -40,46 +50,142 @@ class RunInfo:
 
     @staticmethod
     def read(run_dir: Path) -> RunInfo | None:
+        """The run folder's record, or None if ``run_dir`` is not a run folder deepcloth made."""
         try:
-            d = json.loads((run_dir / RUN_JSON).read_text())
+            p = run_dir / RUN_JSON
+            if p.is_symlink() or not p.is_file() or p.stat().st_size > 1 << 16:
+                return None
+            d = json.loads(p.read_text())
+            if d.get("deepcloth") != RUN_SIGNATURE or not isinstance(d.get("format"), int):
+                return None
+            if not isinstance(d["scan"], str) or not isinstance(d["scan_sha256"], str):
+                return None
             return RunInfo(d["scan"], d["scan_sha256"], d.get("created", ""))
-        except (OSError, ValueError, KeyError, TypeError):
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
             return None
 
     def write(self, run_dir: Path) -> None:
+        doc = {"deepcloth": RUN_SIGNATURE, "format": RUN_FORMAT, "version": deepcloth.__version__}
+        doc.update(dataclasses.asdict(self))
         tmp = run_dir / (RUN_JSON + ".part")
-        tmp.write_text(json.dumps(dataclasses.asdict(self), indent=2))
+        tmp.write_text(json.dumps(doc, indent=2) + "\n")
         tmp.replace(run_dir / RUN_JSON)
 
 
-def hash_scan(path: Path) -> str:
+def scan_files(path: Path) -> list[Path]:
+    """The files the scan reader will read for ``path``, checked cheaply first (so that a wrong
+    path fails fast and nothing else is hashed). A folder must be a COLMAP workspace (the rules of
+    ``deepcloth.scan.io.colmap.read_colmap``: ``dense/fused.ply``, ``fused.ply`` or a sparse model
+    of cameras, images, points3D in .bin or .txt)."""
+    from deepcloth.scan.io import SUFFIXES
+    from deepcloth.scan.io.common import MAX_FILE_BYTES
+
+    path = Path(path)
     if not path.exists():
         raise MissingInputError(f"scan {path} does not exist.")
+    if path.is_dir():
+        for fused in (path / "dense" / "fused.ply", path / "fused.ply"):
+            if fused.is_file():
+                return [fused]
+        names = ("cameras", "images", "points3D")
+        cands = [path, path / "sparse" / "0", path / "sparse", path / "0"]
+        if (path / "sparse").is_dir():
+            cands += sorted(p for p in (path / "sparse").iterdir() if p.is_dir())
+        for cand in cands:
+            for ext in (".bin", ".txt"):
+                files = [cand / f"{n}{ext}" for n in names]
+                if cand.is_dir() and all(f.is_file() for f in files):
+                    return files
+        raise InputError(
+            f"Scan {path} is a folder but neither a COLMAP workspace (dense/fused.ply or sparse/0) "
+            f"nor a COLMAP sparse model (cameras, images, points3D)."
+        )
+    if not path.is_file():
+        raise InputError(f"Scan {path} is not a regular file.")
+    if path.suffix.lower() not in SUFFIXES:
+        raise InputError(
+            f"Scan {path} has the unknown extension '{path.suffix}' "
+            f"(accepted: {', '.join(SUFFIXES)} or a COLMAP folder)."
+        )
+    size = path.stat().st_size
+    if size == 0:
+        raise InputError(f"Scan {path} is empty (0 bytes).")
+    if size > MAX_FILE_BYTES:
+        raise InputError(f"Scan {path} is {size / 1024**3:.1f} GiB, above the {MAX_FILE_BYTES // 1024**3} GiB limit.")
+    return [path]
+
+
+def hash_scan(path: Path) -> str:
+    """Content hash of the scan: of the file, or of the files of a COLMAP folder the reader reads
+    (validated first: nothing else in the folder is read)."""
+    files = scan_files(path)
     try:
-        return store.sha256_path(path)
+        if path.is_dir():
+            return store.sha256_files(path, files)
+        return store.file_digest(path)
     except OSError as e:
         raise StorageError(f"cannot read scan {path} ({e.strerror}).") from None
 
 
-def prepare_run_dir(run_dir: Path, scan: Path | None) -> RunInfo:
-    """Record (or check) the scan of a run folder."""
+def check_run_folder(run_dir: Path) -> RunInfo | None:
+    """The run folder's record; None if ``run_dir`` is missing or empty (deepcloth may make it a
+    run folder); StorageError if it holds anything else (deepcloth never writes into, or deletes
+    from, a folder it did not make)."""
     info = RunInfo.read(run_dir)
-    if scan is None:
+    if info is not None:
+        return info
+    if not run_dir.exists() and not run_dir.is_symlink():
+        return None
+    if not run_dir.is_dir():
+        raise StorageError(f"--out {run_dir} is not a folder.")
+    try:
+        entries = list(run_dir.iterdir())
+    except OSError as e:
+        raise StorageError(f"cannot read the folder {run_dir} ({e.strerror}).") from None
+    stages = set(registry.stages())
+    if all(
+        (e.name == store.LOCK and store.is_lock_file(e)) or (e.name in stages and store.is_empty_dir(e))
+        for e in entries
+    ):
+        return None  # only what a deepcloth run (or Snakemake for it) makes before run.json
+    raise StorageError(
+        f"{run_dir} is not empty and is not a deepcloth run folder (no {RUN_JSON} written by deepcloth); "
+        f"give a new or empty folder."
+    )
+
+
+@contextlib.contextmanager
+def open_run(run_dir: Path, scan: Path | None, lock_timeout: float = 0.0) -> Iterator[RunInfo]:
+    """Hold the run folder's lock and yield its record: the scan is validated and hashed first, the
+    folder must be new, empty or a run folder, and nothing is written before the lock is held
+    (``run.json`` is rewritten only when the scan changed)."""
+    run_dir = Path(run_dir)
+    digest = None
+    if scan is not None:
+        scan = Path(scan).resolve()
+        digest = hash_scan(scan)
+    info = check_run_folder(run_dir)
+    if info is None and scan is None:
+        raise MissingInputError(f"{run_dir} is not a deepcloth run folder (no {RUN_JSON}); give the scan with --scan.")
+    with store.run_lock(run_dir, timeout=lock_timeout):
+        info = check_run_folder(run_dir)  # again, under the lock
+        if scan is not None and (info is None or info.scan != str(scan) or info.scan_sha256 != digest):
+            info = RunInfo(str(scan), digest, time.strftime("%Y-%m-%dT%H:%M:%S"))
+            try:
+                info.write(run_dir)
+            except OSError as e:
+                raise StorageError(f"cannot write to run folder {run_dir} ({e.strerror}).") from None
         if info is None:
             raise MissingInputError(
                 f"{run_dir} is not a deepcloth run folder (no {RUN_JSON}); give the scan with --scan."
             )
+        yield info
+
+
+def prepare_run_dir(run_dir: Path, scan: Path | None, lock_timeout: float = 0.0) -> RunInfo:
+    """Record (or check) the scan of a run folder (under its lock, released on return)."""
+    with open_run(run_dir, scan, lock_timeout) as info:
         return info
-    scan = scan.resolve()
-    digest = hash_scan(scan)
-    if info is None or info.scan != str(scan) or info.scan_sha256 != digest:
-        info = RunInfo(str(scan), digest, time.strftime("%Y-%m-%dT%H:%M:%S"))
-        try:
-            run_dir.mkdir(parents=True, exist_ok=True)
-            info.write(run_dir)
-        except OSError as e:
-            raise StorageError(f"cannot write to run folder {run_dir} ({e.strerror}).") from None
-    return info
 
 
 def resolve_config(
@@ -88,7 +194,8 @@ def resolve_config(
     """Defaults ← (the run folder's saved config, if ``reuse_saved``) ← --config ← --set."""
     classes = registry.section_classes()
     layers: list[str] = []
-    if reuse_saved and run_dir is not None and (run_dir / CONFIG_YAML).exists() and config_file is None:
+    saved_ok = run_dir is not None and RunInfo.read(run_dir) is not None  # never a stranger's config.yaml
+    if reuse_saved and saved_ok and (run_dir / CONFIG_YAML).exists() and config_file is None:
         saved = cfgmod.load_yaml(run_dir / CONFIG_YAML)
         # keep only sections that still exist; keys are validated below
         for section, values in saved.items():
@@ -113,7 +220,25 @@ def weights_hashes(mod, cfg) -> dict[str, str]:
     fn = getattr(mod, "weights", None)
     if fn is None:
         return {}
-    return {Path(p).name: store.sha256_file(Path(p)) for p in fn(cfg)}
+    return {Path(p).name: store.file_digest(Path(p)) for p in fn(cfg)}
+
+
+def file_hashes(sections: dict[str, Any]) -> dict[str, str]:
+    """Content hash of every file a config field names (fields called ``*_path``, e.g.
+    ``body.model_path``, ``body.uv_path``), keyed ``section.field``; a path that is not a file is
+    recorded as such (the stage then fails with its own error)."""
+    out = {}
+    for section, cfg in sections.items():
+        for f in dataclasses.fields(cfg):
+            value = getattr(cfg, f.name)
+            if not f.name.endswith("_path") or not isinstance(value, str) or not value:
+                continue
+            p = Path(value).expanduser()
+            try:
+                out[f"{section}.{f.name}"] = "sha256:" + store.file_digest(p) if p.is_file() else "not a file"
+            except OSError as e:
+                raise StorageError(f"cannot read {section}.{f.name} = {value} ({e.strerror}).") from None
+    return out
 
 
 def stage_keys(resolved: dict[str, Any], info: RunInfo) -> dict[str, str]:
@@ -128,13 +253,16 @@ def stage_keys(resolved: dict[str, Any], info: RunInfo) -> dict[str, str]:
             else:
                 stage, _, output = src.partition(".")
                 inputs[inp] = f"{keys[stage]}:{output}"
+        sections = (name, *getattr(mod, "SECTIONS", ()))
         payload = {
+            "scheme": KEY_SCHEME,
             "stage": name,
             "version": mod.VERSION,
             "package": deepcloth.__version__,
             "config": plain[name],
             "sections": {s: plain[s] for s in getattr(mod, "SECTIONS", ())},
             "weights": weights_hashes(mod, resolved[name]),
+            "files": file_hashes({s: resolved[s] for s in sections}),
             "inputs": inputs,
         }
         keys[name] = store.sha256_bytes(store.canonical_json(payload).encode())
@@ -207,7 +335,11 @@ def _run_one(
     if entry is not None and entry.key == key and not force:
         log.info("%s: cached (key %s)", name, key[:12])
         return StageResult(name, "cached", 0.0, entry.metrics, key)
-    if stage_dir.exists() and entry is None:
+    if (stage_dir.exists() or stage_dir.is_symlink()) and entry is None and not store.is_empty_dir(stage_dir):
+        if not store.owned(stage_dir):
+            raise StorageError(
+                f"{stage_dir} was not written by deepcloth (no {store.MARKER}); move it away to run stage {name} here."
+            )
         log.warning("%s: removing an invalid or partial entry", name)
         store.remove_tree(stage_dir)
     inputs: dict[str, Path] = {}
@@ -285,10 +417,14 @@ def run_stages(
         raise MissingInputError(f"{run_dir} is not a deepcloth run folder (no {RUN_JSON}).")
     all_names = list(registry.stages())
     with store.run_lock(run_dir, timeout=lock_timeout):
-        removed = store.clean_leftovers(run_dir)
+        info = RunInfo.read(run_dir)  # again, under the lock
+        if info is None:
+            raise MissingInputError(f"{run_dir} is not a deepcloth run folder (no {RUN_JSON}).")
+        removed, kept = store.clean_leftovers(run_dir)
         if removed:
             log.warning("removed leftovers of an interrupted run: %s", ", ".join(removed))
-        save_config(run_dir, resolved)
+        if kept:
+            log.warning("left alone (not provably deepcloth's): %s", ", ".join(kept))
         keys = stage_keys(resolved, info)
         first = min(all_names.index(n) for n in names)
         for before in all_names[:first]:
@@ -300,6 +436,7 @@ def run_stages(
                         f"stage {before} is not up to date in {run_dir}; run it first "
                         f"(deepcloth run … --until {before}, or drop --from)."
                     )
+        save_config(run_dir, resolved)  # after the checks: a refused run leaves config.yaml as it was
         results = []
         for name in sorted(names, key=all_names.index):
             res = _run_one(run_dir, name, resolved, keys[name], progress_factory, force)
