@@ -221,6 +221,23 @@ def test_bidistance_values_on_a_rectangle():
     assert np.isclose(bidistance(m, "truncated", tau=4 / 64)[25, 20], 4 / 64)
 
 
+def test_bidistance_is_the_euclidean_signed_distance_to_a_circle_everywhere():
+    # a disc of radius 50 texels: the field (x R, in texels) is the analytic signed distance to the
+    # circle, R - |p - c|, at every texel to within the texel grid (the nearest texel across the
+    # border lies 0 to 1 texel beyond it) — in every direction, not only along the axes
+    res, radius = 128, 50.0
+    yy, xx = np.mgrid[0:res, 0:res]
+    rho = np.hypot(yy - 64.0, xx - 64.0)
+    m = rho <= radius
+    f = bidistance(m) * res
+    err = np.abs(f) - np.abs(radius - rho)
+    assert np.array_equal(f > 0, m)
+    assert err.min() > -0.01 and err.max() < 1.5, (err.min(), err.max())
+    assert np.abs(err).mean() < 0.75
+    diag = (np.abs(yy - 64) == np.abs(xx - 64)) & (rho > 5)  # the diagonals, where L1 is off most
+    assert np.abs(err[diag]).max() < 1.5
+
+
 def test_bidistance_empty_and_full_masks():
     assert (bidistance(np.zeros((32, 32), bool)) < 0).all()
     assert (bidistance(np.ones((32, 32), bool)) > 0).all()
