@@ -148,10 +148,23 @@ def check_run_folder(run_dir: Path) -> RunInfo | None:
         for e in entries
     ):
         return None  # only what a deepcloth run (or Snakemake for it) makes before run.json
+    if _legacy_run_json(run_dir):
+        raise StorageError(
+            f"{run_dir} was made by an older deepcloth (its {RUN_JSON} has no signature) whose results cannot be "
+            f"reused; remove it or give a new folder."
+        )
     raise StorageError(
         f"{run_dir} is not empty and is not a deepcloth run folder (no {RUN_JSON} written by deepcloth); "
         f"give a new or empty folder."
     )
+
+
+def _legacy_run_json(run_dir: Path) -> bool:
+    try:
+        d = json.loads((run_dir / RUN_JSON).read_text())
+        return isinstance(d, dict) and set(d) == {"scan", "scan_sha256", "created"}
+    except (OSError, ValueError):
+        return False
 
 
 @contextlib.contextmanager

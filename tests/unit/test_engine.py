@@ -296,6 +296,9 @@ def test_a_foreign_non_empty_folder_is_refused_and_left_untouched(toy, tmp_path)
     (user / "run.json").write_text(json.dumps({"scan": "x", "scan_sha256": "y"}))
     with pytest.raises(StorageError, match="not a deepcloth run folder"):
         _run(tmp_path)
+    (user / "run.json").write_text(json.dumps({"scan": "x", "scan_sha256": "y", "created": ""}))
+    with pytest.raises(StorageError, match="made by an older deepcloth"):
+        _run(tmp_path)
     assert runner.RunInfo.read(user) is None
     with pytest.raises(MissingInputError, match="not a deepcloth run folder"):
         runner.status(user)
