@@ -61,6 +61,10 @@ cleanup:
   up: auto
   # Decimate meshes with more faces than this (quadric edge collapse); 0 keeps every face.
   target_faces: 200000
+  # Meshes with more faces than this are first thinned by fast quadric simplification (seconds and
+  # linear memory) to about twice target_faces, before repair and the careful decimation; 0 never
+  # thins.
+  prethin_faces: 1000000
   # Vertices closer than this (millimetres) are merged into one.
   merge_distance_mm: 0.1
   # Floating pieces whose surface area is below this fraction of the largest piece are removed.

@@ -14,6 +14,7 @@ Every option is a field of :class:`CleanConfig` (the ``cleanup`` section of the 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from collections.abc import Callable
 from contextlib import nullcontext
@@ -41,6 +42,9 @@ class CleanConfig:
     """Up axis of the scan file; auto detects it from the body's shape (feet wider than the head)."""
     target_faces: int = 200_000
     """Decimate meshes with more faces than this (quadric edge collapse); 0 keeps every face."""
+    prethin_faces: int = 1_000_000
+    """Meshes with more faces than this are first thinned by fast quadric simplification (seconds and
+    linear memory) to about twice target_faces, before repair and the careful decimation; 0 never thins."""
     merge_distance_mm: float = 0.1
     """Vertices closer than this (millimetres) are merged into one."""
     min_component_fraction: float = 0.01
@@ -63,6 +67,10 @@ class CleanConfig:
         """Raise ConfigError naming the ``cleanup`` key of the first out-of-range option."""
         if self.target_faces < 0 or (0 < self.target_faces < 100):
             raise ConfigError(f"cleanup.target_faces must be 0 (keep all) or at least 100; got {self.target_faces}.")
+        if self.prethin_faces < 0 or (0 < self.prethin_faces < 2 * self.target_faces):
+            raise ConfigError(
+                f"cleanup.prethin_faces must be 0 (never) or at least twice cleanup.target_faces; got {self.prethin_faces}."
+            )
         if not 0 <= self.merge_distance_mm <= 100:
             raise ConfigError(f"cleanup.merge_distance_mm must be in [0, 100]; got {self.merge_distance_mm}.")
         if not 0 <= self.min_component_fraction < 1:
@@ -102,6 +110,8 @@ class Cleaned:
 ProgressFactory = Callable[[str, int | None], Any]
 
 
+log = logging.getLogger("deepcloth.cleanup")
+
 _DEFAULTS = CleanConfig()
 """The defaults, written once (the point-cloud helpers below take theirs from here)."""
 
@@ -135,6 +145,19 @@ def clean(
     }
     steps = report["steps"]
     v, faces, normals_in, colors = scan.vertices, scan.faces, scan.normals, scan.colors
+    if scan.kind == "mesh" and cfg.target_faces and cfg.prethin_faces and len(faces) > cfg.prethin_faces:
+        with _step(progress, "thinning a large mesh"):
+            v, faces, colors = prethin(v, faces, colors, 2 * cfg.target_faces, steps)
+        normals_in = None
+        log.warning(
+            "The scan has %s faces: thinned to %s by fast quadric simplification before repair "
+            "(cleanup.prethin_faces = %s), "
+            "then decimated to about %s (cleanup.target_faces).",
+            f"{scan.n_faces:,}",
+            f"{len(faces):,}",
+            f"{cfg.prethin_faces:,}",
+            f"{cfg.target_faces:,}",
+        )
     if scan.kind == "points":
         with _step(progress, "removing outlier points"):
             v, normals_in, colors = filter_points(
@@ -261,6 +284,37 @@ def small_components(v: np.ndarray, f: np.ndarray, min_fraction: float) -> tuple
     comp_area = np.bincount(inv, weights=area)
     small = comp_area < min_fraction * comp_area.max()
     return small[inv], int(small.sum())
+
+
+def prethin(
+    v: np.ndarray, f: np.ndarray, colors: np.ndarray | None, target_faces: int, steps: dict | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Thin a very large mesh to about ``target_faces`` with fast quadric simplification
+    (``fast_simplification``, Forstmann's method: seconds and linear memory for millions of faces,
+    where pymeshlab's edge collapse takes minutes and several GB). Colours follow each kept
+    vertex's nearest input vertex."""
+    import fast_simplification
+
+    t = time.perf_counter()
+    reduction = 1.0 - min(1.0, float(target_faces) / max(len(f), 1))
+    vv, ff = fast_simplification.simplify(
+        np.ascontiguousarray(v, np.float32), np.ascontiguousarray(f, np.int32), target_reduction=reduction, agg=4
+    )
+    vv, ff = np.asarray(vv, np.float64), np.asarray(ff, np.int64)
+    if len(ff) == 0:
+        raise InputError("The scan has no faces left after thinning it (its triangles are degenerate).")
+    cc = None
+    if colors is not None:
+        from scipy.spatial import cKDTree
+
+        cc = np.asarray(colors)[cKDTree(v).query(vv)[1]]
+    if steps is not None:
+        steps["prethin"] = {
+            "vertices_removed": int(len(v) - len(vv)),
+            "faces_removed": int(len(f) - len(ff)),
+            "seconds": round(time.perf_counter() - t, 4),
+        }
+    return vv, ff, cc
 
 
 def repair_mesh(

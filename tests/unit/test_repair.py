@@ -249,3 +249,49 @@ def test_stage_warns_on_uncertain_units(tmp_path, caplog):
     assert metrics["units_confidence"] < cleanup.LOW_CONFIDENCE
     assert "units are uncertain" in caplog.text and "cleanup.units" in caplog.text
     assert "up axis is uncertain" not in caplog.text
+
+
+def test_a_large_mesh_is_thinned_first_with_a_warning(person, caplog):
+    """cleanup.prethin_faces: a mesh far above the face budget is thinned by fast quadric
+    simplification before repair (said in the log), and keeps its shape and a clean topology."""
+    import logging
+
+    fine = person.subdivide().subdivide()
+    cfg = CleanConfig(units="m", up="+z", target_faces=2000, prethin_faces=8000)
+    with caplog.at_level(logging.WARNING, logger="deepcloth.cleanup"):
+        out = clean(_scan(fine.vertices, fine.faces), cfg)
+    assert "thinned to" in caplog.text and f"{len(fine.faces):,}" in caplog.text
+    steps = out.report["steps"]
+    assert steps["prethin"]["faces_removed"] > len(fine.faces) - 4100
+    assert 1800 <= len(out.faces) <= 2000
+    m = trimesh.Trimesh(out.vertices, out.faces, process=False)
+    assert abs(m.area - fine.area) / fine.area < 0.05 and m.is_winding_consistent
+    # small meshes never take the fast path
+    plain = clean(_scan(person.vertices, person.faces), dataclasses.replace(cfg, target_faces=0))
+    assert "prethin" not in plain.report["steps"]
+
+
+@pytest.mark.slow
+def test_a_5m_vertex_scan_cleans_in_bounded_time_and_memory(tmp_path):
+    """R18: a generated 4.5M-vertex, 9M-face scan (the bundled example subdivided four times) goes
+    through cleanup in a subprocess under 4.5 GB peak RSS (measured ~4.0 GB, 45 s on 2 cores)."""
+    import subprocess
+    import sys
+
+    from tests.conftest import EXAMPLE_SCAN
+
+    m = trimesh.load(EXAMPLE_SCAN, process=False)
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    for _ in range(4):
+        v, f = trimesh.remesh.subdivide(v, f)
+    big = tmp_path / "big.ply"
+    trimesh.Trimesh(v, f, process=False).export(big)
+    code = (
+        "import resource, sys; from deepcloth.scan import io, repair; "
+        f"c = repair.clean(io.read_scan({str(big)!r})); "
+        "print(len(c.faces), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    faces, rss_kb = map(int, r.stdout.split())
+    assert faces <= 200_000 and rss_kb < 4.5 * 1024 * 1024
