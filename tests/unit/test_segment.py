@@ -62,6 +62,31 @@ def test_shell_over_torso_is_separated_exactly(body):
     assert len(meshes["upper"][1]) > 0.99 * (truth[f].min(1) == UPPER).sum()
 
 
+def test_segment_labels_through_the_mrf(body, monkeypatch):
+    """segment's labels are the Potts MRF's solution of its evidence (not the per-vertex argmin): the
+    solver is called on the scan's edges with positive weights, and its labelling is what segment
+    returns, up to the component clean-up and the shoe rule that follow it."""
+    import deepcloth.segment.labels as L
+
+    v, f, truth, body_v, shape = shell_scene(body)
+    calls = []
+    real = L.mrf_labels
+
+    def spy(unary, edges, w, sweeps=1):
+        out = real(unary, edges, w, sweeps)
+        calls.append((unary.argmin(1), out, edges, w))
+        return out
+
+    monkeypatch.setattr(L, "mrf_labels", spy)
+    seg = L.segment_scan(v, f, body_v, body, shape)
+    assert calls, "segment did not run the MRF"
+    greedy, solved, edges, w = calls[-1]
+    assert len(edges) == len(L.geometry.edges(f)) and (w > 0).all()
+    assert (seg.labels == solved).mean() > 0.98
+    # and the MRF matters: the smoothness term decides some vertices against their own evidence
+    assert (solved != greedy).any()
+
+
 def test_mrf_removes_speckle_and_lowers_energy():
     # a strip mesh of 2 x 200 vertices, left half label 0, right half 1, with flipped noisy votes
     n = 200
