@@ -243,7 +243,7 @@ def test_snakefile_runs_cleanup_and_reruns_on_config_change(tmp_path, small_scan
     assert "cleanup" in r.stdout and "params" in (r.stdout + r.stderr).lower()
 
 
-def test_garment_encode_and_show_write_maps_and_pictures(tmp_path):
+def test_garment_maps_and_show_write_maps_and_pictures(tmp_path):
     r = dc("garment", "maps", "--makehuman", "female_sportsuit01", "--out", tmp_path, "--resolution", "64")
     assert r.returncode == 0, r.stderr
     maps = sorted(tmp_path.glob("*.npz"))
