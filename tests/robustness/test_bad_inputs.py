@@ -41,6 +41,23 @@ def test_bad_case_raises_typed_error(tmp_path, name):
     _one_sentence(str(err))
 
 
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="counts open descriptors through /proc")
+def test_no_file_handle_leaks_after_bad_inputs(tmp_path):
+    """R20: reading every bad case of the corpus (each refused) leaves no descriptor open."""
+    import gc
+    import os
+
+    paths = [BAD[name][0](tmp_path / name) for name in sorted(BAD) if not (tmp_path / name).mkdir()]
+    gc.collect()
+    before = len(os.listdir("/proc/self/fd"))
+    for _ in range(3):
+        for path in paths:
+            with pytest.raises(DeepclothError):
+                read_scan(path)
+    gc.collect()
+    assert len(os.listdir("/proc/self/fd")) <= before
+
+
 def test_expected_messages(tmp_path):
     """The exact message of every bad case (a regex matched in full after ``Scan <path> ``)."""
     cases = {
