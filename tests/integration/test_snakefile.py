@@ -119,3 +119,45 @@ def test_a_bumped_version_schedules_the_stage_and_its_descendants(batch, monkeyp
     monkeypatch.setattr(registry.get("align"), "VERSION", registry.get("align").VERSION + 1)
     states = {s.stage: s.state for s in runner.status(root / "the results" / "a person")}
     assert states["cleanup"] == "done" and states["align"] == "stale", states
+
+
+def test_a_killed_batch_resumes_with_rerun_incomplete(tmp_path):
+    """R4: SIGKILL of snakemake while align runs. Snakemake's own lock then asks for `--unlock` (its
+    documented recovery after a kill); after it, `--rerun-incomplete` completes the batch, the stage
+    done before the kill is reused, and no temporary folder of the killed job is left."""
+    import signal
+    import time
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    shutil.copy(EXAMPLE_SCAN, scans / "p.obj")
+    common = ["--config", f"scans={scans}/*.obj", f"results={tmp_path / 'res'}", "until=align"]
+    code = "from snakemake.cli import main\nmain()\n"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, "-s", str(SNAKEFILE), "-j", "1", *common],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "WARP_QUIET": "1"},
+        start_new_session=True,
+    )
+    run = tmp_path / "res" / "p"
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(run.glob(".tmp-align-*")) and proc.poll() is None:
+        time.sleep(0.2)
+    assert proc.poll() is None, "the batch ended before align started"
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=60)
+    cleanup_manifest = (run / "cleanup" / "manifest.json").read_bytes()
+    assert not (run / "align" / "manifest.json").exists()
+    locked = snakemake("-j", "1", *common, cwd=tmp_path)
+    assert locked.returncode != 0 and "--unlock" in locked.stdout + locked.stderr
+    assert snakemake("--unlock", *common, cwd=tmp_path).returncode == 0
+    r = snakemake("-j", "1", "--rerun-incomplete", *common, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    states = {s.stage: s.state for s in runner.status(run)}
+    assert states["cleanup"] == "done" and states["align"] == "done", states
+    assert (run / "cleanup" / "manifest.json").read_bytes() == cleanup_manifest  # reused, not recomputed
+    assert not list(run.glob(".tmp-*")) and not list(run.glob(".old-*"))
+    assert scheduled(snakemake("-n", *common, cwd=tmp_path)) == {}
