@@ -19,7 +19,7 @@ from typing import Any
 import yaml
 
 import deepcloth
-from deepcloth.errors import DeepclothError, InputError, MissingInputError, StageError, StorageError, UsageError
+from deepcloth.errors import DeepclothError, MissingInputError, StageError, StorageError, UsageError
 from deepcloth.pipeline import config as cfgmod
 from deepcloth.pipeline import registry, store
 from deepcloth.pipeline.stage import Context
@@ -73,46 +73,11 @@ class RunInfo:
 
 
 def scan_files(path: Path) -> list[Path]:
-    """The files the scan reader will read for ``path``, checked cheaply first (so that a wrong
-    path fails fast and nothing else is hashed). A folder must be a COLMAP workspace (the rules of
-    ``deepcloth.scan.io.colmap.read_colmap``: ``dense/fused.ply``, ``fused.ply`` or a sparse model
-    of cameras, images, points3D in .bin or .txt)."""
-    from deepcloth.scan.io import SUFFIXES
-    from deepcloth.scan.io.common import MAX_FILE_BYTES
+    """The files the scan reader will read for ``path`` (``deepcloth.scan.io.scan_files``: checked
+    cheaply first, so that a wrong path fails fast and nothing else is hashed)."""
+    from deepcloth.scan.io import scan_files as reader_files
 
-    path = Path(path)
-    if not path.exists():
-        raise MissingInputError(f"scan {path} does not exist.")
-    if path.is_dir():
-        for fused in (path / "dense" / "fused.ply", path / "fused.ply"):
-            if fused.is_file():
-                return [fused]
-        names = ("cameras", "images", "points3D")
-        cands = [path, path / "sparse" / "0", path / "sparse", path / "0"]
-        if (path / "sparse").is_dir():
-            cands += sorted(p for p in (path / "sparse").iterdir() if p.is_dir())
-        for cand in cands:
-            for ext in (".bin", ".txt"):
-                files = [cand / f"{n}{ext}" for n in names]
-                if cand.is_dir() and all(f.is_file() for f in files):
-                    return files
-        raise InputError(
-            f"Scan {path} is a folder but neither a COLMAP workspace (dense/fused.ply or sparse/0) "
-            f"nor a COLMAP sparse model (cameras, images, points3D)."
-        )
-    if not path.is_file():
-        raise InputError(f"Scan {path} is not a regular file.")
-    if path.suffix.lower() not in SUFFIXES:
-        raise InputError(
-            f"Scan {path} has the unknown extension '{path.suffix}' "
-            f"(accepted: {', '.join(SUFFIXES)} or a COLMAP folder)."
-        )
-    size = path.stat().st_size
-    if size == 0:
-        raise InputError(f"Scan {path} is empty (0 bytes).")
-    if size > MAX_FILE_BYTES:
-        raise InputError(f"Scan {path} is {size / 1024**3:.1f} GiB, above the {MAX_FILE_BYTES // 1024**3} GiB limit.")
-    return [path]
+    return reader_files(path)
 
 
 def hash_scan(path: Path) -> str:

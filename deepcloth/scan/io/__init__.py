@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.errors import InputError, MissingInputError, StorageError
-from deepcloth.scan.io.colmap import read_colmap
+from deepcloth.scan.io.colmap import read_colmap, workspace_files
 from deepcloth.scan.io.common import (
     MAX_DIAGONAL,
     MAX_FACES,
@@ -74,17 +74,12 @@ _READERS = {
 """File suffix (lower case) -> reader of the file's bytes."""
 
 
-def read_scan(path: str | Path) -> Scan:
-    """Read and validate a scan file (or COLMAP folder); raise InputError/MissingInputError."""
-    path = Path(path)
-    if not path.exists():
-        raise MissingInputError(f"Scan {path} does not exist.")
-    if path.is_dir():
-        return read_colmap(path)
+def check_scan_file(path: Path) -> Path:
+    """The cheap checks of a scan file before anything reads it: a regular file with a known
+    suffix, not empty, not above ``MAX_FILE_BYTES`` (InputError otherwise)."""
     if not path.is_file():
         raise InputError(f"Scan {path} is not a regular file.")
-    suffix = path.suffix.lower()
-    if suffix not in SUFFIXES:
+    if path.suffix.lower() not in SUFFIXES:
         raise InputError(
             f"Scan {path} has the unknown extension '{path.suffix}' "
             f"(accepted: {', '.join(SUFFIXES)} or a COLMAP folder)."
@@ -94,6 +89,28 @@ def read_scan(path: str | Path) -> Scan:
         raise InputError(f"Scan {path} is empty (0 bytes).")
     if size > MAX_FILE_BYTES:
         raise InputError(f"Scan {path} is {size / 1024**3:.1f} GiB, above the {MAX_FILE_BYTES // 1024**3} GiB limit.")
+    return path
+
+
+def scan_files(path: str | Path) -> list[Path]:
+    """The files ``read_scan`` will read for ``path`` (a scan file, or the files of a COLMAP
+    workspace), checked cheaply first, so that a wrong path fails fast and nothing else is read."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError(f"Scan {path} does not exist.")
+    if path.is_dir():
+        return workspace_files(path)
+    return [check_scan_file(path)]
+
+
+def read_scan(path: str | Path) -> Scan:
+    """Read and validate a scan file (or COLMAP folder); raise InputError/MissingInputError."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError(f"Scan {path} does not exist.")
+    if path.is_dir():
+        return read_colmap(path)
+    suffix = check_scan_file(path).suffix.lower()
     try:
         data = path.read_bytes()
     except OSError as err:

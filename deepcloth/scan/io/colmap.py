@@ -35,25 +35,34 @@ def _find_sparse(folder: Path) -> Path | None:
     return None
 
 
-def read_colmap(folder: Path) -> Scan:
-    fused = folder / "dense" / "fused.ply"
-    if not fused.is_file() and (folder / "fused.ply").is_file():
-        fused = folder / "fused.ply"
-    if fused.is_file():
-        from deepcloth.scan.io import read_scan  # the dispatcher: fused.ply passes every file check
-
-        scan = read_scan(fused)
-        scan.format = "colmap"
-        scan.notes["colmap"] = "dense fused point cloud"
-        return scan
+def workspace_files(folder: Path) -> list[Path]:
+    """The files ``read_colmap`` reads from a folder: ``[dense/fused.ply]`` (or ``fused.ply``) when
+    there is one, else the sparse model's cameras, images and points3D (.bin preferred over .txt);
+    InputError when the folder is neither."""
+    for fused in (folder / "dense" / "fused.ply", folder / "fused.ply"):
+        if fused.is_file():
+            return [fused]
     model = _find_sparse(folder)
     if model is None:
         raise InputError(
             f"Scan {folder} is a folder but neither a COLMAP workspace (dense/fused.ply or sparse/0) "
             f"nor a COLMAP sparse model (cameras, images, points3D)."
         )
-    binary = all((model / f"{n}.bin").is_file() for n in _COLMAP_FILES)
-    ext = ".bin" if binary else ".txt"
+    ext = ".bin" if all((model / f"{n}.bin").is_file() for n in _COLMAP_FILES) else ".txt"
+    return [model / f"{n}{ext}" for n in _COLMAP_FILES]
+
+
+def read_colmap(folder: Path) -> Scan:
+    files = workspace_files(folder)
+    if len(files) == 1:
+        from deepcloth.scan.io import read_scan  # the dispatcher: fused.ply passes every file check
+
+        scan = read_scan(files[0])
+        scan.format = "colmap"
+        scan.notes["colmap"] = "dense fused point cloud"
+        return scan
+    model, ext = files[0].parent, files[0].suffix
+    binary = ext == ".bin"
     blobs = {}
     for n in _COLMAP_FILES:
         p = model / f"{n}{ext}"
