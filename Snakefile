@@ -22,19 +22,18 @@ import shutil
 import sys
 from pathlib import Path
 
-import deepcloth
 from deepcloth.pipeline import config as dc_config
 from deepcloth.pipeline import registry, runner
+from deepcloth.scan.io import SUFFIXES
 
 SCANS_GLOB = config.get("scans", "examples/*.obj")
 RESULTS = config.get("results", "results")
 DC_FILE = config.get("deepcloth_config", "")
 DC_SETS = list(config.get("set", []))
 UNTIL = config.get("until", list(registry.stages())[-1])
-SCAN_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".pcd", ".xyz")
 
 if Path(SCANS_GLOB).is_dir():
-    _paths = sorted(str(p) for p in Path(SCANS_GLOB).iterdir() if p.suffix.lower() in SCAN_SUFFIXES)
+    _paths = sorted(str(p) for p in Path(SCANS_GLOB).iterdir() if p.suffix.lower() in SUFFIXES)
 else:
     _paths = sorted(glob.glob(SCANS_GLOB))
 SCANS = {Path(p).stem: p for p in _paths}
@@ -49,24 +48,10 @@ os.environ[CONFIG_ENV] = json.dumps(RESOLVED, sort_keys=True)
 DEEPCLOTH = config.get("deepcloth") or shutil.which("deepcloth") or f"{shlex.quote(sys.executable)} -m deepcloth.cli"
 
 
-def stage_config(stage):
-    """The resolved values the stage reads: its own section and the shared ones in its SECTIONS."""
-    mod = registry.get(stage)
-    return json.dumps({s: RESOLVED[s] for s in (stage, *getattr(mod, "SECTIONS", ()))}, sort_keys=True)
-
-
-def stage_key_parts(stage):
-    """The parts of the stage's cache key (runner.stage_keys) that are not its config or its inputs."""
-    mod = registry.get(stage)
-    sections = {s: RESOLVED_SECTIONS[s] for s in (stage, *getattr(mod, "SECTIONS", ()))}
-    parts = {
-        "scheme": runner.KEY_SCHEME,
-        "version": mod.VERSION,
-        "package": deepcloth.__version__,
-        "weights": runner.weights_hashes(mod, RESOLVED_SECTIONS[stage]),
-        "files": runner.file_hashes(sections),
-    }
-    return json.dumps(parts, sort_keys=True)
+def stage_key(stage):
+    """The parts of the stage's cache key besides its inputs (runner.key_parts: its resolved section
+    and the shared ones it declares, its VERSION, the package version, weights and file hashes)."""
+    return json.dumps(runner.key_parts(stage, RESOLVED_SECTIONS, RESOLVED), sort_keys=True)
 
 
 def upstream_manifests(stage):
@@ -98,8 +83,7 @@ rule cleanup:
     output:
         f"{RESULTS}/{{scan}}/cleanup/manifest.json",
     params:
-        config=stage_config("cleanup"),
-        key=stage_key_parts("cleanup"),
+        key=stage_key("cleanup"),
         run=lambda wc: f"{RESULTS}/{wc.scan}",
     log:
         f"{RESULTS}/logs/{{scan}}/cleanup.log",
@@ -117,8 +101,7 @@ if "align" in STAGES:
         output:
             f"{RESULTS}/{{scan}}/align/manifest.json",
         params:
-            config=stage_config("align"),
-            key=stage_key_parts("align"),
+            key=stage_key("align"),
             run=lambda wc: f"{RESULTS}/{wc.scan}",
         log:
             f"{RESULTS}/logs/{{scan}}/align.log",
@@ -136,8 +119,7 @@ if "segment" in STAGES:
         output:
             f"{RESULTS}/{{scan}}/segment/manifest.json",
         params:
-            config=stage_config("segment"),
-            key=stage_key_parts("segment"),
+            key=stage_key("segment"),
             run=lambda wc: f"{RESULTS}/{wc.scan}",
         log:
             f"{RESULTS}/logs/{{scan}}/segment.log",

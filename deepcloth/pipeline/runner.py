@@ -219,6 +219,26 @@ def file_hashes(sections: dict[str, Any]) -> dict[str, str]:
     return out
 
 
+def key_parts(name: str, resolved: dict[str, Any], plain: dict[str, Any] | None = None) -> dict[str, Any]:
+    """What stage ``name``'s cache key is made of besides its inputs: the hashing scheme, the stage
+    and its VERSION, the package version, its resolved config section and the shared sections it
+    declares, its weights' hashes and the content of files its config names. The Snakefile puts
+    exactly this in each rule's params."""
+    mod = registry.get(name)
+    plain = cfgmod.to_plain(resolved) if plain is None else plain
+    sections = (name, *getattr(mod, "SECTIONS", ()))
+    return {
+        "scheme": KEY_SCHEME,
+        "stage": name,
+        "version": mod.VERSION,
+        "package": deepcloth.__version__,
+        "config": plain[name],
+        "sections": {s: plain[s] for s in getattr(mod, "SECTIONS", ())},
+        "weights": weights_hashes(mod, resolved[name]),
+        "files": file_hashes({s: resolved[s] for s in sections}),
+    }
+
+
 def stage_keys(resolved: dict[str, Any], info: RunInfo) -> dict[str, str]:
     """The cache key of every registered stage, in order (pure: runs nothing)."""
     plain = cfgmod.to_plain(resolved)
@@ -231,18 +251,7 @@ def stage_keys(resolved: dict[str, Any], info: RunInfo) -> dict[str, str]:
             else:
                 stage, _, output = src.partition(".")
                 inputs[inp] = f"{keys[stage]}:{output}"
-        sections = (name, *getattr(mod, "SECTIONS", ()))
-        payload = {
-            "scheme": KEY_SCHEME,
-            "stage": name,
-            "version": mod.VERSION,
-            "package": deepcloth.__version__,
-            "config": plain[name],
-            "sections": {s: plain[s] for s in getattr(mod, "SECTIONS", ())},
-            "weights": weights_hashes(mod, resolved[name]),
-            "files": file_hashes({s: resolved[s] for s in sections}),
-            "inputs": inputs,
-        }
+        payload = {**key_parts(name, resolved, plain), "inputs": inputs}
         keys[name] = store.sha256_bytes(store.canonical_json(payload).encode())
     return keys
 

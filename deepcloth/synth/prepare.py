@@ -228,14 +228,6 @@ class PreparedSet:
         data = read_shard(self.folder / entry["path"])
         return {k: torch.from_numpy(v) if v.dtype.kind == "f" and v.ndim >= 3 else v for k, v in data.items()}
 
-    def summary(self) -> str:
-        g, s = self.index["garments"], self.index["sequences"]
-        frames = sum(e["frames"] or 0 for e in s)
-        return (
-            f"{len(g)} garments, {len(s)} sequences, {frames} frames at R = {self.config.resolution} "
-            f"(key {self.index['key']})"
-        )
-
 
 def describe(index: dict) -> str:
     """One line for the CLI."""

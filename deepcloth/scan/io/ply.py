@@ -342,13 +342,15 @@ def _ascii_walk(tokens, pos, el, path):
                     pos += 1 + c
     except ValueError:
         raise InputError(f"Scan {path} has a non-numeric value in its PLY {el.name} data.") from None
-    table = {k: np.asarray(v, np.float64) for k, v in scal.items()}
+    return _element_table({k: np.asarray(v, np.float64) for k, v in scal.items()}, polys, el, path), pos
+
+
+def _element_table(table: dict, polys: dict, el, path: Path) -> dict:
+    """An element's columns: its scalar arrays and its list properties, face lists triangulated."""
     for k, v in polys.items():
-        if el.name == "face" and k in ("vertex_indices", "vertex_index"):
-            table[k] = triangulate(v, path)
-        else:
-            table[k] = v
-    return table, pos
+        face = el.name == "face" and k in ("vertex_indices", "vertex_index")
+        table[k] = triangulate(v, path) if face else v
+    return table
 
 
 def _ply_binary(body: memoryview, elements: list[_PlyElement], order: str, path: Path) -> dict[str, dict]:
@@ -460,13 +462,7 @@ def _ply_binary_lists(body: memoryview, pos: int, el: _PlyElement, order: str, p
                     raise InputError(f"Scan {path} is truncated: its body ends inside PLY {el.name} {row}.")
                 polys[p.name].append(list(struct.unpack_from(order + f"{c}" + f[1:], body, pos)))
                 pos += c * s
-    table = {k: np.asarray(v) for k, v in scal.items()}
-    for k, v in polys.items():
-        if el.name == "face" and k in ("vertex_indices", "vertex_index"):
-            table[k] = triangulate(v, path)
-        else:
-            table[k] = v
-    return table, pos
+    return _element_table({k: np.asarray(v) for k, v in scal.items()}, polys, el, path), pos
 
 
 def struct_code(np_code: str) -> str:
