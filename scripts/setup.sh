@@ -6,6 +6,9 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 APT_PACKAGES=(libusb-1.0-0 libgl1 libegl1 libgomp1 libvulkan1 mesa-vulkan-drivers)
+# node + npm run the Khronos glTF validator (tests of deepcloth.export); Debian's, only when missing.
+command -v node >/dev/null 2>&1 || APT_PACKAGES+=(nodejs)
+command -v npm >/dev/null 2>&1 || APT_PACKAGES+=(npm)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
@@ -31,6 +34,19 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
 fi
 echo "==> installing deepcloth and its dependencies"
 .venv/bin/python -m pip install -q -e ".[test]"
+# The Khronos glTF validator (npm gltf-validator, pinned) in the repo-local, ignored .tools/ for
+# tools/gltf_validate.mjs and deepcloth.export.validate_glb; skipped when that version is there.
+GLTF_VALIDATOR_VERSION=2.0.0-dev.3.10
+if command -v npm >/dev/null 2>&1; then
+  have=$(node -p "require('./.tools/node_modules/gltf-validator/package.json').version" 2>/dev/null || true)
+  if [ "$have" != "$GLTF_VALIDATOR_VERSION" ]; then
+    echo "==> installing the glTF validator (npm gltf-validator@$GLTF_VALIDATOR_VERSION) into .tools/"
+    mkdir -p .tools
+    npm install --prefix .tools --no-save --no-audit --no-fund --loglevel=error "gltf-validator@$GLTF_VALIDATOR_VERSION" >/dev/null
+  fi
+else
+  echo "==> npm not found: the glTF validator tests will be skipped"
+fi
 echo "==> checking the body model (the first load builds Anny's cache, about a minute)"
 WARP_QUIET=1 .venv/bin/python -c "from deepcloth.body import load_body; b = load_body('anny'); print(f'anny ready: {len(b.tpose_vertices())} vertices')"
 echo "==> ready: .venv/bin/deepcloth --help"
