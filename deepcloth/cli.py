@@ -159,6 +159,15 @@ def run(
     lock_timeout: float = typer.Option(
         0.0, "--lock-timeout", help="Seconds to wait for a run folder another process is writing."
     ),
+    motion: Optional[str] = typer.Option(
+        None,
+        "--motion",
+        "-m",
+        help="Motion to animate: a clip name (`deepcloth motion list`; 'walk' picks deepmimic_walk) or a .bvh / DeepMimic .txt / pose .npz file.",
+    ),
+    fps: Optional[float] = typer.Option(None, "--fps", help="Frames per second of the animation."),
+    frames: Optional[int] = typer.Option(None, "--frames", help="Cut the animation to this many frames."),
+    start: Optional[float] = typer.Option(None, "--start", help="Where the clip excerpt starts (s)."),
 ) -> None:
     """Run the pipeline on a scan (every stage is cached in the run folder)."""
     from deepcloth.pipeline import runner
@@ -168,7 +177,8 @@ def run(
         from deepcloth.errors import MissingInputError
 
         raise MissingInputError(f"scan {scan} does not exist.")
-    resolved = runner.resolve_config(None, config, [*set_, *_body_sets(body, body_model, body_uv)], reuse_saved=False)
+    sets = [*set_, *_body_sets(body, body_model, body_uv), *_animate_sets(motion, fps, frames, start)]
+    resolved = runner.resolve_config(None, config, sets, reuse_saved=False)
     names = runner.select(from_stage, until)
     # the lock is held before anything is written (run.json, config.yaml, the log file)
     with runner.open_run(run_dir, scan, lock_timeout=lock_timeout) as info:
@@ -177,7 +187,50 @@ def run(
         results = runner.run_stages(run_dir, names, resolved, force=force, progress_factory=progress_factory())
     _print_results(results)
     if not STATE.quiet:
+        _print_summary(run_dir, results)
         console.print(f"results in {run_dir}  (log {logfile})")
+
+
+def _animate_sets(motion: str | None, fps: float | None, frames: int | None, start: float | None) -> list[str]:
+    sets = []
+    if motion:
+        value = str(Path(motion).resolve()) if Path(motion).is_file() else motion
+        sets.append(f"animate.motion={json.dumps(value)}")
+    for key, value in (("fps", fps), ("frames", frames), ("start", start)):
+        if value is not None:
+            sets.append(f"animate.{key}={value}")
+    return sets
+
+
+def _print_summary(run_dir: Path, results) -> None:
+    """What a user looks at first: the garments and their types, the fit error, the penetration
+    left after resolving, the time per stage and where the animation is."""
+    by_stage = {r.stage: r for r in results}
+    lines = []
+    enc = by_stage.get("encode")
+    if enc and enc.metrics.get("types"):
+        lines.append(f"garments: {str(enc.metrics['types']).replace(',', ', ')}")
+    al = by_stage.get("align")
+    if al and "residual_mean_mm" in al.metrics:
+        lines.append(f"body fit: {_fmt(al.metrics['residual_mean_mm'])} mm mean scan-to-body distance")
+    an = by_stage.get("animate")
+    if an and "frames" in an.metrics:
+        m = an.metrics
+        lines.append(
+            f"animation: {m['frames']} frames of {m.get('motion', '?')}; frames with garment inside the body: "
+            f"{m.get('penetrating_frames_before', '?')} before resolving, {m.get('penetrating_frames_after', '?')} after"
+        )
+        for key in ("glb", "video"):
+            lines.append(f"  {run_dir / 'animate' / _stage_output('animate', key)}")
+    lines.append("time per stage: " + ", ".join(f"{r.stage} {r.wall_s:.1f} s" for r in results))
+    for line in lines:
+        console.print(line, highlight=False, markup=False)
+
+
+def _stage_output(stage_name: str, key: str) -> str:
+    from deepcloth.pipeline import registry
+
+    return registry.get(stage_name).OUTPUTS[key]
 
 
 def _scan_name(scan: Path) -> str:
@@ -258,7 +311,7 @@ def status(
 def show(
     run_dir: Path = typer.Argument(..., help="Run folder."),
     stage_name: str = typer.Option(..., "--stage", "-s", help="Stage whose artefacts to picture."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="PNG to write (default <run>/<stage>/show.png)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="PNG to write (default <run>/show-<stage>.png)."),
 ) -> None:
     """Write a PNG preview of a stage's artefacts."""
     from deepcloth.pipeline import registry, store
@@ -358,6 +411,19 @@ _register_optional()
 
 
 # --------------------------------------------------------------------------- entry point
+GLOBAL_FLAGS = ("-q", "--quiet", "--debug")
+"""Flags accepted before or after the subcommand (as pip and git do)."""
+
+
+def hoist_global_flags(argv: list[str]) -> list[str]:
+    """``argv`` with the global flags moved in front of the subcommand, wherever they were given
+    (up to a ``--``, after which everything is an argument)."""
+    stop = argv.index("--") if "--" in argv else len(argv)
+    flags = [a for a in argv[:stop] if a in GLOBAL_FLAGS]
+    rest = [a for a in argv[:stop] if a not in GLOBAL_FLAGS]
+    return flags + rest + argv[stop:]
+
+
 def main(argv: list[str] | None = None) -> int:
     try:  # typer >= 0.20 vendors click as typer._click
         from typer._click.exceptions import ClickException  # type: ignore[import-not-found]
@@ -365,7 +431,11 @@ def main(argv: list[str] | None = None) -> int:
         from click import ClickException
 
     try:
-        rc = app(args=argv, prog_name="deepcloth", standalone_mode=False)
+        rc = app(
+            args=hoist_global_flags(sys.argv[1:] if argv is None else list(argv)),
+            prog_name="deepcloth",
+            standalone_mode=False,
+        )
         return int(rc or 0)
     except DeepclothError as e:
         if STATE.debug:

@@ -168,3 +168,60 @@ segment:
   max_body_distance_mm: 150.0
   # Garments with fewer faces are not written as meshes.
   min_garment_faces: 50
+
+# The direct encode's settings plus the method.
+encode:
+  # Metres over which the skinning weights read from the fitted body are diffused across the scanned
+  # garment before it is un-posed (0: the closest body point's weights as they are).
+  unpose_smoothing: 0.02
+  # Largest enclosed hole of the mask that is filled, as a fraction of the garment's texels (bigger
+  # ones are taken to be openings).
+  max_hole_fraction: 0.08
+  # Radius (texels) of the morphological closing that joins ragged mask edges before holes are found
+  # (0: none).
+  close_texels: 1
+  # A lower garment whose hem stays this far (m) above the knee joints or higher is shorts.
+  shorts_knee_margin: 0.03
+  # How a scan garment reaches the garment space: 'direct' (inverse skinning and UV mapping). The
+  # learned 'infernet' comes with 3DInferNet.
+  method: direct
+
+# The motion, the skinning and the collision resolving (``CollisionConfig``'s fields).
+animate:
+  # m: vertices inside the body or closer than this move out to this distance along the body normal;
+  # vertices farther out never move.
+  margin: 0.004
+  # Passes that smooth the push-out displacements over the garment, each followed by a re-projection
+  # onto the margin (the body is a hard constraint); 0 only projects.
+  smoothing_passes: 3
+  # Per pass, how far (0–1) a moved vertex's displacement blends toward the one-ring average.
+  smoothing_weight: 0.5
+  # m: a vertex deeper than this inside the body counts as penetrating (the reported figure).
+  depth: 0.002
+  # How garments move: 'lbs' (skinning with the body's weights + collision resolving). AnimNet adds
+  # 'animnet'.
+  method: lbs
+  # A built-in clip (``deepcloth motion list``; a short name such as 'walk' picks the one clip it
+  # ends), or a .bvh, DeepMimic .txt or pose .npz file.
+  motion: walk
+  # Frames per second of the animation.
+  fps: 30.0
+  # Length of the clip excerpt after the blend from the scan's pose.
+  seconds: 3.0
+  # Where the excerpt starts in the clip (s).
+  start: 0.0
+  # Cut the animation to this many frames (0: all of blend + excerpt).
+  frames: 0
+  # Blend from the scan's fitted pose into the clip's first frame.
+  blend_seconds: 0.5
+  # Metres over which the body's skinning weights are diffused across a garment.
+  weight_smoothing: 0.03
+  # The same for skirts and dresses (they follow both legs instead of tearing between them).
+  loose_weight_smoothing: 0.15
+  # Resolve garment-body collisions (False: plain skinning, for comparison).
+  resolve: true
+  # Write one PLY per frame per garment in ``frames/``.
+  frame_plys: true
+  # Height in pixels of each view of the preview video (0: no rendering; the files are still
+  # written, as a still of frame 0).
+  video_size: 320

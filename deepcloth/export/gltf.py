@@ -146,13 +146,13 @@ class _Buffer:
         return b"".join([*self.chunks, b"\0" * pad])
 
 
-def _add_mesh(doc: gl.GLTF2, buf: _Buffer, m: _Checked, normals: bool) -> int:
+def _add_mesh(doc: gl.GLTF2, buf: _Buffer, m: _Checked, normals: bool, rot: np.ndarray) -> int:
     t, n = m.frames.shape[:2]
-    pos = (m.frames @ _TO_GLTF).astype(np.float32)  # (T, N, 3) in glTF's frame
+    pos = (m.frames @ rot).astype(np.float32)  # (T, N, 3) in glTF's frame
     attrs = gl.Attributes(POSITION=buf.accessor(buf.view(pos[0], _ARRAY_BUFFER), pos[0], gl.VEC3))
     nrm = None
     if normals:
-        nrm = (vertex_normals(m.frames, m.faces, default=(0.0, 0.0, 1.0)) @ _TO_GLTF).astype(np.float32)
+        nrm = (vertex_normals(m.frames, m.faces, default=(0.0, 0.0, 1.0)) @ rot).astype(np.float32)
         attrs.NORMAL = buf.accessor(buf.view(nrm[0], _ARRAY_BUFFER), nrm[0], gl.VEC3, bounds=False)
     if m.uv is not None:
         uv = np.column_stack([m.uv[:, 0], 1.0 - m.uv[:, 1]]).astype(np.float32)  # glTF's origin is the top left
@@ -203,16 +203,21 @@ def _add_mesh(doc: gl.GLTF2, buf: _Buffer, m: _Checked, normals: bool) -> int:
     return len(doc.nodes) - 1
 
 
-def write_animated_glb(path, meshes: list[AnimatedMesh], fps: float, *, normals: bool = True) -> Path:
+def write_animated_glb(
+    path, meshes: list[AnimatedMesh], fps: float, *, normals: bool = True, y_up: bool = False
+) -> Path:
     """Write ``meshes`` as one GLB: a node, mesh and double-sided PBR material per mesh, frame 0 as
     the geometry and frames 1..T-1 as morph targets named ``frame_0001``... played by one LINEAR
     weights animation at ``fps`` (none when T == 1). With ``normals`` (default) frame 0's vertex
     normals and each frame's normal deltas are written too, so shading follows the motion; without,
-    viewers shade flat. Bad input raises InputError, a failed write StorageError."""
+    viewers shade flat. Positions are in deepcloth's frame (Z up), turned into glTF's Y up; with
+    ``y_up`` they are already in glTF's axes (e.g. a user's Y-up scan frame) and written as they
+    are. Bad input raises InputError, a failed write StorageError."""
     checked = _check(meshes, fps)
+    rot = np.eye(3) if y_up else _TO_GLTF
     doc = gl.GLTF2(asset=gl.Asset(version="2.0", generator="deepcloth"), scene=0)
     buf = _Buffer(doc)
-    nodes = [_add_mesh(doc, buf, m, normals) for m in checked]
+    nodes = [_add_mesh(doc, buf, m, normals, rot) for m in checked]
     doc.scenes.append(gl.Scene(name="deepcloth", nodes=nodes))
     t = checked[0].frames.shape[0]
     if t > 1:
@@ -259,11 +264,11 @@ def _read_accessor(doc: gl.GLTF2, blob: bytes, index: int) -> np.ndarray:
     return np.frombuffer(blob, dtype=dtype, count=count, offset=start).reshape(acc.count, width)
 
 
-def read_animated_glb(path) -> dict[str, np.ndarray]:
+def read_animated_glb(path, *, y_up: bool = False) -> dict[str, np.ndarray]:
     """Decode a GLB written by :func:`write_animated_glb`: node name -> (T, N, 3) float64 frames in
     deepcloth's frame, each frame rebuilt from the base positions, the morph targets and the
     animation's weights at its keys (T == 1 without animation). A file that is not such a GLB
-    raises InputError."""
+    raises InputError. ``y_up``: return glTF's own axes (as written with ``y_up``)."""
     path = Path(path)
     if not path.is_file():
         raise MissingInputError(f"{path} does not exist.")
@@ -293,7 +298,7 @@ def read_animated_glb(path) -> dict[str, np.ndarray]:
             frames = base + np.einsum("tk,knc->tnc", w, deltas)
         else:
             frames = base[None]
-        out[node.name or f"node_{i}"] = frames @ _TO_GLTF.T
+        out[node.name or f"node_{i}"] = frames if y_up else frames @ _TO_GLTF.T
     if not out:
         raise InputError(f"{path} has no mesh node.")
     return out

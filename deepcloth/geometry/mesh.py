@@ -246,3 +246,24 @@ def area_sample(vertices: np.ndarray, faces, n: int, rng: np.random.Generator) -
         w = vertex_areas(vertices, faces) + 1e-12
     n = min(n, int((w > 1e-10).sum()), len(vertices))
     return np.sort(rng.choice(len(vertices), size=n, replace=False, p=w / w.sum()))
+
+
+def surface_samples(vertices: np.ndarray, faces: np.ndarray | None, n: int, seed: int = 0) -> np.ndarray:
+    """Area-uniform samples of a mesh (or a random subset of a point cloud), at most ``n``."""
+    rng = np.random.default_rng(seed)
+    v = np.asarray(vertices, dtype=np.float64)
+    if faces is None or len(faces) == 0:
+        if len(v) <= n:
+            return v
+        return v[rng.choice(len(v), n, replace=False)]
+    f = np.asarray(faces, dtype=np.int64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    area = face_areas(v, f)
+    total = area.sum()
+    if not np.isfinite(total) or total <= 0:
+        return surface_samples(v[np.unique(f)], None, n, seed)
+    idx = rng.choice(len(f), size=n, p=area / total)
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    w0, w1, w2 = 1 - s, s * (1 - r2), s * r2
+    return a[idx] * w0[:, None] + b[idx] * w1[:, None] + c[idx] * w2[:, None]

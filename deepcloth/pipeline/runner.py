@@ -201,17 +201,25 @@ def weights_hashes(mod, cfg) -> dict[str, str]:
     return {Path(p).name: store.file_digest(Path(p)) for p in fn(cfg)}
 
 
-def file_hashes(sections: dict[str, Any]) -> dict[str, str]:
+def file_hashes(sections: dict[str, Any], may_name_files: dict[str, tuple[str, ...]] | None = None) -> dict[str, str]:
     """Content hash of every file a config field names (fields called ``*_path``, e.g.
     ``body.model_path``, ``body.uv_path``), keyed ``section.field``; a path that is not a file is
-    recorded as such (the stage then fails with its own error)."""
+    recorded as such (the stage then fails with its own error). ``may_name_files`` lists, per
+    section, fields that hold either a name or a file (a stage's ``FILE_FIELDS``, e.g.
+    ``animate.motion``): they are hashed when they name an existing file."""
     out = {}
+    extra = may_name_files or {}
     for section, cfg in sections.items():
         for f in dataclasses.fields(cfg):
             value = getattr(cfg, f.name)
-            if not f.name.endswith("_path") or not isinstance(value, str) or not value:
+            if not isinstance(value, str) or not value:
+                continue
+            optional = f.name in extra.get(section, ())
+            if not (f.name.endswith("_path") or optional):
                 continue
             p = Path(value).expanduser()
+            if optional and not p.is_file():
+                continue
             try:
                 out[f"{section}.{f.name}"] = "sha256:" + store.file_digest(p) if p.is_file() else "not a file"
             except OSError as e:
@@ -235,7 +243,7 @@ def key_parts(name: str, resolved: dict[str, Any], plain: dict[str, Any] | None 
         "config": plain[name],
         "sections": {s: plain[s] for s in getattr(mod, "SECTIONS", ())},
         "weights": weights_hashes(mod, resolved[name]),
-        "files": file_hashes({s: resolved[s] for s in sections}),
+        "files": file_hashes({s: resolved[s] for s in sections}, {name: tuple(getattr(mod, "FILE_FIELDS", ()))}),
     }
 
 

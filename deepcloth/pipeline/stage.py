@@ -14,6 +14,10 @@ A stage is a module in ``deepcloth/stages/`` with:
   reads ``inputs``, writes every file of ``OUTPUTS`` into ``out`` and returns metrics (numbers or
   short strings) for the manifest and ``deepcloth status``. It raises deepcloth errors, never
   prints or exits; heavy logic lives in the library packages.
+
+Optional: ``FILE_FIELDS: tuple[str, ...]`` — config fields that hold a name or a file path (e.g.
+``animate.motion``); when one names a file, its content is part of the cache key (fields called
+``*_path`` always are); ``show(stage_dir, out) -> Path`` — the stage's own ``deepcloth show``.
 """
 
 from __future__ import annotations

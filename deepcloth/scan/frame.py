@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from deepcloth.errors import ConfigError, InputError, StorageError
-from deepcloth.geometry.mesh import face_areas
+from deepcloth.geometry.mesh import surface_samples
 
 UNITS: dict[str, float] = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}
 """Meters per unit."""
@@ -257,27 +257,6 @@ def detect_frame(
         axis, aconf, asrc = up, 1.0, "config"
     frame = Frame(unit, axis, (0.0, 0.0, 0.0), uconf, aconf, usrc, asrc)
     return frame.anchored(frame.apply(_crop_robust(pts) if len(pts) >= 20 else pts))
-
-
-def surface_samples(vertices: np.ndarray, faces: np.ndarray | None, n: int, seed: int = 0) -> np.ndarray:
-    """Area-uniform samples of a mesh (or a random subset of a point cloud), at most ``n``."""
-    rng = np.random.default_rng(seed)
-    v = np.asarray(vertices, dtype=np.float64)
-    if faces is None or len(faces) == 0:
-        if len(v) <= n:
-            return v
-        return v[rng.choice(len(v), n, replace=False)]
-    f = np.asarray(faces, dtype=np.int64)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    area = face_areas(v, f)
-    total = area.sum()
-    if not np.isfinite(total) or total <= 0:
-        return surface_samples(v[np.unique(f)], None, n, seed)
-    idx = rng.choice(len(f), size=n, p=area / total)
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)
-    w0, w1, w2 = 1 - s, s * (1 - r2), s * r2
-    return a[idx] * w0[:, None] + b[idx] * w1[:, None] + c[idx] * w2[:, None]
 
 
 def _robust_extent(points: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import EXAMPLE_SCAN, REPO
+from tests.conftest import EXAMPLE_RUN, EXAMPLE_SCAN, REPO
 from tests.robustness import corpus
 
 DEEPCLOTH = [sys.executable, "-m", "deepcloth.cli"]
@@ -138,19 +138,6 @@ def test_sigkill_while_writing_never_leaves_a_readable_partial_entry(point, tmp_
 
 
 # ------------------------------------------------------------------ the example, end to end
-@pytest.fixture(scope="module")
-def example_run(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("example") / "run"
-    t = time.perf_counter()
-    r = dc("-q", "run", EXAMPLE_SCAN, "--out", run_dir)
-    assert r.returncode == 0, r.stderr
-    FIRST_RUN["wall"] = time.perf_counter() - t
-    return run_dir
-
-
-FIRST_RUN: dict = {}
-
-
 def test_rerun_is_cached_and_fast(example_run):
     t = time.perf_counter()
     r = dc("run", EXAMPLE_SCAN, "--out", example_run)
@@ -159,7 +146,7 @@ def test_rerun_is_cached_and_fast(example_run):
     assert "computed" not in r.stderr and "cached" in r.stderr
     # a fraction of the first run (both measured on the same, possibly busy, machine; the
     # interpreter start and the imports are counted too)
-    assert wall < 0.25 * FIRST_RUN["wall"], (wall, FIRST_RUN["wall"])
+    assert wall < 0.25 * EXAMPLE_RUN["wall"], (wall, EXAMPLE_RUN["wall"])
     rows = json.loads(dc("status", example_run, "--json").stdout)
     assert rows and all(row["state"] == "done" for row in rows)
     assert all(len(row["key"]) == 64 for row in rows)

@@ -11,7 +11,7 @@ import deepcloth.geometry as geometry
 
 ROOT = Path(__file__).resolve().parents[2]
 PKG = ROOT / "deepcloth"
-LIBRARY = ("body", "garment", "geometry", "segment", "synth", "scan", "render", "nets", "train")
+LIBRARY = ("body", "garment", "geometry", "segment", "synth", "scan", "render", "export", "nets", "train")
 TOP = ("stages", "cli", "commands")
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from deepcloth.geometry import surface_samples
 from deepcloth.scan import frame
 from tests.robustness.corpus import _ROT_TO_USER as ROTATIONS
 
@@ -26,7 +27,7 @@ def test_up_axis_of_posed_bodies(anny, arms, up):
     pose = random_pose(anny, rng, arms=arms)
     v = anny.forward(pose).vertices
     user = v @ ROTATIONS[up].T
-    pts = frame.surface_samples(user, anny.faces, 30_000)
+    pts = surface_samples(user, anny.faces, 30_000)
     axis, conf = frame.detect_up(pts)
     assert axis == up, (arms, up, axis, conf)
     assert conf > 0.3
@@ -44,5 +45,5 @@ def test_up_axis_of_a_person_in_a_skirt_with_raised_arms(anny, seed):
     offsets = np.cumsum([0] + [len(p.vertices) for p in parts])
     v = np.concatenate([p.vertices for p in parts])
     f = np.concatenate([p.faces + o for p, o in zip(parts, offsets)])
-    axis, _ = frame.detect_up(frame.surface_samples(v, f, 30_000))
+    axis, _ = frame.detect_up(surface_samples(v, f, 30_000))
     assert axis == "+z"

@@ -33,6 +33,7 @@ from deepcloth.body.motion.clips import (
     pose_to_world_deltas,
     resample,
     sample_frames,
+    start_from_pose,
     trim,
     world_deltas_to_pose,
 )
@@ -44,6 +45,8 @@ from deepcloth.body.motion.library import (
     load_motion,
     motion_names,
     procedural,
+    read_pose_file,
+    resolve_motion_name,
 )
 from deepcloth.body.motion.readers import (
     BVH_TO_WORLD,
@@ -78,12 +81,15 @@ __all__ = [
     "parse_bvh",
     "pose_to_world_deltas",
     "procedural",
+    "read_pose_file",
+    "resolve_motion_name",
     "read_bvh",
     "read_clip",
     "read_deepmimic",
     "resample",
     "retarget",
     "sample_frames",
+    "start_from_pose",
     "trim",
     "world_deltas_to_pose",
 ]

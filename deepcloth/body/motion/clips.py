@@ -326,6 +326,53 @@ def blend_from_rest(motion: Motion, seconds: float = 0.5, hold_seconds: float = 
     )
 
 
+def _facing_yaw(root_rotvec: np.ndarray) -> float:
+    """Heading (radians about +Z) of a root rotation: where the body's front (-Y) points."""
+    f = Rotation.from_rotvec(root_rotvec).apply([0.0, -1.0, 0.0])
+    return float(np.arctan2(f[1], f[0]))
+
+
+def start_from_pose(motion: Motion, pose: np.ndarray, root: np.ndarray, floor_z: float, seconds: float = 0.5) -> Motion:
+    """The clip played from a given body pose (e.g. a scan's fitted pose): the clip is turned about
+    the vertical so its first frame faces where ``pose``'s root faces, moved so that frame's root is
+    above ``root`` and its floor at ``floor_z``, and prepended by a blend of ``seconds`` from
+    ``pose`` / ``root`` (smoothstep slerp per joint, lerp of the root) to the clip's first frame.
+    Frame 0 is exactly ``pose`` at ``root``; ``rest_frames`` counts the blend."""
+    p0 = np.asarray(pose, dtype=np.float64)
+    r0 = np.asarray(root, dtype=np.float64)
+    if p0.shape != motion.pose.shape[1:] or r0.shape != (3,):
+        raise InputError(f"A start pose must be {motion.pose.shape[1:]} with a (3,) root, got {p0.shape}, {r0.shape}.")
+    yaw = _facing_yaw(p0[0]) - _facing_yaw(motion.pose[0, 0])
+    turn = Rotation.from_rotvec([0.0, 0.0, yaw])
+    clip_pose = motion.pose.copy()
+    clip_pose[:, 0] = (turn * Rotation.from_rotvec(motion.pose[:, 0])).as_rotvec()
+    rel = motion.translation - motion.translation[:1]
+    trans = turn.apply(rel) + np.array([r0[0], r0[1], motion.translation[0, 2]])
+    ground = motion.floor_z if np.isfinite(motion.floor_z) else 0.0
+    trans[:, 2] += floor_z - ground
+    n_blend = int(round(seconds * motion.fps))
+    if n_blend > 0:
+        t = np.arange(n_blend) / n_blend
+        w = t * t * (3 - 2 * t)
+        j = p0.shape[0]
+        blend = np.zeros((n_blend, j, 3))
+        for k in range(j):
+            a = Rotation.from_rotvec(np.repeat(p0[k][None], n_blend, 0))
+            b = Rotation.from_rotvec(np.repeat(clip_pose[0, k][None], n_blend, 0))
+            blend[:, k] = (a * Rotation.from_rotvec((a.inv() * b).as_rotvec() * w[:, None])).as_rotvec()
+        btrans = r0[None] * (1 - w[:, None]) + trans[:1] * w[:, None]
+        clip_pose = np.concatenate([blend, clip_pose])
+        trans = np.concatenate([btrans, trans])
+    return replace(
+        motion,
+        pose=clip_pose,
+        translation=trans,
+        floor_z=float(floor_z),
+        rest_frames=n_blend,
+        meta={**motion.meta, "start_yaw_deg": round(float(np.degrees(yaw)), 2)},
+    )
+
+
 def loop_clip(clip: SourceClip, min_seconds: float) -> SourceClip:
     """Repeat a looping clip (its last frame equals its first) until it lasts ``min_seconds``; the
     root advances by one cycle's horizontal displacement per repeat."""

@@ -125,6 +125,63 @@ def motion_names() -> list[str]:
     return sorted(builtin_clips()) + [f"procedural:{n}" for n in PROCEDURAL]
 
 
+def resolve_motion_name(spec: str) -> str:
+    """A clip name as ``load_motion`` takes it: a full name (``deepmimic_walk``), a file path, or a
+    short name that ends exactly one full name (``walk`` → ``deepmimic_walk``, ``squat`` →
+    ``procedural:squat``); anything else is a MissingInputError that lists every name."""
+    names = motion_names()
+    if spec in names or Path(spec).is_file():
+        return spec
+    hits = [n for n in names if n.endswith(f"_{spec}") or n.endswith(f":{spec}")]
+    if len(hits) == 1:
+        return hits[0]
+    if len(hits) > 1:
+        raise MissingInputError(f"The motion name {spec!r} is ambiguous: {', '.join(hits)}.")
+    raise MissingInputError(
+        f"No motion {spec!r}: give a .bvh, DeepMimic .txt or pose .npz file, or one of {', '.join(names)}."
+    )
+
+
+POSE_FILE_KEYS = ("pose", "translation")
+"""Arrays of a pose file (``.npz``): ``pose`` (T, J, 3) axis-angle per bone of the body adapter
+(relative to its T-pose, ``Motion.pose``), ``translation`` (T, 3) root positions (m, Z up); an
+optional scalar ``fps`` (default 30)."""
+
+
+def read_pose_file(path: str | Path, body) -> Motion:
+    """A motion stored as per-frame poses of ``body`` (see ``POSE_FILE_KEYS``), validated."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in POSE_FILE_KEYS if k not in z.files]
+            if missing:
+                raise InputError(f"The pose file {path} lacks {', '.join(missing)} (it needs pose and translation).")
+            pose = np.asarray(z["pose"], dtype=np.float64)
+            trans = np.asarray(z["translation"], dtype=np.float64)
+            fps = float(z["fps"]) if "fps" in z.files else 30.0
+    except (OSError, ValueError, EOFError) as err:
+        raise InputError(f"Cannot read the pose file {path}: {err}.") from None
+    j = len(body.bone_names)
+    if pose.ndim != 3 or pose.shape[1:] != (j, 3) or trans.shape != (len(pose), 3):
+        raise InputError(
+            f"The pose file {path} has pose {pose.shape} and translation {trans.shape}; "
+            f"this body needs (T, {j}, 3) and (T, 3)."
+        )
+    if len(pose) == 0:
+        raise InputError(f"The pose file {path} has no frames.")
+    if not (np.isfinite(pose).all() and np.isfinite(trans).all() and np.isfinite(fps) and fps > 0):
+        raise InputError(f"The pose file {path} holds non-finite values or a non-positive fps.")
+    return Motion(
+        name=path.stem,
+        fps=fps,
+        pose=pose,
+        translation=trans - np.array([trans[0, 0], trans[0, 1], 0.0]),
+        bone_names=list(body.bone_names),
+        floor_z=float(body.tpose_vertices()[:, 2].min()),
+        meta={"source": "pose file"},
+    )
+
+
 def load_motion(
     spec: str,
     body,
@@ -143,6 +200,7 @@ def load_motion(
     plays its first half-blend while easing in (``blend_from_rest``), ``seconds`` follow at speed."""
     blend = max(blend_seconds, 1.0 / fps) if (blend_seconds > 0 or hold_seconds > 0) else 0.0
     lead = blend / 2  # the blend plays the clip's first half-blend (``blend_from_rest``)
+    spec = resolve_motion_name(spec)
     if spec.startswith("procedural:"):
         # generated at their natural pace (one 4 s cycle), then cut like a real clip
         m = procedural(spec.split(":", 1)[1], body, shape, fps=fps, seconds=PROCEDURAL_SECONDS, amplitude=amplitude)
@@ -154,12 +212,11 @@ def load_motion(
     else:
         clips = builtin_clips()
         path = clips.get(spec, Path(spec))
-        if spec not in clips and not Path(spec).is_file():
-            raise MissingInputError(
-                f"No motion {spec!r}: give a .bvh / DeepMimic file or one of {', '.join(motion_names())}."
-            )
-        clip = loop_clip(read_clip(path), start_seconds + (seconds or 0.0) + lead)
-        m = resample(retarget(clip, body, shape), fps)
+        if path.suffix.lower() == ".npz":
+            m = resample(read_pose_file(path, body), fps)
+        else:
+            clip = loop_clip(read_clip(path), start_seconds + (seconds or 0.0) + lead)
+            m = resample(retarget(clip, body, shape), fps)
         if seconds is not None or start_seconds:
             # a clip too short for the excerpt starts earlier (never before its first frame)
             span = None if seconds is None else seconds + lead

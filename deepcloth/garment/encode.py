@@ -1,0 +1,234 @@
+"""The ``direct`` encode of a segmented scan garment (paper Fig. 6, without a network): un-pose it
+to the T-pose of the fitted body by inverse skinning, decide its type, map it into its UV layout,
+fill what the scanner could not see from the map's own neighbourhood, and decode the filled maps
+into the T-pose garment mesh every later frame shares.
+
+The fill works in the image: holes of the mask that the garment encloses (texels of one layout
+island that no ray reached — an armpit, the crotch, a patch the scanner missed) are added to the
+mask, and their values are grown inward from the garment texels around them by normalised
+convolution, pass by pass. Openings (neck, cuffs, hems, an open front) reach the island border or
+the disk centre and are kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from deepcloth.errors import InputError
+from deepcloth.garment.config import DEFAULT_REPRESENTATION, RepresentationConfig
+from deepcloth.garment.maps import GarmentMaps, maps_layout, tpose_maps
+from deepcloth.garment.masks import bidistance
+from deepcloth.garment.mesh_from_map import maps_to_arrays
+from deepcloth.garment.skinning import garment_weights, skin, unpose
+from deepcloth.garment.types import GarmentType, Layout
+from deepcloth.geometry import closest_points, surface_samples
+
+
+@dataclass(frozen=True)
+class EncodeConfig:
+    """The direct encode's settings (the ``encode:`` section holds them)."""
+
+    unpose_smoothing: float = 0.02
+    """Metres over which the skinning weights read from the fitted body are diffused across the
+    scanned garment before it is un-posed (0: the closest body point's weights as they are)."""
+    max_hole_fraction: float = 0.08
+    """Largest enclosed hole of the mask that is filled, as a fraction of the garment's texels
+    (bigger ones are taken to be openings)."""
+    close_texels: int = 1
+    """Radius (texels) of the morphological closing that joins ragged mask edges before holes are
+    found (0: none)."""
+    shorts_knee_margin: float = 0.03
+    """A lower garment whose hem stays this far (m) above the knee joints or higher is shorts."""
+
+
+@dataclass
+class EncodedGarment:
+    """A scan garment in the garment space: its type, T-pose maps and the mesh they decode to."""
+
+    label: str
+    garment_type: str
+    maps: GarmentMaps
+    """The filled T-pose maps (no correspondence: the decoded mesh is the garment from here on)."""
+    vertices: np.ndarray
+    """(N, 3) the decoded T-pose garment (pipeline frame, T-pose of the fitted shape)."""
+    faces: np.ndarray
+    uv: np.ndarray
+    unposed: np.ndarray
+    """(M, 3) the scan piece's vertices un-posed (same order as the piece)."""
+    metrics: dict = field(default_factory=dict)
+
+
+def fitted_skinning(body, pose: np.ndarray, shape: np.ndarray, translation: np.ndarray, scale: float):
+    """(skinning (J, 4, 4), body vertices (V, 3)) of a fit, the fit's scale and translation folded
+    into the transforms so that ``skin(tpose_points, w, skinning)`` lands in the scan's frame."""
+    out = body.forward(pose, shape)
+    s = np.array(out.skinning, dtype=np.float64)
+    s[:, :3, :] *= float(scale)
+    s[:, :3, 3] += np.asarray(translation, dtype=np.float64)
+    return s, float(scale) * out.vertices + np.asarray(translation, dtype=np.float64)
+
+
+def decide_type(label: str, tpose_vertices: np.ndarray, body, shape: np.ndarray, dress: bool, cfg: EncodeConfig) -> str:
+    """The garment type of a segmented piece from its label and its T-pose extent: ``upper``;
+    ``pants`` or ``shorts`` (hem relative to the knees); ``skirt`` or ``dress`` (segment's flag)."""
+    if label == "upper":
+        return GarmentType.UPPER.value
+    if label == "skirt":
+        return (GarmentType.DRESS if dress else GarmentType.SKIRT).value
+    if label == "lower":
+        from deepcloth.body.base import tpose_joints
+
+        sj = body.semantic_joints()
+        j = tpose_joints(body, shape)
+        knee = 0.5 * (j[sj["l_knee"], 2] + j[sj["r_knee"], 2])
+        hem = float(np.percentile(np.asarray(tpose_vertices)[:, 2], 2))
+        return (GarmentType.SHORTS if hem >= knee + cfg.shorts_knee_margin else GarmentType.PANTS).value
+    raise InputError(f"Segment label {label!r} is not a garment (garments: upper, lower, skirt).")
+
+
+def enclosed_holes(mask: np.ndarray, valid: np.ndarray, max_fraction: float, keep: np.ndarray | None = None):
+    """(R, R) bool: the texels of holes in ``mask`` the garment encloses — 4-connected components of
+    valid, unmasked texels that touch neither an invalid texel, the image border nor ``keep``, and
+    hold at most ``max_fraction`` of the mask's texel count."""
+    import cv2
+
+    free = (valid & ~mask).astype(np.uint8)
+    n, comp = cv2.connectedComponents(free, connectivity=4)
+    if n <= 1:
+        return np.zeros_like(mask)
+    # components next to an invalid texel or the border are openings
+    blocked = np.zeros(n, dtype=bool)
+    outside = np.pad(~valid, 1, constant_values=True)
+    near = cv2.dilate(outside.astype(np.uint8), np.ones((3, 3), np.uint8))[1:-1, 1:-1].astype(bool)
+    blocked[np.unique(comp[near & (free > 0)])] = True
+    if keep is not None:
+        blocked[np.unique(comp[keep & (free > 0)])] = True
+    sizes = np.bincount(comp.reshape(-1), minlength=n)
+    blocked |= sizes > max_fraction * max(int(mask.sum()), 1)
+    blocked[0] = True
+    return (~blocked)[comp]
+
+
+def grow_values(values: np.ndarray, known: np.ndarray, target: np.ndarray, max_passes: int = 256) -> np.ndarray:
+    """``values`` (R, R, C) with the ``target`` texels filled from the ``known`` ones by normalised
+    convolution (a 3×3 mean over known neighbours), one ring per pass, newly filled texels joining
+    the known ones."""
+    import cv2
+
+    v = np.array(values, dtype=np.float64)
+    k = known.copy()
+    todo = target & ~k
+    for _ in range(max_passes):
+        if not todo.any():
+            break
+        kf = k.astype(np.float64)
+        den = cv2.boxFilter(kf, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        ready = todo & (den > 0)
+        if not ready.any():
+            break
+        for c in range(v.shape[-1]):
+            num = cv2.boxFilter(v[..., c] * kf, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+            v[..., c][ready] = num[ready] / den[ready]
+        k |= ready
+        todo &= ~ready
+    return v
+
+
+def fill_maps(maps: GarmentMaps, body, cfg: EncodeConfig) -> tuple[GarmentMaps, int]:
+    """The maps with their enclosed holes filled (:func:`enclosed_holes`, :func:`grow_values`), and
+    the number of texels added."""
+    import cv2
+
+    lo = maps_layout(maps, body)
+    valid = lo.rasterize(maps.resolution).valid
+    mask = maps.mask.copy()
+    if cfg.close_texels > 0:
+        k = 2 * cfg.close_texels + 1
+        closed = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)).astype(bool)
+        mask = mask | (closed & valid)
+    keep = None
+    if maps.layout == Layout.CYLINDER.value:  # the disk centre is above the waist: an opening
+        r = maps.resolution
+        keep = np.zeros((r, r), dtype=bool)
+        keep[r // 2 - 1 : r // 2 + 1, r // 2 - 1 : r // 2 + 1] = True
+    mask |= enclosed_holes(mask, valid, cfg.max_hole_fraction, keep)
+    added = mask & ~maps.mask
+    if not added.any():
+        return maps.images_only(), 0
+    tpose = grow_values(maps.tpose, maps.mask, added)
+    tpose[~mask] = 0.0
+    filled = replace(
+        maps,
+        mask=mask,
+        tpose=tpose,
+        field=bidistance(mask, maps.field_variant, maps.field_tau),
+        correspondence=None,
+    )
+    return filled, int(added.sum())
+
+
+def _surface_distances(a_v, a_f, b_v, b_f, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Distances from area-uniform samples of surface a to surface b, and of b to a."""
+    pa = surface_samples(a_v, a_f, n, seed)
+    pb = surface_samples(b_v, b_f, n, seed + 1)
+    return closest_points(b_v, b_f, pa).distance, closest_points(a_v, a_f, pb).distance
+
+
+def encode_direct(
+    piece_vertices: np.ndarray,
+    piece_faces: np.ndarray,
+    label: str,
+    body,
+    fit,
+    *,
+    dress: bool = False,
+    representation: RepresentationConfig = DEFAULT_REPRESENTATION,
+    cfg: EncodeConfig = EncodeConfig(),
+    samples: int = 20_000,
+) -> EncodedGarment:
+    """Encode one segmented scan garment (pipeline frame) with the body ``fit`` (a ``FitResult``):
+    un-pose, type, maps, fill, decode. Metrics compare the decoded garment, skinned back into the
+    scan's pose, with the scan piece: area-uniform distances both ways (mean, p99 in mm) and the
+    share of the piece within 1 cm of the decoded garment (``coverage``)."""
+    pv = np.asarray(piece_vertices, dtype=np.float64)
+    pf = np.asarray(piece_faces, dtype=np.int64)
+    if pv.ndim != 2 or pv.shape[1] != 3 or len(pf) == 0 or not np.isfinite(pv).all():
+        raise InputError(f"The {label} garment from segment is not a usable triangle mesh.")
+    shape = np.asarray(fit.shape, dtype=np.float64)
+    skinning, fitted_v = fitted_skinning(body, fit.pose, shape, fit.translation, fit.scale)
+    w = garment_weights(pv, pf, fitted_v, body.faces, body.skin_weights, cfg.unpose_smoothing)
+    tv = unpose(pv, w, skinning)
+    kind = decide_type(label, tv, body, shape, dress, cfg)
+
+    class _Mesh:
+        vertices, faces = tv, pf
+
+    maps = tpose_maps(_Mesh, body, shape, kind=kind, config=representation)
+    if not maps.mask.any():
+        raise InputError(f"The {label} garment does not cover the fitted body anywhere the {kind} layout looks.")
+    before = int(maps.mask.sum())
+    filled, added = fill_maps(maps, body, cfg)
+    faces, verts, uv = maps_to_arrays(filled, body, shape)
+    if len(faces) == 0:
+        raise InputError(f"The {label} garment's maps decode to no triangles.")
+    # the decoded garment back in the scan's pose, against the scan piece
+    tbv = body.tpose_vertices(shape)
+    wd = garment_weights(verts, faces, tbv, body.faces, body.skin_weights, cfg.unpose_smoothing)
+    posed = skin(verts, wd, skinning)
+    d_piece, d_dec = _surface_distances(pv, pf, posed, faces, samples)
+    metrics = {
+        "type": kind,
+        "texels": int(filled.mask.sum()),
+        "filled_texels": added,
+        "filled_share": round(added / max(before + added, 1), 4),
+        "vertices": int(len(verts)),
+        "faces": int(len(faces)),
+        "piece_to_decoded_mean_mm": round(1e3 * float(d_piece.mean()), 2),
+        "piece_to_decoded_p99_mm": round(1e3 * float(np.percentile(d_piece, 99)), 2),
+        "decoded_to_piece_mean_mm": round(1e3 * float(d_dec.mean()), 2),
+        "decoded_to_piece_p99_mm": round(1e3 * float(np.percentile(d_dec, 99)), 2),
+        "coverage": round(float((d_piece < 0.01).mean()), 4),
+    }
+    return EncodedGarment(label, kind, filled, verts, faces, uv, tv, metrics)

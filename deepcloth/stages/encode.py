@@ -1,0 +1,143 @@
+"""encode: each segmented garment in the garment space — its type, T-pose maps and T-pose mesh.
+
+Method ``direct`` (paper Fig. 6 without a network; library: ``deepcloth.garment.encode``): un-pose
+the scan piece by inverse skinning with the fitted body, decide its type, map it into its layout,
+fill the holes the garment encloses, decode the filled maps into the T-pose garment mesh (one fixed
+topology for every later frame). ``garments.json`` lists, per garment, its label, type, layout,
+files and metrics; ``<label>.ply`` is the T-pose mesh (UVs in ``<label>_maps.npz``'s decode),
+``<label>_maps.npz`` the maps (``deepcloth.garment.maps.load_maps``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from deepcloth.body.fit import FitResult
+from deepcloth.errors import InputError, StorageError
+from deepcloth.garment.encode import EncodeConfig, encode_direct, fitted_skinning
+from deepcloth.garment.maps import save_maps
+from deepcloth.garment.skinning import garment_weights, skin
+from deepcloth.garment.types import GARMENT_LABELS, garment_type
+from deepcloth.pipeline.stage import Context
+from deepcloth.render.offscreen import MeshView, render_rows
+from deepcloth.render.palette import BODY_COLOR, LABEL_COLOURS
+from deepcloth.render.video import write_png
+from deepcloth.scan import io
+
+NAME = "encode"
+VERSION = 1
+SECTIONS: tuple[str, ...] = ("body", "representation")
+INPUTS = {"garments": "segment.garments", "meshes": "segment.meshes", "fit": "align.fit"}
+OUTPUTS = {"garments": "garments.json", "preview": "preview.png"}
+FORMAT = 1
+
+
+@dataclass(frozen=True)
+class Config(EncodeConfig):
+    """The direct encode's settings plus the method."""
+
+    method: Literal["direct"] = "direct"
+    """How a scan garment reaches the garment space: 'direct' (inverse skinning and UV mapping).
+    The learned 'infernet' comes with 3DInferNet."""
+
+
+def encode_config(cfg: Config) -> EncodeConfig:
+    return EncodeConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(EncodeConfig)})
+
+
+def read_segment(garments_json: Path, meshes_npz: Path) -> tuple[dict, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """segment's listing and its garment meshes by label (InputError on a broken pair)."""
+    try:
+        doc = json.loads(Path(garments_json).read_text())
+        listing = [g["label"] for g in doc["garments"]]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise InputError(f"Cannot read segment's garment list {garments_json}: {err}.") from err
+    try:
+        with np.load(meshes_npz, allow_pickle=False) as z:
+            meshes = {name: (z[f"{name}_vertices"], z[f"{name}_faces"]) for name in listing}
+    except (OSError, ValueError, KeyError) as err:
+        raise InputError(f"segment's garment meshes {meshes_npz} do not match its list: {err}.") from err
+    return doc, meshes
+
+
+def read_encoded(stage_dir: Path) -> list[dict]:
+    """The garments encode wrote (its ``garments.json`` entries, file names resolved to paths)."""
+    path = Path(stage_dir) / OUTPUTS["garments"]
+    try:
+        doc = json.loads(path.read_text())
+        entries = list(doc["garments"])
+        for g in entries:
+            garment_type(g["type"])
+            g["mesh_path"] = Path(stage_dir) / g["mesh"]
+            g["maps_path"] = Path(stage_dir) / g["maps"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise InputError(f"Cannot read encode's garment list {path}: {err}.") from err
+    return entries
+
+
+def preview(pieces, encoded, body, fit) -> np.ndarray:
+    """Row 1: the scan's garment pieces as segment cut them; row 2: each decoded garment skinned
+    back into the scan's pose (what the garment space holds of them); row 3: the T-pose garments
+    on the T-posed body."""
+    from deepcloth.garment.types import label_index
+
+    skinning, _ = fitted_skinning(body, fit.pose, fit.shape, fit.translation, fit.scale)
+    tbv = body.tpose_vertices(fit.shape)
+    scan_row, posed_row, tpose_row = [], [], [(MeshView(tbv, body.faces), BODY_COLOR)]
+    for e in encoded:
+        pv, pf = pieces[e.label]
+        w = garment_weights(e.vertices, e.faces, tbv, body.faces, body.skin_weights, 0.02)
+        colour = tuple(LABEL_COLOURS[label_index(e.label)])
+        scan_row.append((MeshView(pv, pf), colour))
+        posed_row.append((MeshView(skin(e.vertices, w, skinning), e.faces), colour))
+        tpose_row.append((MeshView(e.vertices, e.faces), colour))
+    return render_rows([scan_row, posed_row, tpose_row], size=300)
+
+
+def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[str, float | str]:
+    seg, pieces = read_segment(inputs["garments"], inputs["meshes"])
+    body = ctx.body()
+    fit = FitResult.from_json(Path(inputs["fit"]), body)
+    rep = ctx.section("representation")
+    labels = [lb for lb in pieces if lb in GARMENT_LABELS]
+    if not labels:
+        raise InputError("segment found no garment (upper, lower or skirt) on this scan; there is nothing to encode.")
+    encoded, listing = [], []
+    with ctx.progress("encoding garments", len(labels)) as advance:
+        for label in labels:
+            v, f = pieces[label]
+            e = encode_direct(
+                v, f, label, body, fit, dress=bool(seg.get("dress")), representation=rep, cfg=encode_config(cfg)
+            )
+            io.write_mesh(out / f"{label}.ply", e.vertices, e.faces)
+            save_maps(e.maps, out / f"{label}_maps.npz")
+            encoded.append(e)
+            listing.append(
+                {
+                    "label": label,
+                    "type": e.garment_type,
+                    "layout": e.maps.layout,
+                    "mesh": f"{label}.ply",
+                    "maps": f"{label}_maps.npz",
+                    "metrics": e.metrics,
+                }
+            )
+            advance(1)
+    doc = {"format": FORMAT, "method": cfg.method, "shape": np.asarray(fit.shape).tolist(), "garments": listing}
+    try:
+        (out / OUTPUTS["garments"]).write_text(json.dumps(doc, indent=1) + "\n")
+    except OSError as err:
+        raise StorageError(f"Cannot write {out / OUTPUTS['garments']}: {err.strerror or err}.") from err
+    write_png(out / OUTPUTS["preview"], preview(pieces, encoded, body, fit))
+    metrics: dict[str, float | str] = {"garments": len(encoded)}
+    metrics["types"] = ",".join(f"{e.label}:{e.garment_type}" for e in encoded)
+    for e in encoded:
+        metrics[f"{e.label}_coverage"] = e.metrics["coverage"]
+        metrics[f"{e.label}_mean_mm"] = e.metrics["piece_to_decoded_mean_mm"]
+        metrics[f"{e.label}_filled_share"] = e.metrics["filled_share"]
+    return metrics
