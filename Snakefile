@@ -127,3 +127,39 @@ if "segment" in STAGES:
             "workflow/envs/deepcloth.yaml"
         shell:
             stage_shell("segment")
+
+
+if "encode" in STAGES:
+
+    rule encode:
+        input:
+            upstream_manifests("encode"),
+        output:
+            f"{RESULTS}/{{scan}}/encode/manifest.json",
+        params:
+            key=stage_key("encode"),
+            run=lambda wc: f"{RESULTS}/{wc.scan}",
+        log:
+            f"{RESULTS}/logs/{{scan}}/encode.log",
+        conda:
+            "workflow/envs/deepcloth.yaml"
+        shell:
+            stage_shell("encode")
+
+
+if "animate" in STAGES:
+
+    rule animate:
+        input:
+            upstream_manifests("animate"),
+        output:
+            f"{RESULTS}/{{scan}}/animate/manifest.json",
+        params:
+            key=stage_key("animate"),
+            run=lambda wc: f"{RESULTS}/{wc.scan}",
+        log:
+            f"{RESULTS}/logs/{{scan}}/animate.log",
+        conda:
+            "workflow/envs/deepcloth.yaml"
+        shell:
+            stage_shell("animate")

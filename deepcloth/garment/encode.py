@@ -23,7 +23,7 @@ from deepcloth.garment.masks import bidistance
 from deepcloth.garment.mesh_from_map import maps_to_arrays
 from deepcloth.garment.skinning import garment_weights, skin, unpose
 from deepcloth.garment.types import GarmentType, Layout
-from deepcloth.geometry import closest_points, surface_samples
+from deepcloth.geometry import closest_points, edge_manifold_faces, face_normals, surface_samples
 
 
 @dataclass(frozen=True)
@@ -169,6 +169,28 @@ def fill_maps(maps: GarmentMaps, body, cfg: EncodeConfig) -> tuple[GarmentMaps, 
     return filled, int(added.sum())
 
 
+def clean_topology(
+    vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray
+) -> np.ndarray:
+    """The decoded garment's faces made edge-manifold (an edge of three triangles left by seam
+    stitching keeps two), consistently wound (trimesh's ``fix_winding``) and facing away from the
+    body (normals along the body's outward direction on most of the area), so that the garment
+    closes into a shell (collision volumes) and shades right in every viewer."""
+    import trimesh
+
+    f = np.asarray(faces, dtype=np.int64)[edge_manifold_faces(faces)]
+    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), f, process=False)
+    trimesh.repair.fix_winding(mesh)
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    centres = np.asarray(vertices)[f].mean(axis=1)
+    cl = closest_points(body_vertices, body_faces, centres)
+    out = centres - cl.point
+    fn = face_normals(np.asarray(vertices, dtype=np.float64), f, unit=False)
+    if np.sum(np.einsum("ij,ij->i", fn, out)) < 0:
+        f = f[:, [0, 2, 1]]
+    return f
+
+
 def _surface_distances(a_v, a_f, b_v, b_f, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Distances from area-uniform samples of surface a to surface b, and of b to a."""
     pa = surface_samples(a_v, a_f, n, seed)
@@ -213,8 +235,9 @@ def encode_direct(
     faces, verts, uv = maps_to_arrays(filled, body, shape)
     if len(faces) == 0:
         raise InputError(f"The {label} garment's maps decode to no triangles.")
-    # the decoded garment back in the scan's pose, against the scan piece
     tbv = body.tpose_vertices(shape)
+    faces = clean_topology(verts, faces, tbv, body.faces)
+    # the decoded garment back in the scan's pose, against the scan piece
     wd = garment_weights(verts, faces, tbv, body.faces, body.skin_weights, cfg.unpose_smoothing)
     posed = skin(verts, wd, skinning)
     d_piece, d_dec = _surface_distances(pv, pf, posed, faces, samples)

@@ -40,6 +40,27 @@ def edge_lengths(vertices: np.ndarray, edge_index: np.ndarray) -> np.ndarray:
     return np.linalg.norm(v[..., e[:, 0], :] - v[..., e[:, 1], :], axis=-1)
 
 
+def edge_manifold_faces(faces) -> np.ndarray:
+    """(F,) bool: the faces that remain when every edge used by more than two triangles keeps only
+    the first two (in face order) — an edge-manifold subset, e.g. before closing a surface into a
+    solid."""
+    f = _faces(faces)
+    keep = np.ones(len(f), dtype=bool)
+    if len(f) == 0:
+        return keep
+    e = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)  # half-edge k is in face k // 3
+    _, inv = np.unique(e, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    ranks = np.empty(len(inv), dtype=np.int64)
+    sorted_ids = inv[order]
+    starts = np.r_[0, np.nonzero(np.diff(sorted_ids))[0] + 1]
+    run_start = np.repeat(starts, np.diff(np.r_[starts, len(inv)]))
+    ranks[order] = np.arange(len(inv)) - run_start
+    keep[np.unique(np.nonzero(ranks >= 2)[0] // 3)] = False
+    return keep
+
+
 def boundary_edges(faces) -> np.ndarray:
     """(B, 2) edges used by exactly one triangle, directed as in that triangle (so a loop can be
     followed, and the garment side is on the left)."""

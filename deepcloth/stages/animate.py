@@ -28,6 +28,7 @@ from deepcloth.export.pointcache import write_mdd, write_pc2
 from deepcloth.garment.animation import TposeGarment, animate_lbs, scan_motion
 from deepcloth.garment.collision import CollisionConfig, intersection_volume
 from deepcloth.garment.types import label_index
+from deepcloth.geometry import edge_manifold_faces
 from deepcloth.pipeline.stage import Context
 from deepcloth.render.offscreen import VIEWS, view_frame
 from deepcloth.render.palette import BODY_COLOR, LABEL_COLOURS
@@ -123,16 +124,23 @@ def _pictures(anim, garments, cfg: Config, out: Path, advance) -> None:
 
 def intersection_at_worst(anim, g) -> dict:
     """Volume of body ∩ thickened garment (cm³) before and after resolving, at the frame that
-    penetrated most before; a garment mesh that cannot be thickened into a closed shell (edges of
-    more than two triangles) gets the reason instead of numbers."""
+    penetrated most before (the edge-manifold subset of the garment's faces; a garment that still
+    cannot be thickened into a closed shell gets the reason instead of numbers)."""
     st = anim.stats.get(g.name) or []
     k = int(np.argmax([s.deep_before for s in st])) if st else 0
+    keep = edge_manifold_faces(g.faces)  # a stitched seam can leave an edge of three triangles
+    f = g.faces[keep]
     try:
-        before = intersection_volume(anim.skinned[g.name][k], g.faces, anim.body[k], anim.body_faces)
-        after = intersection_volume(anim.garments[g.name][k], g.faces, anim.body[k], anim.body_faces)
+        before = intersection_volume(anim.skinned[g.name][k], f, anim.body[k], anim.body_faces)
+        after = intersection_volume(anim.garments[g.name][k], f, anim.body[k], anim.body_faces)
     except InputError as err:
         return {"frame": k, "error": str(err)}
-    return {"frame": k, "before_cm3": round(1e6 * before, 3), "after_cm3": round(1e6 * after, 3)}
+    return {
+        "frame": k,
+        "before_cm3": round(1e6 * before, 3),
+        "after_cm3": round(1e6 * after, 3),
+        "faces_left_out": int((~keep).sum()),
+    }
 
 
 def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[str, float | str]:

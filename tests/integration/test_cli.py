@@ -147,9 +147,21 @@ def test_rerun_is_cached_and_fast(example_run):
     # a fraction of the first run (both measured on the same, possibly busy, machine; the
     # interpreter start and the imports are counted too)
     assert wall < 0.25 * EXAMPLE_RUN["wall"], (wall, EXAMPLE_RUN["wall"])
+    # the summary: garments and types, fit error, penetration after resolving, where the animation is
+    text = " ".join(r.stderr.split())
+    assert "garments: upper:upper, lower:pants" in text and "mm mean scan-to-body distance" in text
+    assert "animation.glb" in text and "preview.mp4" in text and "0 after" in text
     rows = json.loads(dc("status", example_run, "--json").stdout)
     assert rows and all(row["state"] == "done" for row in rows)
     assert all(len(row["key"]) == 64 for row in rows)
+
+
+def test_global_flags_after_the_subcommand(example_run):
+    r = dc("run", EXAMPLE_SCAN, "--out", example_run, "-q")
+    assert r.returncode == 0, r.stderr
+    assert "cached" not in r.stderr and "stages" not in r.stderr  # quiet: no log lines, no table
+    r = dc("status", example_run, "--debug", "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)
 
 
 def test_status_reports_stale_after_a_config_change(example_run):
@@ -167,6 +179,15 @@ def test_show_writes_a_png(example_run, tmp_path):
 
     img = Image.open(out)
     assert img.size[0] > 300 and len(set(img.convert("L").getdata())) > 10
+
+
+def test_show_writes_where_its_help_says(example_run):
+    r = dc("show", example_run, "--stage", "animate")
+    assert r.returncode == 0, r.stderr
+    target = example_run / "show-animate.png"
+    assert target.is_file() and str(target) in "".join(r.stdout.split())
+    assert "<run>/show-<stage>.png" in " ".join(dc("show", "--help").stdout.split())
+    target.unlink()
 
 
 def test_show_of_a_stage_that_has_not_run(tmp_path, small_scan):
