@@ -144,3 +144,32 @@ def test_motion_names_short_names_and_errors(tmp_path, anny):
         np.savez(p, **arrays)
         with pytest.raises(InputError):
             read_pose_file(p, anny)
+
+
+def test_a_mixamo_named_bvh_plays_like_its_cmu_original(tmp_path, anny):
+    """Another common naming: the CMU clip renamed the way Mixamo rigs name bones (namespace
+    prefix, Spine/Spine1/Spine2 up the back) is detected as such and moves the body the same way."""
+    import re
+
+    from deepcloth.body.motion import fk_joints, load_motion, read_clip
+    from deepcloth.body.motion.library import builtin_clips
+
+    text = builtin_clips()["cmu_01_01"].read_text()
+    rename = {"LowerBack": "Spine", "Spine": "Spine1", "Spine1": "Spine2"}
+    text = re.sub(r"(ROOT|JOINT) (\S+)", lambda m: f"{m.group(1)} mixamorig:{rename.get(m.group(2), m.group(2))}", text)
+    path = tmp_path / "mixamo_01_01.bvh"
+    path.write_text(text)
+    assert read_clip(path).scheme == "mixamo"
+    a = load_motion("cmu_01_01", anny, fps=30, seconds=1.0, blend_seconds=0.0)
+    b = load_motion(str(path), anny, fps=30, seconds=1.0, blend_seconds=0.0)
+    from deepcloth.body.motion import pose_to_world_deltas
+
+    parents = np.asarray(anny.bone_parents)
+    tj = anny.tpose_joints()
+    ja = fk_joints(pose_to_world_deltas(a.pose, parents), parents, tj, a.translation)
+    jb = fk_joints(pose_to_world_deltas(b.pose, parents), parents, tj, b.translation)
+    sj = anny.semantic_joints()
+    idx = [sj[n] for n in ("l_knee", "r_knee", "l_ankle", "r_ankle", "l_wrist", "r_wrist", "head")]
+    err = np.linalg.norm(ja[:, idx] - jb[:, idx], axis=-1)
+    # the hip joints and second neck bone CMU has and Mixamo lacks follow their parents: a few cm
+    assert err.mean() < 0.015 and err.max() < 0.05, (err.mean(), err.max())

@@ -60,7 +60,7 @@ def parse_bvh(text: str, name: str = "clip", source: str = "<text>") -> SourceCl
         while i < len(tokens):
             tok = tokens[i]
             if tok in ("ROOT", "JOINT"):
-                names.append(tokens[i + 1])
+                names.append(tokens[i + 1].rsplit(":", 1)[-1])  # "mixamorig:Hips" -> "Hips"
                 parents.append(stack[-1] if stack else -1)
                 offsets.append([0.0, 0.0, 0.0])
                 end_offsets.append([np.nan] * 3)

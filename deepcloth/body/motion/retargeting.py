@@ -88,6 +88,26 @@ JOINT_MAPS: dict[str, dict[str, str]] = {
             "{S}HandFinger1": "{s}Fingers",
         }
     ),
+    # Mixamo (and the many rigs that copy it; the "mixamorig:" namespace is dropped on reading):
+    # Spine, Spine1, Spine2 up the back, no hip joints, one neck bone.
+    "mixamo": _sided(
+        {
+            "Hips": "Hips",
+            "LowerBack": "Spine",
+            "Spine": "Spine1",
+            "Spine1": "Spine2",
+            "Neck": "Neck",
+            "Head": "Head",
+            "{S}UpLeg": "{S}UpLeg",
+            "{S}Leg": "{S}Leg",
+            "{S}Foot": "{S}Foot",
+            "{S}ToeBase": "{S}ToeBase",
+            "{S}Shoulder": "{S}Shoulder",
+            "{S}Arm": "{S}Arm",
+            "{S}ForeArm": "{S}ForeArm",
+            "{S}Hand": "{S}Hand",
+        }
+    ),
     "deepmimic": _sided(
         {
             "Hips": "root",
@@ -124,7 +144,7 @@ def detect_scheme(joint_names: list[str]) -> str:
         if s > score:
             best, score = scheme, s
     if best is None or score < 0.6:
-        raise InputError("The motion's skeleton matches no known joint naming (CMU, DeepMimic).")
+        raise InputError("The motion's skeleton matches no known joint naming (CMU, Mixamo, DeepMimic).")
     return best
 
 
@@ -187,7 +207,7 @@ def retarget(clip: SourceClip, body, shape: np.ndarray | None = None) -> Motion:
     extra spine and neck bones, fingers) follow their parents."""
     if clip.scheme not in JOINT_MAPS:
         raise InputError(
-            f"The motion {clip.name!r} uses joint names deepcloth cannot map (CMU or DeepMimic names expected)."
+            f"The motion {clip.name!r} uses joint names deepcloth cannot map (CMU, Mixamo or DeepMimic names expected)."
         )
     table = JOINT_MAPS[clip.scheme]
     src_index = {n: k for k, n in enumerate(clip.joint_names)}
