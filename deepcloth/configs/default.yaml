@@ -222,6 +222,9 @@ animate:
   resolve: true
   # Write one PLY per frame per garment in ``frames/``.
   frame_plys: true
+  # Write per-frame normals into the GLB (smooth shading that follows the motion, twice the file
+  # size); without, viewers shade flat.
+  glb_normals: false
   # Height in pixels of each view of the preview video (0: no rendering; the files are still
   # written, as a still of frame 0).
   video_size: 320

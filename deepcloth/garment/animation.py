@@ -7,14 +7,14 @@ skirts and dresses), then collisions with the posed body are resolved frame by f
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from deepcloth.body.motion import Motion, load_motion, start_from_pose
 from deepcloth.errors import InputError
-from deepcloth.garment.collision import CollisionConfig, CollisionStats, resolve_sequence
-from deepcloth.garment.skinning import garment_weights, skin
+from deepcloth.garment.collision import CollisionConfig, CollisionStats, resolve_outfit
+from deepcloth.garment.skinning import garment_weights, skin, smooth_weights
 from deepcloth.garment.types import GarmentType, garment_type
 
 
@@ -65,6 +65,9 @@ def scan_motion(
         raise InputError(f"The motion {spec!r} has no frames.")
     if not (np.isfinite(m.pose).all() and np.isfinite(m.translation).all()):
         raise InputError(f"The motion {spec!r} has non-finite joint angles or positions.")
+    s = float(fit.scale)
+    if s != 1.0:  # a scaled fit: the clip's root heights and steps scale with the body
+        m = replace(m, translation=m.translation * s, floor_z=m.floor_z * s)
     floor = float(np.min(fit.vertices[:, 2]))
     m = start_from_pose(m, np.asarray(fit.pose), np.asarray(fit.translation), floor, blend_seconds)
     if frames > 0:
@@ -75,6 +78,33 @@ def scan_motion(
 def weight_radius(kind: str, radius: float, loose_radius: float) -> float:
     """The diffusion radius of a garment type's skinning weights (skirts and dresses: the loose one)."""
     return loose_radius if garment_type(kind) in (GarmentType.SKIRT, GarmentType.DRESS) else radius
+
+
+LOOSE_BELOW_HIPS = 0.10
+"""A dress takes its loose weights from this far (m) below the hip joints down; above the pelvis
+its bodice keeps the tight ones (a smooth ramp between)."""
+
+
+def garment_weights_for(g: TposeGarment, body, tbv: np.ndarray, radius: float, loose_radius: float, shape=None):
+    """Skinning weights of a T-pose garment: the body's, diffused over ``radius`` metres of the
+    garment; a skirt's over ``loose_radius`` (it follows both legs instead of tearing between
+    them); a dress's blend from the tight weights on the bodice to the loose ones on the skirt,
+    by height (a ramp from the root joint down to ``LOOSE_BELOW_HIPS`` below the hip joints)."""
+    kind = garment_type(g.garment_type)
+    if kind is GarmentType.DRESS:
+        from deepcloth.body.base import tpose_joints
+
+        tight = garment_weights(g.vertices, g.faces, tbv, body.faces, body.skin_weights, radius)
+        loose = smooth_weights(tight, g.vertices, g.faces, loose_radius)
+        sj = body.semantic_joints()
+        j = tpose_joints(body, shape)
+        top = j[sj["pelvis"], 2]
+        bottom = 0.5 * (j[sj["l_hip"], 2] + j[sj["r_hip"], 2]) - LOOSE_BELOW_HIPS
+        a = np.clip((top - g.vertices[:, 2]) / max(top - bottom, 1e-3), 0.0, 1.0)
+        a = a * a * (3 - 2 * a)
+        return (1 - a)[:, None] * tight + a[:, None] * loose
+    r = weight_radius(kind.value, radius, loose_radius)
+    return garment_weights(g.vertices, g.faces, tbv, body.faces, body.skin_weights, r)
 
 
 def animate_lbs(
@@ -108,21 +138,22 @@ def animate_lbs(
     timings.update(weights=0.0, skinning=0.0, collision=0.0)
     for g in garments:
         t = time.perf_counter()
-        r = weight_radius(g.garment_type, weight_smoothing, loose_weight_smoothing)
-        w = garment_weights(g.vertices, g.faces, tbv, body.faces, body.skin_weights, r)
+        w = garment_weights_for(g, body, tbv, weight_smoothing, loose_weight_smoothing, shape)
         timings["weights"] += time.perf_counter() - t
         t = time.perf_counter()
-        frames = skin(g.vertices, w, sk)
+        skinned[g.name] = skin(g.vertices, w, sk)
         timings["skinning"] += time.perf_counter() - t
-        skinned[g.name] = frames
-        t = time.perf_counter()
-        if resolve:
-            result[g.name], stats[g.name] = resolve_sequence(
-                frames, g.faces, body_frames, body.faces, collision, progress
-            )
-        else:
-            result[g.name], stats[g.name] = frames, []
-        timings["collision"] += time.perf_counter() - t
+    t = time.perf_counter()
+    if resolve:  # one posed-body scene per frame serves every garment
+        done = resolve_outfit(
+            [(skinned[g.name], g.faces) for g in garments], body_frames, body.faces, collision, progress
+        )
+        for g, (frames, st) in zip(garments, done):
+            result[g.name], stats[g.name] = frames, st
+    else:
+        for g in garments:
+            result[g.name], stats[g.name] = skinned[g.name], []
+    timings["collision"] += time.perf_counter() - t
     return Animation(
         fps=float(motion.fps),
         body_faces=np.asarray(body.faces),

@@ -296,22 +296,32 @@ def resolve_sequence(
     """:func:`resolve` on every frame of a garment (T, N, 3) skinned onto a body (T, V, 3) with
     fixed topologies; one body scene per frame, the garment's one-ring matrix built once.
     ``progress(1)`` is called after each frame when given. Returns (T, N, 3) and T stats."""
-    g = _frames(frames, "garment frames")
+    return resolve_outfit([(frames, garment_f)], body_frames, body_f, cfg, progress)[0]
+
+
+def resolve_outfit(
+    garments, body_frames, body_f, cfg: CollisionConfig = DEFAULT_COLLISION, progress=None
+) -> list[tuple[np.ndarray, list[CollisionStats]]]:
+    """:func:`resolve_sequence` for several garments (a list of (frames (T, N, 3), faces)) on one
+    body: each frame's body scene is built once and serves every garment. ``progress(1)`` is
+    called per garment and frame. Returns, per garment, (T, N, 3) and T stats."""
     b = _frames(body_frames, "body frames")
-    if len(g) != len(b):
-        raise InputError(f"The garment has {len(g)} frames but the body {len(b)}.")
-    gf = _faces(garment_f, g.shape[1], "garment faces", allow_empty=True)
     bf = _faces(body_f, b.shape[1], "body faces")
-    ring = _ring(gf, g.shape[1])
-    out = np.empty_like(g)
-    stats = []
-    for t in range(len(g)):
+    items = []
+    for frames, garment_f in garments:
+        g = _frames(frames, "garment frames")
+        if len(g) != len(b):
+            raise InputError(f"The garment has {len(g)} frames but the body {len(b)}.")
+        gf = _faces(garment_f, g.shape[1], "garment faces", allow_empty=True)
+        items.append((g, _ring(gf, g.shape[1]), np.empty_like(g), []))
+    for t in range(len(b)):
         body = _Body(b[t], bf, MeshScene(b[t], bf))
-        out[t], s = _resolve(g[t], ring, body, cfg)
-        stats.append(s)
-        if progress is not None:
-            progress(1)
-    return out, stats
+        for g, ring, out, stats in items:
+            out[t], s = _resolve(g[t], ring, body, cfg)
+            stats.append(s)
+            if progress is not None:
+                progress(1)
+    return [(out, stats) for _, _, out, stats in items]
 
 
 def penetration(garment_v, body_v, body_f, depth: float = DEFAULT_COLLISION.depth) -> tuple[float, float]:
