@@ -94,6 +94,13 @@ def _user(frame: Frame, frames: np.ndarray) -> np.ndarray:
     return frame.invert(frames.reshape(-1, 3)).reshape(t, n, 3)
 
 
+def _turned_up(frame: Frame, user_frames: np.ndarray) -> np.ndarray:
+    """User-frame points with the user's up axis turned to +Z (units kept): what the GLB writer
+    turns into glTF's +Y up."""
+    t, n = user_frames.shape[:2]
+    return frame.rotate_normals(user_frames.reshape(-1, 3)).reshape(t, n, 3).astype(np.float32)
+
+
 def _colour(name: str) -> tuple[float, float, float]:
     return tuple(float(c) for c in LABEL_COLOURS[label_index(name)])
 
@@ -185,8 +192,10 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
     user = {g.name: _user(frame, anim.garments[g.name]).astype(np.float32) for g in garments}
     meshes = [AnimatedMesh("body", anim.body_faces, body_user, tuple(BODY_COLOR))]
     meshes += [AnimatedMesh(g.name, g.faces, user[g.name], _colour(g.name)) for g in garments]
-    # the user's frame as it is: a Y-up scan (glTF's and Blender's OBJ convention) overlays exactly
-    write_animated_glb(out / OUTPUTS["glb"], meshes, anim.fps, normals=cfg.glb_normals, y_up=True)
+    # the GLB in the scan's units and horizontal layout with its up axis turned to glTF's +Y: a Y-up
+    # scan's coordinates go in unchanged (it overlays exactly), a Z-up scan stands upright too
+    upright = [AnimatedMesh(m.name, m.faces, _turned_up(frame, m.frames), m.color) for m in meshes]
+    write_animated_glb(out / OUTPUTS["glb"], upright, anim.fps, normals=cfg.glb_normals)
     for m in meshes:
         io.write_mesh(out / f"{m.name}.ply", m.frames[0], m.faces)
         write_pc2(out / f"{m.name}.pc2", m.frames)
