@@ -82,13 +82,13 @@ rule cleanup:
         scan=lambda wc: SCANS[wc.scan],
     output:
         f"{RESULTS}/{{scan}}/cleanup/manifest.json",
-    params:
-        key=stage_key("cleanup"),
-        run=lambda wc: f"{RESULTS}/{wc.scan}",
     log:
         f"{RESULTS}/logs/{{scan}}/cleanup.log",
     conda:
         "workflow/envs/deepcloth.yaml"
+    params:
+        key=stage_key("cleanup"),
+        run=lambda wc: f"{RESULTS}/{wc.scan}",
     shell:
         stage_shell("cleanup", " --scan {input.scan:q}")
 
@@ -100,13 +100,13 @@ if "align" in STAGES:
             upstream_manifests("align"),
         output:
             f"{RESULTS}/{{scan}}/align/manifest.json",
-        params:
-            key=stage_key("align"),
-            run=lambda wc: f"{RESULTS}/{wc.scan}",
         log:
             f"{RESULTS}/logs/{{scan}}/align.log",
         conda:
             "workflow/envs/deepcloth.yaml"
+        params:
+            key=stage_key("align"),
+            run=lambda wc: f"{RESULTS}/{wc.scan}",
         shell:
             stage_shell("align")
 
@@ -118,13 +118,13 @@ if "segment" in STAGES:
             upstream_manifests("segment"),
         output:
             f"{RESULTS}/{{scan}}/segment/manifest.json",
-        params:
-            key=stage_key("segment"),
-            run=lambda wc: f"{RESULTS}/{wc.scan}",
         log:
             f"{RESULTS}/logs/{{scan}}/segment.log",
         conda:
             "workflow/envs/deepcloth.yaml"
+        params:
+            key=stage_key("segment"),
+            run=lambda wc: f"{RESULTS}/{wc.scan}",
         shell:
             stage_shell("segment")
 
@@ -136,13 +136,13 @@ if "encode" in STAGES:
             upstream_manifests("encode"),
         output:
             f"{RESULTS}/{{scan}}/encode/manifest.json",
-        params:
-            key=stage_key("encode"),
-            run=lambda wc: f"{RESULTS}/{wc.scan}",
         log:
             f"{RESULTS}/logs/{{scan}}/encode.log",
         conda:
             "workflow/envs/deepcloth.yaml"
+        params:
+            key=stage_key("encode"),
+            run=lambda wc: f"{RESULTS}/{wc.scan}",
         shell:
             stage_shell("encode")
 
@@ -154,12 +154,12 @@ if "animate" in STAGES:
             upstream_manifests("animate"),
         output:
             f"{RESULTS}/{{scan}}/animate/manifest.json",
-        params:
-            key=stage_key("animate"),
-            run=lambda wc: f"{RESULTS}/{wc.scan}",
         log:
             f"{RESULTS}/logs/{{scan}}/animate.log",
         conda:
             "workflow/envs/deepcloth.yaml"
+        params:
+            key=stage_key("animate"),
+            run=lambda wc: f"{RESULTS}/{wc.scan}",
         shell:
             stage_shell("animate")

@@ -21,8 +21,17 @@ N = int(config.get("garments", 20))
 SEQ = int(config.get("sequences_per_garment", 1))
 PLAN_OPTS = " ".join(
     f"--{k.replace('_', '-')} {shlex.quote(str(config[k]))}"
-    for k in ("garments", "seed", "kinds", "sequences_per_garment", "seconds", "fps", "vertices",
-              "drape_seconds", "substeps")
+    for k in (
+        "garments",
+        "seed",
+        "kinds",
+        "sequences_per_garment",
+        "seconds",
+        "fps",
+        "vertices",
+        "drape_seconds",
+        "substeps",
+    )
     if k in config
 )
 IDS = [f"{i:05d}" for i in range(N)]
@@ -56,12 +65,12 @@ rule all:
 rule plan:
     output:
         f"{OUT}/plan.json",
-    params:
-        out=lambda wc, output: dataset_folder(output[0]),
     log:
         f"{OUT}/logs/plan.log",
     conda:
         ENV
+    params:
+        out=lambda wc, output: dataset_folder(output[0]),
     shell:
         f"{DEEPCLOTH} synth init {{params.out:q}} {PLAN_OPTS} > {{log:q}} 2>&1"
 
@@ -71,12 +80,12 @@ rule garment:
         f"{OUT}/plan.json",
     output:
         f"{OUT}/garments/g{{i}}.json",
-    params:
-        out=lambda wc, input: dataset_folder(input[0]),
     log:
         f"{OUT}/logs/garment_{{i}}.log",
     conda:
         ENV
+    params:
+        out=lambda wc, input: dataset_folder(input[0]),
     shell:
         f"nice {DEEPCLOTH} synth garments {{params.out:q}} --only {{wildcards.i}} > {{log:q}} 2>&1"
 
@@ -86,12 +95,12 @@ rule sequences:
         f"{OUT}/garments/g{{i}}.json",
     output:
         [f"{OUT}/sequences/g{{i}}_s{j:02d}.json" for j in range(SEQ)],
-    params:
-        out=lambda wc, input: dataset_folder(input[0], 2),
     log:
         f"{OUT}/logs/sequences_{{i}}.log",
     conda:
         ENV
+    params:
+        out=lambda wc, input: dataset_folder(input[0], 2),
     shell:
         f"nice {DEEPCLOTH} synth sequences {{params.out:q}} --only {{wildcards.i}} > {{log:q}} 2>&1"
 
@@ -101,12 +110,12 @@ rule manifest:
         expand(f"{OUT}/sequences/g{{i}}_s{{j}}.json", i=IDS, j=[f"{j:02d}" for j in range(SEQ)]),
     output:
         f"{OUT}/manifest.json",
-    params:
-        out=lambda wc, output: dataset_folder(output[0]),
     log:
         f"{OUT}/logs/manifest.log",
     conda:
         ENV
+    params:
+        out=lambda wc, output: dataset_folder(output[0]),
     shell:
         f"{DEEPCLOTH} synth manifest {{params.out:q}} > {{log:q}} 2>&1"
 
@@ -116,11 +125,11 @@ rule prepare:
         f"{OUT}/manifest.json",
     output:
         prepared_index(),
-    params:
-        out=lambda wc, input: dataset_folder(input[0]),
     log:
         f"{OUT}/logs/prepare.log",
     conda:
         ENV
+    params:
+        out=lambda wc, input: dataset_folder(input[0]),
     shell:
         f"nice {DEEPCLOTH} synth prepare {{params.out:q}} {CFG_OPT} > {{log:q}} 2>&1"

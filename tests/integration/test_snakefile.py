@@ -161,3 +161,42 @@ def test_a_killed_batch_resumes_with_rerun_incomplete(tmp_path):
     assert (run / "cleanup" / "manifest.json").read_bytes() == cleanup_manifest  # reused, not recomputed
     assert not list(run.glob(".tmp-*")) and not list(run.glob(".old-*"))
     assert scheduled(snakemake("-n", *common, cwd=tmp_path)) == {}
+
+
+def test_rule_and_deepcloth_stage_write_byte_identical_outputs(batch, tmp_path):
+    """R27: what rule X writes is what `deepcloth stage X` writes, byte for byte, with the same cache
+    key; only wall-clock records differ (the manifest, and the ``seconds*`` / ``*time_s`` entries of
+    JSON reports, which are compared without them)."""
+    import json
+
+    def untimed(obj):
+        if isinstance(obj, dict):
+            return {k: untimed(v) for k, v in obj.items() if not (k.startswith("seconds") or k.endswith("time_s"))}
+        return [untimed(v) for v in obj] if isinstance(obj, list) else obj
+
+    root, _ = batch
+    snake_run = root / "the results" / "a person"
+    scan = root / "my scans" / "a person.obj"
+    mine = tmp_path / "mine"
+    for stage in ("cleanup", "align"):
+        extra = ["--scan", str(scan)] if stage == "cleanup" else []
+        r = subprocess.run(
+            [sys.executable, "-m", "deepcloth.cli", "-q", "stage", stage, "--run", str(mine), *extra],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=600,
+            env={**os.environ, "WARP_QUIET": "1"},
+        )
+        assert r.returncode == 0, r.stderr
+        a, b = snake_run / stage, mine / stage
+        ma, mb = (json.loads((d / "manifest.json").read_text()) for d in (a, b))
+        assert ma["key"] == mb["key"]
+        names = sorted(p.name for p in a.iterdir() if p.name != "manifest.json")
+        assert names == sorted(p.name for p in b.iterdir() if p.name != "manifest.json")
+        for name in names:
+            if name.endswith(".json"):
+                ja, jb = (json.loads((d / name).read_text()) for d in (a, b))
+                assert untimed(ja) == untimed(jb), f"{stage}/{name} differs"
+            else:
+                assert (a / name).read_bytes() == (b / name).read_bytes(), f"{stage}/{name} differs"
