@@ -233,6 +233,25 @@ def test_resolve_sequence_matches_resolve_frame_by_frame():
     assert stats[2].deep_before > 0
 
 
+def test_resolve_outfit_shares_the_body_and_matches_one_garment_at_a_time():
+    from deepcloth.garment.collision import resolve_outfit
+
+    bv, bf = sphere(subdivisions=3)
+    g1, f1 = sphere(subdivisions=3, radius=1.0)
+    g2, f2 = sphere(subdivisions=2, radius=1.0)
+    shift = np.array([0.0, 0.006, 0.0])
+    body = np.stack([bv + t * shift for t in range(3)])
+    a = np.stack([g1 * (R + 0.002) + t * shift * 0.5 for t in range(3)])
+    b = np.stack([g2 * (R - 0.003) for t in range(3)])
+    calls = []
+    done = resolve_outfit([(a, f1), (b, f2)], body, bf, CFG, progress=calls.append)
+    assert len(done) == 2 and len(calls) == 6
+    for (frames, faces), (out, stats) in zip([(a, f1), (b, f2)], done):
+        ref, ref_stats = resolve_sequence(frames, faces, body, bf, CFG)
+        np.testing.assert_allclose(out, ref, atol=1e-12)
+        assert stats == ref_stats
+
+
 # ------------------------------------------------------------------------------------ volume
 
 
