@@ -1,6 +1,7 @@
 """``deepcloth garment …``: a garment's UV maps, and pictures of maps.
 
 deepcloth garment maps --makehuman male_casualsuit02 --out maps/      # bundled CC0 outfits
+deepcloth garment maps --makehuman-dir ~/mh/clothes jeans01 --out maps/  # any MakeHuman outfit
 deepcloth garment maps shirt.ply --type tshirt --out maps/            # your T-posed garment
 deepcloth garment show maps/male_casualsuit02_upper.npz                 # PNGs of a map file
 """
@@ -49,6 +50,18 @@ def maps_command(
     makehuman: list[str] = typer.Option(
         [], "--makehuman", "-m", help="Use the bundled CC0 MakeHuman outfit(s) instead (e.g. male_casualsuit02)."
     ),
+    makehuman_dir: Optional[Path] = typer.Option(
+        None,
+        "--makehuman-dir",
+        help="Read MakeHuman outfits from this folder: the argument (or --makehuman) names one "
+        "(DIR/NAME/NAME.mhclo + .obj, or DIR/NAME.mhclo); without a name, DIR's one outfit or all of them.",
+    ),
+    layers: str = typer.Option(
+        "outer",
+        "--layers",
+        help="MakeHuman pieces with a hidden layer (collar, jacket over shirt): outer (keep the outer "
+        "surface), split (the hidden layer as its own garment) or all (keep both in one map).",
+    ),
     resolution: Optional[int] = typer.Option(
         None, "--resolution", "-r", help="Map size R (default: the representation config's resolution)."
     ),
@@ -63,14 +76,34 @@ def maps_command(
 
     body = load_body("anny")
     items: list[tuple[str, object, str]] = []
-    if makehuman:
-        from deepcloth.garment.makehuman import OUTFITS, load_garments
+    if makehuman_dir is not None or makehuman:
+        from deepcloth.garment.makehuman import OUTFITS, list_outfits, load_garments
 
-        unknown = [o for o in makehuman if o not in OUTFITS]
-        if unknown:
-            raise InputError(f"unknown MakeHuman outfit {unknown[0]!r}; the bundled ones are: {', '.join(OUTFITS)}.")
         tpose = body.tpose_vertices()
-        for g in load_garments(body, outfits=tuple(makehuman)):
+        if makehuman_dir is not None:
+            names = [*makehuman, *([str(mesh)] if mesh is not None else [])]
+            if names:
+                garments = load_garments(body, outfits=names, root=makehuman_dir, layers=layers)
+            elif len(direct := sorted(p for p in makehuman_dir.glob("*.mhclo") if p.is_file())) == 1:
+                garments = load_garments(body, outfits=direct, layers=layers)  # DIR holds one outfit
+            else:
+                garments = []
+                for name in list_outfits(makehuman_dir):  # every outfit in DIR
+                    try:
+                        garments += load_garments(body, outfits=[name], root=makehuman_dir, layers=layers)
+                    except InputError as err:  # one unusable outfit does not stop the others
+                        typer.echo(f"skipped {name}: {err}")
+                if not garments:
+                    raise InputError(f"no usable MakeHuman outfit in {makehuman_dir}.")
+        else:
+            unknown = [o for o in makehuman if o not in OUTFITS]
+            if unknown:
+                raise InputError(
+                    f"unknown MakeHuman outfit {unknown[0]!r}; the bundled ones are: {', '.join(OUTFITS)} "
+                    "(--makehuman-dir DIR reads others)."
+                )
+            garments = load_garments(body, outfits=tuple(makehuman), layers=layers)
+        for g in garments:
             items.append((g.name.replace("/", "_"), g.on_body(tpose), g.kind))
     elif mesh is not None:
         if not mesh.exists():
@@ -82,7 +115,7 @@ def maps_command(
             raise InputError(f"{mesh} has no faces; a garment must be a mesh.")
         items.append((mesh.stem, trimesh.Trimesh(scan.vertices, scan.faces, process=False), garment_type))
     else:
-        raise InputError("give a garment mesh or --makehuman OUTFIT.")
+        raise InputError("give a garment mesh, --makehuman OUTFIT or --makehuman-dir DIR [NAME].")
     out.mkdir(parents=True, exist_ok=True)
     for name, garment, kind in items:
         maps = tpose_maps(garment, body, kind=kind, resolution=resolution)
