@@ -174,12 +174,16 @@ encode:
   # Metres over which the skinning weights read from the fitted body are diffused across the scanned
   # garment before it is un-posed (0: the closest body point's weights as they are).
   unpose_smoothing: 0.02
+  # Un-pose with the weights of body points that face the way the garment does (an arm hanging
+  # against the torso does not carry the side of a shirt); False: the closest body point's.
+  match_normals: true
   # Largest enclosed hole of the mask that is filled, as a fraction of the garment's texels (bigger
   # ones are taken to be openings).
   max_hole_fraction: 0.08
-  # Radius (texels) of the morphological closing that joins ragged mask edges before holes are found
-  # (0: none).
-  close_texels: 1
+  # Radius (texels) of a morphological closing (island by island) that joins ragged mask edges
+  # before holes are found; 0 (default): none — a closing of 1 texel capped trouser cuffs where the
+  # hem meets the ankle's UV seam (bench/encode.py, ``closed``).
+  close_texels: 0
   # A lower garment whose hem stays this far (m) above the knee joints or higher is shorts.
   shorts_knee_margin: 0.03
   # How a scan garment reaches the garment space: 'direct' (inverse skinning and UV mapping). The

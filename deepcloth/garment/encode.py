@@ -33,12 +33,16 @@ class EncodeConfig:
     unpose_smoothing: float = 0.02
     """Metres over which the skinning weights read from the fitted body are diffused across the
     scanned garment before it is un-posed (0: the closest body point's weights as they are)."""
+    match_normals: bool = True
+    """Un-pose with the weights of body points that face the way the garment does (an arm hanging
+    against the torso does not carry the side of a shirt); False: the closest body point's."""
     max_hole_fraction: float = 0.08
     """Largest enclosed hole of the mask that is filled, as a fraction of the garment's texels
     (bigger ones are taken to be openings)."""
-    close_texels: int = 1
-    """Radius (texels) of the morphological closing that joins ragged mask edges before holes are
-    found (0: none)."""
+    close_texels: int = 0
+    """Radius (texels) of a morphological closing (island by island) that joins ragged mask edges
+    before holes are found; 0 (default): none — a closing of 1 texel capped trouser cuffs where the
+    hem meets the ankle's UV seam (bench/encode.py, ``closed``)."""
     shorts_knee_margin: float = 0.03
     """A lower garment whose hem stays this far (m) above the knee joints or higher is shorts."""
 
@@ -88,23 +92,39 @@ def decide_type(label: str, tpose_vertices: np.ndarray, body, shape: np.ndarray,
     raise InputError(f"Segment label {label!r} is not a garment (garments: upper, lower, skirt).")
 
 
-def enclosed_holes(mask: np.ndarray, valid: np.ndarray, max_fraction: float, keep: np.ndarray | None = None):
+def enclosed_holes(
+    mask: np.ndarray,
+    valid: np.ndarray,
+    max_fraction: float,
+    keep: np.ndarray | None = None,
+    island: np.ndarray | None = None,
+):
     """(R, R) bool: the texels of holes in ``mask`` the garment encloses — 4-connected components of
-    valid, unmasked texels that touch neither an invalid texel, the image border nor ``keep``, and
-    hold at most ``max_fraction`` of the mask's texel count."""
+    valid, unmasked texels whose every 4-neighbour is a masked texel of their own UV ``island``
+    (none off the layout, on the image border, on another island or in ``keep``), holding at most
+    ``max_fraction`` of the mask's texel count. A gap next to an island border (a cuff at the
+    leg/foot seam) is an opening, not a hole."""
     import cv2
 
-    free = (valid & ~mask).astype(np.uint8)
-    n, comp = cv2.connectedComponents(free, connectivity=4)
+    free = valid & ~mask
+    n, comp = cv2.connectedComponents(free.astype(np.uint8), connectivity=4)
     if n <= 1:
         return np.zeros_like(mask)
-    # components next to an invalid texel or the border are openings
+    isl = np.where(valid, 0, -1) if island is None else np.asarray(island)
     blocked = np.zeros(n, dtype=bool)
-    outside = np.pad(~valid, 1, constant_values=True)
-    near = cv2.dilate(outside.astype(np.uint8), np.ones((3, 3), np.uint8))[1:-1, 1:-1].astype(bool)
-    blocked[np.unique(comp[near & (free > 0)])] = True
+    pad_comp = np.pad(comp, 1)
+    pad_free = np.pad(free, 1)
+    pad_mask = np.pad(mask, 1)
+    pad_isl = np.pad(isl, 1, constant_values=-1)
+    inner = (slice(1, -1), slice(1, -1))
+    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        nb = (slice(1 + dy, pad_comp.shape[0] - 1 + dy), slice(1 + dx, pad_comp.shape[1] - 1 + dx))
+        # a free texel whose neighbour is neither garment nor on its own island opens its component
+        bad = pad_free[inner] & ~(pad_mask[nb] | pad_free[nb])
+        bad |= pad_free[inner] & (pad_isl[nb] != pad_isl[inner])
+        blocked[np.unique(pad_comp[inner][bad])] = True
     if keep is not None:
-        blocked[np.unique(comp[keep & (free > 0)])] = True
+        blocked[np.unique(comp[keep & free])] = True
     sizes = np.bincount(comp.reshape(-1), minlength=n)
     blocked |= sizes > max_fraction * max(int(mask.sum()), 1)
     blocked[0] = True
@@ -142,18 +162,21 @@ def fill_maps(maps: GarmentMaps, body, cfg: EncodeConfig) -> tuple[GarmentMaps, 
     import cv2
 
     lo = maps_layout(maps, body)
-    valid = lo.rasterize(maps.resolution).valid
+    ras = lo.rasterize(maps.resolution)
+    valid, island = ras.valid, ras.island
     mask = maps.mask.copy()
-    if cfg.close_texels > 0:
-        k = 2 * cfg.close_texels + 1
-        closed = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)).astype(bool)
-        mask = mask | (closed & valid)
+    if cfg.close_texels > 0:  # island by island: a closing never joins texels across a UV seam
+        k = np.ones((2 * cfg.close_texels + 1,) * 2, np.uint8)
+        for i in np.unique(island[mask]):
+            own = island == i
+            closed = cv2.morphologyEx((mask & own).astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
+            mask |= closed & own
     keep = None
     if maps.layout == Layout.CYLINDER.value:  # the disk centre is above the waist: an opening
         r = maps.resolution
         keep = np.zeros((r, r), dtype=bool)
         keep[r // 2 - 1 : r // 2 + 1, r // 2 - 1 : r // 2 + 1] = True
-    mask |= enclosed_holes(mask, valid, cfg.max_hole_fraction, keep)
+    mask |= enclosed_holes(mask, valid, cfg.max_hole_fraction, keep, island)
     added = mask & ~maps.mask
     if not added.any():
         return maps.images_only(), 0
@@ -220,7 +243,9 @@ def encode_direct(
         raise InputError(f"The {label} garment from segment is not a usable triangle mesh.")
     shape = np.asarray(fit.shape, dtype=np.float64)
     skinning, fitted_v = fitted_skinning(body, fit.pose, shape, fit.translation, fit.scale)
-    w = garment_weights(pv, pf, fitted_v, body.faces, body.skin_weights, cfg.unpose_smoothing)
+    w = garment_weights(
+        pv, pf, fitted_v, body.faces, body.skin_weights, cfg.unpose_smoothing, match_normals=cfg.match_normals
+    )
     tv = unpose(pv, w, skinning)
     kind = decide_type(label, tv, body, shape, dress, cfg)
 

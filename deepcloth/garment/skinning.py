@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from deepcloth.errors import InputError
-from deepcloth.geometry import closest_points, edge_lengths, edges, one_ring_average
+from deepcloth.geometry import closest_points, edge_lengths, edges, one_ring_average, vertex_normals
 
 
 def _points(v: np.ndarray, what: str) -> np.ndarray:
@@ -24,14 +24,41 @@ def _points(v: np.ndarray, what: str) -> np.ndarray:
     return p
 
 
-def body_weights_at(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, body_weights) -> np.ndarray:
+def body_weights_at(
+    points: np.ndarray,
+    body_vertices: np.ndarray,
+    body_faces: np.ndarray,
+    body_weights,
+    normals: np.ndarray | None = None,
+    candidates: int = 32,
+) -> np.ndarray:
     """(N, J) skinning weights of the body at its closest surface point to each of ``points``
-    (body and points in the same pose): the barycentric blend of that triangle's vertex weights."""
+    (body and points in the same pose): the barycentric blend of that triangle's vertex weights.
+
+    With the points' outward ``normals`` (N, 3), a closest point whose body normal faces away from
+    the point's (a torso garment point whose closest body point is the inside of an arm hanging
+    next to it) is replaced by the nearest of the ``candidates`` nearest body vertices whose normal
+    faces the same way (weights of that vertex), so an arm does not carry the side of a shirt."""
     p = _points(points, "The garment")
-    cl = closest_points(np.asarray(body_vertices, dtype=np.float64), np.asarray(body_faces), p)
-    tri = np.asarray(body_faces)[cl.face]  # (N, 3)
+    bv = np.asarray(body_vertices, dtype=np.float64)
+    bf = np.asarray(body_faces)
+    cl = closest_points(bv, bf, p)
     w = np.asarray(body_weights, dtype=np.float64)
-    out = np.einsum("nk,nkj->nj", cl.bary, w[tri])
+    out = np.einsum("nk,nkj->nj", cl.bary, w[bf[cl.face]])
+    if normals is not None:
+        from scipy.spatial import cKDTree
+
+        n = np.asarray(normals, dtype=np.float64)
+        bn = vertex_normals(bv, bf)
+        smooth = np.einsum("nk,nkc->nc", cl.bary, bn[bf[cl.face]])
+        wrong = np.einsum("nc,nc->n", smooth, n) < 0.0
+        if wrong.any():
+            _, idx = cKDTree(bv).query(p[wrong], k=min(candidates, len(bv)))
+            agree = np.einsum("nkc,nc->nk", bn[idx], n[wrong]) > 0.0
+            first = np.argmax(agree, axis=1)
+            found = agree[np.arange(len(idx)), first]
+            rows = np.nonzero(wrong)[0][found]
+            out[rows] = w[idx[found, first[found]]]
     return out / np.maximum(out.sum(axis=1, keepdims=True), 1e-12)
 
 
@@ -65,10 +92,15 @@ def garment_weights(
     body_faces: np.ndarray,
     body_weights,
     radius: float = 0.03,
+    match_normals: bool = False,
 ) -> np.ndarray:
     """(N, J) skinning weights of a garment mesh from the body under it (both in the same pose),
-    diffused over ``radius`` metres of the garment (:func:`smooth_weights`)."""
-    w = body_weights_at(vertices, body_vertices, body_faces, body_weights)
+    diffused over ``radius`` metres of the garment (:func:`smooth_weights`). ``match_normals``:
+    only body points that face the way the garment does count (:func:`body_weights_at`; for
+    garments in a pose where limbs touch the torso)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    normals = vertex_normals(v, np.asarray(faces)) if match_normals else None
+    w = body_weights_at(vertices, body_vertices, body_faces, body_weights, normals)
     return smooth_weights(w, np.asarray(vertices, dtype=np.float64), np.asarray(faces), radius)
 
 
