@@ -1,10 +1,19 @@
-"""Measured properties of the representation: round-trip distances and seam tears."""
+"""Measured properties of the representation: how far a reconstructed garment lies from the original.
+
+Two families. The vertex-based measures (``roundtrip_error``, ``seam_tears``, ``open_seam_edges``)
+are the first ones the bench reported; they are kept beside the surface-sampled ones
+(``surface_error``, ``spurious_boundary_edges``, ``longest_edge_mm``, ``bridging_triangles``), which
+weigh every part of both surfaces by its area and count every boundary edge the original lacks, so a
+long triangle bridging a fold or a tear off a seam cannot hide between vertices that lie right."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from deepcloth.geometry import boundary_edges, closest_points
+from deepcloth.errors import InputError
+from deepcloth.geometry import boundary_edges, closest_points, edge_lengths, edges, face_areas, surface_samples
 
 
 def surface_distances(a, b) -> np.ndarray:
@@ -110,3 +119,211 @@ def open_seam_edges(reconstructed, seam_vertex: np.ndarray, spacing: float, tole
         if (np.linalg.norm(v[near] - (p + t[:, None] * ab), axis=1) < tol).any():
             count += 1
     return count
+
+
+# --------------------------------------------------------------------------------------------
+# Surface-sampled measures (the honest ones: every part of both surfaces counts by its area)
+# --------------------------------------------------------------------------------------------
+
+DEFAULT_SAMPLES = 100_000
+"""Area-uniform samples per surface in :func:`surface_error` (p99 to ~0.1 mm on a garment)."""
+
+
+def _arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
+    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
+
+
+@dataclass
+class SampledDistances:
+    """Area-uniform samples of two surfaces ``a`` and ``b`` and the distance of each to the other."""
+
+    a_points: np.ndarray
+    """(n, 3) samples of ``a``."""
+    a_to_b: np.ndarray
+    """(n,) their distance (m) to the surface of ``b``."""
+    b_points: np.ndarray
+    """(n, 3) samples of ``b``."""
+    b_to_a: np.ndarray
+    """(n,) their distance (m) to the surface of ``a``."""
+    a_vertex_to_b: np.ndarray
+    """(Va,) distance (m) of every vertex of ``a`` to ``b`` (only the maxima use them)."""
+    b_vertex_to_a: np.ndarray
+    """(Vb,) distance (m) of every vertex of ``b`` to ``a``."""
+
+
+def sampled_surface_distances(
+    a_v: np.ndarray, a_f: np.ndarray, b_v: np.ndarray, b_f: np.ndarray, n: int = DEFAULT_SAMPLES, seed: int = 0
+) -> SampledDistances:
+    """``n`` area-uniform samples on each of the surfaces ``a`` and ``b`` (seeded, so repeatable) and
+    their point-to-surface distances to the other one, plus those of the vertices. Raises
+    :class:`InputError` for a surface without area."""
+    av, af = np.asarray(a_v, dtype=np.float64), np.asarray(a_f, dtype=np.int64).reshape(-1, 3)
+    bv, bf = np.asarray(b_v, dtype=np.float64), np.asarray(b_f, dtype=np.int64).reshape(-1, 3)
+    for name, v, f in (("first", av, af), ("second", bv, bf)):
+        if len(f) == 0 or not face_areas(v, f).sum() > 0:
+            raise InputError(f"The {name} surface has no area to sample.")
+    used_a, used_b = np.unique(af), np.unique(bf)
+    pa = surface_samples(av, af, int(n), seed)
+    pb = surface_samples(bv, bf, int(n), seed + 1)
+    return SampledDistances(
+        a_points=pa,
+        a_to_b=closest_points(bv, bf, pa).distance,
+        b_points=pb,
+        b_to_a=closest_points(av, af, pb).distance,
+        a_vertex_to_b=closest_points(bv, bf, av[used_a]).distance,
+        b_vertex_to_a=closest_points(av, af, bv[used_b]).distance,
+    )
+
+
+def surface_error(
+    a_v: np.ndarray,
+    a_f: np.ndarray,
+    b_v: np.ndarray,
+    b_f: np.ndarray,
+    n: int = DEFAULT_SAMPLES,
+    seed: int = 0,
+    off_mm: float = 5.0,
+) -> dict[str, float]:
+    """Surface-to-surface distances in mm between an original ``a`` and a reconstruction ``b``, from
+    ``n`` area-uniform samples on each: ``to_rec_*`` (samples of ``a`` to ``b``: what the
+    reconstruction lost), ``to_orig_*`` (samples of ``b`` to ``a``: what it invented), each
+    ``mean``/``p99``/``max``, and ``surface_*`` of both directions pooled (equal sample counts, so
+    each direction weighs half). Maxima also take every vertex of both meshes. ``area_off_5mm``
+    (the key follows ``off_mm``): share of area farther than ``off_mm`` from the other surface,
+    ``to_orig_`` for the reconstruction's area, ``to_rec_`` for the original's, plain for both
+    pooled (their mean)."""
+    return distance_summary(sampled_surface_distances(a_v, a_f, b_v, b_f, n, seed), off_mm)
+
+
+def distance_summary(s: SampledDistances, off_mm: float = 5.0) -> dict[str, float]:
+    """The numbers of :func:`surface_error` from already sampled distances (``a`` the original)."""
+    lost, inv = 1000.0 * s.a_to_b, 1000.0 * s.b_to_a
+    both = np.concatenate([lost, inv])
+    tag = f"area_off_{off_mm:g}mm"
+    out: dict[str, float] = {}
+    for prefix, d, vmax in (
+        ("surface", both, 1000.0 * max(s.a_vertex_to_b.max(), s.b_vertex_to_a.max())),
+        ("to_rec", lost, 1000.0 * s.a_vertex_to_b.max()),
+        ("to_orig", inv, 1000.0 * s.b_vertex_to_a.max()),
+    ):
+        out[f"{prefix}_mean"] = float(d.mean())
+        out[f"{prefix}_p99"] = float(np.percentile(d, 99))
+        out[f"{prefix}_max"] = float(max(d.max(), vmax))
+    out[f"to_rec_{tag}"] = float((lost > off_mm).mean())
+    out[f"to_orig_{tag}"] = float((inv > off_mm).mean())
+    out[tag] = float((both > off_mm).mean())
+    return out
+
+
+def boundary_distance(original, points: np.ndarray) -> np.ndarray:
+    """(N,) distance (m) of ``points`` to the nearest boundary edge of the mesh ``original`` (inf when
+    it has none)."""
+    return _point_segment_distance(np.asarray(points, dtype=np.float64).reshape(-1, 3), boundary_segments(original))
+
+
+def spurious_edges(original, reconstructed, tolerance: float) -> np.ndarray:
+    """Boundary edges (B, 2, 3) of ``reconstructed`` that do not lie along a boundary of ``original``:
+    one of their two ends or their midpoint is farther than ``tolerance`` (m; e.g. two texel
+    spacings) from every boundary edge of the original. Each is a tear, whatever its cause (an
+    unstitched seam, a missed texel, a notch where a hem crosses a seam)."""
+    rv, rf = _arrays(reconstructed)
+    if len(rf) == 0:
+        return np.zeros((0, 2, 3))
+    seg = rv[boundary_edges(rf)]
+    if len(seg) == 0:
+        return seg.reshape(0, 2, 3)
+    probe = np.stack([seg[:, 0], seg.mean(1), seg[:, 1]], axis=1)
+    d = boundary_distance(original, probe.reshape(-1, 3)).reshape(-1, 3).max(1)
+    return seg[d > tolerance]
+
+
+def spurious_boundary_edges(original, reconstructed, tolerance: float) -> int:
+    """Number of :func:`spurious_edges` (goal 0)."""
+    return int(len(spurious_edges(original, reconstructed, tolerance)))
+
+
+def longest_edge_mm(mesh) -> float:
+    """Length (mm) of the longest edge of a mesh (0 for a mesh without edges)."""
+    v, f = _arrays(mesh)
+    e = edges(f)
+    return float(1000.0 * edge_lengths(v, e).max()) if len(e) else 0.0
+
+
+def texel_spacing_at(layout, body_vertices: np.ndarray, resolution: int, uv: np.ndarray) -> np.ndarray:
+    """(N,) local size (m) of a texel on the body at UV points ``uv`` (N, 2): for the valid texel
+    nearest each point, the largest distance between its body point and those of its four
+    neighbours on the same island. The body atlas packs its islands at different scales (at R = 128
+    a texel spans 5 to 22 mm of Anny's T-pose), so edge lengths are judged against this rather than
+    the median :func:`deepcloth.garment.layout.texel_spacing`. The cylinder's texels all have the
+    same size."""
+    from scipy.spatial import cKDTree
+
+    from deepcloth.garment.layout import CylinderLayout, texel_spacing, uv_to_pixel
+
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    if isinstance(layout, CylinderLayout):
+        return np.full(len(uv), texel_spacing(layout, body_vertices, resolution))
+    r = int(resolution)
+    ras = layout.rasterize(r)
+    isl = ras.island
+    pos = np.zeros((r, r, 3))
+    pos[ras.valid], _ = layout.surface(
+        np.asarray(body_vertices, dtype=np.float64), ras.face[ras.valid], ras.bary[ras.valid]
+    )
+    size = np.zeros((r, r))
+    for axis in (0, 1):
+        lo = (slice(None, -1), slice(None)) if axis == 0 else (slice(None), slice(None, -1))
+        hi = (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None))
+        d = np.where((isl[lo] >= 0) & (isl[lo] == isl[hi]), np.linalg.norm(pos[hi] - pos[lo], axis=-1), 0.0)
+        size[lo] = np.maximum(size[lo], d)
+        size[hi] = np.maximum(size[hi], d)
+    ii, jj = np.nonzero(ras.valid & (size > 0))
+    if len(ii) == 0:
+        raise InputError("The layout covers no two neighbouring texels at this resolution.")
+    _, k = cKDTree(np.stack([ii, jj], 1)).query(uv_to_pixel(uv, r))
+    return size[ii[k], jj[k]]
+
+
+def bridging_faces(reconstructed, texel_spacing, k: float = 2.0) -> np.ndarray:
+    """(F,) bool: triangles of ``reconstructed`` with an edge longer than ``k`` texel sizes.
+    ``texel_spacing`` (m) is one number (e.g. ``deepcloth.garment.layout.texel_spacing``) or one per
+    vertex (:func:`texel_spacing_at` of the vertices' UVs; a triangle is judged by the largest of
+    its corners'). A triangle of the texel grid has sides of one texel and a diagonal of about 1.4;
+    a longer one bridges texels the mask does not hold (a fold, the crotch, two sides of a seam
+    left apart, a hem cut across)."""
+    v, f = _arrays(reconstructed)
+    h = np.asarray(texel_spacing, dtype=np.float64)
+    if h.ndim == 0:
+        h = np.full(len(v), float(h))
+    if h.shape != (len(v),):
+        raise InputError(f"texel_spacing must be one number or one per vertex ({len(v)}), got shape {h.shape}.")
+    if not (h > 0).all():
+        raise InputError("The texel spacing must be > 0.")
+    if len(f) == 0:
+        return np.zeros(0, dtype=bool)
+    longest = np.max([edge_lengths(v, f[:, [i, (i + 1) % 3]]) for i in range(3)], axis=0)
+    return longest > k * h[f].max(1)
+
+
+def bridging_triangles(reconstructed, texel_spacing: float, k: float = 2.0) -> int:
+    """Number of :func:`bridging_faces` (goal 0 at ``k`` about 2)."""
+    return int(bridging_faces(reconstructed, texel_spacing, k).sum())
+
+
+def triangle_max_distance(
+    original, reconstructed, faces: np.ndarray | None = None, n: int = 32, seed: int = 0
+) -> np.ndarray:
+    """(K,) largest distance (m) to the surface of ``original`` over each selected triangle of
+    ``reconstructed`` (``faces``: indices or a bool mask, default all): its corners, its edge
+    midpoints and ``n`` random points inside it (the same barycentrics for every triangle). Tells a
+    long triangle that lies on the garment (a steep or loose part, sampled coarsely) from one that
+    bridges off it."""
+    ov, of = _arrays(original)
+    rv, rf = _arrays(reconstructed)
+    sel = rf if faces is None else rf[np.asarray(faces)]
+    if len(sel) == 0:
+        return np.zeros(0)
+    w = np.random.default_rng(seed).dirichlet(np.ones(3), int(n))
+    w = np.vstack([np.eye(3), [[0.5, 0.5, 0], [0, 0.5, 0.5], [0.5, 0, 0.5]], w])
+    pts = np.einsum("kc,fcd->fkd", w, rv[sel])
+    return closest_points(ov, of, pts.reshape(-1, 3)).distance.reshape(len(sel), -1).max(1)
