@@ -8,8 +8,8 @@ Data: the data-factory sets ``<data>/<kind>/`` (``deepcloth synth init ... --kin
 split only (garment indices ≡ 9 mod 10, test-only motions), sequences whose record says
 ``"status": "accepted"``. Nothing here is tuned on them: the animate defaults are used as they are.
 Per sequence the garment's draped T-pose rest (``garment_rest``) is skinned with weights from the
-T-posed body of the sequence's shape (``animate_lbs``: ``garment_weights`` with
-``weight_radius(kind, 0.03, 0.15)``) over the sequence's pose and root translation (the body is
+T-posed body of the sequence's shape (``animate_lbs``: ``garment_weights_for``, 3 cm diffusion,
+15 cm for skirts, a dress blending the two by height) over the sequence's pose and root translation (the body is
 posed exactly as the simulation posed it: ``body.forward(pose, shape) + translation``, scale 1),
 then pushed out of the body with the default ``CollisionConfig``.
 
