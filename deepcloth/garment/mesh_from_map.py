@@ -22,13 +22,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order
 from scipy.spatial import cKDTree
 
 from deepcloth.errors import ConfigError, InputError
 from deepcloth.garment.layout import BodyAtlasLayout, texel_uv
 from deepcloth.garment.maps import GarmentMaps, maps_layout, root_joint
 from deepcloth.garment.masks import mask_from_field
-from deepcloth.geometry import boundary_edges, boundary_loops, components, taubin_smooth
+from deepcloth.geometry import boundary_edges, boundary_loops, components, edge_manifold_faces, taubin_smooth
 
 _OFFSETS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
@@ -174,6 +175,110 @@ def _grid_triangles(tex, isl, ref, r):
     return np.concatenate(tris).astype(np.int64)
 
 
+def _orient_islands(faces, isl, ref, nrm):
+    """Wind every island's triangles so they face along the body normal. All triangles of the grid
+    have the same winding in texel space, so one decision per island (the area-weighted vote of its
+    triangles) keeps it consistent; deciding per triangle would flip the slivers next to the seam,
+    where gutter entries snapped onto the island border can fold over in 3D."""
+    if len(faces) == 0:
+        return faces
+    tri_n = np.cross(ref[faces[:, 1]] - ref[faces[:, 0]], ref[faces[:, 2]] - ref[faces[:, 0]])
+    vote = np.sum(tri_n * nrm[faces].sum(1), axis=1)
+    fi = isl[faces[:, 0]]
+    score = np.bincount(fi, weights=vote, minlength=int(isl.max()) + 1)
+    flip = score[fi] < 0
+    out = faces.copy()
+    out[flip] = out[flip][:, [0, 2, 1]]
+    return out
+
+
+def _split_pinches(faces, n):
+    """Give each fan of triangles around a vertex its own vertex: where the mask touches itself
+    diagonally (two texel blocks sharing one corner) the surfaces meet at a single vertex, which
+    makes the boundary pass through it twice. Returns (faces, (N',) source vertex of each vertex);
+    positions are unchanged (a copy evaluates like its source)."""
+    if len(faces) == 0:
+        return faces, np.arange(n)
+    m = len(faces)
+    corner = np.arange(3 * m).reshape(m, 3)
+    # corners (face, k) of the same vertex are joined through every edge their faces share
+    he = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    hc = np.concatenate([corner[:, [0, 1]], corner[:, [1, 2]], corner[:, [2, 0]]])
+    key = np.sort(he, axis=1)
+    swap = he[:, 0] > he[:, 1]
+    hc = np.where(swap[:, None], hc[:, ::-1], hc)  # hc[:, 0] is the corner of key[:, 0]
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    key, hc = key[order], hc[order]
+    same = np.all(key[1:] == key[:-1], axis=1)
+    i = np.nonzero(same)[0]
+    links = np.concatenate([np.stack([hc[i, 0], hc[i + 1, 0]], 1), np.stack([hc[i, 1], hc[i + 1, 1]], 1)])
+    _, lab = components(3 * m, edge_index=links)
+    lab_v = np.zeros(lab.max() + 1, dtype=np.int64)
+    lab_v[lab] = faces.reshape(-1)
+    per_vertex = np.bincount(lab_v, minlength=n)
+    if (per_vertex <= 1).all():
+        return faces, np.arange(n)
+    # the first fan of each vertex keeps its index, the others get new ones
+    uniq_lab, first = np.unique(lab, return_index=True)
+    src_of_lab = lab_v[uniq_lab]
+    order = np.argsort(first, kind="stable")
+    seen = np.zeros(n, dtype=bool)
+    new_index = np.empty(len(uniq_lab), dtype=np.int64)
+    extra = []
+    for j in order:
+        v = src_of_lab[j]
+        if not seen[v]:
+            seen[v] = True
+            new_index[j] = v
+        else:
+            new_index[j] = n + len(extra)
+            extra.append(v)
+    pos = np.searchsorted(uniq_lab, lab)
+    out = new_index[pos].reshape(m, 3)
+    src = np.concatenate([np.arange(n), np.asarray(extra, dtype=np.int64)])
+    return out, src
+
+
+def _consistent_winding(faces):
+    """Flip triangles so that every interior edge is run through in opposite directions by its two
+    triangles (a breadth-first walk over each connected piece); each piece keeps the winding most of
+    its triangles had (they face along the body normal)."""
+    m = len(faces)
+    if m == 0:
+        return faces
+    he = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    fid = np.tile(np.arange(m), 3)
+    key = np.sort(he, axis=1)
+    fwd = he[:, 0] < he[:, 1]
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    key, fid, fwd = key[order], fid[order], fwd[order]
+    i = np.nonzero(np.all(key[1:] == key[:-1], axis=1))[0]
+    if len(i) == 0:
+        return faces
+    a, b, same = fid[i], fid[i + 1], (fwd[i] == fwd[i + 1]).astype(np.int8)
+    g = sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(m, m)).tocsr()
+    g = g + g.T
+    par = {}
+    for x, y, s in zip(a.tolist(), b.tolist(), same.tolist()):
+        par[(x, y)] = s
+        par[(y, x)] = s
+    flip = np.zeros(m, dtype=np.int8)
+    done = np.zeros(m, dtype=bool)
+    out = faces.copy()
+    for start in range(m):
+        if done[start]:
+            continue
+        nodes, pred = breadth_first_order(g, start, directed=False, return_predecessors=True)
+        for v in nodes[1:].tolist():
+            flip[v] = flip[pred[v]] ^ par[(pred[v], v)]
+        done[nodes] = True
+        if flip[nodes].sum() * 2 > len(nodes):  # keep the majority's winding
+            flip[nodes] ^= 1
+    f = flip.astype(bool)
+    out[f] = out[f][:, [0, 2, 1]]
+    return out
+
+
 def _clean(faces):
     f = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
     if len(f) == 0:
@@ -247,13 +352,42 @@ def _stitch(faces, ref, seam, h):
             chain = [a] + vs + [b]
             new.extend([(chain[k], chain[k + 1], c) for k in range(len(chain) - 1)])
         faces = _clean(np.concatenate([faces[keep], np.asarray(new, dtype=np.int64)]))
-    return _fill_seam_holes(faces, ref, seam, h), rep
+    return faces, rep
 
 
-def _fill_seam_holes(faces, ref, seam, h):
-    """Close the small holes left where a seam turns a corner: boundary loops of at most 32 edges
-    and 16 texels of perimeter made mostly of seam vertices (a garment's own openings are made of
-    mask-border vertices and are left open)."""
+def _close(faces, rep, ref, px, seam, isl, h):
+    """After the stitch: keep two triangles per edge, close the gaps left across seams
+    (:func:`_fill_seam_holes`) and wind the mesh consistently."""
+    faces = faces[edge_manifold_faces(faces)]
+    faces = _fill_seam_holes(faces, ref, px, seam, _vertex_islands(rep, isl), h)
+    faces = faces[edge_manifold_faces(faces)]
+    return _consistent_winding(faces)
+
+
+def _vertex_islands(rep, isl):
+    """(N, I) bool: the UV islands whose entries are merged into each representative entry."""
+    m = sp.csr_matrix((np.ones(len(rep), dtype=bool), (rep, isl)), shape=(len(rep), int(isl.max()) + 1))
+    return m
+
+
+def _across_seam(lp, ref, px, vert_isl, h):
+    """Whether a boundary loop runs along both sides of a seam (a gap the stitch left), rather than
+    along one side only (a garment opening that ends at a seam, as a trouser cuff at the ankle):
+    its entries come from two UV islands, or from two far-apart stretches of one island's border
+    (UV extent in texels well beyond the 3D extent in texels)."""
+    if (np.asarray(vert_isl[lp].sum(0)).ravel() > 0).sum() >= 2:
+        return True
+    d3 = np.linalg.norm(ref[lp][:, None] - ref[lp][None], axis=-1).max() / h
+    duv = np.linalg.norm(px[lp][:, None] - px[lp][None], axis=-1).max()
+    return bool(duv > 2.0 * d3 + 2.0)
+
+
+def _fill_seam_holes(faces, ref, px, seam, vert_isl, h):
+    """Close the small holes left where a seam turns a corner or two sides of a seam were left
+    apart: boundary loops of at most 32 edges and 16 texels of perimeter, made mostly of seam
+    vertices, that run along both sides of a seam (:func:`_across_seam`) and that a fan with
+    spokes of at most 3 texels closes. A garment's own openings (mask-border vertices, or the seam
+    vertices of one side where the mask ends at a seam) stay open."""
     if len(faces) == 0:
         return faces
     new = []
@@ -261,6 +395,15 @@ def _fill_seam_holes(faces, ref, seam, h):
         lp = np.asarray(loop)
         per = np.linalg.norm(ref[lp] - ref[np.roll(lp, -1)], axis=1).sum()
         if len(lp) <= 32 and per <= 16.0 * h and seam[lp].mean() >= 0.5:
+            if not _across_seam(lp, ref, px, vert_isl, h):
+                continue
+            # fan from the corner whose spokes are shortest; a hole that no fan closes with spokes
+            # of at most 3 texels is not a corner gap
+            d = np.linalg.norm(ref[lp][:, None] - ref[lp][None], axis=-1)
+            k = int(np.argmin(d.max(1)))
+            if d[k].max() > 3.0 * h:
+                continue
+            lp = np.roll(lp, -k)
             new.extend([(lp[0], lp[i + 1], lp[i]) for i in range(1, len(lp) - 1)])
     if not new:
         return faces
@@ -296,10 +439,9 @@ def build_map_mesh(mask: np.ndarray, layout, resolution: int, body_vertices: np.
         el = np.stack([np.linalg.norm(ref[faces[:, i]] - ref[faces[:, (i + 1) % 3]], axis=1) for i in range(3)], 1)
         h = float(np.median(el[:, :2]))
         faces = faces[el.max(1) <= 3.5 * h]
-        tri_n = np.cross(ref[faces[:, 1]] - ref[faces[:, 0]], ref[faces[:, 2]] - ref[faces[:, 0]])
-        flip = np.sum(tri_n * nrm[faces].sum(1), axis=1) < 0
-        faces[flip] = faces[flip][:, [0, 2, 1]]
+        faces = _orient_islands(faces, isl, ref, nrm)
         faces, rep = _stitch(faces, ref, gutter, h)
+        faces = _close(faces, rep, ref, uv * r, gutter, isl, h)
     else:
         rep = np.arange(len(tex))
     used = np.unique(faces) if len(faces) else np.unique(rep)
@@ -312,16 +454,18 @@ def build_map_mesh(mask: np.ndarray, layout, resolution: int, body_vertices: np.
     avg = sp.csr_matrix((1.0 / cnt[owner[ok]], (owner[ok], np.nonzero(ok)[0])), shape=(len(used), len(tex)))
     seam_v = np.zeros(len(used), dtype=bool)
     seam_v[owner[ok & gutter]] = True
+    out_faces = new_id[faces] if len(faces) else np.zeros((0, 3), dtype=np.int64)
+    out_faces, src = _split_pinches(out_faces, len(used))
     return MapMesh(
-        faces=new_id[faces] if len(faces) else np.zeros((0, 3), dtype=np.int64),
-        uv=uv[used],
+        faces=out_faces,
+        uv=uv[used][src],
         value_matrix=vm,
-        average=avg,
+        average=avg[src],
         entry_face=face,
         entry_bary=bary,
         layout=layout.name,
         resolution=r,
-        seam_vertex=seam_v,
+        seam_vertex=seam_v[src],
     )
 
 

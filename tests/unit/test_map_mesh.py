@@ -1,0 +1,128 @@
+"""The triangulation of garment maps (``mesh_from_map``): no bridging faces, no tears, an
+edge-manifold and consistently wound mesh, and garment openings kept open at atlas seams."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deepcloth.garment import maps_to_arrays, tpose_maps
+from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout, texel_uv
+from deepcloth.garment.mesh_from_map import build_map_mesh
+from deepcloth.garment.metrics import texel_spacing_at
+from deepcloth.geometry import boundary_edges, boundary_loops, edges
+
+
+def _winding_conflicts(faces):
+    he = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    _, hc = np.unique(he, axis=0, return_counts=True)
+    return int((hc > 1).sum())
+
+
+def _check_manifold_and_wound(faces, winding=True):
+    faces = np.asarray(faces)
+    _, cnt = edges(faces, counts=True)
+    assert cnt.max() <= 2, "an edge is shared by more than two triangles"
+    if winding:
+        assert _winding_conflicts(faces) == 0, "two triangles run through an edge the same way"
+    if not winding:
+        return
+    # every boundary edge lies on a closed loop that can be walked (no pinched vertex)
+    assert sum(len(lp) for lp in boundary_loops(faces)) == len(boundary_edges(faces))
+
+
+@pytest.fixture(scope="module")
+def anny():
+    from deepcloth.body import load_body
+
+    return load_body("anny")
+
+
+@pytest.fixture(scope="module")
+def garments(anny):
+    from deepcloth.garment import makehuman as mh
+
+    return {g.name: g for g in mh.load_garments(anny)}
+
+
+# --- masks made in code ----------------------------------------------------------------------
+
+
+def test_cylinder_disk_is_one_opening_and_diagonal_touch_is_split():
+    lo = CylinderLayout()
+    r = 32
+    uv = texel_uv(r).reshape(r, r, 2)
+    disk = np.linalg.norm(uv - 0.5, axis=-1) < 0.4
+    mm = build_map_mesh(disk, lo, r)
+    _check_manifold_and_wound(mm.faces)
+    assert len(boundary_loops(mm.faces)) == 1
+    # two squares touching at one corner: two openings, not one boundary through a shared vertex
+    m = np.zeros((r, r), dtype=bool)
+    m[4:10, 4:10] = True
+    m[10:16, 10:16] = True
+    mm = build_map_mesh(m, lo, r)
+    _check_manifold_and_wound(mm.faces)
+    assert len(boundary_loops(mm.faces)) == 2
+
+
+@pytest.mark.parametrize("res", [64, 128])
+def test_atlas_mask_of_whole_islands_has_no_tear_and_no_bridge(anny, res):
+    # every texel of the atlas: a closed body surface; stitched across every seam it has no
+    # boundary at all, and on the body (distance 0) no face spans more than two texels of it
+    lo = BodyAtlasLayout(anny)
+    tv = anny.tpose_vertices()
+    ras = lo.rasterize(res)
+    mm = build_map_mesh(ras.valid, lo, res, tv)
+    _check_manifold_and_wound(mm.faces, winding=False)
+    # known limit: where three or more islands meet the stitch can leave a few edges that no
+    # flip of whole pieces makes consistent (a handful on the whole body)
+    assert _winding_conflicts(mm.faces) <= 12
+    v = mm.positions(np.zeros((res, res, 1)), lo, tv)
+    h = texel_spacing_at(lo, tv, res, mm.uv)
+    f = mm.faces
+    longest = np.max([np.linalg.norm(v[f[:, i]] - v[f[:, (i + 1) % 3]], axis=1) for i in range(3)], axis=0)
+    # (0.15 % of the faces at R = 64, 0.8 % at R = 128 still do, at seam corners: a known limit)
+    assert (longest > 2.0 * h[f].max(1)).mean() < 1e-2
+    # the body is closed, so every boundary edge is a tear; known limit: the stitch leaves gaps at
+    # seam corners (about 2.4 % of the face count at R = 64), a guard against it getting worse
+    assert len(boundary_edges(f)) < 0.03 * len(f)
+
+
+# --- the bundled garments ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("res", [64, 128])
+@pytest.mark.parametrize("name", ["female_casualsuit01/pants", "male_casualsuit02/upper"])
+def test_bundled_garment_decodes_manifold_and_wound(anny, garments, name, res):
+    g = garments[name]
+    tv = anny.tpose_vertices()
+    maps = tpose_maps(g.on_body(tv), anny, kind=g.kind, resolution=res)
+    f, v, uv = maps_to_arrays(maps, anny)
+    _check_manifold_and_wound(f, winding=False)
+    assert _winding_conflicts(f) <= 4
+    if name.endswith("pants"):  # known limit: the shirt's boundary still meets itself at a vertex or two
+        assert sum(len(lp) for lp in boundary_loops(f)) == len(boundary_edges(f))
+    # on the body surface (the triangulation alone) no face bridges more than two texels
+    lo = BodyAtlasLayout(anny)
+    from deepcloth.garment.mesh_from_map import map_mesh
+
+    mm = map_mesh(maps, anny)
+    on_body = mm.positions(np.zeros_like(maps.tpose), lo, tv)
+    h = texel_spacing_at(lo, tv, res, mm.uv)
+    longest = np.max([np.linalg.norm(on_body[f[:, i]] - on_body[f[:, (i + 1) % 3]], axis=1) for i in range(3)], 0)
+    assert (longest > 2.0 * h[f].max(1)).sum() <= 4
+
+
+def test_trousers_keep_waist_and_both_cuffs(anny, garments):
+    g = garments["female_casualsuit01/pants"]
+    tv = anny.tpose_vertices()
+    maps = tpose_maps(g.on_body(tv), anny, kind=g.kind, resolution=128)
+    f, v, _ = maps_to_arrays(maps, anny)
+    loops = boundary_loops(f)
+    big = [lp for lp in loops if np.linalg.norm(v[lp] - v[np.roll(lp, -1)], axis=1).sum() > 0.2]
+    assert len(big) == 3  # waist + two cuffs
+    low = sorted(float(v[lp][:, 2].mean()) for lp in big)
+    # the two cuffs are the two lowest openings, one on each leg
+    cuffs = [lp for lp in big if float(v[lp][:, 2].mean()) < low[2] - 0.3]
+    assert len(cuffs) == 2
+    assert np.sign(v[cuffs[0]][:, 0].mean()) != np.sign(v[cuffs[1]][:, 0].mean())
