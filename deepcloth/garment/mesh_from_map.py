@@ -29,7 +29,15 @@ from deepcloth.errors import ConfigError, InputError
 from deepcloth.garment.layout import BodyAtlasLayout, texel_uv
 from deepcloth.garment.maps import GarmentMaps, maps_layout, root_joint
 from deepcloth.garment.masks import mask_from_field
-from deepcloth.geometry import boundary_edges, boundary_loops, components, edge_manifold_faces, taubin_smooth
+from deepcloth.garment.metrics import texel_spacing_at
+from deepcloth.geometry import (
+    boundary_edges,
+    boundary_loops,
+    components,
+    edge_manifold_faces,
+    edges,
+    taubin_smooth,
+)
 
 _OFFSETS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
@@ -355,11 +363,11 @@ def _stitch(faces, ref, seam, h):
     return faces, rep
 
 
-def _close(faces, rep, ref, px, seam, isl, h):
+def _close(faces, rep, ref, px, seam, isl, hl):
     """After the stitch: keep two triangles per edge, close the gaps left across seams
     (:func:`_fill_seam_holes`) and wind the mesh consistently."""
     faces = faces[edge_manifold_faces(faces)]
-    faces = _fill_seam_holes(faces, ref, px, seam, _vertex_islands(rep, isl), h)
+    faces = _fill_seam_holes(faces, ref, px, seam, _vertex_islands(rep, isl), hl)
     faces = faces[edge_manifold_faces(faces)]
     return _consistent_winding(faces)
 
@@ -382,29 +390,82 @@ def _across_seam(lp, ref, px, vert_isl, h):
     return bool(duv > 2.0 * d3 + 2.0)
 
 
-def _fill_seam_holes(faces, ref, px, seam, vert_isl, h):
-    """Close the small holes left where a seam turns a corner or two sides of a seam were left
-    apart: boundary loops of at most 32 edges and 16 texels of perimeter, made mostly of seam
-    vertices, that run along both sides of a seam (:func:`_across_seam`) and that a fan with
-    spokes of at most 3 texels closes. A garment's own openings (mask-border vertices, or the seam
-    vertices of one side where the mask ends at a seam) stay open."""
+def _min_max_triangulation(d):
+    """Triangles (as loop positions) of the polygon whose corner distances are ``d`` (n, n) that
+    make the longest new edge as short as possible (ties: the shortest total), by dynamic
+    programming over the polygon's diagonals; returns (triangles, longest edge)."""
+    n = len(d)
+    cost = np.zeros((n, n))
+    total = np.zeros((n, n))
+    best = np.zeros((n, n), dtype=np.int64)
+    for span in range(2, n):
+        for i in range(n - span):
+            j = i + span
+            k = np.arange(i + 1, j)
+            c = np.maximum(cost[i, k], cost[k, j])
+            t = total[i, k] + total[k, j]
+            kk = int(np.lexsort((t, c))[0])
+            edge = d[i, j] if span < n - 1 else 0.0  # the closing edge (0, n-1) is a loop edge
+            cost[i, j] = max(c[kk], edge)
+            total[i, j] = t[kk] + edge
+            best[i, j] = k[kk]
+    tris, stack = [], [(0, n - 1)]
+    while stack:
+        i, j = stack.pop()
+        if j - i < 2:
+            continue
+        k = best[i, j]
+        tris.append((i, k, j))
+        stack.extend([(i, k), (k, j)])
+    return tris, float(cost[0, n - 1])
+
+
+def _fill_seam_holes(faces, ref, px, seam, vert_isl, hl):
+    """Close the small holes the stitch leaves where a seam turns a corner, where two sides of a
+    seam were left apart or where the mask misses a texel or two inside an island: boundary loops
+    of at most 32 edges and 16 texels of perimeter (``hl``: the local texel size of each entry)
+    that run along both sides of a seam (:func:`_across_seam`), or that lie inside one island and
+    span at most 3 texels of it, and that a triangulation with new edges of at most 2.5 texels
+    closes (the one with the shortest longest edge). A garment's own openings (mask-border
+    vertices, or the seam vertices of one side where the mask ends at a seam) stay open."""
     if len(faces) == 0:
         return faces
+    e, cnt = edges(faces, counts=True)
+    have = set(map(tuple, np.sort(e[cnt > 1], axis=1).tolist()))
     new = []
     for loop in boundary_loops(faces):
         lp = np.asarray(loop)
+        if len(lp) > 32 or len(lp) < 3:
+            continue
+        h = float(np.max(hl[lp]))
         per = np.linalg.norm(ref[lp] - ref[np.roll(lp, -1)], axis=1).sum()
-        if len(lp) <= 32 and per <= 16.0 * h and seam[lp].mean() >= 0.5:
+        if per > 16.0 * h:
+            continue
+        if seam[lp].mean() >= 0.5:
             if not _across_seam(lp, ref, px, vert_isl, h):
                 continue
-            # fan from the corner whose spokes are shortest; a hole that no fan closes with spokes
-            # of at most 3 texels is not a corner gap
-            d = np.linalg.norm(ref[lp][:, None] - ref[lp][None], axis=-1)
+        elif seam[lp].any() or np.ptp(px[lp], axis=0).max() > 3.0 or len(lp) > 12:
+            continue  # a garment opening, not a texel or two the mask missed
+        d = np.linalg.norm(ref[lp][:, None] - ref[lp][None], axis=-1)
+        # a diagonal that two triangles of the mesh already hold would get a third one (the
+        # second edge-manifold pass drops it); avoid those where a triangulation can
+        free = d.copy()
+        n = len(lp)
+        for i in range(n):
+            for j in range(i + 2, n - (i == 0)):
+                if (min(lp[i], lp[j]), max(lp[i], lp[j])) in have:
+                    free[i, j] = free[j, i] = np.inf
+        tris, longest = _min_max_triangulation(free)
+        if not np.isfinite(longest):  # the loop wraps a fold: fan from its most central corner
             k = int(np.argmin(d.max(1)))
-            if d[k].max() > 3.0 * h:
-                continue
-            lp = np.roll(lp, -k)
-            new.extend([(lp[0], lp[i + 1], lp[i]) for i in range(1, len(lp) - 1)])
+            tris = [(k, (k + i) % n, (k + i + 1) % n) for i in range(1, n - 1)]
+            longest = float(d[k].max())
+        if longest > 2.5 * h:
+            continue
+        new.extend([(lp[a], lp[c], lp[b]) for a, b, c in tris])
+        have.update(
+            (min(lp[a], lp[b]), max(lp[a], lp[b])) for t in tris for a, b in ((t[0], t[1]), (t[1], t[2]), (t[0], t[2]))
+        )
     if not new:
         return faces
     return _clean(np.concatenate([faces, np.asarray(new, dtype=np.int64)]))
@@ -441,7 +502,8 @@ def build_map_mesh(mask: np.ndarray, layout, resolution: int, body_vertices: np.
         faces = faces[el.max(1) <= 3.5 * h]
         faces = _orient_islands(faces, isl, ref, nrm)
         faces, rep = _stitch(faces, ref, gutter, h)
-        faces = _close(faces, rep, ref, uv * r, gutter, isl, h)
+        hl = np.maximum(texel_spacing_at(layout, body_vertices, r, uv), h)
+        faces = _close(faces, rep, ref, uv * r, gutter, isl, hl)
     else:
         rep = np.arange(len(tex))
     used = np.unique(faces) if len(faces) else np.unique(rep)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from deepcloth.garment import maps_to_arrays, tpose_maps
-from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout, texel_uv
+from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout, texel_uv, uv_to_pixel
 from deepcloth.garment.mesh_from_map import build_map_mesh
 from deepcloth.garment.metrics import texel_spacing_at
 from deepcloth.geometry import boundary_edges, boundary_loops, edges
@@ -84,8 +84,31 @@ def test_atlas_mask_of_whole_islands_has_no_tear_and_no_bridge(anny, res):
     # (0.15 % of the faces at R = 64, 0.8 % at R = 128 still do, at seam corners: a known limit)
     assert (longest > 2.0 * h[f].max(1)).mean() < 1e-2
     # the body is closed, so every boundary edge is a tear; known limit: the stitch leaves gaps at
-    # seam corners (about 2.4 % of the face count at R = 64), a guard against it getting worse
-    assert len(boundary_edges(f)) < 0.03 * len(f)
+    # seam corners (2.0 % of the face count at R = 64, 0.3 % at R = 128), a guard against worse
+    assert len(boundary_edges(f)) < {64: 0.025, 128: 0.005}[res] * len(f)
+
+
+def test_atlas_fills_a_missed_texel_but_keeps_an_opening(anny):
+    # a texel the mask misses inside an island is a hole of the map, closed; an 8x8 block is an
+    # opening of the garment, kept
+    lo = BodyAtlasLayout(anny)
+    tv = anny.tpose_vertices()
+    res = 64
+    ras = lo.rasterize(res)
+    isl = ras.island
+    inner = np.zeros((res, res), dtype=bool)
+    inner[6:-6, 6:-6] = True
+    for di in range(-6, 7):
+        for dj in range(-6, 7):
+            inner &= np.roll(isl, (di, dj), axis=(0, 1)) == isl
+    i, j = np.argwhere(inner & ras.valid)[0]
+    for size, kept in ((1, False), (8, True)):
+        m = ras.valid.copy()
+        m[i - size // 2 : i - size // 2 + size, j - size // 2 : j - size // 2 + size] = False
+        mm = build_map_mesh(m, lo, res, tv)
+        px = uv_to_pixel(mm.uv, res)
+        near = [lp for lp in boundary_loops(mm.faces) if np.abs(px[lp] - [i, j]).max() < size + 1]
+        assert bool(near) == kept
 
 
 # --- the bundled garments ----------------------------------------------------------------------
