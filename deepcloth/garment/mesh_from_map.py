@@ -363,11 +363,11 @@ def _stitch(faces, ref, seam, h):
     return faces, rep
 
 
-def _close(faces, rep, ref, px, seam, isl, hl):
+def _close(faces, rep, ref, px, seam, isl, h, hl):
     """After the stitch: keep two triangles per edge, close the gaps left across seams
     (:func:`_fill_seam_holes`) and wind the mesh consistently."""
     faces = faces[edge_manifold_faces(faces)]
-    faces = _fill_seam_holes(faces, ref, px, seam, _vertex_islands(rep, isl), hl)
+    faces = _fill_seam_holes(faces, ref, px, seam, _vertex_islands(rep, isl), h, hl)
     faces = faces[edge_manifold_faces(faces)]
     return _consistent_winding(faces)
 
@@ -420,10 +420,11 @@ def _min_max_triangulation(d):
     return tris, float(cost[0, n - 1])
 
 
-def _fill_seam_holes(faces, ref, px, seam, vert_isl, hl):
+def _fill_seam_holes(faces, ref, px, seam, vert_isl, h0, hl):
     """Close the small holes the stitch leaves where a seam turns a corner, where two sides of a
     seam were left apart or where the mask misses a texel or two inside an island: boundary loops
-    of at most 32 edges and 16 texels of perimeter (``hl``: the local texel size of each entry)
+    of at most 32 edges and 16 median texels ``h0`` of perimeter (``hl``: the local texel size of
+    each entry, at least ``h0``)
     that run along both sides of a seam (:func:`_across_seam`), or that lie inside one island and
     span at most 3 texels of it, and that a triangulation with new edges of at most 2.5 texels
     closes (the one with the shortest longest edge). A garment's own openings (mask-border
@@ -439,7 +440,7 @@ def _fill_seam_holes(faces, ref, px, seam, vert_isl, hl):
             continue
         h = float(np.max(hl[lp]))
         per = np.linalg.norm(ref[lp] - ref[np.roll(lp, -1)], axis=1).sum()
-        if per > 16.0 * h:
+        if per > 16.0 * h0:
             continue
         if seam[lp].mean() >= 0.5:
             if not _across_seam(lp, ref, px, vert_isl, h):
@@ -503,7 +504,7 @@ def build_map_mesh(mask: np.ndarray, layout, resolution: int, body_vertices: np.
         faces = _orient_islands(faces, isl, ref, nrm)
         faces, rep = _stitch(faces, ref, gutter, h)
         hl = np.maximum(texel_spacing_at(layout, body_vertices, r, uv), h)
-        faces = _close(faces, rep, ref, uv * r, gutter, isl, hl)
+        faces = _close(faces, rep, ref, uv * r, gutter, isl, h, hl)
     else:
         rep = np.arange(len(tex))
     used = np.unique(faces) if len(faces) else np.unique(rep)
