@@ -278,3 +278,43 @@ def test_ply_positions_declared_as_lists_refused(tmp_path):
     p.write_bytes(header + b"2 0 1 0 0\n1 0 0 0\n")
     with pytest.raises(InputError, match="'x'"):
         read_scan(p)
+
+
+@pytest.mark.parametrize("make", ["write_absurd_count", "write_bad_list_count"])
+def test_files_a_native_loader_mishandles_end_in_exit_65_in_a_subprocess(tmp_path, make):
+    """R15, PyMeshLab #229-style: files that PyMeshLab's own PLY loader mishandles (it tries to
+    allocate 2 billion vertices, or accepts a face of two corners) are refused by deepcloth's
+    validation before any native call: `deepcloth run`, in a subprocess, exits 65 with one sentence
+    and no traceback. The native loader is run in a subprocess too, to show what validation spares."""
+    import os
+    import subprocess
+
+    from tests.conftest import REPO
+    from tests.robustness import corpus
+
+    path = getattr(corpus, make)(tmp_path)
+    native = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import sys, pymeshlab\nms = pymeshlab.MeshSet()\n"
+            "try:\n    ms.load_new_mesh(sys.argv[1]); print('loaded', ms.current_mesh().face_number())\n"
+            "except BaseException as e:\n    print('raised', type(e).__name__)\n",
+            str(path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    # what the native loader does with it: crash (a signal), exhaust memory, or load it as if valid
+    assert native.returncode != 0 or "MemoryError" in native.stdout or "loaded" in native.stdout, native.stdout
+    r = subprocess.run(
+        [sys.executable, "-m", "deepcloth.cli", "run", str(path), "--out", str(tmp_path / "run"), "--until", "cleanup"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+        env={**os.environ, "WARP_QUIET": "1"},
+    )
+    assert r.returncode == 65, r.stderr
+    assert "Traceback" not in r.stderr and "error:" in r.stderr
