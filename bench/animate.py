@@ -83,14 +83,12 @@ CACHED_GOAL = 2.0
 
 def test_sequences(data: Path, kind: str) -> list[tuple[Path, dict]]:
     """Accepted test-split sequences of one garment type: (npz path, record), sorted by name."""
-    from deepcloth.synth.dataset import read_record, split_of
+    from deepcloth.synth.dataset import read_record
 
     out = []
     for rec_path in sorted((data / kind / "sequences").glob("*.json")):
         rec = read_record(rec_path)
         if not rec or rec.get("status") != "accepted" or rec.get("split") != "test":
-            continue
-        if split_of(int(rec["garment"])) != "test":
             continue
         npz = rec_path.with_suffix(".npz")
         if npz.is_file():

@@ -133,8 +133,15 @@ class Plan:
             raise ConfigError("fps and seconds must be positive.")
 
 
-def split_of(index: int) -> str:
-    return "test" if index % 10 == 9 else "val" if index % 10 == 8 else "train"
+def split_of(index: int, n_kinds: int = 1) -> str:
+    """The split of garment ``index`` in a plan of ``n_kinds`` kinds assigned round-robin: one test
+    and one val garment in every block of ten consecutive indices, their place in the block turning
+    by one each block (test at 9, 18, 27, ... for five kinds), so the test and val garments go
+    through every kind; with one kind: test at 9 mod 10, val at 8 mod 10. (A fixed place, 9 mod 10,
+    made every test garment of the five default kinds a jumpsuit.)"""
+    block, place = divmod(int(index), 10)
+    test = 9 - block % min(max(int(n_kinds), 1), 10)
+    return "test" if place == test else "val" if place == (test - 1) % 10 else "train"
 
 
 @dataclass
@@ -171,13 +178,13 @@ def garment_spec(plan: Plan, i: int) -> GarmentSpec:
     kind = plan.kinds[i % len(plan.kinds)]
     style = sample_style(kind, rng)
     shape = {k: round(float(rng.uniform(lo, hi)), 4) for k, (lo, hi) in PHENOTYPE_RANGES.items()}
-    return GarmentSpec(index=i, kind=kind, style=style, body_shape=shape, split=split_of(i))
+    return GarmentSpec(index=i, kind=kind, style=style, body_shape=shape, split=split_of(i, len(plan.kinds)))
 
 
 def sequence_specs(plan: Plan, i: int) -> list[SequenceSpec]:
     """The sequences of garment i: motion (unseen ones for test garments first) and start time."""
     rng = np.random.default_rng([plan.seed, i, 1])
-    split = split_of(i)
+    split = split_of(i, len(plan.kinds))
     pool = list(plan.train_motions)
     first = []
     if split == "test" and plan.test_motions:  # the k-th test garment starts at the k-th unseen motion

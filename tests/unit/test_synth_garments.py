@@ -84,18 +84,31 @@ def test_clip_mesh_cuts_along_the_level_set():
     assert G.manifold_report(cv, cf)["manifold"]
 
 
+def test_every_kind_has_its_share_of_each_split():
+    plan = D.Plan(garments=50)
+    specs = [D.garment_spec(plan, i) for i in range(50)]
+    for split in ("test", "val"):
+        kinds = [x.kind for x in specs if x.split == split]
+        assert sorted(kinds) == sorted(plan.kinds), (split, kinds)  # one of each kind per 50 garments
+    assert [x.split for x in specs].count("test") == 5  # one in ten, as before
+    # a one-kind plan: test at 9 mod 10, val at 8 mod 10, as before
+    one = D.Plan(garments=20, kinds=("pants",))
+    assert [D.garment_spec(one, i).split for i in (8, 9, 18, 19)] == ["val", "test", "val", "test"]
+
+
 def test_plan_is_deterministic_and_split_by_garment_body_motion():
-    plan = D.Plan(seed=7, garments=40, sequences_per_garment=2)
-    a = [D.garment_spec(plan, i) for i in range(40)]
-    b = [D.garment_spec(plan, i) for i in range(40)]
+    plan = D.Plan(seed=7, garments=100, sequences_per_garment=2)
+    a = [D.garment_spec(plan, i) for i in range(100)]
+    b = [D.garment_spec(plan, i) for i in range(100)]
     assert [x.style for x in a] == [x.style for x in b] and [x.body_shape for x in a] == [x.body_shape for x in b]
     assert D.garment_spec(D.Plan(seed=8), 0).style != a[0].style
     splits = {s.split for s in a}
     assert splits == {"train", "val", "test"}
     # every garment has its own body
-    assert len({tuple(x.body_shape.values()) for x in a}) == 40
-    train_motions = {q.motion for i in range(40) if D.split_of(i) != "test" for q in D.sequence_specs(plan, i)}
-    test_motions = {q.motion for i in range(40) if D.split_of(i) == "test" for q in D.sequence_specs(plan, i)}
+    assert len({tuple(x.body_shape.values()) for x in a}) == 100
+    n = len(plan.kinds)
+    train_motions = {q.motion for i in range(100) if D.split_of(i, n) != "test" for q in D.sequence_specs(plan, i)}
+    test_motions = {q.motion for i in range(100) if D.split_of(i, n) == "test" for q in D.sequence_specs(plan, i)}
     assert test_motions - train_motions  # at least one unseen motion
     assert not train_motions & set(plan.test_motions)
     for x in a:
