@@ -184,6 +184,10 @@ encode:
   # before holes are found; 0 (default): none — a closing of 1 texel capped trouser cuffs where the
   # hem meets the ankle's UV seam (bench/encode.py, ``closed``).
   close_texels: 0
+  # Body atlas: texels whose garment lies closer to the fitted T-pose body than this (m), or inside
+  # it (fit error: the body too wide there), are set to this distance, so the T-pose garment never
+  # starts inside the body (0: keep the distances as measured).
+  min_distance: 0.002
   # A lower garment whose hem stays this far (m) above the knee joints or higher is shorts.
   shorts_knee_margin: 0.03
   # How a scan garment reaches the garment space: 'direct' (inverse skinning and UV mapping). The

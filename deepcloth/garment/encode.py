@@ -43,6 +43,10 @@ class EncodeConfig:
     """Radius (texels) of a morphological closing (island by island) that joins ragged mask edges
     before holes are found; 0 (default): none — a closing of 1 texel capped trouser cuffs where the
     hem meets the ankle's UV seam (bench/encode.py, ``closed``)."""
+    min_distance: float = 0.002
+    """Body atlas: texels whose garment lies closer to the fitted T-pose body than this (m), or
+    inside it (fit error: the body too wide there), are set to this distance, so the T-pose garment
+    never starts inside the body (0: keep the distances as measured)."""
     shorts_knee_margin: float = 0.03
     """A lower garment whose hem stays this far (m) above the knee joints or higher is shorts."""
 
@@ -257,6 +261,17 @@ def encode_direct(
         raise InputError(f"The {label} garment does not cover the fitted body anywhere the {kind} layout looks.")
     before = int(maps.mask.sum())
     filled, added = fill_maps(maps, body, cfg)
+    sunk = 0
+    if filled.layout == Layout.BODY_ATLAS.value and cfg.min_distance > 0:
+        # a scan garment inside the fitted body is fit error (the body too wide there): the T-pose
+        # garment starts min_distance out, in the maps themselves, so maps and mesh agree
+        d = filled.tpose[..., 0]
+        low = filled.mask & (d < cfg.min_distance)
+        sunk = int(low.sum())
+        if sunk:
+            tpose = filled.tpose.copy()
+            tpose[..., 0][low] = cfg.min_distance
+            filled = replace(filled, tpose=tpose)
     faces, verts, uv = maps_to_arrays(filled, body, shape)
     if len(faces) == 0:
         raise InputError(f"The {label} garment's maps decode to no triangles.")
@@ -271,6 +286,7 @@ def encode_direct(
         "texels": int(filled.mask.sum()),
         "filled_texels": added,
         "filled_share": round(added / max(before + added, 1), 4),
+        "raised_share": round(sunk / max(before + added, 1), 4),
         "vertices": int(len(verts)),
         "faces": int(len(faces)),
         "piece_to_decoded_mean_mm": round(1e3 * float(d_piece.mean()), 2),

@@ -30,7 +30,7 @@ from deepcloth.render.video import write_png
 from deepcloth.scan import io
 
 NAME = "encode"
-VERSION = 3
+VERSION = 4
 SECTIONS: tuple[str, ...] = ("body", "representation")
 INPUTS = {"garments": "segment.garments", "meshes": "segment.meshes", "fit": "align.fit"}
 OUTPUTS = {"garments": "garments.json", "preview": "preview.png"}
