@@ -363,11 +363,11 @@ def _stitch(faces, ref, seam, h):
     return faces, rep
 
 
-def _close(faces, rep, ref, px, seam, isl, h, hl):
+def _close(faces, rep, ref, dec, px, seam, isl, h, hl, res):
     """After the stitch: keep two triangles per edge, close the gaps left across seams
     (:func:`_fill_seam_holes`) and wind the mesh consistently."""
     faces = faces[edge_manifold_faces(faces)]
-    faces = _fill_seam_holes(faces, ref, px, seam, _vertex_islands(rep, isl), h, hl)
+    faces = _fill_seam_holes(faces, ref, dec, px, seam, _vertex_islands(rep, isl), h, hl, res)
     faces = faces[edge_manifold_faces(faces)]
     return _consistent_winding(faces)
 
@@ -420,15 +420,19 @@ def _min_max_triangulation(d):
     return tris, float(cost[0, n - 1])
 
 
-def _fill_seam_holes(faces, ref, px, seam, vert_isl, h0, hl):
+def _fill_seam_holes(faces, ref, dec, px, seam, vert_isl, h0, hl, res):
     """Close the small holes the stitch leaves where a seam turns a corner, where two sides of a
     seam were left apart or where the mask misses a texel or two inside an island: boundary loops
     of at most 32 edges and 16 median texels ``h0`` of perimeter (``hl``: the local texel size of
     each entry, at least ``h0``)
     that run along both sides of a seam (:func:`_across_seam`), or that lie inside one island and
     span at most 3 texels of it, and that a triangulation with new edges of at most 2.5 texels
-    closes (the one with the shortest longest edge). A garment's own openings (mask-border
-    vertices, or the seam vertices of one side where the mask ends at a seam) stay open."""
+    closes (the one with the shortest longest edge). A loop that spans over half the layout
+    (``res`` texels) in UV joins two distant parts of it: its new triangles must also stay within
+    3 texels on the decoded T-pose garment ``dec`` (body point + the garment's distance along the
+    normal), so a forearm seam whose sides sit at different distances off the body is not bridged.
+    A garment's own openings (mask-border vertices, or the seam vertices of one side where the mask
+    ends at a seam) stay open."""
     if len(faces) == 0:
         return faces
     e, cnt = edges(faces, counts=True)
@@ -461,7 +465,10 @@ def _fill_seam_holes(faces, ref, px, seam, vert_isl, h0, hl):
             k = int(np.argmin(d.max(1)))
             tris = [(k, (k + i) % n, (k + i + 1) % n) for i in range(1, n - 1)]
             longest = float(d[k].max())
-        if longest > 2.5 * h:
+        t = lp[np.asarray(tris)]
+        off = max(float(np.linalg.norm(dec[t[:, a]] - dec[t[:, b]], axis=1).max()) for a, b in ((0, 1), (1, 2), (0, 2)))
+        far = float(np.ptp(px[lp], axis=0).max()) > 0.5 * res
+        if longest > 2.5 * h or (far and off > 3.0 * h):
             continue
         new.extend([(lp[a], lp[c], lp[b]) for a, b, c in tris])
         have.update(
@@ -472,11 +479,19 @@ def _fill_seam_holes(faces, ref, px, seam, vert_isl, h0, hl):
     return _clean(np.concatenate([faces, np.asarray(new, dtype=np.int64)]))
 
 
-def build_map_mesh(mask: np.ndarray, layout, resolution: int, body_vertices: np.ndarray | None = None) -> MapMesh:
+def build_map_mesh(
+    mask: np.ndarray,
+    layout,
+    resolution: int,
+    body_vertices: np.ndarray | None = None,
+    tpose_distance: np.ndarray | None = None,
+) -> MapMesh:
     """Triangulate ``mask`` on ``layout`` at ``resolution`` (stitched across atlas seams).
 
     ``body_vertices`` are the T-posed body the geometric choices (diagonals, seam matching,
-    orientation) are made on; the body atlas needs them, the cylinder does not."""
+    orientation) are made on; the body atlas needs them, the cylinder does not. ``tpose_distance``
+    (R, R) or (R, R, 1), the garment's own T-pose distance map (body atlas), makes the seam-hole
+    fill also measure its new edges on the decoded T-pose garment; without it only the body counts."""
     r = int(resolution)
     ras = layout.rasterize(r)
     m = np.asarray(mask, dtype=bool)
@@ -492,6 +507,12 @@ def build_map_mesh(mask: np.ndarray, layout, resolution: int, body_vertices: np.
         ref, frames = layout.surface(np.asarray(body_vertices, dtype=np.float64), face, bary)
         nrm = frames[..., 2]
         uv = layout.point_uv(face, bary)
+        dec = ref
+        if tpose_distance is not None:
+            td = np.asarray(tpose_distance, dtype=np.float64)
+            if td.shape[:2] != (r, r) or td.size != r * r:
+                raise InputError(f"A T-pose distance map must be (R, R) or (R, R, 1) with R = {r}, got {td.shape}.")
+            dec = ref + (vm @ td.reshape(-1))[:, None] * nrm
     else:
         uv = texel_uv(r).reshape(-1, 2)[tex]
         ref = np.concatenate([uv, np.zeros((len(uv), 1))], axis=1)
@@ -504,7 +525,7 @@ def build_map_mesh(mask: np.ndarray, layout, resolution: int, body_vertices: np.
         faces = _orient_islands(faces, isl, ref, nrm)
         faces, rep = _stitch(faces, ref, gutter, h)
         hl = np.maximum(texel_spacing_at(layout, body_vertices, r, uv), h)
-        faces = _close(faces, rep, ref, uv * r, gutter, isl, h, hl)
+        faces = _close(faces, rep, ref, dec, uv * r, gutter, isl, h, hl, r)
     else:
         rep = np.arange(len(tex))
     used = np.unique(faces) if len(faces) else np.unique(rep)
@@ -543,12 +564,14 @@ def clear_mesh_cache() -> None:
 def map_mesh(
     maps: GarmentMaps, body, mask: np.ndarray | None = None, body_vertices: np.ndarray | None = None
 ) -> MapMesh:
-    """The (cached) triangulation of ``mask`` (default: the maps' own) for these maps' layout."""
+    """The (cached) triangulation of ``mask`` (default: the maps' own) for these maps' layout; on
+    the body atlas it also depends on the maps' T-pose distances (:func:`build_map_mesh`)."""
     m = maps.mask if mask is None else np.asarray(mask, dtype=bool)
     lo = maps_layout(maps, body)
-    bv = None
+    bv = td = None
     if maps.layout == "body_atlas":
         bv = body.tpose_vertices(maps.shape) if body_vertices is None else body_vertices
+        td = np.ascontiguousarray(maps.tpose[..., 0], dtype=np.float64)
     key = (
         id(body),
         maps.layout,
@@ -558,9 +581,10 @@ def map_mesh(
         maps.normal_smoothing,
         np.packbits(m).tobytes(),
         None if bv is None else hash(np.asarray(bv, dtype=np.float64).tobytes()),
+        None if td is None else hash(td.tobytes()),
     )
     if key not in _MESH_CACHE:
-        _MESH_CACHE[key] = build_map_mesh(m, lo, maps.resolution, bv)
+        _MESH_CACHE[key] = build_map_mesh(m, lo, maps.resolution, bv, td)
         while len(_MESH_CACHE) > 8:
             _MESH_CACHE.popitem(last=False)
     _MESH_CACHE.move_to_end(key)

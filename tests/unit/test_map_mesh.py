@@ -149,3 +149,39 @@ def test_trousers_keep_waist_and_both_cuffs(anny, garments):
     cuffs = [lp for lp in big if float(v[lp][:, 2].mean()) < low[2] - 0.3]
     assert len(cuffs) == 2
     assert np.sign(v[cuffs[0]][:, 0].mean()) != np.sign(v[cuffs[1]][:, 0].mean())
+
+
+def test_seam_fill_does_not_bridge_distant_layout_parts(anny, garments):
+    # male_casualsuit03/upper: a 13-edge forearm seam loop joining two far parts of the layout
+    # whose sides sit at different distances off the arm; filling it put triangles ~31 mm off
+    import trimesh
+
+    from deepcloth.garment import maps_to_mesh
+    from deepcloth.garment.metrics import triangle_max_distance
+
+    g = garments["male_casualsuit03/upper"]
+    tv = anny.tpose_vertices()
+    mesh = g.on_body(tv)
+    maps = tpose_maps(mesh, anny, kind=g.kind, resolution=128)
+    out = maps_to_mesh(maps, anny)
+    assert isinstance(out, trimesh.Trimesh)
+    off = triangle_max_distance(mesh, out, np.ones(len(out.faces), dtype=bool))
+    assert off.max() < 0.027
+
+
+def test_map_mesh_depends_on_tpose_distances(anny, garments):
+    from dataclasses import replace
+
+    from deepcloth.errors import InputError
+    from deepcloth.garment.mesh_from_map import map_mesh
+
+    g = garments["male_casualsuit03/upper"]
+    tv = anny.tpose_vertices()
+    maps = tpose_maps(g.on_body(tv), anny, kind=g.kind, resolution=64)
+    a = map_mesh(maps, anny)
+    assert map_mesh(maps, anny) is a
+    moved = replace(maps, tpose=maps.tpose + 0.01)
+    assert map_mesh(moved, anny) is not a
+    lo = BodyAtlasLayout(anny)
+    with pytest.raises(InputError):
+        build_map_mesh(maps.mask, lo, 64, tv, np.zeros((32, 32)))
