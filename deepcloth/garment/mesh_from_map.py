@@ -4,15 +4,16 @@ Vertices of the grid mesh are *entries*: each texel of the mask (on the body atl
 one UV island) and each gutter entry of the raster (a texel just outside an island, snapped to the
 closest point of the island border, i.e. a point on a body seam, with the value of its masked
 neighbours). Each island is triangulated on its own (2 triangles per full 2x2 block of entries,
-1 for a block of 3, diagonal the shorter one on the body), so its mesh reaches the island border.
+1 for a block of 3, diagonal the shorter one on the decoded T-pose garment, or on the body without
+its distances), so its mesh reaches the island border.
 Across a seam the two sides then run along the same body curve with different samples; the
 stitcher merges entries that fall on the same body point and inserts every seam vertex of one side
 into the facing boundary edge of the other (T-junction removal), so the sides share their edges
 and the garment has no tear along a UV island border.
 
-The triangulation depends only on the mask and the layout (never on the map values or the pose):
-``MapMesh`` is built once and ``positions()`` evaluates it for any frame, so vertex ``i`` is the
-same garment point over a whole animation.
+The triangulation depends on the mask, the layout and the garment's own T-pose distance map, never
+on the pose: ``MapMesh`` is built once per garment and ``positions()`` evaluates it for any frame,
+so vertex ``i`` is the same garment point over a whole animation.
 """
 
 from __future__ import annotations
@@ -156,7 +157,7 @@ def _entries(mask, ras, layout):
 
 
 def _grid_triangles(tex, isl, ref, r):
-    """Triangles of each island's grid of entries (shorter diagonal on the reference points)."""
+    """Triangles of each island's grid of entries (shorter diagonal on the points ``ref``)."""
     tris = []
     for island in np.unique(isl):
         sel = np.nonzero(isl == island)[0]
@@ -490,8 +491,10 @@ def build_map_mesh(
 
     ``body_vertices`` are the T-posed body the geometric choices (diagonals, seam matching,
     orientation) are made on; the body atlas needs them, the cylinder does not. ``tpose_distance``
-    (R, R) or (R, R, 1), the garment's own T-pose distance map (body atlas), makes the seam-hole
-    fill also measure its new edges on the decoded T-pose garment; without it only the body counts."""
+    (R, R) or (R, R, 1), the garment's own T-pose distance map (body atlas), puts each grid quad's
+    diagonal on the shorter one of the decoded T-pose garment (body point + distance * normal; loose
+    cloth and distance steps between neighbours otherwise get long bridging triangles) and makes the
+    seam-hole fill measure its new edges there too; without it only the body counts."""
     r = int(resolution)
     ras = layout.rasterize(r)
     m = np.asarray(mask, dtype=bool)
@@ -517,7 +520,7 @@ def build_map_mesh(
         uv = texel_uv(r).reshape(-1, 2)[tex]
         ref = np.concatenate([uv, np.zeros((len(uv), 1))], axis=1)
         nrm = None
-    faces = _grid_triangles(tex, isl, ref, r)
+    faces = _grid_triangles(tex, isl, dec if atlas else ref, r)
     if atlas and len(faces):
         el = np.stack([np.linalg.norm(ref[faces[:, i]] - ref[faces[:, (i + 1) % 3]], axis=1) for i in range(3)], 1)
         h = float(np.median(el[:, :2]))

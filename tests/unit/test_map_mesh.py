@@ -185,3 +185,27 @@ def test_map_mesh_depends_on_tpose_distances(anny, garments):
     lo = BodyAtlasLayout(anny)
     with pytest.raises(InputError):
         build_map_mesh(maps.mask, lo, 64, tv, np.zeros((32, 32)))
+
+
+def test_diagonals_follow_the_tpose_garment(anny, garments):
+    # loose trouser legs: the shorter diagonal on the decoded T-pose garment, not on the body,
+    # leaves fewer triangles spanning more than two texels; zero distances keep the old mesh
+    import trimesh
+
+    from deepcloth.garment.metrics import bridging_faces
+
+    g = garments["male_casualsuit02/pants"]
+    tv = anny.tpose_vertices()
+    res = 64
+    maps = tpose_maps(g.on_body(tv), anny, kind=g.kind, resolution=res)
+    lo = BodyAtlasLayout(anny)
+    counts = []
+    for td in (None, maps.tpose[..., 0]):
+        mm = build_map_mesh(maps.mask, lo, res, tv, td)
+        out = trimesh.Trimesh(mm.positions(maps.tpose, lo, tv), mm.faces, process=False)
+        counts.append(int(bridging_faces(out, texel_spacing_at(lo, tv, res, mm.uv), k=2).sum()))
+        _check_manifold_and_wound(mm.faces, winding=False)
+    assert counts[1] < 0.9 * counts[0]
+    plain = build_map_mesh(maps.mask, lo, res, tv)
+    zero = build_map_mesh(maps.mask, lo, res, tv, np.zeros((res, res, 1)))
+    assert np.array_equal(plain.faces, zero.faces)
