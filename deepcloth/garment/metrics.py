@@ -8,6 +8,8 @@ long triangle bridging a fold or a tear off a seam cannot hide between vertices 
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -256,20 +258,37 @@ def texel_spacing_at(layout, body_vertices: np.ndarray, resolution: int, uv: np.
     a texel spans 5 to 22 mm of Anny's T-pose), so edge lengths are judged against this rather than
     the median :func:`deepcloth.garment.layout.texel_spacing`. The cylinder's texels all have the
     same size."""
-    from scipy.spatial import cKDTree
-
     from deepcloth.garment.layout import CylinderLayout, texel_spacing, uv_to_pixel
 
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     if isinstance(layout, CylinderLayout):
         return np.full(len(uv), texel_spacing(layout, body_vertices, resolution))
     r = int(resolution)
+    bv = np.asarray(body_vertices, dtype=np.float64)
+    key = (type(layout).__name__, getattr(layout, "normal_smoothing", None), r, hashlib.sha1(bv.tobytes()).digest())
+    if key not in _SPACING_CACHE:
+        _SPACING_CACHE[key] = _texel_size_field(layout, bv, r)
+        while len(_SPACING_CACHE) > 4:
+            _SPACING_CACHE.popitem(last=False)
+    _SPACING_CACHE.move_to_end(key)
+    size, tree = _SPACING_CACHE[key]
+    _, k = tree.query(uv_to_pixel(uv, r))
+    return size[k]
+
+
+_SPACING_CACHE: OrderedDict = OrderedDict()
+"""(layout kind, normal smoothing, R, body) → the texel sizes of the valid texels and a KD-tree over
+their pixels: the same body and resolution are asked again for every garment decoded on them."""
+
+
+def _texel_size_field(layout, body_vertices: np.ndarray, r: int):
+    """(sizes (K,) of the valid texels with a same-island neighbour, a cKDTree over their pixels)."""
+    from scipy.spatial import cKDTree
+
     ras = layout.rasterize(r)
     isl = ras.island
     pos = np.zeros((r, r, 3))
-    pos[ras.valid], _ = layout.surface(
-        np.asarray(body_vertices, dtype=np.float64), ras.face[ras.valid], ras.bary[ras.valid]
-    )
+    pos[ras.valid], _ = layout.surface(body_vertices, ras.face[ras.valid], ras.bary[ras.valid])
     size = np.zeros((r, r))
     for axis in (0, 1):
         lo = (slice(None, -1), slice(None)) if axis == 0 else (slice(None), slice(None, -1))
@@ -280,8 +299,7 @@ def texel_spacing_at(layout, body_vertices: np.ndarray, resolution: int, uv: np.
     ii, jj = np.nonzero(ras.valid & (size > 0))
     if len(ii) == 0:
         raise InputError("The layout covers no two neighbouring texels at this resolution.")
-    _, k = cKDTree(np.stack([ii, jj], 1)).query(uv_to_pixel(uv, r))
-    return size[ii[k], jj[k]]
+    return size[ii, jj], cKDTree(np.stack([ii, jj], 1))
 
 
 def bridging_faces(reconstructed, texel_spacing, k: float = 2.0) -> np.ndarray:
