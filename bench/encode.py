@@ -576,6 +576,21 @@ def table(records) -> str:
     def gaps(m, k, d=0):
         return f"{v(m, k, d)} ({v(m, f'{k}_area', 0)})" if k in m else ""
 
+    def errors(m, split_p99=True):
+        """The columns from posed mean to invented, shared by garment, /all and mean rows."""
+        lost_made = f"{v(m, 'posed_truth_to_rec_p99', 0)}/{v(m, 'posed_rec_to_truth_p99', 0)}" if split_p99 else ""
+        return [
+            v(m, "chamfer_posed_mean"),
+            v(m, "chamfer_posed_p99"),
+            lost_made,
+            v(m, "chamfer_tpose_mean"),
+            v(m, "chamfer_tpose_p99"),
+            v(m, "chamfer_tpose_exact_mean"),
+            v(m, "truth_unpose_p99"),
+            v(m, "coverage", 3),
+            v(m, "invented", 3),
+        ]
+
     for case, m in by.items():
         if "failed" in m:
             rows.append([case, "failed (see diagnostics)", *[""] * 13])
@@ -590,15 +605,7 @@ def table(records) -> str:
                 [
                     case,
                     f"{t}→{d}" + ("" if t == d else " ✗"),
-                    v(m, "chamfer_posed_mean"),
-                    v(m, "chamfer_posed_p99"),
-                    f"{v(m, 'posed_truth_to_rec_p99', 0)}/{v(m, 'posed_rec_to_truth_p99', 0)}",
-                    v(m, "chamfer_tpose_mean"),
-                    v(m, "chamfer_tpose_p99"),
-                    v(m, "chamfer_tpose_exact_mean"),
-                    v(m, "truth_unpose_p99"),
-                    v(m, "coverage", 3),
-                    v(m, "invented", 3),
+                    *errors(m),
                     v(m, "filled_share", 3),
                     gaps(m, "holes"),
                     gaps(m, "closed"),
@@ -610,15 +617,7 @@ def table(records) -> str:
                 [
                     case,
                     "(every garment)",
-                    v(m, "chamfer_posed_mean"),
-                    v(m, "chamfer_posed_p99"),
-                    f"{v(m, 'posed_truth_to_rec_p99', 0)}/{v(m, 'posed_rec_to_truth_p99', 0)}",
-                    v(m, "chamfer_tpose_mean"),
-                    v(m, "chamfer_tpose_p99"),
-                    v(m, "chamfer_tpose_exact_mean"),
-                    v(m, "truth_unpose_p99"),
-                    v(m, "coverage", 3),
-                    v(m, "invented", 3),
+                    *errors(m),
                     *[""] * 4,
                 ]
             )
@@ -627,15 +626,7 @@ def table(records) -> str:
                 [
                     f"mean {case} ({int(m['garments']['value'])})",
                     f"accuracy {m['type_correct']['value']:.2f}" if "type_correct" in m else "",
-                    v(m, "chamfer_posed_mean"),
-                    v(m, "chamfer_posed_p99"),
-                    "",
-                    v(m, "chamfer_tpose_mean"),
-                    v(m, "chamfer_tpose_p99"),
-                    v(m, "chamfer_tpose_exact_mean"),
-                    v(m, "truth_unpose_p99"),
-                    v(m, "coverage", 3),
-                    v(m, "invented", 3),
+                    *errors(m, split_p99=False),
                     v(m, "filled_share", 3),
                     gaps(m, "holes", 2),
                     gaps(m, "closed", 2),
