@@ -32,6 +32,10 @@ SETTINGS = {
     "plain_vbd": {"strain_limit": 0.0, "push_out": 0.0},
     "push_out_3mm": {"push_out": 0.003},
     "iterations_10": {"iterations": 10},
+    "iterations_3": {"iterations": 3},
+    "iterations_2": {"iterations": 2},
+    "substeps_10": {"substeps": 10},
+    "substeps_10_iterations_3": {"substeps": 10, "iterations": 3},
 }
 
 

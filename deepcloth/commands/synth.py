@@ -250,6 +250,22 @@ def manifest(
         typer.echo("all shard hashes match")
 
 
+@app.command("subset")
+def subset(
+    src: Path = typer.Argument(..., help="Dataset folder."),
+    dst: Path = typer.Argument(..., help="Folder for the copy (e.g. data/synth_test)."),
+    split: str = typer.Option("test", help="Which split to take garments from."),
+    per_kind: int = typer.Option(1, help="Garments per kind."),
+    max_frames: Optional[int] = typer.Option(None, help="Cut every sequence to its first N stored frames."),
+) -> None:
+    """Copy a small fixed split (garments, their sequences, plan, manifest with hashes) out of a dataset."""
+    from deepcloth.synth.dataset import subset_dataset
+
+    man = subset_dataset(src, dst, split=split, per_kind=per_kind, max_frames=max_frames)
+    t = man["totals"]
+    typer.echo(f"{dst / 'manifest.json'}: {t['garments']} garments, {t['sequences']} sequences, {t['frames']} frames")
+
+
 @app.command("prepare")
 def prepare(
     out: Path = typer.Argument(..., help="Dataset folder (with manifest.json)."),

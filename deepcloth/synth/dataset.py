@@ -37,6 +37,7 @@ from deepcloth.body import RIG
 from deepcloth.errors import ConfigError, InputError, MissingInputError, StorageError
 from deepcloth.garment.types import SYNTH_KINDS
 from deepcloth.synth.garments import STYLE_PARAMS
+from deepcloth.synth.simulate import config_dict
 
 FORMAT_VERSION = 1
 CHECKS_VERSION = 4
@@ -99,7 +100,18 @@ class Plan:
     test_motions: tuple[str, ...] = ("cmu_131_03", "deepmimic_dance_a", "procedural:torso_twist")
     """Motions only the test garments see."""
     garment_vertices: int = 2500
-    """Target vertex count of a garment mesh."""
+    """Vertex count of a garment mesh (the least, with ``garment_edge``)."""
+    garment_edge: float = 0.018
+    """Longest target edge length of a garment mesh (m): larger garments get more vertices, up to
+    ``garment_max_vertices`` (0: every garment at ``garment_vertices``)."""
+    garment_max_vertices: int = 5000
+    """Most vertices a garment gets from ``garment_edge``."""
+    max_blend_accel: float = 10.0
+    """The blend into a fast clip is lengthened until the root accelerates by at most this (m/s²,
+    ~1 g) on the way (``blend_seconds_for``; 0: always ``blend_seconds``)."""
+    store_blend: bool = False
+    """Store the rest and blend frames too (False: the stored sequence starts where the clip plays
+    at its own speed; the blend is simulated either way)."""
     drape_seconds: float = 1.0
     """Settling time of the T-pose drape."""
     substeps: int = 20
@@ -119,6 +131,7 @@ class Plan:
         if unknown:
             raise ConfigError(f"Unknown plan keys {sorted(unknown)}.")
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
+        kw = {**LEGACY_PLAN, **kw}  # a plan written before a field existed means what it meant then
         plan = Plan(**kw)
         plan.validate()
         return plan
@@ -131,6 +144,10 @@ class Plan:
             raise ConfigError("A plan needs at least one garment and a non-negative sequence count.")
         if not self.fps > 0 or not self.seconds > 0:
             raise ConfigError("fps and seconds must be positive.")
+
+
+LEGACY_PLAN = dict(garment_edge=0.0, garment_max_vertices=0, max_blend_accel=0.0, store_blend=True)
+"""Values of the plan fields added on 2026-12-16 for a plan.json that lacks them (what it meant)."""
 
 
 def split_of(index: int, n_kinds: int = 1) -> str:
@@ -360,7 +377,7 @@ def garment_key(plan: Plan, i: int, drape_frames: int | None = None) -> str:
             drape_frames=drape_frames,
             v=FORMAT_VERSION,
             build=GARMENT_VERSION,
-            sim=asdict(_sim_config(plan)),
+            sim=config_dict(_sim_config(plan)),
             rig=RIG,
         )
     )
@@ -380,7 +397,7 @@ def sequence_key(plan: Plan, i: int, j: int, garment_record: dict, frames: int |
             frames=frames,
             v=FORMAT_VERSION,
             checks=CHECKS_VERSION,
-            sim=asdict(_sim_config(plan)),
+            sim=config_dict(_sim_config(plan)),
             check_config=asdict(CheckConfig()),
             motion=dict(arm_clearance=ARM_CLEARANCE, version=MOTION_VERSION),
             rig=RIG,
@@ -406,7 +423,16 @@ def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None 
     shape = body.shape_from_dict(spec.body_shape)
     bv = body.tpose_vertices(shape)
     lm = Landmarks.from_body(body, shape)
-    g = build_garment(spec.kind, spec.style, bv, body.faces, lm, target_vertices=plan.garment_vertices)
+    g = build_garment(
+        spec.kind,
+        spec.style,
+        bv,
+        body.faces,
+        lm,
+        target_vertices=plan.garment_vertices,
+        edge_length=plan.garment_edge,
+        max_vertices=plan.garment_max_vertices,
+    )
     t_build = time.perf_counter() - t0
     rep = manifold_report(g.vertices, g.faces)
     cfg = _sim_config(plan)
@@ -484,6 +510,7 @@ def simulate_spec(
         blend_seconds=plan.blend_seconds,
         hold_seconds=2.0 / plan.fps,
         clearance=ARM_CLEARANCE,
+        max_blend_accel=plan.max_blend_accel,
     )
     if frames is not None:
         m = m.slice(0, min(frames + 1, m.num_frames))
@@ -501,6 +528,13 @@ def simulate_spec(
         body_regions=body.regions,
     )
     return m, res
+
+
+def stored_from(plan: Plan, rest_frames: int, frames: int) -> int:
+    """The first simulated frame a sequence shard stores: 0 with ``plan.store_blend``, else the first
+    frame where the clip plays at its own speed (the end of the rest and blend frames; the last
+    frame at the latest)."""
+    return 0 if plan.store_blend else int(max(0, min(int(rest_frames), frames - 1)))
 
 
 def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | None = None, progress=None) -> dict:
@@ -541,12 +575,15 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
         wall_seconds=time.perf_counter() - t0,
         checks=res.stats,
         rest_frames=int(m.rest_frames),
+        blend_seconds=float(m.meta.get("blend_seconds", plan.blend_seconds)),
+        stored_frames=int(len(res.vertices)) - stored_from(plan, m.rest_frames, len(res.vertices)),
     )
     if not res.stable:
         record.update(status="rejected", reason=res.reason)
         write_record(rec_path, record)
         _log_rejected(root, record)
         return record
+    first = stored_from(plan, m.rest_frames, len(res.vertices))
     arrays = dict(
         kind=g["kind"],
         label=g["label"],
@@ -556,14 +593,15 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
         style_values=g["style_values"],
         body_shape=g["body_shape"],
         body_shape_names=g["body_shape_names"],
-        pose=m.pose.astype(np.float32),
-        translation=m.translation.astype(np.float32),
+        pose=m.pose[first:].astype(np.float32),
+        translation=m.translation[first:].astype(np.float32),
         fps=np.array(float(plan.fps)),
-        rest_frames=np.array(m.rest_frames),
+        rest_frames=np.array(int(m.rest_frames) - first),
+        first_frame=np.array(first),
         garment_rest=g["rest_vertices"],
         faces=g["faces"],
         pinned=g["pinned"],
-        garment_vertices=res.vertices.astype(np.float32),
+        garment_vertices=res.vertices[first:].astype(np.float32),
         seed=np.array([plan.seed, i, j], np.int64),
         bone_names=np.array(body.bone_names),
     )
@@ -625,7 +663,7 @@ def build_manifest(root: str | Path) -> dict:
                         kind=rec.get("kind"),
                         split=rec.get("split"),
                         motion=rec.get("motion"),
-                        frames=rec.get("frames", rec.get("drape_frames")),
+                        frames=rec.get("stored_frames", rec.get("frames", rec.get("drape_frames"))),
                         garment=rec.get("garment", rec.get("index")),
                     )
                 )
@@ -658,3 +696,72 @@ def verify_manifest(root: str | Path) -> list[str]:
         for s in man["shards"]
         if not (root / s["path"]).is_file() or sha256_file(root / s["path"]) != s["sha256"]
     ]
+
+
+def subset_dataset(
+    src: str | Path, dst: str | Path, split: str = "test", per_kind: int = 1, max_frames: int | None = None
+) -> dict:
+    """Copy a small fixed part of a dataset into ``dst``: the first ``per_kind`` accepted garments of
+    each kind in ``split`` with their accepted sequences (each cut to its first ``max_frames``
+    stored frames when given), the plan, and a manifest of what was copied with every sha256 — what
+    the repository commits as its test split (``data/synth_test``). Returns the manifest."""
+    import shutil
+
+    src, dst = Path(src), Path(dst)
+    plan = load_plan(src)
+    records, _ = current_records(src, plan)
+    chosen: dict[str, list[int]] = {}
+    for rec in sorted(records["garments"], key=lambda r: int(r["index"])):
+        if rec.get("status") == "accepted" and rec.get("split") == split:
+            ids = chosen.setdefault(rec["kind"], [])
+            if len(ids) < per_kind:
+                ids.append(int(rec["index"]))
+    keep = {i for ids in chosen.values() for i in ids}
+    if not keep:
+        raise InputError(f"{str(src)!r} has no accepted {split} garment.")
+    for sub in ("garments", "sequences"):
+        (dst / sub).mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src / "plan.json", dst / "plan.json")
+    shards = []
+    for rec in records["garments"] + records["sequences"]:
+        gi = int(rec.get("garment", rec.get("index")))
+        if gi not in keep or rec.get("status") != "accepted":
+            continue
+        sub = "sequences" if "garment" in rec else "garments"
+        path = f"{sub}/{rec['name']}.npz"
+        arrays = read_shard(src / path)
+        frames = rec.get("stored_frames", rec.get("frames", rec.get("drape_frames")))
+        if sub == "sequences" and max_frames is not None and len(arrays["garment_vertices"]) > max_frames:
+            for k in ("garment_vertices", "pose", "translation"):
+                arrays[k] = arrays[k][:max_frames]
+            frames = max_frames
+        sha = write_shard(dst / path, arrays)
+        shards.append(
+            dict(
+                path=path,
+                sha256=sha,
+                type=sub[:-1],
+                kind=rec.get("kind"),
+                split=rec.get("split"),
+                motion=rec.get("motion"),
+                frames=frames,
+                garment=gi,
+                source_sha256=rec["sha256"],
+            )
+        )
+    shards.sort(key=lambda s: s["path"])
+    man = dict(
+        format_version=FORMAT_VERSION,
+        plan=plan.to_json(),
+        subset=dict(source=str(src), split=split, per_kind=per_kind, max_frames=max_frames),
+        shards=shards,
+        rejected=[],
+        stale=[],
+        totals=dict(
+            garments=sum(s["type"] == "garment" for s in shards),
+            sequences=sum(s["type"] == "sequence" for s in shards),
+            frames=int(sum((s["frames"] or 0) for s in shards if s["type"] == "sequence")),
+        ),
+    )
+    write_record(dst / "manifest.json", man)
+    return man

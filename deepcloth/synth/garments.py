@@ -438,8 +438,13 @@ def build_garment(
     target_vertices: int = 3000,
     voxel: float = 0.012,
     clearance: float = 0.004,
+    edge_length: float = 0.0,
+    max_vertices: int = 0,
 ) -> Garment:
-    """Build one garment of ``kind`` with normalised ``style`` around the T-posed body."""
+    """Build one garment of ``kind`` with normalised ``style`` around the T-posed body. The remesher
+    aims at ``target_vertices``; with ``edge_length`` (m) a larger garment gets more vertices, as
+    many as keep its edges that long, up to ``max_vertices`` (a dress at a fixed count had 30–36 mm
+    edges, and body vertices passed between them)."""
     from scipy.ndimage import gaussian_filter
     from skimage.measure import marching_cubes
 
@@ -524,7 +529,12 @@ def build_garment(
         raise StageError(f"The {kind} garment region is empty.")
     verts, faces = largest_component(verts, faces)
     area = float(face_areas(verts, faces).sum())
-    edge = float(np.sqrt(area / (max(target_vertices, 50) * 0.866)))
+    n_target = max(target_vertices, 50)
+    if edge_length > 0:
+        n_target = max(n_target, int(np.ceil(area / (0.866 * edge_length**2))))
+        if max_vertices > 0:
+            n_target = min(n_target, max(max_vertices, target_vertices))
+    edge = float(np.sqrt(area / (n_target * 0.866)))
     verts, faces = remesh(verts, faces, edge)
     verts, faces = largest_component(verts, faces)
     collapsed = collapse_short_edges(verts, faces, 0.3 * edge)

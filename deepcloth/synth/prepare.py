@@ -10,7 +10,9 @@ representation config it writes, under ``prepared/<key>/`` where ``key`` hashes 
                                mask (1, R, R) (``deepcloth.garment.tensors``), body_shape, style
     sequences/g00012_s01.npz   per frame: shift (T, 3, R, R), body (T, 6, R, R) — posed body
                                position relative to the root joint and normal on the body atlas —,
-                               root (T, 3), pose, translation
+                               root (T, 3), pose, translation; its record (.json) holds the
+                               round trip: the maps decoded back to a mesh, per frame, against
+                               the simulated garment (surface samples both ways, mm)
 
 Each item is keyed by its source shard's sha256, the config and ``PREPARE_VERSION``; items already
 prepared with the same key are skipped, so the step is resumable, and changing the representation
@@ -32,7 +34,7 @@ from deepcloth.garment.maps import GarmentMaps, shift_maps, tpose_maps
 from deepcloth.garment.tensors import body_arrays, maps_arrays, shift_to_tensor
 from deepcloth.synth.dataset import read_record, read_shard, sha256_file, spec_hash, write_record, write_shard
 
-PREPARE_VERSION = 1
+PREPARE_VERSION = 2
 """Bumped when what ``prepare`` writes changes meaning."""
 
 
@@ -102,6 +104,30 @@ def sequence_tensors(maps: GarmentMaps, seq: dict, body, cfg: RepresentationConf
         kind=np.array(maps.garment_type),
         layout=np.array(maps.layout),
     )
+
+
+ROUNDTRIP_SAMPLES = 2000
+"""Surface samples per mesh and frame of the recorded round-trip error."""
+
+
+def roundtrip_errors(maps: GarmentMaps, seq: dict, tensors: dict, body, samples: int = ROUNDTRIP_SAMPLES) -> dict:
+    """The prepared sequence decoded back to a mesh per frame (``maps_to_arrays`` with its shift
+    tensor) against the simulated garment: per frame the surface distance both ways, pooled over
+    ``samples`` area-uniform samples of each mesh, ``mean`` / ``p99`` / ``max`` in mm (the max also
+    takes every vertex), plus the worst frame's figures."""
+    from deepcloth.garment.mesh_from_map import maps_to_arrays
+    from deepcloth.garment.metrics import surface_error
+    from deepcloth.garment.tensors import tensor_to_shift
+
+    pose, trans = seq["pose"].astype(np.float64), seq["translation"].astype(np.float64)
+    shape = seq["body_shape"].astype(np.float64)
+    f, v, _ = maps_to_arrays(maps, body, shape, pose, trans, shift=tensor_to_shift(tensors["shift"]))
+    sim = seq["garment_vertices"].astype(np.float64)
+    faces = seq["faces"].astype(np.int64)
+    per = [surface_error(sim[k], faces, v[k], f, samples, seed=k) for k in range(len(sim))]
+    out = {k: [round(float(e[f"surface_{k}"]), 3) for e in per] for k in ("mean", "p99", "max")}
+    out.update(worst_mean=max(out["mean"]), worst_p99=max(out["p99"]), worst_max=max(out["max"]), samples=samples)
+    return out
 
 
 def _done(rec_path: Path, key: str) -> dict | None:
@@ -180,6 +206,8 @@ def prepare_dataset(
                     garment=gi,
                     texels=int(maps.mask.sum()),
                 )
+                if sub == "sequences":
+                    rec["roundtrip_mm"] = roundtrip_errors(maps, shard, arrays, body)
                 rec["sha256"] = write_shard(rec_path.with_suffix(".npz"), arrays)
                 write_record(rec_path, rec)
             index[sub].append(dict(rec, path=f"{sub}/{name}.npz"))
@@ -232,6 +260,14 @@ class PreparedSet:
 def describe(index: dict) -> str:
     """One line for the CLI."""
     frames = sum(e["frames"] or 0 for e in index["sequences"])
-    return json.dumps(
-        dict(garments=len(index["garments"]), sequences=len(index["sequences"]), frames=frames, key=index["key"])
-    )
+    rt = [e["roundtrip_mm"] for e in index["sequences"] if "roundtrip_mm" in e]
+    means = [m for r in rt for m in r["mean"]]
+    out = dict(garments=len(index["garments"]), sequences=len(index["sequences"]), frames=frames, key=index["key"])
+    if means:
+        out["roundtrip_mm"] = dict(
+            mean_of_frames=round(float(np.mean(means)), 3),
+            worst_frame_mean=round(max(r["worst_mean"] for r in rt), 3),
+            worst_frame_p99=round(max(r["worst_p99"] for r in rt), 3),
+            worst_max=round(max(r["worst_max"] for r in rt), 3),
+        )
+    return json.dumps(out)

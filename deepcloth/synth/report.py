@@ -95,7 +95,7 @@ def dataset_stats(root: str | Path) -> dict:
             rejected=dict(Counter(r.get("reason") for r in seq if r.get("status") != "accepted")),
             motions=dict(Counter(r["motion"] for r in s_ok)),
             splits=dict(Counter(r["split"] for r in s_ok)),
-            frames_accepted=int(sum(r["frames"] for r in s_ok)),
+            frames_accepted=int(sum(r.get("stored_frames", r["frames"]) for r in s_ok)),
             simulated_frames=int(frames_sim),
             simulation_seconds=float(sim_secs),
             frames_per_second=frames_sim / sim_secs if sim_secs else 0.0,

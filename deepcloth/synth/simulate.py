@@ -75,8 +75,16 @@ class SimConfig:
     the body than this (m; inside it counts negative) are moved out along its normal to this
     distance, and their velocity into the body (relative to the skin) is removed. The soft contacts
     stay; this catches what they let through — above all what the strain limit pulls in. 0: off."""
-    device: str = "cpu"
-    """Warp device ("cpu" or "cuda")."""
+    push_out_max_depth: float = 0.01
+    """Free vertices deeper in the body than this (m) are left to the solver's contacts, not
+    projected: they sit in the skinned body's own folds (a squat's knee, an armpit), where the
+    nearest surface can be the far side of the fold, and throwing them there made explosive-speed
+    rejections. Pinned vertices are projected at any depth (the solver cannot move them; a belly
+    overtakes a waistband held in the pelvis frame in a squat). 0: no limit."""
+    device: str = "auto"
+    """Warp device: "cpu", "cuda" (or "cuda:N"), or "auto" — a CUDA GPU when warp sees one, else the
+    CPU (``DEEPCLOTH_SIM_DEVICE`` overrides "auto"). Not part of a dataset item's key: both run
+    the same simulation (to floating-point rounding)."""
 
 
 @dataclass
@@ -92,6 +100,17 @@ class SimResult:
     reason: str = ""
     """Why the run is unstable ('' when it is stable)."""
     stats: dict = field(default_factory=dict)
+
+
+def resolve_device(name: str = "auto") -> str:
+    """The warp device a simulation runs on: ``name``, with "auto" = ``DEEPCLOTH_SIM_DEVICE`` if set,
+    else "cuda" when warp sees a CUDA device, else "cpu"."""
+    if name != "auto":
+        return name
+    env = os.environ.get("DEEPCLOTH_SIM_DEVICE")
+    if env:
+        return env
+    return "cuda" if _wp().is_cuda_available() else "cpu"
 
 
 def _wp():
@@ -122,7 +141,7 @@ class ClothSim:
         import newton
 
         self.wp, self.newton, self.cfg = wp, newton, cfg
-        self.device = wp.get_device(cfg.device)
+        self.device = wp.get_device(resolve_device(cfg.device))
         gv = np.asarray(garment_vertices, dtype=np.float64)
         bv = np.asarray(body_vertices, dtype=np.float64)
         builder = newton.ModelBuilder(gravity=(0.0, 0.0, -cfg.gravity), up_axis=newton.Axis.Z)
@@ -187,8 +206,14 @@ class ClothSim:
         w = np.ones(len(gv), dtype=np.float32)  # inverse masses of the strain limit (pins do not move)
         w[self.pinned] = 0.0
         self.strain = (
-            StrainLimit(self.rest_edges, self.rest_lengths, w, cfg.strain_limit) if cfg.strain_limit > 0 else None
+            WarpStrainLimit(StrainLimit(self.rest_edges, self.rest_lengths, w, cfg.strain_limit), self.device)
+            if cfg.strain_limit > 0
+            else None
         )
+        self.wpinned = wp.array(self.pinned.astype(np.int32), dtype=wp.int32, device=self.device)
+        mask = np.zeros(len(gv), np.int32)
+        mask[self.pinned] = 1
+        self.wpinned_mask = wp.array(mask, dtype=wp.int32, device=self.device)
         self.build_seconds = time.perf_counter() - t0
 
     def positions(self) -> np.ndarray:
@@ -199,85 +224,57 @@ class ClothSim:
 
     def step(self, body_next: np.ndarray, pin_next: np.ndarray | None = None) -> None:
         """Advance one output frame, moving the body from its current to ``body_next`` (V, 3) and
-        the pinned vertices to ``pin_next`` (P, 3)."""
-        cfg = self.cfg
+        the pinned vertices to ``pin_next`` (P, 3). Everything inside the substep loop runs in warp
+        kernels (nothing goes through numpy there), so the same code runs on a GPU."""
+        wp, cfg, dev = self.wp, self.cfg, self.device
         n = cfg.substeps
         dt = 1.0 / cfg.fps / n
         b0, b1 = self.body_now, np.asarray(body_next, dtype=np.float32)
-        vel = ((b1 - b0) / (1.0 / cfg.fps)).astype(np.float32)
+        self.wmesh.velocities.assign(((b1 - b0) * cfg.fps).astype(np.float32))
+        wb0 = wp.array(b0, dtype=wp.vec3, device=dev)
+        wb1 = wp.array(b1, dtype=wp.vec3, device=dev)
         p0 = self.pin_now
         p1 = None if pin_next is None else np.asarray(pin_next, dtype=np.float32)
+        pins = p0 is not None and p1 is not None and len(self.pinned)
+        if pins:
+            wp0 = wp.array(p0, dtype=wp.vec3, device=dev)
+            wp1 = wp.array(p1, dtype=wp.vec3, device=dev)
+        from deepcloth.synth import kernels as K
+
         for k in range(1, n + 1):
             a = k / n
-            self.wmesh.points.assign(b0 + (b1 - b0) * a)
-            self.wmesh.velocities.assign(vel)
+            wp.launch(K.lerp, dim=len(b0), device=dev, inputs=[self.wmesh.points, wb0, wb1, a])
             self.wmesh.refit()
-            if p0 is not None and p1 is not None:
-                q = self.state0.particle_q.numpy()
-                q[self.pinned] = p0 + (p1 - p0) * a
-                self.state0.particle_q.assign(q)
-                qd = self.state0.particle_qd.numpy()
-                qd[self.pinned] = (p1 - p0) * cfg.fps
-                self.state0.particle_qd.assign(qd)
+            if pins:
+                pin_args = [self.state0.particle_q, self.state0.particle_qd, self.wpinned, wp0, wp1, a, cfg.fps, 1]
+                wp.launch(K.set_pins, dim=len(self.pinned), device=dev, inputs=pin_args)
             self.state0.clear_forces()
             self.pipeline.collide(self.state0, self.contacts)
             self.solver.step(self.state0, self.state1, self.control, self.contacts, dt)
             self.state0, self.state1 = self.state1, self.state0
-            if p0 is not None and p1 is not None:
-                q = self.state0.particle_q.numpy()
-                q[self.pinned] = p0 + (p1 - p0) * a
-                self.state0.particle_q.assign(q)
+            if pins:
+                pin_args = [self.state0.particle_q, self.state0.particle_qd, self.wpinned, wp0, wp1, a, cfg.fps, 0]
+                wp.launch(K.set_pins, dim=len(self.pinned), device=dev, inputs=pin_args)
             if self.strain is not None:
-                q = self.state0.particle_q.numpy()
-                dq = self.strain.project(q, cfg.strain_iterations)
-                if dq is not None:
-                    self.state0.particle_q.assign(q + dq)
-                    self.state0.particle_qd.assign(self.state0.particle_qd.numpy() + dq / dt)
+                self.strain.project(self.state0.particle_q, self.state0.particle_qd, cfg.strain_iterations, dt)
             if cfg.push_out > 0:  # every vertex, pins too: a waistband held in the pelvis frame rides on the belly
-                self.wp.launch(
-                    _push_out_kernel(),
+                wp.launch(
+                    K.push_out,
                     dim=self.model.particle_count,
-                    device=self.device,
-                    inputs=[self.wmesh.id, self.state0.particle_q, self.state0.particle_qd, float(cfg.push_out), 0.05],
+                    device=dev,
+                    inputs=[
+                        self.wmesh.id,
+                        self.state0.particle_q,
+                        self.state0.particle_qd,
+                        float(cfg.push_out),
+                        float(cfg.push_out_max_depth),
+                        0.05,
+                        self.wpinned_mask,
+                    ],
                 )
         self.body_now = b1
         if p1 is not None:
             self.pin_now = p1
-
-
-_KERNELS: dict = {}
-
-
-def _push_out_kernel():
-    """The warp kernel of ``SimConfig.push_out`` (built on first use: warp compiles it once)."""
-    if "push_out" in _KERNELS:
-        return _KERNELS["push_out"]
-    wp = _wp()
-
-    @wp.kernel
-    def push_out(
-        mesh: wp.uint64, q: wp.array(dtype=wp.vec3), qd: wp.array(dtype=wp.vec3), margin: float, max_dist: float
-    ):
-        i = wp.tid()
-        p = q[i]
-        hit = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
-        if hit.result:
-            cp = wp.mesh_eval_position(mesh, hit.face, hit.u, hit.v)
-            d = p - cp
-            dist = wp.length(d) * hit.sign
-            if dist < margin:
-                n = wp.mesh_eval_face_normal(mesh, hit.face)
-                if wp.length(d) > 1.0e-6:
-                    n = wp.normalize(d) * hit.sign
-                q[i] = cp + n * margin
-                vb = wp.mesh_eval_velocity(mesh, hit.face, hit.u, hit.v)
-                v = qd[i]
-                vn = wp.dot(v - vb, n)
-                if vn < 0.0:
-                    qd[i] = v - vn * n
-
-    _KERNELS["push_out"] = push_out
-    return push_out
 
 
 class StrainLimit:
@@ -285,7 +282,10 @@ class StrainLimit:
     compression is left to the membrane and bending), Gauss–Seidel over an edge colouring: the edges
     of one colour share no vertex, so each colour is projected exactly and at once, and a colour
     sees the corrections of the ones before it (averaged Jacobi needed ~1,000 passes to pull a
-    10-edge strip back from 30 % stretch). ``inv_mass`` 0 keeps a vertex (pins) fixed."""
+    10-edge strip back from 30 % stretch). ``inv_mass`` 0 keeps a vertex (pins) fixed.
+
+    ``project`` is the numpy reference; ``WarpStrainLimit`` runs the same passes in warp kernels
+    inside the simulation (what ``ClothSim`` uses)."""
 
     def __init__(self, edges: np.ndarray, rest_lengths: np.ndarray, inv_mass: np.ndarray, limit: float):
         e = np.asarray(edges, dtype=np.int64)
@@ -331,6 +331,45 @@ class StrainLimit:
                 break
             moved = True
         return (x - x0).astype(np.float32) if moved else None
+
+
+class WarpStrainLimit:
+    """``StrainLimit``'s passes on warp arrays, in place: the positions are projected and the
+    velocities follow the correction (``qd += Δq / dt``). On the CPU one kernel runs every pass over
+    the edges in colour order on one thread and stops at the first pass with no edge over the limit
+    (a launch per colour would cost more than the work); on a GPU each colour is one parallel launch
+    and every pass runs (a pass with nothing over the limit changes nothing, so the result is the
+    same). Edges of one colour share no vertex, so the order inside a colour does not matter."""
+
+    def __init__(self, limit: StrainLimit, device):
+        wp = _wp()
+        self.wp, self.device = wp, device
+        g = limit.groups
+        cat = (lambda k: np.concatenate([x[k] for x in g])) if g else (lambda k: np.zeros(0))
+        self.count = int(sum(len(x[0]) for x in g))
+        self.sizes = [len(x[0]) for x in g]
+        self.starts = np.concatenate([[0], np.cumsum(self.sizes)]).astype(np.int32)
+        self.ei = wp.array(cat(0).astype(np.int32), dtype=wp.int32, device=device)
+        self.ej = wp.array(cat(1).astype(np.int32), dtype=wp.int32, device=device)
+        self.max_len = wp.array(cat(2).astype(np.float32), dtype=wp.float32, device=device)
+        self.fi = wp.array(cat(3).ravel().astype(np.float32), dtype=wp.float32, device=device)
+        self.fj = wp.array(cat(4).ravel().astype(np.float32), dtype=wp.float32, device=device)
+
+    def project(self, q, qd, iterations: int, dt: float) -> None:
+        """Limit the stretch of ``q`` (warp vec3 array) in place and add the correction / ``dt`` to
+        ``qd``."""
+        if not self.count:
+            return
+        from deepcloth.synth import kernels as K
+
+        wp = self.wp
+        args = [q, qd, self.ei, self.ej, self.max_len, self.fi, self.fj]
+        if not self.device.is_cuda:
+            wp.launch(K.strain_serial, dim=1, device=self.device, inputs=[*args, self.count, iterations, 1.0 / dt])
+            return
+        for _ in range(iterations):
+            for start, size in zip(self.starts[:-1], self.sizes):
+                wp.launch(K.strain_colour, dim=size, device=self.device, inputs=[*args, int(start), 1.0 / dt])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -651,4 +690,7 @@ def simulate_sequence(
 
 
 def config_dict(cfg) -> dict:
-    return asdict(cfg)
+    """The settings of a simulation that decide its result (the device does not)."""
+    d = asdict(cfg)
+    d.pop("device", None)
+    return d

@@ -108,6 +108,17 @@ def test_prepared_tensors_decode_to_the_posed_garment_and_are_reused(tmp_path, b
     for k in range(3):
         d, _ = cKDTree(posed[k]).query(verts[k])
         assert np.median(d) < 0.01 and np.percentile(d, 95) < 0.03, (k, np.median(d), np.percentile(d, 95))
+    # the recorded round trip is the decoded mesh against the shard's, per frame, both ways
+    from deepcloth.garment.metrics import surface_error
+
+    rt = index["sequences"][0]["roundtrip_mm"]
+    assert len(rt["mean"]) == len(rt["p99"]) == len(rt["max"]) == 3
+    f_dec = maps_to_arrays(maps, body)[0]  # the decoded triangulation (the same in every frame)
+    for k in range(3):
+        want = surface_error(posed[k], shell.faces, verts[k], f_dec, rt["samples"], seed=k)
+        assert abs(want["surface_mean"] - rt["mean"][k]) < 0.05 and abs(want["surface_max"] - rt["max"][k]) < 0.05
+    # within the representation's bound at R=64 (docs/representation.md: surface mean a few mm)
+    assert rt["worst_mean"] < 3.0 and rt["worst_p99"] < 20.0, rt
     # a second run reuses every item; another config prepares into another folder
     stamp = {p: p.stat().st_mtime_ns for p in prepared_dir(tmp_path, CFG).rglob("*.npz")}
     prepare_dataset(tmp_path, CFG, body=body)

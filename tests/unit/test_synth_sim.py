@@ -23,6 +23,7 @@ TINY = dict(
     blend_seconds=0.1,
     fps=30.0,
     garment_vertices=900,
+    garment_edge=0.0,
     drape_seconds=0.07,
     substeps=20,
     iterations=5,
@@ -115,7 +116,13 @@ def test_resumed_run_matches_uninterrupted(tmp_path):
     n = seq["garment_vertices"].shape[1]
     assert seq["garment_vertices"].shape[0] == seq["pose"].shape[0] and seq["faces"].max() < n
     assert str(seq["kind"]) == "skirt" and seq["style_values"].shape == (3,)
-    assert np.array_equal(seq["garment_vertices"][0], seq["garment_rest"])
+    # the stored sequence starts where the clip plays at speed: the rest and blend frames were
+    # simulated (frame 0 of the simulation is the rest shape) but not stored
+    srec = D.read_record(full / "sequences" / "g00000_s00.json")
+    first = int(seq["first_frame"])
+    assert first == srec["rest_frames"] > 0 and int(seq["rest_frames"]) == 0
+    assert len(seq["garment_vertices"]) == srec["stored_frames"] == srec["frames"] - first
+    assert not np.array_equal(seq["garment_vertices"][0], seq["garment_rest"])
     assert D.verify_manifest(full) == []
     (full / "sequences" / "g00000_s00.npz").write_bytes(b"corrupt")
     assert D.verify_manifest(full) == ["sequences/g00000_s00.npz"]
@@ -179,15 +186,7 @@ def test_failed_sequence_stops_at_the_first_failing_frame(body):
 
 
 def test_strain_limit_shortens_overstretched_edges_only():
-    # a strip of 2 x 11 vertices (1 cm cells) torn 40 % open in its middle cell, its left end pinned
-    xs = np.linspace(0.0, 0.1, 11)
-    rest = np.array([[x, 0.0, z] for z in (0.0, 0.01) for x in xs])
-    faces = np.array([[i, i + 1, i + 12] for i in range(10)] + [[i, i + 12, i + 11] for i in range(10)])
-    e = edges(faces)
-    rl = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
-    q = rest + (rest[:, :1] > 0.055) * [0.004, 0.0, 0.0]
-    w = np.ones(len(rest), np.float32)
-    w[[0, 11]] = 0.0
+    rest, e, rl, q, w = _strip()
     lim = S.StrainLimit(e, rl, w, 1.05)
 
     def worst(x):
@@ -287,3 +286,61 @@ def test_a_drape_that_sinks_into_the_body_is_rejected_for_penetration(tmp_path, 
     assert not (tmp_path / "garments" / "g00000.npz").exists()
     lines = (tmp_path / "rejected.jsonl").read_text().splitlines()
     assert len(lines) == 1 and json.loads(lines[0])["reason"] == "penetration"
+
+
+def _strip():
+    """A strip of 2 x 11 vertices (1 cm cells) torn 40 % open in its middle cell, its left end pinned."""
+    xs = np.linspace(0.0, 0.1, 11)
+    rest = np.array([[x, 0.0, z] for z in (0.0, 0.01) for x in xs])
+    faces = np.array([[i, i + 1, i + 12] for i in range(10)] + [[i, i + 12, i + 11] for i in range(10)])
+    e = edges(faces)
+    rl = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
+    q = rest + (rest[:, :1] > 0.055) * [0.004, 0.0, 0.0]
+    w = np.ones(len(rest), np.float32)
+    w[[0, 11]] = 0.0
+    return rest, e, rl, q, w
+
+
+@pytest.mark.parametrize("iterations", [1, 3, 20])
+def test_warp_strain_limit_matches_the_numpy_one(iterations):
+    import warp as wp
+
+    rest, e, rl, q, w = _strip()
+    lim = S.StrainLimit(e, rl, w, 1.05)
+    want = q + lim.project(q, iterations)
+    dt = 1.0 / 600
+    dev = wp.get_device("cpu")
+    wq = wp.array(q.astype(np.float32), dtype=wp.vec3, device=dev)
+    v0 = np.tile([0.0, 0.0, -1.0], (len(q), 1)).astype(np.float32)
+    wqd = wp.array(v0, dtype=wp.vec3, device=dev)
+    S.WarpStrainLimit(lim, dev).project(wq, wqd, iterations, dt)
+    got = wq.numpy()
+    assert np.abs(got - want).max() < 1e-6
+    # the velocities follow the correction
+    assert np.abs(wqd.numpy() - (v0 + (got - q.astype(np.float32)) / dt)).max() < 1e-2
+    assert np.allclose(got[[0, 11]], q[[0, 11]])  # pins stay
+
+
+def test_deep_vertices_are_left_to_the_solver(body):
+    b, v, _ = body
+    # a patch of cloth on the belly, one vertex 3 cm inside the body, one 5 mm inside: the projection
+    # puts the shallow one out and leaves the deep one (in a fold the nearest surface can be the wrong one)
+    front = v[np.argmin(v[:, 1] + 10 * np.abs(v[:, 2] - 0.1) + 10 * np.abs(v[:, 0]))]
+    grid = np.array([[x, 0.0, z] for z in (-0.02, 0.0, 0.02) for x in (-0.02, 0.0, 0.02)]) + front + [0, -0.01, 0]
+    grid[4, 1] += 0.04  # 3 cm inside
+    grid[1, 1] += 0.015  # 5 mm inside
+    faces = np.array([[0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [3, 4, 7], [3, 7, 6], [4, 5, 8], [4, 8, 7]])
+    field = MeshScene(v, b.faces)
+    d0 = field.signed_distance(grid)
+    assert d0[4] < -0.02 and -0.008 < d0[1] < -0.002
+    out = {}
+    for depth in (0.0, 0.01):
+        cfg = S.SimConfig(
+            gravity=0.0, contact_ke=1.0, strain_limit=0.0, push_out_max_depth=depth, substeps=1, iterations=1
+        )
+        sim = S.ClothSim(grid, faces, v, b.faces, cfg)
+        sim.step(v)
+        out[depth] = field.signed_distance(sim.positions())
+    assert out[0.0][4] > 0.0015 and out[0.0][1] > 0.0015  # no limit: both thrown out
+    assert out[0.01][1] > 0.0015  # the shallow one still goes out
+    assert out[0.01][4] < -0.015  # the deep one is left where the solver put it

@@ -182,6 +182,19 @@ def read_pose_file(path: str | Path, body) -> Motion:
     )
 
 
+def blend_seconds_for(motion: Motion, start_seconds: float, seconds: float, max_accel: float) -> float:
+    """The blend from rest (at least ``seconds``) that keeps the root's acceleration into the clip
+    under ``max_accel`` m/s²: the blend ramps the playback rate by a smoothstep, whose steepest
+    slope is 1.5 / blend, so a clip whose root moves at v m/s starts with 1.5 v / blend. v is the
+    root's mean speed over the 0.3 s from ``start_seconds``. At most 2 s."""
+    a = int(round(start_seconds * motion.fps))
+    b = min(motion.num_frames, a + max(2, int(round(0.3 * motion.fps))))
+    if b - a < 2 or max_accel <= 0:
+        return seconds
+    v = float(np.linalg.norm(np.diff(motion.translation[a:b], axis=0), axis=1).mean() * motion.fps)
+    return float(min(2.0, max(seconds, 1.5 * v / max_accel)))
+
+
 def load_motion(
     spec: str,
     body,
@@ -193,38 +206,39 @@ def load_motion(
     hold_seconds: float = 0.0,
     amplitude: float = 1.0,
     clearance: float | None = None,
+    max_blend_accel: float | None = None,
 ) -> Motion:
     """A ready-to-simulate clip: a built-in name, ``procedural:NAME`` or a file path; retargeted,
     resampled to ``fps``, trimmed and blended from the rest pose (``blend_seconds`` 0: no blend).
     The excerpt is ``blend_seconds / 2 + seconds`` of the clip from ``start_seconds``: the blend
-    plays its first half-blend while easing in (``blend_from_rest``), ``seconds`` follow at speed."""
-    blend = max(blend_seconds, 1.0 / fps) if (blend_seconds > 0 or hold_seconds > 0) else 0.0
-    lead = blend / 2  # the blend plays the clip's first half-blend (``blend_from_rest``)
+    plays its first half-blend while easing in (``blend_from_rest``), ``seconds`` follow at speed.
+    ``max_blend_accel`` (m/s²) lengthens the blend into a fast clip (``blend_seconds_for``)."""
     spec = resolve_motion_name(spec)
     if spec.startswith("procedural:"):
         # generated at their natural pace (one 4 s cycle), then cut like a real clip
         m = procedural(spec.split(":", 1)[1], body, shape, fps=fps, seconds=PROCEDURAL_SECONDS, amplitude=amplitude)
-        if seconds is not None or start_seconds:
-            span = None if seconds is None else seconds + lead
-            start = max(0.0, min(start_seconds, m.duration - (span or 0.0)))
-            m = trim(m, span, start)
-        m.name = spec
     else:
         clips = builtin_clips()
         path = clips.get(spec, Path(spec))
         if path.suffix.lower() == ".npz":
             m = resample(read_pose_file(path, body), fps)
         else:
-            clip = loop_clip(read_clip(path), start_seconds + (seconds or 0.0) + lead)
+            longest = 2.0 if max_blend_accel else max(blend_seconds, 1.0 / fps)
+            clip = loop_clip(read_clip(path), start_seconds + (seconds or 0.0) + longest / 2)
             m = resample(retarget(clip, body, shape), fps)
-        if seconds is not None or start_seconds:
-            # a clip too short for the excerpt starts earlier (never before its first frame)
-            span = None if seconds is None else seconds + lead
-            start = max(0.0, min(start_seconds, m.duration - (span or 0.0)))
-            m = trim(m, span, start)
-        m.name = spec
+    if max_blend_accel and blend_seconds > 0:
+        blend_seconds = blend_seconds_for(m, start_seconds, blend_seconds, max_blend_accel)
+    blend = max(blend_seconds, 1.0 / fps) if (blend_seconds > 0 or hold_seconds > 0) else 0.0
+    lead = blend / 2  # the blend plays the clip's first half-blend (``blend_from_rest``)
+    if seconds is not None or start_seconds:
+        # a clip too short for the excerpt starts earlier (never before its first frame)
+        span = None if seconds is None else seconds + lead
+        start = max(0.0, min(start_seconds, m.duration - (span or 0.0)))
+        m = trim(m, span, start)
+    m.name = spec
     if clearance:
         m = arm_clearance(m, body, shape, clearance)
     if blend:
         m = blend_from_rest(m, blend, hold_seconds)
+        m.meta = {**m.meta, "blend_seconds": round(float(blend), 4)}
     return m
