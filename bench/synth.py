@@ -136,8 +136,34 @@ def main() -> None:
             why = ", ".join(f"{r} {n}" for r, n in sorted(v["reasons"].items(), key=lambda x: -x[1]))
             print(f"  {name:26s} {v['accepted']:3d} / {v['simulated']:3d}  {why}")
     if a.json:
+        units = dict(
+            sim_seconds_per_frame="s",
+            accepted="bool",
+            stored_frames="frames",
+            simulated_frames="frames",
+            vertices="vertices",
+            stretch_p99="ratio",
+            depth_mm="mm",
+            pokes="vertices",
+        )
+        recs = [
+            dict(bench="synth", case=f"{r['case']}/{r['kind']}/{r['motion']}", metric=k, value=float(r[k]), unit=u)
+            for r in rows
+            for k, u in units.items()
+        ]
+        recs += [dict(bench="synth", case="all", metric=k, value=float(v), unit="") for k, v in summary.items()]
+        for key, t in by.items():
+            for name, v in t.items():
+                recs.append(
+                    dict(bench="synth", case=f"{key}/{name}", metric="accepted", value=v["accepted"], unit="sequences")
+                )
+                recs.append(
+                    dict(
+                        bench="synth", case=f"{key}/{name}", metric="simulated", value=v["simulated"], unit="sequences"
+                    )
+                )
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(dict(plan=plan.to_json(), rows=rows, summary=summary, **by), indent=1))
+        a.json.write_text(json.dumps(recs, indent=1))
 
 
 if __name__ == "__main__":

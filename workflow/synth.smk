@@ -31,6 +31,10 @@ PLAN_OPTS = " ".join(
         "vertices",
         "drape_seconds",
         "substeps",
+        "iterations",
+        "edge",
+        "max_vertices",
+        "max_blend_accel",
     )
     if k in config
 )

@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from deepcloth.errors import ConfigError, InputError, UsageError
+from deepcloth.errors import ConfigError, InputError, MissingInputError, UsageError
 
 app = typer.Typer(no_args_is_help=True, help="Make training data: procedural garments simulated with newton.")
 
@@ -158,6 +158,10 @@ def init(
     vertices: Optional[int] = _plan_option("garment_vertices", "--vertices"),
     drape_seconds: Optional[float] = _plan_option("drape_seconds", suffix="(s)"),
     substeps: Optional[int] = _plan_option("substeps"),
+    iterations: Optional[int] = _plan_option("iterations"),
+    edge: Optional[float] = _plan_option("garment_edge", "--edge"),
+    max_vertices: Optional[int] = _plan_option("garment_max_vertices", "--max-vertices"),
+    max_blend_accel: Optional[float] = _plan_option("max_blend_accel"),
 ) -> None:
     """Write the dataset plan (plan.json); everything after is a function of it."""
     plan = _plan(
@@ -171,6 +175,10 @@ def init(
         garment_vertices=vertices,
         drape_seconds=drape_seconds,
         substeps=substeps,
+        iterations=iterations,
+        garment_edge=edge,
+        garment_max_vertices=max_vertices,
+        max_blend_accel=max_blend_accel,
     )
     typer.echo(f"{out / 'plan.json'}: {plan.garments} garments × {plan.sequences_per_garment} sequences")
 
@@ -233,11 +241,14 @@ def sequences(
 def manifest(
     out: Path = typer.Argument(..., help="Dataset folder."),
     verify: bool = typer.Option(False, help="Also check every shard's sha256."),
+    rebuild: bool = typer.Option(True, help="Rebuild it from the records (--no-rebuild: check the one there)."),
 ) -> None:
     """Write manifest.json (accepted shards with sha256, splits, totals)."""
-    from deepcloth.synth.dataset import build_manifest, verify_manifest
+    from deepcloth.synth.dataset import build_manifest, read_record, verify_manifest
 
-    man = build_manifest(out)
+    man = build_manifest(out) if rebuild else read_record(out / "manifest.json")
+    if man is None:
+        raise MissingInputError(f"{out} has no manifest.json.")
     t = man["totals"]
     typer.echo(
         f"{out / 'manifest.json'}: {t['garments']} garments, {t['sequences']} sequences, {t['frames']} frames, "

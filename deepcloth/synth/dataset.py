@@ -118,6 +118,8 @@ class Plan:
     """Solver substeps per frame."""
     iterations: int = 5
     """VBD iterations per substep."""
+    strain_iterations: int = 10
+    """Passes of the strain limit per substep (``SimConfig.strain_iterations``)."""
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -148,6 +150,11 @@ class Plan:
 
 LEGACY_PLAN = dict(garment_edge=0.0, garment_max_vertices=0, max_blend_accel=0.0, store_blend=True)
 """Values of the plan fields added on 2026-12-16 for a plan.json that lacks them (what it meant)."""
+
+
+KEY_NEUTRAL = dict(strain_iterations=10)
+"""Plan fields added after datasets were made, with the value they had implicitly before: at that
+value they are left out of the item keys, so those datasets keep their finished items."""
 
 
 def split_of(index: int, n_kinds: int = 1) -> str:
@@ -288,6 +295,59 @@ def read_record(path: Path) -> dict | None:
         return None
 
 
+GARMENT_CHECKS_VERSION = 2
+"""Bumped when the acceptance of a draped garment changes; older records are judged again from
+their stored shapes (``garment_record``), without draping again. 2: ``top_drop``."""
+
+MAX_TOP_DROP = 0.10
+"""Most a draped garment's top may sink under its built position (m): the mean drop of its highest
+tenth of vertices (by built height). More means it slid off the shoulders or hips: a loose
+sleeveless playsuit fell 2.04 m through the legs in its drape and was accepted, while the other
+29 garments of two 2026-12-16 runs settled by 0–6 cm (a loose top by about its ease, a pinned
+skirt by under 1 cm)."""
+
+
+def top_drop(built: np.ndarray, rest: np.ndarray) -> float:
+    """Mean sinking (m, + down) of the highest tenth (by built height) of a garment's vertices."""
+    b = np.asarray(built, np.float64)
+    top = b[:, 2] >= np.percentile(b[:, 2], 90)
+    return float(np.mean(b[top, 2] - np.asarray(rest, np.float64)[top, 2]))
+
+
+def garment_verdict(stable: bool, why: str, manifold: bool, checks: dict) -> tuple[bool, str]:
+    """Whether a draped garment is accepted, and else why (``GARMENT_CHECKS_VERSION``)."""
+    if not stable:
+        return False, why or "nan"
+    if not manifold:
+        return False, "not_manifold"
+    if checks["depth_max"] > 0.002:
+        return False, "penetration"
+    if checks["stretch_p99"] > 1.1:
+        return False, "stretch"
+    if checks.get("top_drop", 0.0) > MAX_TOP_DROP:
+        return False, "slid_off"
+    return True, ""
+
+
+def garment_record(root: str | Path, rec: dict) -> dict:
+    """A garment record judged by the current ``GARMENT_CHECKS_VERSION``: an accepted record of an
+    older version is judged again from its shard (the drape is not redone) and rewritten."""
+    if rec.get("status") != "accepted" or rec.get("garment_checks") == GARMENT_CHECKS_VERSION:
+        return rec
+    path = Path(root) / "garments" / f"{rec['name']}.npz"
+    if not path.is_file():
+        return rec
+    g = read_shard(path)
+    checks = dict(rec.get("drape_checks", {}), top_drop=top_drop(g["built_vertices"], g["rest_vertices"]))
+    ok, why = garment_verdict(True, "", bool(rec.get("manifold", {}).get("manifold", True)), checks)
+    rec = dict(rec, drape_checks=checks, garment_checks=GARMENT_CHECKS_VERSION)
+    if not ok:
+        rec.update(status="rejected", reason=why)
+        _log_rejected(Path(root), rec)
+    write_record(Path(root) / "garments" / f"{rec['name']}.json", rec)
+    return rec
+
+
 def _done(record_path: Path, key: str) -> dict | None:
     rec = read_record(record_path)
     if rec is None or rec.get("spec_hash") != key:
@@ -313,6 +373,9 @@ def item_plan(plan: Plan) -> dict:
     only grows keeps every finished item."""
     d = plan.to_json()
     d.pop("garments")
+    for k, v in KEY_NEUTRAL.items():  # a field added later, at the value it had before: keys stay
+        if d.get(k) == v:
+            d.pop(k)
     return d
 
 
@@ -364,7 +427,12 @@ def _sim_config(plan: Plan, **kw):
     from deepcloth.synth.simulate import SimConfig
 
     return SimConfig(
-        fps=plan.fps, substeps=plan.substeps, iterations=plan.iterations, drape_seconds=plan.drape_seconds, **kw
+        fps=plan.fps,
+        substeps=plan.substeps,
+        iterations=plan.iterations,
+        strain_iterations=plan.strain_iterations,
+        drape_seconds=plan.drape_seconds,
+        **kw,
     )
 
 
@@ -417,7 +485,7 @@ def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None 
     rec_path = root / "garments" / f"{spec.name}.json"
     done = _done(rec_path, key)
     if done is not None:
-        return done
+        return garment_record(root, done)
     t0 = time.perf_counter()
     body = _body()
     shape = body.shape_from_dict(spec.body_shape)
@@ -459,13 +527,11 @@ def make_garment(root: str | Path, plan: Plan, i: int, drape_frames: int | None 
         drape_seconds=res.seconds,
         drape_frames=int(len(res.vertices)),
     )
-    ok = res.stable and chk["depth_max"] <= 0.002 and chk["stretch_p99"] <= 1.1 and rep["manifold"]
+    chk["top_drop"] = top_drop(g.vertices, rest)
+    record["garment_checks"] = GARMENT_CHECKS_VERSION
+    ok, why = garment_verdict(res.stable, res.reason, rep["manifold"], chk)
     if not ok:
-        record.update(
-            status="rejected",
-            reason=res.reason
-            or ("not_manifold" if not rep["manifold"] else "penetration" if chk["depth_max"] > 0.002 else "stretch"),
-        )
+        record.update(status="rejected", reason=why)
         write_record(rec_path, record)
         _log_rejected(root, record)
         return record
@@ -544,6 +610,7 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
     g_rec = read_record(root / "garments" / f"g{i:05d}.json")
     if g_rec is None:
         raise InputError(f"Garment g{i:05d} has not been made yet; run `deepcloth synth garments` first.")
+    g_rec = garment_record(root, g_rec)
     key = sequence_key(plan, i, j, g_rec, frames)
     rec_path = root / "sequences" / f"{spec.name}.json"
     done = _done(rec_path, key)
@@ -631,6 +698,8 @@ def current_records(root: str | Path, plan: Plan | None = None) -> tuple[dict[st
             try:
                 if sub == "garments":
                     current = rec.get("spec_hash") == garment_key(plan, int(rec["index"]))
+                    if current:
+                        rec = garment_record(root, rec)
                     garments[int(rec["index"])] = rec if current else None
                 else:
                     g = garments.get(int(rec["garment"]))
@@ -640,6 +709,8 @@ def current_records(root: str | Path, plan: Plan | None = None) -> tuple[dict[st
             except (KeyError, ValueError, IndexError, TypeError):
                 current = False
             if current:
+                if sub == "sequences" and g.get("status") != "accepted" and rec.get("status") == "accepted":
+                    rec = dict(rec, status="rejected", reason="garment_rejected")  # its garment failed a newer check
                 out[sub].append(rec)
             else:
                 stale.append(str(rec.get("name", rp.stem)))
@@ -736,6 +807,10 @@ def subset_dataset(
                 arrays[k] = arrays[k][:max_frames]
             frames = max_frames
         sha = write_shard(dst / path, arrays)
+        copy = dict(rec, sha256=sha, subset_of=rec["sha256"])
+        if sub == "sequences":
+            copy["stored_frames"] = frames
+        write_record(dst / sub / f"{rec['name']}.json", copy)
         shards.append(
             dict(
                 path=path,

@@ -45,13 +45,15 @@ def push_out(
     qd: wp.array(dtype=wp.vec3),
     margin: float,
     max_depth: float,
+    deep_step: float,
     max_dist: float,
     any_depth: wp.array(dtype=wp.int32),
 ):
-    """``SimConfig.push_out``: a vertex closer than ``margin`` to the body (inside counts negative),
-    but not deeper than ``max_depth`` (0: any depth; ``any_depth[i]`` 1: any depth, for pinned
-    vertices, which the solver cannot move), goes out along the body's normal to ``margin`` and
-    loses its velocity into the body (relative to the skin)."""
+    """``SimConfig.push_out``: a vertex closer than ``margin`` to the body (inside counts negative)
+    goes out along the body's normal to ``margin`` and loses its velocity into the body (relative to
+    the skin) — unless it is deeper than ``max_depth`` (0: no limit): then it moves out by at most
+    ``deep_step`` (and is left to the solver's contacts for the rest). ``any_depth[i]`` 1: any
+    depth in one go, for pinned vertices, which the solver cannot move."""
     i = wp.tid()
     p = q[i]
     hit = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
@@ -59,11 +61,14 @@ def push_out(
         cp = wp.mesh_eval_position(mesh, hit.face, hit.u, hit.v)
         d = p - cp
         dist = wp.length(d) * hit.sign
-        if dist < margin and (max_depth <= 0.0 or dist > -max_depth or any_depth[i] != 0):
+        if dist < margin:
             n = wp.mesh_eval_face_normal(mesh, hit.face)
             if wp.length(d) > 1.0e-6:
                 n = wp.normalize(d) * hit.sign
-            q[i] = cp + n * margin
+            if max_depth > 0.0 and dist < -max_depth and any_depth[i] == 0:
+                q[i] = p + n * deep_step
+            else:
+                q[i] = cp + n * margin
             vb = wp.mesh_eval_velocity(mesh, hit.face, hit.u, hit.v)
             v = qd[i]
             vn = wp.dot(v - vb, n)

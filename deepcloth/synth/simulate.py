@@ -76,11 +76,17 @@ class SimConfig:
     distance, and their velocity into the body (relative to the skin) is removed. The soft contacts
     stay; this catches what they let through — above all what the strain limit pulls in. 0: off."""
     push_out_max_depth: float = 0.01
-    """Free vertices deeper in the body than this (m) are left to the solver's contacts, not
-    projected: they sit in the skinned body's own folds (a squat's knee, an armpit), where the
-    nearest surface can be the far side of the fold, and throwing them there made explosive-speed
-    rejections. Pinned vertices are projected at any depth (the solver cannot move them; a belly
-    overtakes a waistband held in the pelvis frame in a squat). 0: no limit."""
+    """Free vertices deeper in the body than this (m) are not thrown out in one go but moved out by
+    at most ``push_out_deep_step`` per substep, the rest left to the solver's contacts: they sit in
+    the skinned body's own folds (a squat's knee, an armpit), where the nearest surface can be the
+    far side of the fold, and throwing them there (the strain limit dragging their neighbours after
+    them) made explosive-speed rejections. Skipping them altogether left a vertex that one substep
+    had put 15 mm inside a static body there for good. Pinned vertices are projected at any depth
+    (the solver cannot move a pin; in a squat the belly overtakes a waistband held in the pelvis
+    frame by more than 1 cm). 0: no limit."""
+    push_out_deep_step: float = 0.001
+    """How far (m) a vertex deeper than ``push_out_max_depth`` is moved out per substep (1 mm:
+    2 cm per 30 fps frame at 20 substeps)."""
     device: str = "auto"
     """Warp device: "cpu", "cuda" (or "cuda:N"), or "auto" — a CUDA GPU when warp sees one, else the
     CPU (``DEEPCLOTH_SIM_DEVICE`` overrides "auto"). Not part of a dataset item's key: both run
@@ -268,6 +274,7 @@ class ClothSim:
                         self.state0.particle_qd,
                         float(cfg.push_out),
                         float(cfg.push_out_max_depth),
+                        float(cfg.push_out_deep_step),
                         0.05,
                         self.wpinned_mask,
                     ],

@@ -148,6 +148,21 @@ def test_resample_and_blend(body):
     assert step < 0.2  # smooth blend, no jump into the clip
 
 
+def test_the_blend_into_a_fast_clip_is_longer(body):
+    """``max_blend_accel``: the jog (16 m/s² into it with 0.5 s) gets a longer blend that keeps its
+    root under 10 m/s²; a walk keeps the plain 0.5 s; without the option nothing changes."""
+    from deepcloth.body.motion.library import blend_root_accel
+
+    kw = dict(fps=30, seconds=1.0, start_seconds=0.5, blend_seconds=0.5, hold_seconds=2 / 30)
+    plain = M.load_motion("deepmimic_jog", body, **kw)
+    assert blend_root_accel(plain) > 10.0 and plain.meta["blend_seconds"] == 0.5
+    jog = M.load_motion("deepmimic_jog", body, max_blend_accel=10.0, **kw)
+    assert jog.meta["blend_seconds"] > 0.5 and blend_root_accel(jog) <= 10.0
+    assert jog.num_frames > plain.num_frames and jog.rest_frames > plain.rest_frames
+    walk = M.load_motion("deepmimic_walk", body, max_blend_accel=10.0, **kw)
+    assert walk.meta["blend_seconds"] == 0.5
+
+
 def test_blend_reaches_a_run_at_speed_without_a_jolt(body):
     """The body accelerates into a run during the blend; it must not start at full speed in one frame."""
     m = M.load_motion("deepmimic_run", body, fps=30, seconds=1.0, blend_seconds=0.5, hold_seconds=2 / 30)

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from deepcloth.errors import ConfigError
+from deepcloth.errors import ConfigError, InputError
 from deepcloth.geometry import MeshScene, edges
 from deepcloth.synth import dataset as D
 from deepcloth.synth import garments as G
@@ -124,6 +124,14 @@ def test_resumed_run_matches_uninterrupted(tmp_path):
     assert len(seq["garment_vertices"]) == srec["stored_frames"] == srec["frames"] - first
     assert not np.array_equal(seq["garment_vertices"][0], seq["garment_rest"])
     assert D.verify_manifest(full) == []
+    # a small fixed split copied out (what data/synth_test is): its own manifest and hashes, cut frames
+    small = D.subset_dataset(full, tmp_path / "small", split="train", max_frames=2)
+    assert small["totals"] == dict(garments=1, sequences=1, frames=2)
+    assert D.verify_manifest(tmp_path / "small") == []
+    cut = D.read_shard(tmp_path / "small" / "sequences" / "g00000_s00.npz")
+    assert np.array_equal(cut["garment_vertices"], seq["garment_vertices"][:2]) and len(cut["pose"]) == 2
+    with pytest.raises(InputError):
+        D.subset_dataset(full, tmp_path / "none", split="test")
     (full / "sequences" / "g00000_s00.npz").write_bytes(b"corrupt")
     assert D.verify_manifest(full) == ["sequences/g00000_s00.npz"]
     assert json.loads((full / "plan.json").read_text())["seed"] == 5
@@ -321,10 +329,11 @@ def test_warp_strain_limit_matches_the_numpy_one(iterations):
     assert np.allclose(got[[0, 11]], q[[0, 11]])  # pins stay
 
 
-def test_deep_vertices_are_left_to_the_solver(body):
+def test_deep_vertices_are_not_thrown_out_in_one_go(body):
     b, v, _ = body
     # a patch of cloth on the belly, one vertex 3 cm inside the body, one 5 mm inside: the projection
-    # puts the shallow one out and leaves the deep one (in a fold the nearest surface can be the wrong one)
+    # puts the shallow one out and moves the deep one out by one step only (in a fold the nearest
+    # surface can be the far side of the fold) -- unless it is pinned: the solver cannot move a pin
     front = v[np.argmin(v[:, 1] + 10 * np.abs(v[:, 2] - 0.1) + 10 * np.abs(v[:, 0]))]
     grid = np.array([[x, 0.0, z] for z in (-0.02, 0.0, 0.02) for x in (-0.02, 0.0, 0.02)]) + front + [0, -0.01, 0]
     grid[4, 1] += 0.04  # 3 cm inside
@@ -334,13 +343,28 @@ def test_deep_vertices_are_left_to_the_solver(body):
     d0 = field.signed_distance(grid)
     assert d0[4] < -0.02 and -0.008 < d0[1] < -0.002
     out = {}
-    for depth in (0.0, 0.01):
+    for depth, pinned in ((0.0, None), (0.01, None), (0.01, [4])):
         cfg = S.SimConfig(
             gravity=0.0, contact_ke=1.0, strain_limit=0.0, push_out_max_depth=depth, substeps=1, iterations=1
         )
-        sim = S.ClothSim(grid, faces, v, b.faces, cfg)
-        sim.step(v)
-        out[depth] = field.signed_distance(sim.positions())
-    assert out[0.0][4] > 0.0015 and out[0.0][1] > 0.0015  # no limit: both thrown out
-    assert out[0.01][1] > 0.0015  # the shallow one still goes out
-    assert out[0.01][4] < -0.015  # the deep one is left where the solver put it
+        sim = S.ClothSim(grid, faces, v, b.faces, cfg, pinned=None if pinned is None else np.array(pinned))
+        sim.step(v, None if pinned is None else grid[pinned])
+        out[depth, pinned is not None] = field.signed_distance(sim.positions())
+    assert out[0.0, False][4] > 0.0015 and out[0.0, False][1] > 0.0015  # no limit: both thrown out
+    assert out[0.01, False][1] > 0.0015  # the shallow one still goes out
+    step = out[0.01, False][4] - d0[4]  # the deep one: one step of push_out_deep_step (1 mm) out
+    assert 0.0003 < step < 0.002 and out[0.01, False][4] < -0.02, step
+    assert out[0.01, True][4] > 0.0015  # pinned: projected at any depth
+
+
+def test_the_simulation_device_is_a_gpu_only_where_warp_sees_one(monkeypatch):
+    import warp as wp
+
+    assert S.resolve_device("cpu") == "cpu" and S.resolve_device("cuda:1") == "cuda:1"
+    monkeypatch.delenv("DEEPCLOTH_SIM_DEVICE", raising=False)
+    assert S.resolve_device("auto") == ("cuda" if wp.is_cuda_available() else "cpu")
+    monkeypatch.setenv("DEEPCLOTH_SIM_DEVICE", "cpu")
+    assert S.resolve_device("auto") == "cpu"
+    # the device is not part of a dataset item's key: both run the same simulation
+    assert "device" not in S.config_dict(S.SimConfig(device="cuda"))
+    assert S.config_dict(S.SimConfig(device="cuda")) == S.config_dict(S.SimConfig(device="cpu"))

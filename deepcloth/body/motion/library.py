@@ -5,6 +5,7 @@ name or a file into a ready-to-simulate clip (retargeted, resampled, trimmed, bl
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -182,17 +183,35 @@ def read_pose_file(path: str | Path, body) -> Motion:
     )
 
 
-def blend_seconds_for(motion: Motion, start_seconds: float, seconds: float, max_accel: float) -> float:
-    """The blend from rest (at least ``seconds``) that keeps the root's acceleration into the clip
-    under ``max_accel`` m/s²: the blend ramps the playback rate by a smoothstep, whose steepest
-    slope is 1.5 / blend, so a clip whose root moves at v m/s starts with 1.5 v / blend. v is the
-    root's mean speed over the 0.3 s from ``start_seconds``. At most 2 s."""
-    a = int(round(start_seconds * motion.fps))
-    b = min(motion.num_frames, a + max(2, int(round(0.3 * motion.fps))))
-    if b - a < 2 or max_accel <= 0:
+def blend_root_accel(motion: Motion) -> float:
+    """The largest horizontal acceleration (m/s²) of the root over a motion's rest and blend frames
+    (``Motion.rest_frames``), from second differences of its translation."""
+    n = min(motion.num_frames, motion.rest_frames + 2)
+    if n < 3:
+        return 0.0
+    xy = motion.translation[:n, :2]
+    return float(np.linalg.norm(np.diff(xy, 2, axis=0), axis=1).max() * motion.fps**2)
+
+
+def blend_seconds_for(
+    motion: Motion, start_seconds: float, seconds: float, max_accel: float, hold_seconds: float = 0.0
+) -> float:
+    """The shortest blend from rest, from ``seconds`` up in steps of 0.25 s to 2 s, with which the
+    root's horizontal acceleration into the clip (``blend_root_accel`` of ``blend_from_rest``) stays
+    under ``max_accel`` m/s², or under the clip's own largest one over the same stretch when that is
+    higher (a run's strides accelerate the root too); 2 s when none does. ``motion`` is the whole
+    clip, before trimming."""
+    if max_accel <= 0:
         return seconds
-    v = float(np.linalg.norm(np.diff(motion.translation[a:b], axis=0), axis=1).mean() * motion.fps)
-    return float(min(2.0, max(seconds, 1.5 * v / max_accel)))
+    for b in np.arange(seconds, 2.0 + 1e-9, 0.25):
+        lead = b / 2
+        start = max(0.0, min(start_seconds, motion.duration - lead - 0.2))
+        part = trim(motion, lead + 0.2, start)
+        m = blend_from_rest(part, float(b), hold_seconds)
+        own = blend_root_accel(replace(part, rest_frames=part.num_frames))
+        if blend_root_accel(m) <= max(max_accel, own):
+            return float(b)
+    return 2.0
 
 
 def load_motion(
@@ -227,7 +246,7 @@ def load_motion(
             clip = loop_clip(read_clip(path), start_seconds + (seconds or 0.0) + longest / 2)
             m = resample(retarget(clip, body, shape), fps)
     if max_blend_accel and blend_seconds > 0:
-        blend_seconds = blend_seconds_for(m, start_seconds, blend_seconds, max_blend_accel)
+        blend_seconds = blend_seconds_for(m, start_seconds, blend_seconds, max_blend_accel, hold_seconds)
     blend = max(blend_seconds, 1.0 / fps) if (blend_seconds > 0 or hold_seconds > 0) else 0.0
     lead = blend / 2  # the blend plays the clip's first half-blend (``blend_from_rest``)
     if seconds is not None or start_seconds:
