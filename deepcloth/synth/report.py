@@ -20,14 +20,19 @@ def _pct(vals, q):
     return float(np.percentile(vals, q)) if len(vals) else float("nan")
 
 
-def _by_motion(plan, seq: list[dict]) -> dict:
-    """Per motion: simulated, accepted, rejection reasons, and whether it is unseen in training."""
+def _real(rec: dict) -> bool:
+    return not str(rec.get("motion", "")).startswith("procedural:")
+
+
+def _by_motion(plan, seq: list[dict], key: str = "motion") -> dict:
+    """Per motion (or per another record field, e.g. ``kind``): simulated, accepted, rejection
+    reasons, and whether it is unseen in training."""
     out: dict[str, dict] = {}
     for r in seq:
         if r.get("reason") == "garment_rejected":
             continue
         m = out.setdefault(
-            r["motion"],
+            r[key],
             dict(simulated=0, accepted=0, rejected={}, accepted_splits={}, unseen=r["motion"] in plan.test_motions),
         )
         m["simulated"] += 1
@@ -118,6 +123,11 @@ def dataset_stats(root: str | Path) -> dict:
         ),
         stale=len(stale),
         by_motion=_by_motion(plan, seq),
+        by_kind={k: {n: v for n, v in m.items() if n != "unseen"} for k, m in _by_motion(plan, seq, "kind").items()},
+        real_clips=dict(
+            simulated=sum(1 for r in seq if _real(r) and r.get("reason") != "garment_rejected"),
+            accepted=sum(1 for r in s_ok if _real(r)),
+        ),
         style_coverage=coverage,
         body_coverage=body,
         size_bytes=int(sum(p.stat().st_size for p in root.rglob("*.npz"))),
@@ -151,6 +161,12 @@ def format_stats(st: dict) -> str:
             f"    {name}{'*' if m['unseen'] else ''}: {m['accepted']}/{m['simulated']}, rejected: {rej}; "
             f"accepted splits {m['accepted_splits'] or '-'}"
         )
+    lines.append("  by garment type (accepted / simulated):")
+    for name, m in st.get("by_kind", {}).items():
+        rej = ", ".join(f"{k} {v}" for k, v in m["rejected"].items()) or "-"
+        lines.append(f"    {name}: {m['accepted']}/{m['simulated']}, rejected: {rej}")
+    if "real_clips" in st:
+        lines.append(f"  real clips: {st['real_clips']['accepted']}/{st['real_clips']['simulated']} accepted")
     for kind, cov in st["style_coverage"].items():
         lines.append(f"  {kind}: " + ", ".join(f"{n} [{c['min']:.2f}, {c['max']:.2f}]" for n, c in cov.items()))
     return "\n".join(lines)
