@@ -41,6 +41,10 @@ class Closest:
         return np.asarray(faces)[self.face, np.argmax(self.bary, axis=1)]
 
 
+INSIDE_RAYS = 3
+"""Rays per point of the inside test of ``MeshScene.signed_distance`` (odd; the majority decides)."""
+
+
 class MeshScene:
     """One triangle mesh ready for closest-point, signed-distance and ray queries."""
 
@@ -75,9 +79,13 @@ class MeshScene:
         )
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """(N,) signed distance, negative inside (open3d's winding-robust inside test: the mesh
-        should be closed; an open mesh's 'inside' is where rays cross it an odd number of times)."""
-        return self._scene.compute_signed_distance(self._points(points)).numpy().astype(np.float64)
+        """(N,) signed distance, negative inside: open3d's ray-parity inside test, by a majority of
+        ``INSIDE_RAYS`` rays (the mesh should be closed; an open mesh's 'inside' is where rays
+        cross it an odd number of times). One ray flips the sign where it hits an edge or vertex
+        exactly: a cloth vertex 14.8 mm *outside* the T-posed body under the armpit (by warp's
+        winding number too) read 14.8 mm inside and failed a simulation's depth check."""
+        pts = self._points(points)
+        return self._scene.compute_signed_distance(pts, nsamples=INSIDE_RAYS).numpy().astype(np.float64)
 
     def inside(self, points: np.ndarray) -> np.ndarray:
         """(N,) bool: the point lies inside the (closed) mesh."""

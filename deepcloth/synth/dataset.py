@@ -40,12 +40,14 @@ from deepcloth.synth.garments import STYLE_PARAMS
 from deepcloth.synth.simulate import config_dict
 
 FORMAT_VERSION = 1
-CHECKS_VERSION = 4
+CHECKS_VERSION = 5
 """Bumped when the acceptance tests of sequences change (2: body self-contact folds exempt; 3: only
-body vertices covered at rest can poke through, 25 mm fold radius; 4: hands exempt like folds)."""
+body vertices covered at rest can poke through, 25 mm fold radius; 4: hands exempt like folds; 5: the
+inside test by three rays, ``geometry.INSIDE_RAYS``)."""
 
-GARMENT_VERSION = 2
-"""Bumped when garment building changes (2: short border edges collapsed after the remesh)."""
+GARMENT_VERSION = 3
+"""Bumped when garment building changes (2: short border edges collapsed after the remesh; 3: the
+body's signed distance by three rays)."""
 
 MOTION_VERSION = 2
 """Bumped when the motions fed to the simulator change (2: the blend from rest eases into a
@@ -116,10 +118,11 @@ class Plan:
     """Settling time of the T-pose drape."""
     substeps: int = 20
     """Solver substeps per frame."""
-    iterations: int = 5
-    """VBD iterations per substep."""
-    strain_iterations: int = 10
-    """Passes of the strain limit per substep (``SimConfig.strain_iterations``)."""
+    iterations: int = 3
+    """VBD iterations per substep (5 until 2026-12-16: 3 with 30 strain passes costs a third less
+    per frame and accepted as many sequences, docs/data.md)."""
+    strain_iterations: int = 30
+    """Passes of the strain limit per substep (``SimConfig.strain_iterations``; 10 before)."""
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -148,7 +151,9 @@ class Plan:
             raise ConfigError("fps and seconds must be positive.")
 
 
-LEGACY_PLAN = dict(garment_edge=0.0, garment_max_vertices=0, max_blend_accel=0.0, store_blend=True)
+LEGACY_PLAN = dict(
+    garment_edge=0.0, garment_max_vertices=0, max_blend_accel=0.0, store_blend=True, strain_iterations=10
+)
 """Values of the plan fields added on 2026-12-16 for a plan.json that lacks them (what it meant)."""
 
 

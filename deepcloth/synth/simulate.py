@@ -32,8 +32,8 @@ class SimConfig:
     """Output frames per second (the motion is resampled to it)."""
     substeps: int = 20
     """Solver substeps per output frame (stretch is set by substeps × iterations, not stiffness)."""
-    iterations: int = 5
-    """VBD iterations per substep."""
+    iterations: int = 3
+    """VBD iterations per substep (with ``strain_iterations`` 30: docs/data.md, 2026-12-16)."""
     density: float = 0.15
     """Cloth mass per area, kg/m² (cotton jersey ≈ 0.15)."""
     tri_ke: float = 1.0e4
@@ -68,8 +68,9 @@ class SimConfig:
     (``StrainLimit``) and the velocities follow the correction. Woven and knitted fabric barely
     stretches, while VBD with a few passes per substep lets fast motion stretch the cloth
     elastically. 0 turns it off."""
-    strain_iterations: int = 10
-    """Passes of the strain limit per substep (each pass visits every edge colour once)."""
+    strain_iterations: int = 30
+    """Passes of the strain limit per substep (each pass visits every edge colour once; the CPU
+    kernel stops at the first pass with nothing over the limit)."""
     push_out: float = 0.002
     """Collision projection after every substep (Bridson et al. 2002): garment vertices closer to
     the body than this (m; inside it counts negative) are moved out along its normal to this
