@@ -745,9 +745,18 @@ def build_manifest(root: str | Path) -> dict:
                 )
             else:
                 rejected.append(dict(name=rec.get("name"), reason=rec.get("reason")))
-    man = dict(
+    man = manifest_of(plan, shards, rejected, stale)
+    write_record(root / "manifest.json", man)
+    return man
+
+
+def manifest_of(plan: Plan, shards: list[dict], rejected: list[dict], stale: list[str], **extra) -> dict:
+    """The manifest.json of a dataset: its plan, accepted shards (path, sha256, type, kind, split,
+    motion, frames, garment), the rejected and stale items and the totals."""
+    return dict(
         format_version=FORMAT_VERSION,
         plan=plan.to_json(),
+        **extra,
         shards=shards,
         rejected=rejected,
         stale=stale,
@@ -757,8 +766,6 @@ def build_manifest(root: str | Path) -> dict:
             frames=int(sum((s["frames"] or 0) for s in shards if s["type"] == "sequence")),
         ),
     )
-    write_record(root / "manifest.json", man)
-    return man
 
 
 def verify_manifest(root: str | Path) -> list[str]:
@@ -830,18 +837,7 @@ def subset_dataset(
             )
         )
     shards.sort(key=lambda s: s["path"])
-    man = dict(
-        format_version=FORMAT_VERSION,
-        plan=plan.to_json(),
-        subset=dict(source=str(src), split=split, per_kind=per_kind, max_frames=max_frames),
-        shards=shards,
-        rejected=[],
-        stale=[],
-        totals=dict(
-            garments=sum(s["type"] == "garment" for s in shards),
-            sequences=sum(s["type"] == "sequence" for s in shards),
-            frames=int(sum((s["frames"] or 0) for s in shards if s["type"] == "sequence")),
-        ),
-    )
+    subset = dict(source=str(src), split=split, per_kind=per_kind, max_frames=max_frames)
+    man = manifest_of(plan, shards, [], [], subset=subset)
     write_record(dst / "manifest.json", man)
     return man
