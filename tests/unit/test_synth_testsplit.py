@@ -53,7 +53,7 @@ def test_prepared_tensors_of_the_split_decode_to_the_simulated_garments(tmp_path
 
     # the uppers, trousers and dresses of the split prepared at R = 64 in a copy
     # (the split stays clean). Skirts are left out: a draped long skirt's folds
-    # overlap along the cylinder's rays and its maps lose 9 mm mean, 63 mm p99 already in the
+    # overlap along the cylinder's rays and its maps lose 8 mm mean, 54 mm p99 already in the
     # T-pose (docs/data.md, "Prepared tensors")
     keep = [s for s in manifest["shards"] if s["kind"] in ("upper", "pants", "dress")]
     for s in keep:
@@ -65,6 +65,6 @@ def test_prepared_tensors_of_the_split_decode_to_the_simulated_garments(tmp_path
     for e in index["sequences"]:
         rt = e["roundtrip_mm"]
         assert len(rt["mean"]) == e["frames"]
-        # the representation's round trip at R = 64, surface samples both ways: measured 2.0-3.4 mm
-        # mean and 20-38 mm p99 in the worst frame (docs/data.md)
+        # the representation's round trip at R = 64, surface samples both ways: measured 2.8-3.4 mm
+        # mean and 29-40 mm p99 in the worst frame (docs/data.md)
         assert rt["worst_mean"] < 4.0 and rt["worst_p99"] < 45.0, (e["name"], rt)
