@@ -82,13 +82,16 @@ CACHED_GOAL = 2.0
 
 
 def test_sequences(data: Path, kind: str) -> list[tuple[Path, dict]]:
-    """Accepted test-split sequences of one garment type: (npz path, record), sorted by name."""
+    """Accepted test-split sequences of one garment type: (npz path, record), sorted by name. ``data``
+    holds one dataset per type (``data/<kind>/``, like runs/animeval) or is one dataset of every type
+    (like the committed split, data/synth_test)."""
     from deepcloth.synth.dataset import read_record
 
     out = []
-    for rec_path in sorted((data / kind / "sequences").glob("*.json")):
+    folder = data / kind / "sequences" if (data / kind).is_dir() else data / "sequences"
+    for rec_path in sorted(folder.glob("*.json")):
         rec = read_record(rec_path)
-        if not rec or rec.get("status") != "accepted" or rec.get("split") != "test":
+        if not rec or rec.get("status") != "accepted" or rec.get("split") != "test" or rec.get("kind") != kind:
             continue
         npz = rec_path.with_suffix(".npz")
         if npz.is_file():
