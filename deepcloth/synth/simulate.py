@@ -363,16 +363,17 @@ class WarpStrainLimit:
         self.fi = wp.array(cat(3).ravel().astype(np.float32), dtype=wp.float32, device=device)
         self.fj = wp.array(cat(4).ravel().astype(np.float32), dtype=wp.float32, device=device)
 
-    def project(self, q, qd, iterations: int, dt: float) -> None:
+    def project(self, q, qd, iterations: int, dt: float, per_colour: bool | None = None) -> None:
         """Limit the stretch of ``q`` (warp vec3 array) in place and add the correction / ``dt`` to
-        ``qd``."""
+        ``qd``. ``per_colour`` picks the GPU way (a launch per colour) or the CPU one (one thread);
+        None: by the device."""
         if not self.count:
             return
         from deepcloth.synth import kernels as K
 
         wp = self.wp
         args = [q, qd, self.ei, self.ej, self.max_len, self.fi, self.fj]
-        if not self.device.is_cuda:
+        if not (self.device.is_cuda if per_colour is None else per_colour):
             wp.launch(K.strain_serial, dim=1, device=self.device, inputs=[*args, self.count, iterations, 1.0 / dt])
             return
         for _ in range(iterations):

@@ -309,8 +309,11 @@ def _strip():
     return rest, e, rl, q, w
 
 
+@pytest.mark.parametrize("per_colour", [False, True])
 @pytest.mark.parametrize("iterations", [1, 3, 20])
-def test_warp_strain_limit_matches_the_numpy_one(iterations):
+def test_warp_strain_limit_matches_the_numpy_one(iterations, per_colour):
+    """Both ways of the warp strain limit (one thread on the CPU; a launch per colour, the GPU's,
+    here run on the CPU device) give the numpy reference's positions."""
     import warp as wp
 
     rest, e, rl, q, w = _strip()
@@ -321,7 +324,7 @@ def test_warp_strain_limit_matches_the_numpy_one(iterations):
     wq = wp.array(q.astype(np.float32), dtype=wp.vec3, device=dev)
     v0 = np.tile([0.0, 0.0, -1.0], (len(q), 1)).astype(np.float32)
     wqd = wp.array(v0, dtype=wp.vec3, device=dev)
-    S.WarpStrainLimit(lim, dev).project(wq, wqd, iterations, dt)
+    S.WarpStrainLimit(lim, dev).project(wq, wqd, iterations, dt, per_colour=per_colour)
     got = wq.numpy()
     assert np.abs(got - want).max() < 1e-6
     # the velocities follow the correction
