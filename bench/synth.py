@@ -17,7 +17,6 @@ import os
 import platform
 import sys
 import time
-from collections import defaultdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,20 +62,10 @@ def cases(out: Path, plan, only: list[int]) -> list[dict]:
     return rows
 
 
-def table(rows: list[dict], key: str) -> dict:
-    out = defaultdict(lambda: dict(accepted=0, simulated=0, reasons=defaultdict(int)))
-    for r in rows:
-        t = out[r[key]]
-        t["simulated"] += 1
-        t["accepted"] += int(r["accepted"])
-        if not r["accepted"]:
-            t["reasons"][r["reason"]] += 1
-    return {k: dict(v, reasons=dict(v["reasons"])) for k, v in sorted(out.items())}
-
-
 def main() -> None:
     from deepcloth.errors import ConfigError
     from deepcloth.synth.dataset import Plan, init_dataset
+    from deepcloth.synth.report import dataset_stats, is_real_clip
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_synth")
@@ -114,7 +103,7 @@ def main() -> None:
     wall = time.perf_counter() - t0
     frames = sum(r["simulated_frames"] for r in rows)
     secs = sum(r["sim_seconds_per_frame"] * r["simulated_frames"] for r in rows)
-    real = [r for r in rows if not r["motion"].startswith("procedural:")]
+    real = [r for r in rows if is_real_clip(r)]
     summary = dict(
         accepted=sum(r["accepted"] for r in rows),
         cases=len(rows),
@@ -129,11 +118,12 @@ def main() -> None:
         f"{summary['real_clips']}), {summary['sim_seconds_per_frame']:.3f} s per simulated frame, "
         f"{summary['stored_frames']} stored frames, {wall:.0f} s"
     )
-    by = {k: table(rows, k) for k in ("motion", "kind")}
+    st = dataset_stats(out)  # the per-motion and per-type tables of `deepcloth synth stats`
+    by = {"motion": st["by_motion"], "kind": st["by_kind"]}
     for k, t in by.items():
         print(f"by {k}:")
         for name, v in t.items():
-            why = ", ".join(f"{r} {n}" for r, n in sorted(v["reasons"].items(), key=lambda x: -x[1]))
+            why = ", ".join(f"{r} {n}" for r, n in sorted(v["rejected"].items(), key=lambda x: -x[1]))
             print(f"  {name:26s} {v['accepted']:3d} / {v['simulated']:3d}  {why}")
     if a.json:
         units = dict(

@@ -639,6 +639,7 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
     body = _body()
     t0 = time.perf_counter()
     m, res = simulate_spec(plan, spec, g, body, frames=frames, progress=progress)
+    first = stored_from(plan, m.rest_frames, len(res.vertices))
     record.update(arm_clearance=m.meta.get("arm_clearance"))
     record.update(
         frames=int(len(res.vertices)),
@@ -648,14 +649,13 @@ def make_sequence(root: str | Path, plan: Plan, i: int, j: int, frames: int | No
         checks=res.stats,
         rest_frames=int(m.rest_frames),
         blend_seconds=float(m.meta.get("blend_seconds", plan.blend_seconds)),
-        stored_frames=int(len(res.vertices)) - stored_from(plan, m.rest_frames, len(res.vertices)),
+        stored_frames=int(len(res.vertices)) - first,
     )
     if not res.stable:
         record.update(status="rejected", reason=res.reason)
         write_record(rec_path, record)
         _log_rejected(root, record)
         return record
-    first = stored_from(plan, m.rest_frames, len(res.vertices))
     arrays = dict(
         kind=g["kind"],
         label=g["label"],
@@ -731,23 +731,29 @@ def build_manifest(root: str | Path) -> dict:
     for sub, recs in records.items():
         for rec in recs:
             if rec.get("status") == "accepted":
-                shards.append(
-                    dict(
-                        path=f"{sub}/{rec['name']}.npz",
-                        sha256=rec["sha256"],
-                        type=sub[:-1],
-                        kind=rec.get("kind"),
-                        split=rec.get("split"),
-                        motion=rec.get("motion"),
-                        frames=rec.get("stored_frames", rec.get("frames", rec.get("drape_frames"))),
-                        garment=rec.get("garment", rec.get("index")),
-                    )
-                )
+                shards.append(shard_entry(sub, rec))
             else:
                 rejected.append(dict(name=rec.get("name"), reason=rec.get("reason")))
     man = manifest_of(plan, shards, rejected, stale)
     write_record(root / "manifest.json", man)
     return man
+
+
+def shard_entry(sub: str, rec: dict, **override) -> dict:
+    """The manifest's entry of an accepted record of ``sub`` ("garments" or "sequences"): path,
+    sha256, type, kind, split, motion, frames (stored, for a sequence; drape frames for a garment),
+    garment index; ``override`` replaces fields (a cut copy's sha256 and frames)."""
+    entry = dict(
+        path=f"{sub}/{rec['name']}.npz",
+        sha256=rec["sha256"],
+        type=sub[:-1],
+        kind=rec.get("kind"),
+        split=rec.get("split"),
+        motion=rec.get("motion"),
+        frames=rec.get("stored_frames", rec.get("frames", rec.get("drape_frames"))),
+        garment=rec.get("garment", rec.get("index")),
+    )
+    return dict(entry, **override)
 
 
 def manifest_of(plan: Plan, shards: list[dict], rejected: list[dict], stale: list[str], **extra) -> dict:
@@ -813,29 +819,14 @@ def subset_dataset(
         sub = "sequences" if "garment" in rec else "garments"
         path = f"{sub}/{rec['name']}.npz"
         arrays = read_shard(src / path)
-        frames = rec.get("stored_frames", rec.get("frames", rec.get("drape_frames")))
+        copy = dict(rec, subset_of=rec["sha256"])
         if sub == "sequences" and max_frames is not None and len(arrays["garment_vertices"]) > max_frames:
             for k in ("garment_vertices", "pose", "translation"):
                 arrays[k] = arrays[k][:max_frames]
-            frames = max_frames
-        sha = write_shard(dst / path, arrays)
-        copy = dict(rec, sha256=sha, subset_of=rec["sha256"])
-        if sub == "sequences":
-            copy["stored_frames"] = frames
+            copy["stored_frames"] = max_frames
+        copy["sha256"] = write_shard(dst / path, arrays)
         write_record(dst / sub / f"{rec['name']}.json", copy)
-        shards.append(
-            dict(
-                path=path,
-                sha256=sha,
-                type=sub[:-1],
-                kind=rec.get("kind"),
-                split=rec.get("split"),
-                motion=rec.get("motion"),
-                frames=frames,
-                garment=gi,
-                source_sha256=rec["sha256"],
-            )
-        )
+        shards.append(shard_entry(sub, copy, source_sha256=rec["sha256"]))
     shards.sort(key=lambda s: s["path"])
     subset = dict(source=str(src), split=split, per_kind=per_kind, max_frames=max_frames)
     man = manifest_of(plan, shards, [], [], subset=subset)

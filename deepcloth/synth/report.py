@@ -20,7 +20,8 @@ def _pct(vals, q):
     return float(np.percentile(vals, q)) if len(vals) else float("nan")
 
 
-def _real(rec: dict) -> bool:
+def is_real_clip(rec: dict) -> bool:
+    """A record (or bench row) of a sequence on a motion-capture clip, not a procedural one."""
     return not str(rec.get("motion", "")).startswith("procedural:")
 
 
@@ -125,8 +126,8 @@ def dataset_stats(root: str | Path) -> dict:
         by_motion=_by_motion(plan, seq),
         by_kind={k: {n: v for n, v in m.items() if n != "unseen"} for k, m in _by_motion(plan, seq, "kind").items()},
         real_clips=dict(
-            simulated=sum(1 for r in seq if _real(r) and r.get("reason") != "garment_rejected"),
-            accepted=sum(1 for r in s_ok if _real(r)),
+            simulated=sum(1 for r in seq if is_real_clip(r) and r.get("reason") != "garment_rejected"),
+            accepted=sum(1 for r in s_ok if is_real_clip(r)),
         ),
         style_coverage=coverage,
         body_coverage=body,

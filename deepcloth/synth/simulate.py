@@ -354,9 +354,9 @@ class WarpStrainLimit:
         self.wp, self.device = wp, device
         g = limit.groups
         cat = (lambda k: np.concatenate([x[k] for x in g])) if g else (lambda k: np.zeros(0))
-        self.count = int(sum(len(x[0]) for x in g))
         self.sizes = [len(x[0]) for x in g]
         self.starts = np.concatenate([[0], np.cumsum(self.sizes)]).astype(np.int32)
+        self.count = int(self.starts[-1])
         self.ei = wp.array(cat(0).astype(np.int32), dtype=wp.int32, device=device)
         self.ej = wp.array(cat(1).astype(np.int32), dtype=wp.int32, device=device)
         self.max_len = wp.array(cat(2).astype(np.float32), dtype=wp.float32, device=device)
