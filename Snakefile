@@ -147,6 +147,24 @@ if "encode" in STAGES:
             stage_shell("encode")
 
 
+if "edit" in STAGES:
+
+    rule edit:
+        input:
+            upstream_manifests("edit"),
+        output:
+            f"{RESULTS}/{{scan}}/edit/manifest.json",
+        log:
+            f"{RESULTS}/logs/{{scan}}/edit.log",
+        conda:
+            "workflow/envs/deepcloth.yaml"
+        params:
+            key=stage_key("edit"),
+            run=lambda wc: f"{RESULTS}/{wc.scan}",
+        shell:
+            stage_shell("edit")
+
+
 if "animate" in STAGES:
 
     rule animate:

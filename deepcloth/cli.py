@@ -168,6 +168,12 @@ def run(
     fps: Optional[float] = typer.Option(None, "--fps", help="Frames per second of the animation."),
     frames: Optional[int] = typer.Option(None, "--frames", help="Cut the animation to this many frames."),
     start: Optional[float] = typer.Option(None, "--start", help="Where the clip excerpt starts (s)."),
+    edit: list[str] = typer.Option(
+        [],
+        "--edit",
+        "-e",
+        help="Edit the garments: NAME=VALUE, e.g. sleeve_length=-0.5, looseness=+0.3, pc0=+1.5 (repeatable; docs/paramnet.md).",
+    ),
 ) -> None:
     """Run the pipeline on a scan (every stage is cached in the run folder)."""
     from deepcloth.pipeline import runner
@@ -178,6 +184,8 @@ def run(
 
         raise MissingInputError(f"scan {scan} does not exist.")
     sets = [*set_, *_body_sets(body, body_model, body_uv), *_animate_sets(motion, fps, frames, start)]
+    if edit:
+        sets.append("edit.edits=" + json.dumps(list(edit)))
     resolved = runner.resolve_config(None, config, sets, reuse_saved=False)
     names = runner.select(from_stage, until)
     # the lock is held before anything is written (run.json, config.yaml, the log file)
@@ -389,6 +397,7 @@ def _register_optional() -> None:
         ("deepcloth.commands.synth", "synth", "Make training data and virtual scans."),
         ("deepcloth.commands.motion", "motion", "Import, retarget and preview motions."),
         ("deepcloth.commands.garment", "garment", "Garment UV maps: make them from meshes and picture them."),
+        ("deepcloth.commands.train", "train", "Train the networks on prepared synthetic data."),
     ):
         try:
             mod = importlib.import_module(mod_name)

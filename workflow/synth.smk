@@ -111,6 +111,7 @@ rule sequences:
 
 rule manifest:
     input:
+        expand(f"{OUT}/garments/g{{i}}.json", i=IDS),
         expand(f"{OUT}/sequences/g{{i}}_s{{j}}.json", i=IDS, j=[f"{j:02d}" for j in range(SEQ)]),
     output:
         f"{OUT}/manifest.json",

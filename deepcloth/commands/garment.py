@@ -142,3 +142,170 @@ def show(
     stem = out if out is not None else maps_file.with_suffix("")
     for p in _pictures(maps, load_body("anny"), Path(stem)):
         typer.echo(str(p))
+
+
+# --------------------------------------------------------------------------- the garment space
+
+
+def _space_for(layout: str, weights: Optional[Path]):
+    from deepcloth.nets.space import GarmentSpace
+
+    if weights is None:
+        return GarmentSpace.load(layout=layout)
+    p = weights / f"paramnet_{layout}.safetensors" if weights.is_dir() else weights
+    if weights.is_dir() and not p.is_file():
+        p = weights / layout / f"paramnet_{layout}.safetensors"
+    return GarmentSpace.load(p, layout=layout)
+
+
+def _read_code_or_maps(path: Path, body, garment_type: Optional[str], weights: Optional[Path]):
+    """(space, z, type, body shape) of a code file (encode's <label>_code.npz), a map file (`garment
+    maps`, encode's <label>_maps.npz) or a T-posed garment mesh (with --type)."""
+    import numpy as np
+
+    from deepcloth.garment import load_maps, tpose_maps
+    from deepcloth.garment.types import garment_type as parse_type
+
+    if not path.exists():
+        raise MissingInputError(f"{path} does not exist.")
+    if path.suffix == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                keys = set(z.files)
+                code = {k: z[k] for k in ("z", "layout", "type", "weights_sha256") if k in keys}
+        except (OSError, ValueError) as err:
+            raise InputError(f"Cannot read {path}: {err}.") from err
+        if "z" in code:
+            layout, kind = str(code["layout"]), str(code["type"])
+            space = _space_for(layout, weights)
+            if "weights_sha256" in code and space.path is not None:
+                from deepcloth.pipeline import store
+
+                if store.file_digest(space.path) != str(code["weights_sha256"]):
+                    raise InputError(
+                        f"{path} was coded with other ParamNet weights than {space.path}; pass those with --weights."
+                    )
+            maps_file = path.with_name(path.name.replace("_code.npz", "_maps.npz"))
+            shape = load_maps(maps_file).shape if maps_file.is_file() else body.default_shape()
+            return space, np.asarray(code["z"], dtype=np.float64), kind, shape
+        maps = load_maps(path)
+    else:
+        from deepcloth.scan.io import read_scan
+
+        scan = read_scan(path)
+        if scan.kind != "mesh":
+            raise InputError(f"{path} has no faces; a garment must be a mesh.")
+        if garment_type is None:
+            raise InputError(f"{path} is a mesh: say its garment type with --type.")
+
+        class _M:
+            vertices, faces = scan.vertices, scan.faces
+
+        maps = tpose_maps(_M, body, kind=parse_type(garment_type).value)
+    space = _space_for(maps.layout, weights)
+    return space, space.encode([maps])[0], maps.garment_type, maps.shape
+
+
+def _write_strip(meshes, body, shape, path: Path, colour=(0.85, 0.45, 0.3)) -> Path:
+    import numpy as np
+
+    from deepcloth.render.offscreen import VIEWS, MeshView, render_array
+    from deepcloth.render.palette import BODY_COLOR
+    from deepcloth.render.video import write_png
+
+    bv = body.tpose_vertices(shape)
+    cells = [
+        render_array([(MeshView(bv, body.faces), BODY_COLOR), (MeshView(v, f), colour)], VIEWS["front"], 240)
+        for v, f in meshes
+    ]
+    write_png(path, np.concatenate(cells, axis=1))
+    return path
+
+
+def _decode_meshes(space, zs, kind, shape, body):
+    from deepcloth.garment.encode import decode_garment
+
+    out = []
+    for maps in space.decode(zs, kind, shape, body):
+        try:
+            v, f, _ = decode_garment(maps, body, shape)
+        except InputError:
+            import numpy as np
+
+            v, f = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+        out.append((v, f))
+    return out
+
+
+@app.command("interpolate")
+def interpolate(
+    a: Path = typer.Argument(
+        ..., help="First garment: a code (encode's <label>_code.npz), a map file or a T-posed mesh."
+    ),
+    b: Path = typer.Argument(..., help="Second garment (same layout family as the first)."),
+    steps: int = typer.Option(8, "--steps", "-n", help="Garments from a to b, both ends included."),
+    garment_type: Optional[str] = typer.Option(None, "--type", "-t", help="Garment type of mesh arguments."),
+    weights: Optional[Path] = typer.Option(
+        None, "--weights", help="ParamNet weights file or folder (default: shipped)."
+    ),
+    out: Path = typer.Option(Path("interpolation"), "--out", "-o", help="Folder for the meshes and the strip image."),
+) -> None:
+    """Walk the garment space from a to b (paper Figs. 5, 12, 13): one T-pose mesh per step and a strip image."""
+    import numpy as np
+
+    from deepcloth.body import load_body
+    from deepcloth.scan.io import write_mesh
+
+    if steps < 2:
+        raise InputError("--steps must be at least 2 (the two ends).")
+    body = load_body("anny")
+    sa, za, ka, shape = _read_code_or_maps(a, body, garment_type, weights)
+    sb, zb, kb, _ = _read_code_or_maps(b, body, garment_type, weights)
+    if sa.layout != sb.layout:
+        raise InputError(f"{a} is a {sa.layout} garment and {b} a {sb.layout} one; interpolate within one family.")
+    ts = np.linspace(0.0, 1.0, steps)
+    # through the PCA space (the paper's transitions), which the ends' own codes project onto
+    s_a, s_b = sa.to_s(za), sa.to_s(zb)
+    zs = np.stack([sa.to_z((1 - t) * s_a + t * s_b) for t in ts])
+    meshes = _decode_meshes(sa, zs, ka, shape, body)
+    out.mkdir(parents=True, exist_ok=True)
+    for k, (v, f) in enumerate(meshes):
+        if len(f):
+            write_mesh(out / f"step_{k:02d}.ply", v, f)
+    strip = _write_strip([m for m in meshes if len(m[1])], body, shape, out / "strip.png")
+    typer.echo(f"{out}: {sum(1 for m in meshes if len(m[1]))} garments from {ka} to {kb}; {strip}")
+
+
+@app.command("sample")
+def sample(
+    garment_type: str = typer.Option(
+        ..., "--type", "-t", help="Garment type to sample (upper, shirt, pants, skirt, dress, jumpsuit…)."
+    ),
+    n: int = typer.Option(8, "-n", help="How many garments."),
+    seed: int = typer.Option(0, "--seed", help="Random seed."),
+    spread: float = typer.Option(1.0, "--spread", help="Spread around the type's garments (standard deviations)."),
+    weights: Optional[Path] = typer.Option(
+        None, "--weights", help="ParamNet weights file or folder (default: shipped)."
+    ),
+    out: Path = typer.Option(Path("samples"), "--out", "-o", help="Folder for the meshes and the strip image."),
+) -> None:
+    """Sample garments of a type from the garment space: T-pose meshes on the default body and a strip image."""
+
+    from deepcloth.body import load_body
+    from deepcloth.garment.types import garment_type as parse_type
+    from deepcloth.scan.io import write_mesh
+
+    if n < 1 or not spread > 0:
+        raise InputError("-n must be ≥ 1 and --spread > 0.")
+    gt = parse_type(garment_type)
+    body = load_body("anny")
+    space = _space_for(gt.layout, weights)
+    s = space.sample(gt.value, n, seed=seed, spread=spread)
+    shape = body.default_shape()
+    meshes = _decode_meshes(space, space.to_z(s), gt.value, shape, body)
+    out.mkdir(parents=True, exist_ok=True)
+    for k, (v, f) in enumerate(meshes):
+        if len(f):
+            write_mesh(out / f"{gt.value}_{k:02d}.ply", v, f)
+    strip = _write_strip([m for m in meshes if len(m[1])], body, shape, out / "strip.png")
+    typer.echo(f"{out}: {sum(1 for m in meshes if len(m[1]))} {gt.value} garments; {strip}")

@@ -79,7 +79,7 @@ def _plan_option(name: str, *flags: str, prefix: str = "", suffix: str = "", sho
     return dataclass_option("deepcloth.synth.dataset", "Plan", name, *flags, prefix=prefix, suffix=suffix, shown=shown)
 
 
-def _progress():
+def progress_bar():
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -201,7 +201,7 @@ def garments(
     plan = _plan(out, garments=garments, seed=seed, kinds=kinds, garment_vertices=vertices, drape_seconds=drape_seconds)
     idx = _indices(only, plan.garments)
     counts = {"accepted": 0, "rejected": 0}
-    with _progress() as prog:
+    with progress_bar() as prog:
         task = prog.add_task("garments", total=len(idx))
         for i in idx:
             rec = make_garment(out, plan, i)
@@ -223,7 +223,7 @@ def sequences(
     plan = load_plan(out)
     idx = _indices(only, plan.garments)
     counts = {"accepted": 0, "rejected": 0}
-    with _progress() as prog:
+    with progress_bar() as prog:
         task = prog.add_task("sequences", total=len(idx) * plan.sequences_per_garment)
         for i in idx:
             if not (out / "garments" / f"g{i:05d}.json").is_file():
@@ -292,7 +292,7 @@ def prepare(
 
     cfg = resolve(section_classes(), config, sets)["representation"]
     n = count_items(out)
-    with _progress() as prog:
+    with progress_bar() as prog:
         task = prog.add_task("prepare", total=n)
         index = prepare_dataset(
             out, cfg, progress=lambda name: prog.update(task, advance=1, description=f"prepare ({name})")

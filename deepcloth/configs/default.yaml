@@ -193,6 +193,23 @@ encode:
   # How a scan garment reaches the garment space: 'direct' (inverse skinning and UV mapping). The
   # learned 'infernet' comes with 3DInferNet.
   method: direct
+  # Give each garment its ParamNet code z and PCA coordinates s (what ``edit`` moves). Needs weights
+  # of the garment's layout trained at the representation's resolution; where there are none the
+  # code is left out and garments.json says why.
+  code: true
+  # ParamNet weights (.safetensors) for upper garments, pants and jumpsuits ('' = the shipped ones).
+  weights_body_atlas: ''
+  # ParamNet weights for skirts and dresses ('' = the shipped ones).
+  weights_cylinder: ''
+
+# The edits and how they reach the garment.
+edit:
+  # Edits NAME=VALUE, e.g. sleeve_length=-0.5, looseness=+0.3, pc0=+1.5 or upper.hem_length=+0.2
+  # (`deepcloth run --edit ...`); none: the garments pass through.
+  edits: []
+  # Carry the edit onto the directly mapped garment (its detail kept); False: the plain decode of
+  # the edited code.
+  keep_detail: true
 
 # The motion, the skinning and the collision resolving (``CollisionConfig``'s fields).
 animate:

@@ -218,6 +218,18 @@ def clean_topology(
     return f
 
 
+def decode_garment(
+    maps: GarmentMaps, body, shape: np.ndarray, label: str = ""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices, faces, uv) of the T-pose garment mesh that ``maps`` decode to on body ``shape``,
+    with :func:`clean_topology`'s faces (InputError when they decode to nothing)."""
+    faces, verts, uv = maps_to_arrays(maps, body, shape)
+    if len(faces) == 0:
+        raise InputError(f"The {label or maps.garment_type} garment's maps decode to no triangles.")
+    faces = clean_topology(verts, faces, body.tpose_vertices(shape), body.faces)
+    return verts, faces, uv
+
+
 def _surface_distances(a_v, a_f, b_v, b_f, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Distances from area-uniform samples of surface a to surface b, and of b to a."""
     pa = surface_samples(a_v, a_f, n, seed)
@@ -272,11 +284,8 @@ def encode_direct(
             tpose = filled.tpose.copy()
             tpose[..., 0][low] = cfg.min_distance
             filled = replace(filled, tpose=tpose)
-    faces, verts, uv = maps_to_arrays(filled, body, shape)
-    if len(faces) == 0:
-        raise InputError(f"The {label} garment's maps decode to no triangles.")
+    verts, faces, uv = decode_garment(filled, body, shape, label)
     tbv = body.tpose_vertices(shape)
-    faces = clean_topology(verts, faces, tbv, body.faces)
     # the decoded garment back in the scan's pose, against the scan piece
     wd = garment_weights(verts, faces, tbv, body.faces, body.skin_weights, cfg.unpose_smoothing)
     posed = skin(verts, wd, skinning)

@@ -39,9 +39,9 @@ from deepcloth.scan.frame import Frame
 from deepcloth.stages.encode import read_encoded
 
 NAME = "animate"
-VERSION = 1
+VERSION = 2
 SECTIONS: tuple[str, ...] = ("body",)
-INPUTS = {"garments": "encode.garments", "fit": "align.fit", "frame": "cleanup.frame"}
+INPUTS = {"garments": "edit.garments", "fit": "align.fit", "frame": "cleanup.frame"}
 OUTPUTS = {"glb": "animation.glb", "video": "preview.mp4", "sheet": "frames.png", "metrics": "metrics.json"}
 FILE_FIELDS = ("motion",)
 """Config fields that may name a file: its content is part of the cache key."""

@@ -5,7 +5,12 @@ the scan piece by inverse skinning with the fitted body, decide its type, map it
 fill the holes the garment encloses, decode the filled maps into the T-pose garment mesh (one fixed
 topology for every later frame). ``garments.json`` lists, per garment, its label, type, layout,
 files and metrics; ``<label>.ply`` is the T-pose mesh (UVs in ``<label>_maps.npz``'s decode),
-``<label>_maps.npz`` the maps (``deepcloth.garment.maps.load_maps``)."""
+``<label>_maps.npz`` the maps (``deepcloth.garment.maps.load_maps``).
+
+Then the garment space (``deepcloth.nets.space``, paper section 5): ParamNet's encoder gives the
+maps' latent code z and the PCA coordinates s (``<label>_code.npz``), and the code's decode is
+written beside the direct garment (``<label>_decoded.ply``) with how far the two are apart. The
+direct garment stays the one later stages use unless ``edit`` changes it."""
 
 from __future__ import annotations
 
@@ -30,7 +35,7 @@ from deepcloth.render.video import write_png
 from deepcloth.scan import io
 
 NAME = "encode"
-VERSION = 4
+VERSION = 5
 SECTIONS: tuple[str, ...] = ("body", "representation")
 INPUTS = {"garments": "segment.garments", "meshes": "segment.meshes", "fit": "align.fit"}
 OUTPUTS = {"garments": "garments.json", "preview": "preview.png"}
@@ -44,6 +49,29 @@ class Config(EncodeConfig):
     method: Literal["direct"] = "direct"
     """How a scan garment reaches the garment space: 'direct' (inverse skinning and UV mapping).
     The learned 'infernet' comes with 3DInferNet."""
+    code: bool = True
+    """Give each garment its ParamNet code z and PCA coordinates s (what ``edit`` moves). Needs
+    weights of the garment's layout trained at the representation's resolution; where there are
+    none the code is left out and garments.json says why."""
+    weights_body_atlas: str = ""
+    """ParamNet weights (.safetensors) for upper garments, pants and jumpsuits ('' = the shipped ones)."""
+    weights_cylinder: str = ""
+    """ParamNet weights for skirts and dresses ('' = the shipped ones)."""
+
+
+def weights_path(cfg: Config, layout: str) -> Path:
+    """The ParamNet weights a layout's garments are coded with."""
+    from deepcloth.nets.space import default_weights
+
+    given = cfg.weights_body_atlas if layout == "body_atlas" else cfg.weights_cylinder
+    return Path(given).expanduser() if given else default_weights(layout)
+
+
+def weights(cfg: Config) -> list[Path]:
+    """The weights files this config loads (their hashes are part of the cache key)."""
+    if not cfg.code:
+        return []
+    return [p for p in (weights_path(cfg, lay) for lay in ("body_atlas", "cylinder")) if p.is_file()]
 
 
 def encode_config(cfg: Config) -> EncodeConfig:
@@ -80,6 +108,59 @@ def read_encoded(stage_dir: Path) -> list[dict]:
     return entries
 
 
+def code_garment(e, body, shape: np.ndarray, cfg: Config, rep, spaces: dict, out: Path) -> dict:
+    """ParamNet's code of an encoded garment ``e``: writes ``<label>_code.npz`` and
+    ``<label>_decoded.ply``; returns the garments.json entry part (or why there is no code)."""
+    from deepcloth.garment.encode import decode_garment
+    from deepcloth.garment.metrics import surface_error
+    from deepcloth.nets.space import GarmentSpace
+    from deepcloth.pipeline import store
+
+    layout = e.maps.layout
+    path = weights_path(cfg, layout)
+    if not path.is_file():
+        if layout == "body_atlas" and cfg.weights_body_atlas or layout == "cylinder" and cfg.weights_cylinder:
+            from deepcloth.errors import MissingInputError
+
+            raise MissingInputError(f"The ParamNet weights {path} given for the {layout} layout do not exist.")
+        return {"code": None, "code_skipped": f"no ParamNet weights for the {layout} layout are installed"}
+    if layout not in spaces:
+        spaces[layout] = GarmentSpace.load(path, layout=layout)
+    space = spaces[layout]
+    if space.net.cfg.resolution != e.maps.resolution:
+        return {
+            "code": None,
+            "code_skipped": f"ParamNet is trained at R{space.net.cfg.resolution}, the maps are R{e.maps.resolution}",
+        }
+    z = space.encode([e.maps])[0]
+    s = space.to_s(z)
+    dec = space.decode(z[None], e.garment_type, shape, body, rep)[0]
+    dv, df, _ = decode_garment(dec, body, shape, e.label)
+    io.write_mesh(out / f"{e.label}_decoded.ply", dv, df)
+    np.savez(
+        out / f"{e.label}_code.npz",
+        z=z.astype(np.float32),
+        s=s.astype(np.float32),
+        layout=np.array(layout),
+        type=np.array(e.garment_type),
+        weights_sha256=np.array(store.file_digest(path)),
+    )
+    err = surface_error(e.vertices, e.faces, dv, df, n=20_000)
+    inter = float((dec.mask & e.maps.mask).sum())
+    union = float((dec.mask | e.maps.mask).sum())
+    return {
+        "code": f"{e.label}_code.npz",
+        "decoded": f"{e.label}_decoded.ply",
+        "weights": path.name,
+        "code_metrics": {
+            "decoded_to_direct_mean_mm": round(err["surface_mean"], 2),
+            "decoded_to_direct_p99_mm": round(err["surface_p99"], 2),
+            "mask_iou": round(inter / max(union, 1.0), 4),
+            "style": {k: round(v, 3) for k, v in space.predict_style(s, e.garment_type).items()},
+        },
+    }
+
+
 def preview(pieces, encoded, body, fit) -> np.ndarray:
     """Row 1: the scan's garment pieces as segment cut them; row 2: each decoded garment skinned
     back into the scan's pose (what the garment space holds of them); row 3: the T-pose garments
@@ -107,7 +188,7 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
     labels = [lb for lb in pieces if lb in GARMENT_LABELS]
     if not labels:
         raise InputError("segment found no garment (upper, lower or skirt) on this scan; there is nothing to encode.")
-    encoded, listing = [], []
+    encoded, listing, spaces = [], [], {}
     with ctx.progress("encoding garments", len(labels)) as advance:
         for label in labels:
             v, f = pieces[label]
@@ -127,6 +208,10 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
                     "metrics": e.metrics,
                 }
             )
+            if cfg.code:
+                listing[-1].update(
+                    code_garment(e, body, np.asarray(fit.shape, dtype=np.float64), cfg, rep, spaces, out)
+                )
             advance(1)
     doc = {"format": FORMAT, "method": cfg.method, "shape": np.asarray(fit.shape).tolist(), "garments": listing}
     try:
@@ -140,4 +225,8 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
         metrics[f"{e.label}_coverage"] = e.metrics["coverage"]
         metrics[f"{e.label}_mean_mm"] = e.metrics["piece_to_decoded_mean_mm"]
         metrics[f"{e.label}_filled_share"] = e.metrics["filled_share"]
+    for g in listing:
+        if g.get("code"):
+            metrics[f"{g['label']}_code_mean_mm"] = g["code_metrics"]["decoded_to_direct_mean_mm"]
+            metrics[f"{g['label']}_code_iou"] = g["code_metrics"]["mask_iou"]
     return metrics

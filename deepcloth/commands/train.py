@@ -1,0 +1,119 @@
+"""`deepcloth train ...`: train the networks on prepared synthetic data (docs/paramnet.md)."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from deepcloth.commands.synth import dataclass_option, dataclass_values, progress_bar
+from deepcloth.errors import UsageError
+
+app = typer.Typer(no_args_is_help=True, help="Train ParamNet (and later AnimNet, InferNet) on prepared data.")
+
+LAYOUTS = ("body_atlas", "cylinder")
+
+
+def _train_option(name: str, *flags: str):
+    return dataclass_option("deepcloth.train.paramnet", "TrainConfig", name, *flags)
+
+
+def _net_option(name: str, *flags: str):
+    return dataclass_option("deepcloth.nets.paramnet", "Config", name, *flags)
+
+
+def prepared_folder(data: Path, config: Optional[Path] = None, sets: list[str] | None = None) -> Path:
+    """The prepared tensors a ``--data`` argument names: a prepared folder itself (with index.json),
+    or a dataset folder whose tensors for the representation config are taken."""
+    from deepcloth.errors import MissingInputError
+
+    if (data / "index.json").is_file():
+        return data
+    from deepcloth.pipeline.config import resolve
+    from deepcloth.pipeline.registry import section_classes
+    from deepcloth.synth.prepare import prepared_dir
+
+    rep = resolve(section_classes(), config, sets or [])["representation"]
+    folder = prepared_dir(data, rep)
+    if not (folder / "index.json").is_file():
+        raise MissingInputError(
+            f"{str(data)!r} has no prepared tensors for this representation config; run "
+            f"`deepcloth synth prepare {data}` first."
+        )
+    return folder
+
+
+@app.command("paramnet")
+def paramnet(
+    data: Path = typer.Option(..., "--data", help="Dataset folder (its prepared tensors) or a prepared folder."),
+    out: Path = typer.Option(Path("runs/train/paramnet"), "--out", help="Where the checkpoint, curves and weights go."),
+    layout: str = typer.Option("all", "--layout", help="body_atlas, cylinder or all (one network per family)."),
+    epochs: Optional[int] = _train_option("epochs", "--epochs"),
+    batch: Optional[int] = _train_option("batch", "--batch"),
+    lr: Optional[float] = _train_option("lr", "--lr"),
+    seed: Optional[int] = _train_option("seed", "--seed"),
+    pca_dims: Optional[int] = _train_option("pca_dims", "--pca-dims"),
+    width: Optional[int] = _net_option("width", "--width"),
+    latent: Optional[int] = _net_option("latent", "--latent"),
+    field_target: Optional[str] = _net_option("field_target", "--field-target"),
+    restart: bool = typer.Option(False, "--restart", help="Ignore an existing checkpoint and start over."),
+    max_epochs: Optional[int] = typer.Option(
+        None, "--max-epochs", help="Stop after this many epochs of this call (run again to resume)."
+    ),
+    threads: int = typer.Option(0, "--threads", help="CPU threads for torch (0: torch's default)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML config; its representation: section applies."),
+) -> None:
+    """Train ParamNet: checkpoints every epoch (a killed run resumes), validation on the val split, loss
+    curves as PNG, then the PCA space, the weights (safetensors) and the model card."""
+    from deepcloth.nets.paramnet import Config
+    from deepcloth.synth.prepare import PreparedSet
+    from deepcloth.train.paramnet import TrainConfig, train
+
+    layouts = LAYOUTS if layout == "all" else (layout,)
+    if any(lay not in LAYOUTS for lay in layouts):
+        raise UsageError(f"Unknown layout {layout!r}; choose body_atlas, cylinder or all.")
+    folder = prepared_folder(data, config)
+    res = PreparedSet(folder).config.resolution
+    tcfg = TrainConfig(**dataclass_values(TrainConfig, epochs=epochs, batch=batch, lr=lr, seed=seed, pca_dims=pca_dims))
+    command = "deepcloth " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    for lay in layouts:
+        ncfg = Config(
+            **dataclass_values(Config, width=width, latent=latent, field_target=field_target),
+            layout=lay,
+            resolution=res,
+        )
+        with progress_bar() as prog:
+            task = prog.add_task(f"paramnet {lay}", total=tcfg.epochs)
+
+            def tick(epoch, total, rec, task=task, lay=lay):
+                iou = rec.get("val_iou")
+                tail = f" val IoU {iou:.3f}" if iou is not None else ""
+                prog.update(
+                    task,
+                    completed=epoch,
+                    description=f"paramnet {lay} (loss {rec['train_loss']:.4f}{tail})",
+                )
+
+            card = train(
+                folder,
+                out / lay,
+                lay,
+                ncfg,
+                tcfg,
+                restart=restart,
+                progress=tick,
+                max_epochs=max_epochs,
+                threads=threads,
+                command=command,
+            )
+        if "weights" in card:
+            m = card["metrics"]
+            typer.echo(
+                f"{out / lay / card['weights']}: val IoU {m['val_iou'] or float('nan'):.4f}, "
+                f"val map L1 {m['val_map_l1'] or float('nan'):.4f}, {card['wall_seconds']:.0f} s"
+            )
+        else:
+            typer.echo(f"{lay}: {card['epochs_done']}/{card['epochs']} epochs done; run again to resume.")
