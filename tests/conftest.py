@@ -45,3 +45,15 @@ def example_run(tmp_path_factory) -> Path:
     assert r.returncode == 0, r.stderr
     EXAMPLE_RUN["wall"] = time.perf_counter() - t
     return run_dir
+
+
+def run_cli(*args, timeout: float = 900) -> subprocess.CompletedProcess:
+    """``python -m deepcloth.cli ARGS`` in the repository, output captured as text."""
+    return subprocess.run(
+        [sys.executable, "-m", "deepcloth.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "WARP_QUIET": "1"},
+        cwd=REPO,
+        timeout=timeout,
+    )

@@ -237,6 +237,17 @@ def _decode_meshes(space, zs, kind, shape, body):
     return out
 
 
+def _write_results(meshes, body, shape, out: Path, stem: str) -> tuple[int, Path]:
+    """``out/<stem>_NN.ply`` for each mesh that decoded to triangles, and their strip image."""
+    from deepcloth.scan.io import write_mesh
+
+    out.mkdir(parents=True, exist_ok=True)
+    kept = [(k, m) for k, m in enumerate(meshes) if len(m[1])]
+    for k, (v, f) in kept:
+        write_mesh(out / f"{stem}_{k:02d}.ply", v, f)
+    return len(kept), _write_strip([m for _, m in kept], body, shape, out / "strip.png")
+
+
 @app.command("interpolate")
 def interpolate(
     a: Path = typer.Argument(
@@ -254,7 +265,6 @@ def interpolate(
     import numpy as np
 
     from deepcloth.body import load_body
-    from deepcloth.scan.io import write_mesh
 
     if steps < 2:
         raise InputError("--steps must be at least 2 (the two ends).")
@@ -267,13 +277,8 @@ def interpolate(
     # through the PCA space (the paper's transitions), which the ends' own codes project onto
     s_a, s_b = sa.to_s(za), sa.to_s(zb)
     zs = np.stack([sa.to_z((1 - t) * s_a + t * s_b) for t in ts])
-    meshes = _decode_meshes(sa, zs, ka, shape, body)
-    out.mkdir(parents=True, exist_ok=True)
-    for k, (v, f) in enumerate(meshes):
-        if len(f):
-            write_mesh(out / f"step_{k:02d}.ply", v, f)
-    strip = _write_strip([m for m in meshes if len(m[1])], body, shape, out / "strip.png")
-    typer.echo(f"{out}: {sum(1 for m in meshes if len(m[1]))} garments from {ka} to {kb}; {strip}")
+    n, strip = _write_results(_decode_meshes(sa, zs, ka, shape, body), body, shape, out, "step")
+    typer.echo(f"{out}: {n} garments from {ka} to {kb}; {strip}")
 
 
 @app.command("sample")
@@ -293,7 +298,6 @@ def sample(
 
     from deepcloth.body import load_body
     from deepcloth.garment.types import garment_type as parse_type
-    from deepcloth.scan.io import write_mesh
 
     if n < 1 or not spread > 0:
         raise InputError("-n must be ≥ 1 and --spread > 0.")
@@ -302,10 +306,5 @@ def sample(
     space = _space_for(gt.layout, weights)
     s = space.sample(gt.value, n, seed=seed, spread=spread)
     shape = body.default_shape()
-    meshes = _decode_meshes(space, space.to_z(s), gt.value, shape, body)
-    out.mkdir(parents=True, exist_ok=True)
-    for k, (v, f) in enumerate(meshes):
-        if len(f):
-            write_mesh(out / f"{gt.value}_{k:02d}.ply", v, f)
-    strip = _write_strip([m for m in meshes if len(m[1])], body, shape, out / "strip.png")
-    typer.echo(f"{out}: {sum(1 for m in meshes if len(m[1]))} {gt.value} garments; {strip}")
+    n, strip = _write_results(_decode_meshes(space, space.to_z(s), gt.value, shape, body), body, shape, out, gt.value)
+    typer.echo(f"{out}: {n} {gt.value} garments; {strip}")

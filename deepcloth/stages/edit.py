@@ -202,25 +202,13 @@ def _read_code(path: Path) -> dict:
 
 
 def _weights_of(g: dict, src: Path) -> Path:
-    """The weights file encode coded a garment with (the shipped one of its name, or the path the
-    encode config named, which the run folder's config.yaml records)."""
+    """The weights file encode coded a garment with (where encode found it, else the shipped file of
+    that name), checked against the sha256 the code file records."""
     from deepcloth.nets.space import WEIGHTS_DIR
     from deepcloth.pipeline import store
 
     code = _read_code(src / g["code"])
-    candidates = [WEIGHTS_DIR / g["weights"]]
-    cfg_path = src.parent / "config.yaml"
-    if cfg_path.is_file():
-        import yaml
-
-        try:
-            enc = (yaml.safe_load(cfg_path.read_text()) or {}).get("encode", {})
-            given = enc.get(f"weights_{g['layout']}")
-            if given:
-                candidates.insert(0, Path(given).expanduser())
-        except yaml.YAMLError:
-            pass
-    for c in candidates:
+    for c in (Path(g.get("weights_file", "")), WEIGHTS_DIR / g["weights"]):
         if c.is_file() and store.file_digest(c) == code["weights_sha256"]:
             return c
     raise InputError(

@@ -152,6 +152,7 @@ def code_garment(e, body, shape: np.ndarray, cfg: Config, rep, spaces: dict, out
         "code": f"{e.label}_code.npz",
         "decoded": f"{e.label}_decoded.ply",
         "weights": path.name,
+        "weights_file": str(path.resolve()),
         "code_metrics": {
             "decoded_to_direct_mean_mm": round(err["surface_mean"], 2),
             "decoded_to_direct_p99_mm": round(err["surface_p99"], 2),

@@ -4,10 +4,7 @@ user's frame that real clients read; bad motions are clear errors that cache not
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -18,18 +15,11 @@ from deepcloth.geometry import closest_points, surface_samples
 from deepcloth.pipeline import registry
 from deepcloth.scan import io
 from deepcloth.stages import animate
-from tests.conftest import EXAMPLE_SCAN, REPO
+from tests.conftest import EXAMPLE_SCAN, run_cli
 
 
 def dc(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "deepcloth.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        env={**os.environ, "WARP_QUIET": "1"},
-        cwd=REPO,
-        timeout=900,
-    )
+    return run_cli(*args)
 
 
 def test_contract():
