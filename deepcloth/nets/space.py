@@ -249,6 +249,17 @@ class GarmentSpace:
             PARAM_EDIT.get(p, p): float(g @ s + b) for p, (g, b, _) in self.directions.get(data_kind(kind), {}).items()
         }
 
+    def edit_step(self, kind: str, param: str) -> np.ndarray:
+        """The shortest move of s that changes the predicted ``param`` by 1 and keeps every other
+        parameter of the kind's directions where it was (least norm under those constraints)."""
+        dirs = self.directions[data_kind(kind)]
+        names = list(dirs)
+        a = np.stack([dirs[p][0] for p in names])
+        target = np.zeros(len(names))
+        target[names.index(param)] = 1.0
+        gram = a @ a.T + 1e-9 * np.eye(len(names))
+        return a.T @ np.linalg.solve(gram, target)
+
     def edit(self, s: np.ndarray, kind: str, edits: list[tuple[str, float]]) -> np.ndarray:
         """``s`` (n,) moved by each edit: ('pcK', steps in standard deviations) or (name, change of
         the named style parameter). Unknown names and out-of-range values are ConfigErrors listing
@@ -278,8 +289,7 @@ class GarmentSpace:
                 raise ConfigError(
                     f"Edit {name}={value:+g}: a named edit must lie within ±{MAX_NAMED_EDIT:g} (parameters span 0 … 1)."
                 )
-            g = self.directions[dk][param][0]
-            s = s + value * g / max(float(g @ g), 1e-12)
+            s = s + value * self.edit_step(dk, param)
         return s
 
 
@@ -316,16 +326,44 @@ def valid_texels(maps, body) -> np.ndarray:
     return np.asarray(maps_layout(maps, body).rasterize(maps.resolution).valid, dtype=bool)
 
 
-def transfer_edit(direct, before, after, body):
+BORDER_EDITS = frozenset({"sleeve", "hem", "leg", "length", "opening", "waist", "neck_depth", "neck_width"})
+"""Style parameters that move a garment's border (a cuff, a hem, a neckline, a front opening): their
+edits change the map only near where the mask changes (``transfer_edit``'s ``local``)."""
+
+MIN_DISTANCE = 0.002
+"""The least normal distance (m) an edited body-atlas garment keeps from the body (encode's
+``min_distance``)."""
+
+
+def transfer_edit(direct, before, after, body, min_change: int = 12, local: bool = False, grow: int = 4):
     """The edit ``before → after`` (two decodes of the space) applied to the directly mapped garment
-    ``direct``: its field and map move by the decodes' difference, so that what the network does not
-    reproduce of the garment (its own detail) is kept and only what the edit changes changes.
-    Texels the edit adds take the edited decode's map."""
-    from dataclasses import replace
+    ``direct``, so that what the network does not reproduce of the garment (its own detail) is kept
+    and only what the edit changes changes. Where the edit acts (the texels whose decoded mask
+    changes, in connected patches of at least ``min_change`` texels so that the decodes' own flicker
+    is no edit, grown by one texel) the mask is the edited decode's; elsewhere it is the direct one,
+    and the field is that mask's (the field is a distance to the nearest border: adding the decodes'
+    field difference would open holes far from any change). The map moves by the decodes'
+    difference (the edited decode's value where texels are added): everywhere, or with ``local``
+    (edits that only move a border) within ``grow`` texels of where the mask changes, since the
+    decoder's map answers a sleeve edit with ripples over the whole garment. On the body atlas the
+    distance stays at least ``MIN_DISTANCE``."""
+    import cv2
 
     valid = valid_texels(direct, body)
-    field = direct.field + (after.field - before.field)
-    mask = (field > 0) & valid
-    tpose = np.where(direct.mask[..., None], direct.tpose + (after.tpose - before.tpose), after.tpose)
+    changed = (before.mask ^ after.mask) & valid
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(changed.astype(np.uint8), connectivity=4)
+    keep = np.zeros(n, dtype=bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_change
+    region = cv2.dilate(keep[lab].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    mask = np.where(region, after.mask, direct.mask) & valid
+    delta = after.tpose - before.tpose
+    if local:
+        near = cv2.dilate(region.astype(np.uint8), np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)).astype(bool)
+        delta = np.where(near[..., None], delta, 0.0)
+    tpose = np.where(direct.mask[..., None], direct.tpose + delta, after.tpose)
+    if direct.layout == "body_atlas":
+        tpose = np.maximum(tpose, MIN_DISTANCE)
     tpose = np.where(mask[..., None], tpose, 0.0)
-    return replace(direct, mask=mask, field=field, tpose=tpose, correspondence=None)
+    from dataclasses import replace
+
+    return replace(direct.with_mask(mask), tpose=tpose, correspondence=None)

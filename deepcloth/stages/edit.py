@@ -106,7 +106,7 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
     from deepcloth.garment.encode import decode_garment
     from deepcloth.garment.maps import load_maps, save_maps
     from deepcloth.garment.metrics import surface_error
-    from deepcloth.nets.space import GarmentSpace, parse_edits, transfer_edit
+    from deepcloth.nets.space import BORDER_EDITS, EDIT_NAMES, GarmentSpace, parse_edits, transfer_edit
 
     src = Path(inputs["garments"]).parent
     entries = read_encoded(src)
@@ -149,7 +149,8 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
             z0, z1 = space.to_z(s0), space.to_z(s1)
             before, after = space.decode(np.stack([z0, z1]), g["type"], shape, body, rep)
             direct = load_maps(g["maps_path"])
-            maps = transfer_edit(direct, before, after, body) if cfg.keep_detail else after
+            local = all(EDIT_NAMES.get(n, n) in BORDER_EDITS for n, _ in mine)
+            maps = transfer_edit(direct, before, after, body, local=local) if cfg.keep_detail else after
             if not maps.mask.any():
                 raise InputError(f"The edits {mine} leave nothing of the {g['label']} garment.")
             v, f, _ = decode_garment(maps, body, shape, g["label"])

@@ -24,6 +24,9 @@ from deepcloth.nets import paramnet as pn
 from deepcloth.nets.weights import load_tensors, read_metadata, save_tensors, write_card
 
 CHECKPOINT = "checkpoint.safetensors"
+MIN_DIRECTION_R2 = 0.5
+"""A style direction becomes a named edit when it predicts its parameter on the validation garments
+with at least this r²."""
 HISTORY = "history.json"
 CURVES = "loss.png"
 
@@ -310,6 +313,8 @@ def train(
     start, history = 0, []
     if ck_path.is_file() and not restart:
         start, history = load_checkpoint(ck_path, net, opt, meta)
+        if history and progress is not None:
+            progress(start, cfg.epochs, history[-1])
     valid = valid_texels(layout, res, _body(), ps.config)
     stop = cfg.epochs if max_epochs is None else min(cfg.epochs, start + int(max_epochs))
     for epoch in range(start, stop):
@@ -354,11 +359,18 @@ def train(
     s_train = pca.to_s(latents(net, tr))
     styles = [dict(zip(n, v.tolist())) for n, v in zip(tr.style_names, tr.style_values)]
     directions = fit_directions(s_train, tr.kinds, styles)
-    d_tensors, d_summary = direction_tensors(directions)
     val_r2 = {}
     if len(va):
         val_styles = [dict(zip(n, v.tolist())) for n, v in zip(va.style_names, va.style_values)]
         val_r2 = direction_r2(directions, pca.to_s(latents(net, va)), va.kinds, val_styles)
+    # a direction is offered as a named edit only where it predicts its parameter on garments it was
+    # not fitted on: the space holds that parameter (a sleeve's length) and not only noise (a neckline
+    # a few texels deep)
+    offered = {
+        k: {p: d for p, d in v.items() if not val_r2 or val_r2.get(k, {}).get(p, -1.0) >= MIN_DIRECTION_R2}
+        for k, v in directions.items()
+    }
+    d_tensors, d_summary = direction_tensors({k: v for k, v in offered.items() if v})
     weights = out / f"paramnet_{layout}.safetensors"
     pn.save(
         weights,
@@ -405,7 +417,11 @@ def train(
         ),
         directions={
             k: {
-                p: dict(train_r2=round(r2, 4), val_r2=round(val_r2.get(k, {}).get(p, float("nan")), 4))
+                p: dict(
+                    train_r2=round(r2, 4),
+                    val_r2=round(val_r2.get(k, {}).get(p, float("nan")), 4),
+                    offered=p in offered.get(k, {}),
+                )
                 for p, (_, _, r2) in v.items()
             }
             for k, v in directions.items()

@@ -45,6 +45,7 @@ def test_named_edits_move_their_parameter_by_what_was_asked():
     s1 = sp.edit(s0, "tshirt", [("sleeve_length", -0.3)])
     before, after = sp.predict_style(s0, "upper"), sp.predict_style(s1, "upper")
     assert after["sleeve_length"] - before["sleeve_length"] == pytest.approx(-0.3)
+    assert after["looseness"] == pytest.approx(before["looseness"])  # the kind's other parameters stay
     s2 = sp.edit(s0, "upper", [("pc1", 1.5)])
     np.testing.assert_allclose(s2 - s0, [0, 1.5, 0, 0])
     with pytest.raises(ConfigError, match="sleeve_length, looseness"):
@@ -65,6 +66,33 @@ def test_an_edit_that_reaches_no_garment_lists_what_each_garment_has():
         plan_edits([("leg_length", 0.2)], entries, spaces)
     with pytest.raises(ConfigError, match="no garment 'hat'"):
         plan_edits([("hat.pc0", 0.2)], entries, spaces)
+
+
+def test_transfer_edit_changes_the_garment_only_where_the_decodes_differ():
+    from dataclasses import replace
+
+    from deepcloth.body import load_body
+    from deepcloth.garment import procedural_simple as ps
+    from deepcloth.garment import tpose_maps
+    from deepcloth.nets.space import transfer_edit
+
+    body = load_body("anny")
+    direct = tpose_maps(ps.tshirt_shell(body), body, kind="tshirt", resolution=64)
+    same = transfer_edit(direct, direct, direct, body)
+    assert (same.mask == direct.mask).all()
+    np.testing.assert_allclose(same.tpose, np.maximum(direct.tpose, 0.002) * direct.mask[..., None])
+    # an 'after' that lost a patch at the garment's lowest rows: only that patch goes
+    rows = np.where(direct.mask.any(axis=1))[0]
+    cut = direct.mask.copy()
+    cut[rows[:3]] = False
+    after = replace(direct.with_mask(cut), tpose=direct.tpose + 0.01)
+    out = transfer_edit(direct, direct, after, body, local=True)
+    assert not out.mask[rows[:3]].any() and (out.mask[rows[6:]] == direct.mask[rows[6:]]).all()
+    # with local, the map moves only near the change; without, everywhere
+    far = rows[-1]
+    assert np.allclose(out.tpose[far][direct.mask[far]], np.maximum(direct.tpose[far][direct.mask[far]], 0.002))
+    glob = transfer_edit(direct, direct, after, body, local=False)
+    assert np.allclose(glob.tpose[far][direct.mask[far]], np.maximum(direct.tpose[far][direct.mask[far]] + 0.01, 0.002))
 
 
 SHIPPED = (WEIGHTS_DIR / "paramnet_body_atlas.safetensors").is_file()
