@@ -15,14 +15,14 @@ maps decoded without the network: the representation's floor), ``mask_iou`` (dec
 garment's mask), ``encode_ms`` / ``decode_ms`` (the network, one garment) and ``mesh_ms`` (maps → mesh).
 ``worst_p99``: the worst garment's p99.
 
-Cases ``interp/<field>``: 11-step interpolations between pairs of test garments of one family:
+Cases ``interp/<layout>/<field>``: 11-step interpolations between pairs of test garments of one family:
 ``max_step_area`` (largest single-step change of the mask's area, share of the mean area),
 ``steps_with_holes`` and ``steps_with_islands`` (masks with more holes or islands than either end,
 per interpolation). Cases ``edit/pca`` and ``edit/latent``: one-dimension edits of ±2 standard
 deviations, read off the decoded garment with the style probe: ``selectivity`` (largest |Δ| of one
 style parameter over the sum of all |Δ|), ``change`` (sum of |Δ|). Cases ``named/<kind>/<param>``:
 the named edit asked for ±0.3: ``measured`` (probe change, signed so that + is the asked direction)
-and ``others`` (mean |Δ| of the kind's other parameters).
+and ``others`` (mean |Δ| of the kind's other parameters that the probe reads with val r² ≥ 0.5).
 """
 
 from __future__ import annotations
@@ -227,14 +227,16 @@ def main() -> None:
         return step, sum(s[2] > hol_end for s in shapes), sum(s[1] > isl_end for s in shapes)
 
     for tag, sp in [("bidistance", spaces)] + ([("binary", binary)] if binary else []):
-        st = [interp_stats(sp[ca[3]], ca, cb) for ca, cb in pairs if ca[3] in sp]
-        if st:
-            a = np.array(st, dtype=np.float64)
-            rec(f"interp/{tag}", "max_step_area", a[:, 0].mean(), "ratio")
-            rec(f"interp/{tag}", "max_step_area_worst", a[:, 0].max(), "ratio")
-            rec(f"interp/{tag}", "steps_with_holes", a[:, 1].mean(), "count")
-            rec(f"interp/{tag}", "steps_with_islands", a[:, 2].mean(), "count")
-            rec(f"interp/{tag}", "pairs", len(st), "count")
+        for lay in sp:
+            st = [interp_stats(sp[lay], ca, cb) for ca, cb in pairs if ca[3] == lay]
+            if st:
+                a = np.array(st, dtype=np.float64)
+                case = f"interp/{lay}/{tag}"
+                rec(case, "max_step_area", a[:, 0].mean(), "ratio")
+                rec(case, "max_step_area_worst", a[:, 0].max(), "ratio")
+                rec(case, "steps_with_holes", a[:, 1].mean(), "count")
+                rec(case, "steps_with_islands", a[:, 2].mean(), "count")
+                rec(case, "pairs", len(st), "count")
 
     # ---- editing: PCA vs raw latent, and the named edits -----------------------------------------
     def probe_styles(space, lay, kind, zs, shape):
@@ -259,8 +261,9 @@ def main() -> None:
             js = rng.choice(len(z), size=dims, replace=False)
             edited_lat = [z + 2.0 * lat_sd[j] * np.eye(len(z))[j] for j in js]
             for tag, zs in (("pca", edited_pca), ("latent", edited_lat)):
+                r2 = probes[lay].kinds[kind]["r2"]
                 for st in probe_styles(space, lay, kind, np.stack(zs), shape):
-                    d = np.abs(np.array([st[p] - base[p] for p in base]))
+                    d = np.abs(np.array([st[p] - base[p] for p in base if r2.get(p, 0.0) >= 0.5]))
                     chg[tag].append(d.sum())
                     sel[tag].append(d.max() / max(d.sum(), 1e-9))
             pred = space.predict_style(s0, kind)
@@ -272,7 +275,9 @@ def main() -> None:
                 s1 = space.edit(s0, kind, [(p_name, t)])
                 after = probe_styles(space, lay, kind, space.to_z(s1), shape)[0]
                 dp = (after[param] - base[param]) * np.sign(t)
-                others = [abs(after[q] - base[q]) for q in base if q != param]
+                # the other parameters the probe reads reliably (its val r² ≥ 0.5)
+                r2 = probes[lay].kinds[kind]["r2"]
+                others = [abs(after[q] - base[q]) for q in base if q != param and r2.get(q, 0.0) >= 0.5]
                 named.setdefault((kind, param), []).append((dp, float(np.mean(others)) if others else 0.0))
         for tag in sel:
             if sel[tag]:
@@ -311,7 +316,7 @@ def _print(records, machine):
     for case, m in by.items():
         if case.startswith("interp/"):
             print(
-                f"{case:28s} pairs {int(m['pairs'])}: largest step {m['max_step_area']:.3f} of the area (worst {m['max_step_area_worst']:.3f}), "
+                f"{case:28s} pairs {int(m['pairs']):3d}: largest step {m['max_step_area']:.3f} of the area (worst {m['max_step_area_worst']:.3f}), "
                 f"steps with holes {m['steps_with_holes']:.2f}, with islands {m['steps_with_islands']:.2f}"
             )
     for case, m in by.items():

@@ -24,7 +24,7 @@ def dc(*args):
 
 def test_contract():
     assert registry.get("animate") is animate
-    assert animate.INPUTS["garments"] == "encode.garments"
+    assert animate.INPUTS["garments"] == "edit.garments"
     assert "motion" in animate.FILE_FIELDS
 
 
