@@ -218,6 +218,11 @@ def _print_summary(run_dir: Path, results) -> None:
     enc = by_stage.get("encode")
     if enc and enc.metrics.get("types"):
         lines.append(f"garments: {str(enc.metrics['types']).replace(',', ', ')}")
+    ed = by_stage.get("edit")
+    if ed and ed.metrics.get("edited"):
+        lines.append(
+            f"edited: {ed.metrics['edited']} garment(s); before and after in {run_dir / 'edit' / 'preview.png'}"
+        )
     al = by_stage.get("align")
     if al and "residual_mean_mm" in al.metrics:
         lines.append(f"body fit: {_fmt(al.metrics['residual_mean_mm'])} mm mean scan-to-body distance")

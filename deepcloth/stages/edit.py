@@ -7,10 +7,12 @@ edit (``sleeve_length``, ``hem_length``, ``leg_length``, ``skirt_length``, ``ope
 one garment by its label; a bare edit applies to every garment whose kind has it (a bare ``pcK``
 to every garment), and an edit no garment has is an error listing what exists.
 
-With ``keep_detail`` (default) the edit is carried onto the directly mapped garment: its maps move by
-the difference of the two decodes (edited minus unedited), so what ParamNet does not reproduce of the
-scanned garment stays and only what the edit changes changes; without, the garment is the plain
-decode of the edited code. With no edits the garments pass through unchanged. Outputs have encode's
+With ``keep_detail`` (default) the edit is carried onto the directly mapped garment
+(``nets.space.transfer_edit``): where the unedited and edited decodes' masks differ the mask follows
+the edited one, elsewhere the direct one, and the map moves by the decodes' difference (near the
+change only, for edits that move a border), so what ParamNet does not reproduce of the scanned
+garment stays and only what the edit changes changes; without, the garment is the plain decode of
+the edited code. With no edits the garments pass through unchanged. Outputs have encode's
 format (``garments.json`` + ``<label>.ply`` + ``<label>_maps.npz``), so animate reads either.
 """
 
