@@ -12,7 +12,9 @@ import typer
 from deepcloth.commands.synth import dataclass_option, dataclass_values, progress_bar
 from deepcloth.errors import UsageError
 
-app = typer.Typer(no_args_is_help=True, help="Train ParamNet (and later AnimNet, InferNet) on prepared data.")
+app = typer.Typer(
+    no_args_is_help=True, help="Train ParamNet and AnimNet (with its PointNet baseline) on prepared data."
+)
 
 LAYOUTS = ("body_atlas", "cylinder")
 
@@ -114,6 +116,85 @@ def paramnet(
             typer.echo(
                 f"{out / lay / card['weights']}: val IoU {m['val_iou'] or float('nan'):.4f}, "
                 f"val map L1 {m['val_map_l1'] or float('nan'):.4f}, {card['wall_seconds']:.0f} s"
+            )
+        else:
+            typer.echo(f"{lay}: {card['epochs_done']}/{card['epochs']} epochs done; run again to resume.")
+
+
+def _anim_train_option(name: str, *flags: str):
+    return dataclass_option("deepcloth.train.animnet", "TrainConfig", name, *flags)
+
+
+def _anim_net_option(name: str, *flags: str):
+    return dataclass_option("deepcloth.nets.animnet", "Config", name, *flags)
+
+
+@app.command("animnet")
+def animnet(
+    data: Path = typer.Option(..., "--data", help="Dataset folder (its prepared tensors) or a prepared folder."),
+    out: Path = typer.Option(Path("runs/train/animnet"), "--out", help="Where the checkpoint, curves and weights go."),
+    layout: str = typer.Option("all", "--layout", help="body_atlas, cylinder or all (one network per family)."),
+    network: str = typer.Option("animnet", "--network", help="animnet, or pointnet (the Table 1 baseline)."),
+    epochs: Optional[int] = _anim_train_option("epochs", "--epochs"),
+    batch: Optional[int] = _anim_train_option("batch", "--batch"),
+    lr: Optional[float] = _anim_train_option("lr", "--lr"),
+    seed: Optional[int] = _anim_train_option("seed", "--seed"),
+    width: Optional[int] = _anim_net_option("width", "--width"),
+    dynamics: Optional[int] = _anim_net_option("dynamics", "--dynamics"),
+    restart: bool = typer.Option(False, "--restart", help="Ignore an existing checkpoint and start over."),
+    max_epochs: Optional[int] = typer.Option(
+        None, "--max-epochs", help="Stop after this many epochs of this call (run again to resume)."
+    ),
+    threads: int = typer.Option(0, "--threads", help="CPU threads for torch (0: torch's default)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML config; its representation: section applies."),
+) -> None:
+    """Train AnimNet (or its PointNet baseline) on the prepared sequences: checkpoints every epoch (a
+    killed run resumes), validation on the val split against skinning, loss curves as PNG, then the
+    weights (safetensors) and the model card (docs/animnet.md)."""
+    from deepcloth.nets.animnet import Config, PointNetConfig
+    from deepcloth.synth.prepare import PreparedSet
+    from deepcloth.train.animnet import TrainConfig, train
+
+    layouts = LAYOUTS if layout == "all" else (layout,)
+    if any(lay not in LAYOUTS for lay in layouts):
+        raise UsageError(f"Unknown layout {layout!r}; choose body_atlas, cylinder or all.")
+    if network not in ("animnet", "pointnet"):
+        raise UsageError(f"Unknown network {network!r}; choose animnet or pointnet.")
+    folder = prepared_folder(data, config)
+    res = PreparedSet(folder).config.resolution
+    tcfg = TrainConfig(**dataclass_values(TrainConfig, epochs=epochs, batch=batch, lr=lr, seed=seed))
+    command = "deepcloth " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    for lay in layouts:
+        if network == "animnet":
+            ncfg = Config(**dataclass_values(Config, width=width, dynamics=dynamics), layout=lay, resolution=res)
+        else:
+            ncfg = PointNetConfig(**dataclass_values(PointNetConfig, dynamics=dynamics), layout=lay)
+        with progress_bar() as prog:
+            task = prog.add_task(f"{network} {lay}", total=tcfg.epochs)
+
+            def tick(epoch, total, rec, task=task, lay=lay):
+                err = rec.get("val_vertex_mm")
+                tail = f" val {err:.1f} mm, skinning {rec.get('val_lbs_mm', float('nan')):.1f} mm" if err else ""
+                prog.update(task, completed=epoch, description=f"{network} {lay} (loss {rec['train_loss']:.4f}{tail})")
+
+            card = train(
+                folder,
+                out / network / lay,
+                lay,
+                network,
+                ncfg,
+                tcfg,
+                restart=restart,
+                progress=tick,
+                max_epochs=max_epochs,
+                threads=threads,
+                command=command,
+            )
+        if "weights" in card:
+            m = card["metrics"]
+            typer.echo(
+                f"{out / network / lay / card['weights']}: val vertex error {m['val_vertex_error_mm'] or float('nan'):.1f} mm "
+                f"(skinning {m['val_lbs_vertex_error_mm'] or float('nan'):.1f} mm), {card['wall_seconds']:.0f} s"
             )
         else:
             typer.echo(f"{lay}: {card['epochs_done']}/{card['epochs']} epochs done; run again to resume.")

@@ -223,9 +223,14 @@ animate:
   smoothing_weight: 0.5
   # m: a vertex deeper than this inside the body counts as penetrating (the reported figure).
   depth: 0.002
-  # How garments move: 'lbs' (skinning with the body's weights + collision resolving). AnimNet adds
-  # 'animnet'.
+  # How garments move: 'lbs' (skinning with the body's weights + collision resolving) or 'animnet'
+  # (AnimNet corrects the skinned garment frame by frame, then the same collision resolving;
+  # docs/animnet.md).
   method: lbs
+  # AnimNet weights (.safetensors) for upper garments, pants and jumpsuits ('' = the shipped ones).
+  weights_body_atlas: ''
+  # AnimNet weights for skirts and dresses ('' = the shipped ones).
+  weights_cylinder: ''
   # A built-in clip (``deepcloth motion list``; a short name such as 'walk' picks the one clip it
   # ends), or a .bvh, DeepMimic .txt or pose .npz file.
   motion: walk

@@ -39,7 +39,8 @@ class Animation:
     garments: dict[str, np.ndarray]
     """name → (T, N, 3) the garment after collision resolving."""
     skinned: dict[str, np.ndarray]
-    """name → (T, N, 3) the garment straight from skinning (before resolving)."""
+    """name → (T, N, 3) the garment before collision resolving (straight from skinning, or from
+    AnimNet with the ``animnet`` method)."""
     stats: dict[str, list[CollisionStats]]
     timings: dict[str, float] = field(default_factory=dict)
     """Seconds per part: motion, body, weights, skinning, collision."""
@@ -153,6 +154,180 @@ def animate_lbs(
     else:
         for g in garments:
             result[g.name], stats[g.name] = skinned[g.name], []
+    timings["collision"] += time.perf_counter() - t
+    return Animation(
+        fps=float(motion.fps),
+        body_faces=np.asarray(body.faces),
+        body=body_frames,
+        garments=result,
+        skinned=skinned,
+        stats=stats,
+        timings=timings,
+        motion=motion,
+    )
+
+
+@dataclass
+class SkinnedMaps:
+    """A garment's maps decoded into their one fixed mesh and skinned over a motion: what AnimNet
+    reads (the skinned shift maps, the posed body's maps) and what its output decodes onto."""
+
+    faces: np.ndarray
+    """(M, 3) the decoded mesh's triangles (the encode stage's topology)."""
+    tpose_vertices: np.ndarray
+    """(N, 3) the decoded T-pose garment."""
+    texel_vertex: np.ndarray
+    """(R*R,) the vertex of each masked texel (``MapMesh.texel_vertices``)."""
+    skinned: np.ndarray
+    """(T, N, 3) the decoded garment skinned with the body's weights (no collision resolving)."""
+    skinned_shift: np.ndarray
+    """(T, R, R, 3) the skinned garment read back into shift maps."""
+    body_maps: np.ndarray
+    """(T, 6, R, R) float32 the posed body on the body atlas (``garment.tensors.body_arrays``)."""
+    root: np.ndarray
+    """(T, 3) the posed root joint."""
+    body_vertices: np.ndarray
+    """(T, V, 3) the posed body."""
+
+
+def skin_maps(
+    maps,
+    body,
+    shape: np.ndarray,
+    pose: np.ndarray,
+    translation: np.ndarray,
+    *,
+    weight_smoothing: float = 0.03,
+    loose_weight_smoothing: float = 0.15,
+) -> SkinnedMaps:
+    """Decode ``maps`` into their mesh on the T-posed body ``shape``, skin it over ``pose`` (T, J, 3)
+    and root ``translation`` (T, 3) with the weights ``animate_lbs`` uses, and read the skinned
+    frames back into shift maps; also the posed body's maps at the maps' resolution."""
+    from dataclasses import replace as dc_replace
+
+    from deepcloth.garment.config import DEFAULT_REPRESENTATION
+    from deepcloth.garment.maps import vertex_shift_maps
+    from deepcloth.garment.mesh_from_map import map_mesh, maps_to_arrays
+    from deepcloth.garment.tensors import body_arrays
+
+    shape = np.asarray(shape, dtype=np.float64)
+    pose = np.asarray(pose, dtype=np.float64)
+    translation = np.asarray(translation, dtype=np.float64).reshape(-1, 3)
+    faces, tv, _ = maps_to_arrays(maps, body, shape)
+    texel_vertex = map_mesh(maps, body).texel_vertices()
+    tbv = body.tpose_vertices(shape)
+    g = TposeGarment("garment", maps.garment_type, tv, faces)
+    w = garment_weights_for(g, body, tbv, weight_smoothing, loose_weight_smoothing, shape)
+    out = body.forward(pose, shape, translation)
+    skinned = skin(tv, w, np.asarray(out.skinning, dtype=np.float64))
+    shift = vertex_shift_maps(maps, texel_vertex, skinned, body, out)
+    root = np.asarray(out.joints, dtype=np.float64)[:, 0, :]
+    rep = dc_replace(DEFAULT_REPRESENTATION, resolution=maps.resolution)
+    return SkinnedMaps(
+        faces=faces,
+        tpose_vertices=tv,
+        texel_vertex=texel_vertex,
+        skinned=skinned,
+        skinned_shift=shift,
+        body_maps=body_arrays(body, out.vertices, root, rep),
+        root=root,
+        body_vertices=np.asarray(out.vertices, dtype=np.float64),
+    )
+
+
+def animate_animnet(
+    garments: list[TposeGarment],
+    maps: list,
+    body,
+    fit,
+    motion: Motion,
+    networks: dict,
+    *,
+    weight_smoothing: float = 0.03,
+    loose_weight_smoothing: float = 0.15,
+    collision: CollisionConfig = CollisionConfig(),
+    resolve: bool = True,
+    batch: int = 16,
+    progress=None,
+) -> Animation:
+    """The ``animnet`` method: every garment (decoded from its ``maps``, so it has their mesh's
+    vertices) is skinned as ``animate_lbs`` does, AnimNet (``networks[layout]``, from
+    ``nets.animnet.load``) corrects the skinned shift maps frame by frame, the corrected maps are
+    decoded onto the same mesh (one topology for every frame) and collisions are resolved. The
+    fit's scale is applied after the network, which works on the unscaled body."""
+    import torch
+
+    from deepcloth.garment.mesh_from_map import maps_to_arrays
+    from deepcloth.garment.tensors import maps_arrays, shift_to_tensor, tensor_to_shift
+    from deepcloth.nets.animnet import sequence_inputs
+
+    timings: dict[str, float] = dict(body=0.0, weights=0.0, skinning=0.0, network=0.0, decoding=0.0, collision=0.0)
+    shape = np.asarray(fit.shape, dtype=np.float64)
+    s = float(fit.scale)
+    trans = np.asarray(motion.translation, dtype=np.float64) / s
+    t0 = time.perf_counter()
+    out = body.forward(motion.pose, shape)
+    body_frames = s * np.asarray(out.vertices) + motion.translation[:, None, :]
+    timings["body"] = time.perf_counter() - t0
+    result: dict[str, np.ndarray] = {}
+    skinned: dict[str, np.ndarray] = {}
+    stats: dict[str, list[CollisionStats]] = {}
+    for g, m in zip(garments, maps):
+        net = networks.get(m.layout)
+        if net is None:
+            raise InputError(f"There is no AnimNet for the {m.layout} layout of the {g.name} garment.")
+        if net.cfg.resolution != m.resolution:
+            raise InputError(
+                f"AnimNet for {m.layout} is trained at R{net.cfg.resolution}, the {g.name} maps are R{m.resolution}."
+            )
+        t = time.perf_counter()
+        sk = skin_maps(
+            m,
+            body,
+            shape,
+            motion.pose,
+            trans,
+            weight_smoothing=weight_smoothing,
+            loose_weight_smoothing=loose_weight_smoothing,
+        )
+        timings["skinning"] += time.perf_counter() - t
+        if len(sk.tpose_vertices) != len(g.vertices):
+            raise InputError(
+                f"The {g.name} garment has {len(g.vertices)} vertices, its maps decode to {len(sk.tpose_vertices)}: "
+                "AnimNet needs the garment its maps decode to (encode's or edit's output)."
+            )
+        t = time.perf_counter()
+        a = maps_arrays(m)
+        x = sequence_inputs(
+            a["tpose"],
+            a["field"],
+            a["mask"],
+            sk.body_maps,
+            sk.root,
+            shift_to_tensor(sk.skinned_shift).numpy(),
+            motion.fps,
+            net.cfg.dynamics,
+        )
+        shifts = []
+        with torch.inference_mode():
+            for k in range(0, len(x), batch):
+                shifts.append(net.predict(torch.from_numpy(x[k : k + batch])).numpy())
+        timings["network"] += time.perf_counter() - t
+        t = time.perf_counter()
+        _, v, _ = maps_to_arrays(m, body, shape, motion.pose, trans, shift=tensor_to_shift(np.concatenate(shifts)))
+        timings["decoding"] += time.perf_counter() - t
+        result[g.name] = s * v
+        skinned[g.name] = result[g.name]  # "before resolving" is the network's output here
+    t = time.perf_counter()
+    if resolve:
+        done = resolve_outfit(
+            [(result[g.name], g.faces) for g in garments], body_frames, body.faces, collision, progress
+        )
+        for g, (frames, st) in zip(garments, done):
+            result[g.name], stats[g.name] = frames, st
+    else:
+        for g in garments:
+            stats[g.name] = []
     timings["collision"] += time.perf_counter() - t
     return Animation(
         fps=float(motion.fps),

@@ -358,12 +358,18 @@ def shift_maps(
         raise InputError("The posed garment does not have the topology the maps were encoded with.")
     shp = maps.shape if shape is None else np.asarray(shape, dtype=np.float64)
     out = body_output if body_output is not None else body.forward(pose, shp, translation)
-    r = maps.resolution
     m = maps.mask.reshape(-1)
     tf = corr.texel_face.reshape(-1)[m]
     tb = corr.texel_bary.reshape(-1, 3)[m]
     gpts = np.einsum("...nkc,nk->...nc", gv[..., gf[tf], :], tb)
-    batch = gv.shape[:-2]
+    return _points_to_shift(maps, body, out, gpts, m)
+
+
+def _points_to_shift(maps: GarmentMaps, body, out, gpts: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Shift maps (..., R, R, 3) from posed garment points ``gpts`` (..., n, 3) of the texels ``m``
+    (flat bool, n true) on the posed body ``out`` (a ``body.forward`` result)."""
+    r = maps.resolution
+    batch = gpts.shape[:-2]
     shift = np.zeros(batch + (r * r, 3))
     if maps.layout == Layout.BODY_ATLAS.value:
         pts, frames = posed_body_frames(maps, body, out.vertices)
@@ -374,6 +380,27 @@ def shift_maps(
         root = np.asarray(out.joints, dtype=np.float64)[..., 0, :]
         shift[..., m, :] = gpts - root[..., None, :]
     return shift.reshape(batch + (r, r, 3))
+
+
+def vertex_shift_maps(
+    maps: GarmentMaps, texel_vertex: np.ndarray, vertices: np.ndarray, body, body_output
+) -> np.ndarray:
+    """Shift maps (T, R, R, 3) of posed copies (T, N, 3) of the maps' own decoded mesh (the
+    ``MapMesh`` whose ``texel_vertices()`` is ``texel_vertex``): each masked texel takes the posed
+    point of its vertex, so decoding the result gives those vertices back at the texels. This is
+    how a skinned garment becomes the skinned shift map AnimNet corrects."""
+    r = maps.resolution
+    tv = np.asarray(texel_vertex, dtype=np.int64).reshape(r, r).copy()
+    lost = maps.mask & (tv < 0)  # a texel whose entry no triangle kept: the nearest kept texel's vertex
+    if lost.any() and (tv >= 0).any():
+        from scipy.ndimage import distance_transform_edt
+
+        _, (ii, jj) = distance_transform_edt(tv < 0, return_indices=True)
+        tv[lost] = tv[ii[lost], jj[lost]]
+    tv = tv.reshape(-1)
+    m = maps.mask.reshape(-1) & (tv >= 0)
+    v = np.asarray(vertices, dtype=np.float64)
+    return _points_to_shift(maps, body, body_output, v[..., tv[m], :], m)
 
 
 # --------------------------------------------------------------------------------------------

@@ -102,6 +102,30 @@ class MapMesh:
         out = np.stack([self.average @ e for e in ep])
         return out.reshape(batch + out.shape[-2:])
 
+    def texel_vertices(self) -> np.ndarray:
+        """(R*R,) the output vertex each masked texel's own entry ended in (-1 for texels outside
+        the mask or whose entry no triangle kept): the inverse of :meth:`positions` at the texels,
+        used to read a posed copy of this mesh back into a shift map."""
+        r = self.resolution
+        vm = self.value_matrix.tocsr()
+        nnz = np.diff(vm.indptr)
+        single = np.nonzero(nnz == 1)[0]
+        cols = vm.indices[vm.indptr[single]]
+        ones = vm.data[vm.indptr[single]] == 1.0
+        single, cols = single[ones], cols[ones]
+        # texel entries come before gutter entries: the first entry naming a texel is its own
+        entry_of = np.full(r * r, -1, dtype=np.int64)
+        order = np.argsort(single, kind="stable")[::-1]
+        entry_of[cols[order]] = single[order]
+        avg = self.average.tocsc()
+        has = np.diff(avg.indptr) > 0
+        vertex_of_entry = np.full(avg.shape[1], -1, dtype=np.int64)
+        vertex_of_entry[has] = avg.indices[avg.indptr[:-1][has]]
+        out = np.full(r * r, -1, dtype=np.int64)
+        ok = entry_of >= 0
+        out[ok] = vertex_of_entry[entry_of[ok]]
+        return out
+
 
 # --------------------------------------------------------------------------------------------
 

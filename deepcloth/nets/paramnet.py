@@ -95,11 +95,11 @@ def _torch():
     return torch, nn
 
 
-def _norm(nn, c: int):
+def group_norm(nn, c: int):
     return nn.GroupNorm(min(8, c), c)
 
 
-def _basic_block(nn, cin: int, cout: int, stride: int):
+def basic_block(nn, cin: int, cout: int, stride: int):
     """ResNet's basic block (two 3×3 convolutions and a shortcut), GroupNorm in place of BatchNorm so
     that training on small batches and evaluating one garment behave alike."""
 
@@ -107,12 +107,12 @@ def _basic_block(nn, cin: int, cout: int, stride: int):
         def __init__(self):
             super().__init__()
             self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
-            self.norm1 = _norm(nn, cout)
+            self.norm1 = group_norm(nn, cout)
             self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
-            self.norm2 = _norm(nn, cout)
+            self.norm2 = group_norm(nn, cout)
             self.act = nn.ReLU(inplace=True)
             self.short = (
-                nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), _norm(nn, cout))
+                nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), group_norm(nn, cout))
                 if stride != 1 or cin != cout
                 else nn.Identity()
             )
@@ -129,10 +129,10 @@ def _up_block(nn, cin: int, cout: int):
     return nn.Sequential(
         nn.Upsample(scale_factor=2, mode="bilinear", align_corners=False),
         nn.Conv2d(cin, cout, 3, 1, 1, bias=False),
-        _norm(nn, cout),
+        group_norm(nn, cout),
         nn.ReLU(inplace=True),
         nn.Conv2d(cout, cout, 3, 1, 1, bias=False),
-        _norm(nn, cout),
+        group_norm(nn, cout),
         nn.ReLU(inplace=True),
     )
 
@@ -149,11 +149,11 @@ def _module_class():
             self.cfg = cfg
             w, c = cfg.width, cfg.map_channels
             widths = [w * 2**i for i in range(len(cfg.blocks))]
-            stem = [nn.Conv2d(c + 1, w, 3, 2, 1, bias=False), _norm(nn, w), nn.ReLU(inplace=True), nn.MaxPool2d(2)]
+            stem = [nn.Conv2d(c + 1, w, 3, 2, 1, bias=False), group_norm(nn, w), nn.ReLU(inplace=True), nn.MaxPool2d(2)]
             stages, cin = [], w
             for i, (cout, n) in enumerate(zip(widths, cfg.blocks)):
                 for j in range(n):
-                    stages.append(_basic_block(nn, cin, cout, 2 if (j == 0 and i > 0) else 1))
+                    stages.append(basic_block(nn, cin, cout, 2 if (j == 0 and i > 0) else 1))
                     cin = cout
             self.encoder = nn.Sequential(*stem, *stages)
             self.bottom = cfg.resolution // 2 ** (1 + len(cfg.blocks))

@@ -2,7 +2,9 @@
 
 Method ``lbs`` (library: ``deepcloth.garment.animation``): the clip starts from the scan's fitted
 pose, each garment is skinned with weights from the body under it, then pushed out of the body
-frame by frame (``deepcloth.garment.collision``). Everything is written in the user's frame (the
+frame by frame (``deepcloth.garment.collision``). Method ``animnet`` (``animate_animnet``, paper
+section 7): AnimNet corrects each frame's skinned shift map, the maps decode onto the garment's own
+mesh, then the same collision resolving. Everything is written in the user's frame (the
 scan's own units and axes; cleanup's transform undone), so frame 0 overlays the input scan:
 
 - ``animation.glb``: the body and every garment, one morph target per frame (a point cache glTF
@@ -25,7 +27,7 @@ from deepcloth.body.fit import FitResult
 from deepcloth.errors import InputError, StorageError
 from deepcloth.export.gltf import AnimatedMesh, write_animated_glb
 from deepcloth.export.pointcache import write_mdd, write_pc2
-from deepcloth.garment.animation import TposeGarment, animate_lbs, scan_motion
+from deepcloth.garment.animation import TposeGarment, animate_animnet, animate_lbs, scan_motion
 from deepcloth.garment.collision import CollisionConfig, intersection_volume
 from deepcloth.garment.types import label_index
 from deepcloth.geometry import edge_manifold_faces
@@ -39,7 +41,7 @@ from deepcloth.scan.frame import Frame
 from deepcloth.stages.encode import read_encoded
 
 NAME = "animate"
-VERSION = 2
+VERSION = 3
 SECTIONS: tuple[str, ...] = ("body",)
 INPUTS = {"garments": "edit.garments", "fit": "align.fit", "frame": "cleanup.frame"}
 OUTPUTS = {"glb": "animation.glb", "video": "preview.mp4", "sheet": "frames.png", "metrics": "metrics.json"}
@@ -53,9 +55,14 @@ PENETRATING_SHARE = 0.005
 class Config(CollisionConfig):
     """The motion, the skinning and the collision resolving (``CollisionConfig``'s fields)."""
 
-    method: Literal["lbs"] = "lbs"
-    """How garments move: 'lbs' (skinning with the body's weights + collision resolving). AnimNet
-    adds 'animnet'."""
+    method: Literal["lbs", "animnet"] = "lbs"
+    """How garments move: 'lbs' (skinning with the body's weights + collision resolving) or
+    'animnet' (AnimNet corrects the skinned garment frame by frame, then the same collision
+    resolving; docs/animnet.md)."""
+    weights_body_atlas: str = ""
+    """AnimNet weights (.safetensors) for upper garments, pants and jumpsuits ('' = the shipped ones)."""
+    weights_cylinder: str = ""
+    """AnimNet weights for skirts and dresses ('' = the shipped ones)."""
     motion: str = "walk"
     """A built-in clip (``deepcloth motion list``; a short name such as 'walk' picks the one clip
     it ends), or a .bvh, DeepMimic .txt or pose .npz file."""
@@ -83,6 +90,40 @@ class Config(CollisionConfig):
     video_size: int = 320
     """Height in pixels of each view of the preview video (0: no rendering; the files are still
     written, as a still of frame 0)."""
+
+
+def weights_path(cfg: Config, layout: str) -> Path:
+    """The AnimNet weights a layout's garments are animated with."""
+    given = cfg.weights_body_atlas if layout == "body_atlas" else cfg.weights_cylinder
+    return (
+        Path(given).expanduser()
+        if given
+        else Path(__file__).resolve().parents[1] / "weights" / f"animnet_{layout}.safetensors"
+    )
+
+
+def weights(cfg: Config) -> list[Path]:
+    """The weights files this config loads (their hashes are part of the cache key)."""
+    if cfg.method != "animnet":
+        return []
+    return [p for p in (weights_path(cfg, lay) for lay in ("body_atlas", "cylinder")) if p.is_file()]
+
+
+def load_networks(cfg: Config, layouts: set[str]) -> dict:
+    """AnimNet per layout family the garments need (MissingInputError when weights are missing)."""
+    from deepcloth.errors import MissingInputError
+    from deepcloth.nets.animnet import load
+
+    nets = {}
+    for lay in sorted(layouts):
+        path = weights_path(cfg, lay)
+        if not path.is_file():
+            raise MissingInputError(
+                f"animate.method animnet needs AnimNet weights for the {lay} layout and {path} does not exist; "
+                "train them (`deepcloth train animnet`) or use animate.method lbs."
+            )
+        nets[lay] = load(path)
+    return nets
 
 
 def collision_config(cfg: Config) -> CollisionConfig:
@@ -173,18 +214,21 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
     )
     timings["motion"] = time.perf_counter() - t0
     n_frames = motion.num_frames
+    common = dict(
+        weight_smoothing=cfg.weight_smoothing,
+        loose_weight_smoothing=cfg.loose_weight_smoothing,
+        collision=collision_config(cfg),
+        resolve=cfg.resolve,
+    )
     with ctx.progress(f"animating {len(garments)} garments over {n_frames} frames", n_frames * len(garments)) as adv:
-        anim = animate_lbs(
-            garments,
-            body,
-            fit,
-            motion,
-            weight_smoothing=cfg.weight_smoothing,
-            loose_weight_smoothing=cfg.loose_weight_smoothing,
-            collision=collision_config(cfg),
-            resolve=cfg.resolve,
-            progress=adv,
-        )
+        if cfg.method == "animnet":
+            from deepcloth.garment.maps import load_maps
+
+            maps = [load_maps(e["maps_path"]) for e in entries]
+            nets = load_networks(cfg, {m.layout for m in maps})
+            anim = animate_animnet(garments, maps, body, fit, motion, nets, progress=adv, **common)
+        else:
+            anim = animate_lbs(garments, body, fit, motion, progress=adv, **common)
     timings.update(anim.timings)
     # outputs in the user's frame
     t = time.perf_counter()
@@ -221,9 +265,12 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
             if st.deep_after > PENETRATING_SHARE:
                 after_frames.add(k)
     volume = {g.name: intersection_at_worst(anim, g) for g in garments}
-    per_garment_frame_s = (timings["skinning"] + timings["collision"] + timings["writing"]) / max(n_frames, 1)
+    per_garment_frame_s = sum(
+        timings.get(k, 0.0) for k in ("skinning", "network", "decoding", "collision", "writing")
+    ) / max(n_frames, 1)
     doc = {
         "frames": n_frames,
+        "method": cfg.method,
         "fps": anim.fps,
         "motion": motion.name,
         "blend_frames": int(motion.rest_frames),

@@ -108,7 +108,8 @@ def lr_at(cfg: TrainConfig, epoch: int) -> float:
     return cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1.0 + math.cos(math.pi * t))
 
 
-def _order(cfg: TrainConfig, epoch: int, n: int):
+def epoch_order(cfg, epoch: int, n: int):
+    """The shuffle of epoch ``epoch`` (from the seed and the epoch number: a resumed run repeats it)."""
     import torch
 
     g = torch.Generator().manual_seed(int(cfg.seed) * 100_003 + int(epoch))
@@ -183,7 +184,8 @@ def _restore_optimizer(opt, tensors: dict, groups: str) -> None:
     opt.load_state_dict({"state": state, "param_groups": json.loads(groups)})
 
 
-def save_checkpoint(path: Path, net, opt, epoch: int, history: list, meta: dict) -> None:
+def save_checkpoint(path: Path, net, opt, epoch: int, history: list, meta: dict, network: str = "paramnet") -> None:
+    """Network, Adam state, epochs done and history as one safetensors file."""
     t_opt, groups = _optimizer_tensors(opt)
     tensors = {f"net.{k}": v for k, v in net.state_dict().items()}
     tensors.update(t_opt)
@@ -191,7 +193,7 @@ def save_checkpoint(path: Path, net, opt, epoch: int, history: list, meta: dict)
         path,
         tensors,
         {
-            "network": "paramnet-checkpoint",
+            "network": f"{network}-checkpoint",
             "config": net.cfg.to_json(),
             "epoch": str(epoch),
             "param_groups": groups,
@@ -201,12 +203,12 @@ def save_checkpoint(path: Path, net, opt, epoch: int, history: list, meta: dict)
     )
 
 
-def load_checkpoint(path: Path, net, opt, meta: dict) -> tuple[int, list]:
+def load_checkpoint(path: Path, net, opt, meta: dict, network: str = "paramnet") -> tuple[int, list]:
     """Restore a checkpoint into ``net`` and ``opt``; returns (epochs done, history). A checkpoint of
     another config or dataset is a ConfigError (train into a new folder or pass --restart)."""
     stored = read_metadata(path)
-    if stored.get("network") != "paramnet-checkpoint":
-        raise ConfigError(f"{str(path)!r} is not a ParamNet checkpoint.")
+    if stored.get("network") != f"{network}-checkpoint":
+        raise ConfigError(f"{str(path)!r} is not a {network} checkpoint.")
     if stored.get("config") != net.cfg.to_json():
         raise ConfigError(f"The checkpoint {str(path)!r} is of another network config; pass --restart to start over.")
     for k, v in meta.items():
@@ -322,7 +324,7 @@ def train(
         net.train()
         for g in opt.param_groups:
             g["lr"] = lr_at(cfg, epoch)
-        order = _order(cfg, epoch, len(tr))
+        order = epoch_order(cfg, epoch, len(tr))
         sums = np.zeros(3)
         for s in range(0, len(tr), cfg.batch):
             idx = order[s : s + cfg.batch]
@@ -404,7 +406,7 @@ def train(
             train_garments=len(tr),
             val_garments=len(va),
             train_kinds={k: tr.kinds.count(k) for k in sorted(set(tr.kinds))},
-            garment_names_sha256=_names_hash(tr.names + ["|"] + va.names),
+            garment_names_sha256=names_hash(tr.names + ["|"] + va.names),
         ),
         metrics=dict(
             final_train_loss=last["train_loss"],
@@ -431,20 +433,20 @@ def train(
             file=f"probe_{layout}.safetensors",
             val_r2={k: {n: round(v, 4) for n, v in p["r2"].items()} for k, p in probe.kinds.items()},
         ),
-        hardware=_hardware(),
+        hardware=hardware_line(),
         command=command,
     )
     write_card(out / f"paramnet_{layout}.json", card)
     return card
 
 
-def _names_hash(names: list[str]) -> str:
+def names_hash(names: list[str]) -> str:
     import hashlib
 
     return hashlib.sha256("\n".join(names).encode()).hexdigest()[:16]
 
 
-def _hardware() -> str:
+def hardware_line() -> str:
     import os
 
     import torch
