@@ -24,7 +24,7 @@ the method's mesh and of the *simulated* mesh to each other, both directions poo
 (frames with more than 0.5 % of the vertices deeper than 2 mm inside the body, after resolving),
 ``acceleration_mean`` (mm/frame², the mean second difference of the vertices: jitter) beside the
 simulation's (``<type>/sim``), ``sequences``, ``frames``. Case ``all/<method>``: the same pooled over
-every type. Case ``animnet/R128``: ``ms_per_frame`` (network + decoding + collision resolving per
+the types every method covers. Case ``animnet/R128``: ``ms_per_frame`` (network + decoding + collision resolving per
 frame of one garment, batched over the frames of its sequence, median of repeats after a warm-up)
 and its parts ``network_ms``, ``decoding_ms``, ``collision_ms``; ``sim_ms_per_frame`` (the newton
 simulation of the same garment and motion, from its record) and ``sim_over_animnet``.
@@ -115,21 +115,26 @@ def evaluate(seq, frames: np.ndarray, body_faces, sim: tuple[np.ndarray, np.ndar
     return dict(err=err.reshape(-1), pen=pen, acc=acc.reshape(-1), surf=surf, frames=len(frames))
 
 
-def speed(net, seq, body, repeats: int) -> dict:
+def speed(net, predictor, seq, body, repeats: int) -> dict:
     """ms per frame of network + decoding + collision for one garment over its sequence."""
-    import torch
-
     from deepcloth.garment.mesh_from_map import maps_to_arrays
     from deepcloth.garment.tensors import tensor_to_shift
 
-    x = torch.from_numpy(seq.animnet_inputs(net.cfg.dynamics))
+    x = seq.animnet_inputs(net.cfg.dynamics)
     out = {"network": [], "decoding": [], "collision": []}
     for rep in range(repeats + 1):
         t = time.perf_counter()
-        with torch.inference_mode():
-            shift = torch.cat([net.predict(x[k : k + 16]) for k in range(0, len(x), 16)]).numpy()
+        shift = np.concatenate([predictor(x[k : k + 16]) for k in range(0, len(x), 16)])
         t1 = time.perf_counter()
-        _, v, _ = maps_to_arrays(seq.maps, body, seq.shape, seq.pose, seq.translation, shift=tensor_to_shift(shift))
+        _, v, _ = maps_to_arrays(
+            seq.maps,
+            body,
+            seq.shape,
+            seq.pose,
+            seq.translation,
+            shift=tensor_to_shift(shift),
+            body_vertices=seq.body_vertices,
+        )
         t2 = time.perf_counter()
         _resolve(v, seq, body.faces)
         t3 = time.perf_counter()
@@ -190,6 +195,7 @@ def main() -> None:
         return out
 
     pooled: dict[tuple[str, str], list[dict]] = {}
+    predictors: dict = {}
     sp = None
     for layout in ("body_atlas", "cylinder"):
         seqs = load_sequences(ps, "test", layout, body)
@@ -198,7 +204,8 @@ def main() -> None:
             sim = _sim_frames(folder, seq)
             methods = {"lbs": seq.skinned}
             for name, net in nets.items():
-                methods[name] = predict_sequence(net, seq)
+                run = predictors.setdefault((layout, name), an.Predictor(net) if name != "pointnet" else None)
+                methods[name] = predict_sequence(net, seq, predictor=run)
             # the simulation itself on the decoded mesh (same vertices as the methods): its smoothness
             pooled.setdefault((seq.kind, "sim"), []).append(evaluate(seq, seq.truth, body.faces, None))
             for name, frames in methods.items():
@@ -207,7 +214,10 @@ def main() -> None:
                 pooled.setdefault((seq.kind, name), []).append(r)
                 rec(f"{seq.kind}/{name}/{seq.name}", "vertex_error_mean", 1e3 * r["err"].mean(), "mm")
             if sp is None and "animnet" in nets and layout == "body_atlas":
-                sp = speed(nets["animnet"], seq, body, 1 if args.quick else args.repeats)
+                sp = speed(
+                    nets["animnet"], predictors[(layout, "animnet")], seq, body, 1 if args.quick else args.repeats
+                )
+                sp["runtime_onnx"] = float(predictors[(layout, "animnet")].runtime == "onnxruntime")
                 srec = read_record(folder.parents[1] / "sequences" / f"{seq.name}.json") or {}
                 sim_ms = 1e3 * float(srec.get("sim_seconds") or np.nan) / max(int(srec.get("frames") or 1), 1)
                 sp.update(
@@ -218,9 +228,12 @@ def main() -> None:
     methods = sorted({m for _, m in pooled})
     for (kind, name), rs in sorted(pooled.items()):
         _records(rec, f"{kind}/{name}", rs)
+    # 'all' pools the types every method covers (a layout without AnimNet weights is left out)
+    common = {k for k, _ in pooled if all((k, m) in pooled for m in methods)}
     for name in methods:
-        rs = [r for (k, m), v in pooled.items() if m == name for r in v]
-        _records(rec, f"all/{name}", rs)
+        rs = [r for (k, m), v in pooled.items() if m == name and k in common for r in v]
+        if rs:
+            _records(rec, f"all/{name}", rs)
     if sp is not None:
         for k, v in sp.items():
             rec("animnet/R128", k, v, "count" if k == "vertices" else "ratio" if k.startswith("sim_over") else "ms")

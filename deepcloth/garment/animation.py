@@ -255,11 +255,11 @@ def animate_animnet(
     ``nets.animnet.load``) corrects the skinned shift maps frame by frame, the corrected maps are
     decoded onto the same mesh (one topology for every frame) and collisions are resolved. The
     fit's scale is applied after the network, which works on the unscaled body."""
-    import torch
-
     from deepcloth.garment.mesh_from_map import maps_to_arrays
     from deepcloth.garment.tensors import maps_arrays, shift_to_tensor, tensor_to_shift
-    from deepcloth.nets.animnet import sequence_inputs
+    from deepcloth.nets.animnet import Predictor, sequence_inputs
+
+    predictors: dict = {}
 
     timings: dict[str, float] = dict(body=0.0, weights=0.0, skinning=0.0, network=0.0, decoding=0.0, collision=0.0)
     shape = np.asarray(fit.shape, dtype=np.float64)
@@ -308,13 +308,19 @@ def animate_animnet(
             motion.fps,
             net.cfg.dynamics,
         )
-        shifts = []
-        with torch.inference_mode():
-            for k in range(0, len(x), batch):
-                shifts.append(net.predict(torch.from_numpy(x[k : k + batch])).numpy())
+        run = predictors.setdefault(m.layout, Predictor(net))
+        shifts = [run(x[k : k + batch]) for k in range(0, len(x), batch)]
         timings["network"] += time.perf_counter() - t
         t = time.perf_counter()
-        _, v, _ = maps_to_arrays(m, body, shape, motion.pose, trans, shift=tensor_to_shift(np.concatenate(shifts)))
+        _, v, _ = maps_to_arrays(
+            m,
+            body,
+            shape,
+            motion.pose,
+            trans,
+            shift=tensor_to_shift(np.concatenate(shifts)),
+            body_vertices=sk.body_vertices,
+        )
         timings["decoding"] += time.perf_counter() - t
         result[g.name] = s * v
         skinned[g.name] = result[g.name]  # "before resolving" is the network's output here

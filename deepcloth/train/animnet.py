@@ -247,8 +247,9 @@ def pointnet_batch(seq: Sequence, frames: np.ndarray, cfg: an.PointNetConfig):
     return torch.from_numpy(b[frames]), torch.from_numpy(v[frames]), torch.from_numpy(target)
 
 
-def predict_sequence(net, seq: Sequence, batch: int = 16) -> np.ndarray:
-    """(T, N, 3) the network's garment over the sequence (world, metres; before collision resolving)."""
+def predict_sequence(net, seq: Sequence, batch: int = 16, predictor=None) -> np.ndarray:
+    """(T, N, 3) the network's garment over the sequence (world, metres; before collision resolving);
+    ``predictor`` (an ``animnet.Predictor`` of ``net``) runs AnimNet's forward pass."""
     import torch
 
     from deepcloth.garment.mesh_from_map import maps_to_arrays
@@ -264,9 +265,14 @@ def predict_sequence(net, seq: Sequence, batch: int = 16) -> np.ndarray:
             return np.concatenate(out)
         x = seq.animnet_inputs(net.cfg.dynamics)
         for s in range(0, seq.frames, batch):
-            out.append(net.predict(torch.from_numpy(x[s : s + batch])).numpy())
+            if predictor is not None:
+                out.append(predictor(x[s : s + batch]))
+            else:
+                out.append(net.predict(torch.from_numpy(x[s : s + batch])).numpy())
     shift = tensor_to_shift(np.concatenate(out))
-    _, v, _ = maps_to_arrays(seq.maps, _body(), seq.shape, seq.pose, seq.translation, shift=shift)
+    _, v, _ = maps_to_arrays(
+        seq.maps, _body(), seq.shape, seq.pose, seq.translation, shift=shift, body_vertices=seq.body_vertices
+    )
     return v
 
 

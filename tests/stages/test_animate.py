@@ -127,3 +127,53 @@ def test_unknown_motion_name_lists_the_clips(example_run, tmp_path):
     r = dc("stage", "animate", "--run", run_dir, "--set", "animate.motion=moonwalk")
     assert r.returncode == 66, r.stderr
     assert "deepmimic_walk" in r.stderr and "cmu_131_01" in r.stderr
+
+
+def _keys(run_dir, *sets):
+    args = [a for s in sets for a in ("--set", s)]
+    rows = json.loads(dc("status", run_dir, "--json", *args).stdout)
+    return {row["stage"]: row["key"] for row in rows}
+
+
+def test_animnet_method_animates_the_decoded_garments_with_its_own_cache_key(example_run, tmp_path):
+    """animate.method=animnet with an untrained network (whose output is skinning's, by design of
+    the residual) animates the same vertices as lbs; method and weights file are in the cache key;
+    missing weights are a clear error (exit 66)."""
+    pytest.importorskip("torch")
+    from deepcloth.nets import animnet as an
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(example_run, run_dir)
+    w = tmp_path / "untrained.safetensors"
+    an.save(w, an.create(an.Config(resolution=128, width=4, blocks=(1, 1))))
+    short = ["animate.frames=12", "animate.video_size=0", "animate.frame_plys=false"]
+    anim = [*short, "animate.method=animnet", f"animate.weights_body_atlas={w}"]
+    k_lbs, k_anim = _keys(run_dir, *short), _keys(run_dir, *anim)
+    assert k_lbs["edit"] == k_anim["edit"] and k_lbs["animate"] != k_anim["animate"]
+    r = dc("stage", "animate", "--run", run_dir, *[a for s in short for a in ("--set", s)])
+    assert r.returncode == 0, r.stderr
+    lbs = {n: read_pc2(run_dir / "animate" / f"{n}.pc2")[0] for n in ("upper", "lower")}
+    r = dc("stage", "animate", "--run", run_dir, *[a for s in anim for a in ("--set", s)])
+    assert r.returncode == 0, r.stderr
+    metrics = json.loads((run_dir / "animate" / "metrics.json").read_text())
+    assert metrics["method"] == "animnet" and metrics["frames"] == 12
+    for n in ("upper", "lower"):
+        a = read_pc2(run_dir / "animate" / f"{n}.pc2")[0]
+        assert a.shape == lbs[n].shape
+        d = np.linalg.norm(a - lbs[n], axis=-1)
+        assert np.median(d) < 1e-4 and d.mean() < 0.003, (n, d.mean())  # seam vertices average both sides
+    an.save(w, an.create(an.Config(resolution=128, width=4, blocks=(1, 1)), seed=1))
+    assert _keys(run_dir, *anim)["animate"] != k_anim["animate"]  # the weights' content is in the key
+    r = dc(
+        "stage",
+        "animate",
+        "--run",
+        run_dir,
+        "--set",
+        "animate.method=animnet",
+        "--set",
+        f"animate.weights_body_atlas={tmp_path / 'none.safetensors'}",
+        "--set",
+        "animate.frames=4",
+    )
+    assert r.returncode == 66 and "none.safetensors" in "".join(r.stderr.split()) and "Traceback" not in r.stderr
