@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from deepcloth.commands.synth import dataclass_option, dataclass_values, progress_bar
+from deepcloth.commands.synth import dataclass_fields, dataclass_option, dataclass_values, progress_bar
 from deepcloth.errors import UsageError
 
 app = typer.Typer(
@@ -19,8 +19,16 @@ app = typer.Typer(
 LAYOUTS = ("body_atlas", "cylinder")
 
 
+def _schedule_option(module: str, name: str, *flags: str):
+    """An option for a training config field: the network's own ``TrainConfig`` where it sets the
+    field, else the schedule every trainer shares (``train.common.ScheduleConfig``)."""
+    if name in dataclass_fields(module, "TrainConfig"):
+        return dataclass_option(module, "TrainConfig", name, *flags)
+    return dataclass_option("deepcloth.train.common", "ScheduleConfig", name, *flags)
+
+
 def _train_option(name: str, *flags: str):
-    return dataclass_option("deepcloth.train.paramnet", "TrainConfig", name, *flags)
+    return _schedule_option("deepcloth.train.paramnet", name, *flags)
 
 
 def _net_option(name: str, *flags: str):
@@ -122,7 +130,7 @@ def paramnet(
 
 
 def _anim_train_option(name: str, *flags: str):
-    return dataclass_option("deepcloth.train.animnet", "TrainConfig", name, *flags)
+    return _schedule_option("deepcloth.train.animnet", name, *flags)
 
 
 def _anim_net_option(name: str, *flags: str):

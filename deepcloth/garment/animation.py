@@ -133,9 +133,7 @@ def animate_lbs(
     body_frames = s * np.asarray(out.vertices) + motion.translation[:, None, :]
     timings["body"] = time.perf_counter() - t0
     tbv = body.tpose_vertices(shape)
-    result: dict[str, np.ndarray] = {}
     skinned: dict[str, np.ndarray] = {}
-    stats: dict[str, list[CollisionStats]] = {}
     timings.update(weights=0.0, skinning=0.0, collision=0.0)
     for g in garments:
         t = time.perf_counter()
@@ -144,23 +142,31 @@ def animate_lbs(
         t = time.perf_counter()
         skinned[g.name] = skin(g.vertices, w, sk)
         timings["skinning"] += time.perf_counter() - t
+    return _resolved(garments, skinned, body_frames, body, motion, collision, resolve, progress, timings)
+
+
+def _resolved(garments, before, body_frames, body, motion, collision, resolve, progress, timings) -> Animation:
+    """Resolve every garment's frames ``before`` (name → (T, N, 3)) against the posed body, one
+    posed-body scene per frame serving every garment, and gather the ``Animation``."""
     t = time.perf_counter()
-    if resolve:  # one posed-body scene per frame serves every garment
+    result: dict[str, np.ndarray] = {}
+    stats: dict[str, list[CollisionStats]] = {}
+    if resolve:
         done = resolve_outfit(
-            [(skinned[g.name], g.faces) for g in garments], body_frames, body.faces, collision, progress
+            [(before[g.name], g.faces) for g in garments], body_frames, body.faces, collision, progress
         )
         for g, (frames, st) in zip(garments, done):
             result[g.name], stats[g.name] = frames, st
     else:
         for g in garments:
-            result[g.name], stats[g.name] = skinned[g.name], []
-    timings["collision"] += time.perf_counter() - t
+            result[g.name], stats[g.name] = before[g.name], []
+    timings["collision"] = timings.get("collision", 0.0) + time.perf_counter() - t
     return Animation(
         fps=float(motion.fps),
         body_faces=np.asarray(body.faces),
         body=body_frames,
         garments=result,
-        skinned=skinned,
+        skinned=before,
         stats=stats,
         timings=timings,
         motion=motion,
@@ -269,9 +275,7 @@ def animate_animnet(
     out = body.forward(motion.pose, shape)
     body_frames = s * np.asarray(out.vertices) + motion.translation[:, None, :]
     timings["body"] = time.perf_counter() - t0
-    result: dict[str, np.ndarray] = {}
-    skinned: dict[str, np.ndarray] = {}
-    stats: dict[str, list[CollisionStats]] = {}
+    before: dict[str, np.ndarray] = {}
     for g, m in zip(garments, maps):
         net = networks.get(m.layout)
         if net is None:
@@ -322,26 +326,5 @@ def animate_animnet(
             body_vertices=sk.body_vertices,
         )
         timings["decoding"] += time.perf_counter() - t
-        result[g.name] = s * v
-        skinned[g.name] = result[g.name]  # "before resolving" is the network's output here
-    t = time.perf_counter()
-    if resolve:
-        done = resolve_outfit(
-            [(result[g.name], g.faces) for g in garments], body_frames, body.faces, collision, progress
-        )
-        for g, (frames, st) in zip(garments, done):
-            result[g.name], stats[g.name] = frames, st
-    else:
-        for g in garments:
-            stats[g.name] = []
-    timings["collision"] += time.perf_counter() - t
-    return Animation(
-        fps=float(motion.fps),
-        body_faces=np.asarray(body.faces),
-        body=body_frames,
-        garments=result,
-        skinned=skinned,
-        stats=stats,
-        timings=timings,
-        motion=motion,
-    )
+        before[g.name] = s * v  # "before resolving" is the network's output here
+    return _resolved(garments, before, body_frames, body, motion, collision, resolve, progress, timings)

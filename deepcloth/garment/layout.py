@@ -117,7 +117,8 @@ def surface_frames(
     vn = vertex_normals(v, faces) if normals is None else normals
     n = np.einsum("...nkc,nk->...nc", vn[..., corners, :], bary)
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    ft = face_tangents(v, faces, face_uvs)[..., face_idx, :]
+    used, inv = np.unique(face_idx, return_inverse=True)  # tangents of the faces asked for only
+    ft = face_tangents(v, faces[used], face_uvs[used])[..., inv.reshape(-1), :]
     t = ft - np.sum(ft * n, axis=-1, keepdims=True) * n
     tl = np.linalg.norm(t, axis=-1, keepdims=True)
     # a tangent parallel to the normal cannot happen on a non-degenerate UV map; guard anyway

@@ -29,7 +29,7 @@ training set, kept as buffers so they travel with the weights); callers give met
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +37,7 @@ import numpy as np
 from deepcloth.errors import ConfigError, ModelError
 from deepcloth.garment.tensors import tpose_channels
 from deepcloth.garment.types import Layout
+from deepcloth.nets.weights import config_from_json
 
 
 @dataclass(frozen=True)
@@ -87,26 +88,7 @@ class Config:
 
     @staticmethod
     def from_json(text: str) -> Config:
-        return _config_from_json(Config, text, "AnimNet")
-
-
-def _config_from_json(cls, text: str, what: str):
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError:
-        raise ModelError(f"The {what} config stored with the weights is not JSON.") from None
-    if not isinstance(d, dict):
-        raise ModelError(f"The {what} config stored with the weights is not a table.")
-    unknown = set(d) - {f.name for f in fields(cls)}
-    if unknown:
-        raise ModelError(f"The stored {what} config has unknown keys {sorted(unknown)}.")
-    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-    try:
-        cfg = cls(**d)
-        cfg.validate()
-    except (ConfigError, TypeError) as err:
-        raise ModelError(f"The stored {what} config is invalid: {err}") from None
-    return cfg
+        return config_from_json(Config, text, "AnimNet")
 
 
 # --------------------------------------------------------------------------------------------
@@ -334,7 +316,7 @@ class PointNetConfig:
 
     @staticmethod
     def from_json(text: str) -> PointNetConfig:
-        return _config_from_json(PointNetConfig, text, "PointNet")
+        return config_from_json(PointNetConfig, text, "PointNet")
 
 
 def body_point_ids(n_vertices: int, count: int) -> np.ndarray:

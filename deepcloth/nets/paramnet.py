@@ -16,7 +16,7 @@ field in the representation's units.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from deepcloth.errors import ConfigError, ModelError
@@ -71,21 +71,9 @@ class Config:
 
     @staticmethod
     def from_json(text: str) -> Config:
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError:
-            raise ModelError("The ParamNet config stored with the weights is not JSON.") from None
-        names = {f.name for f in fields(Config)}
-        unknown = set(d) - names
-        if unknown:
-            raise ModelError(f"The stored ParamNet config has unknown keys {sorted(unknown)}.")
-        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-        cfg = Config(**d)
-        try:
-            cfg.validate()
-        except ConfigError as err:
-            raise ModelError(f"The stored ParamNet config is invalid: {err}") from None
-        return cfg
+        from deepcloth.nets.weights import config_from_json
+
+        return config_from_json(Config, text, "ParamNet")
 
 
 def _torch():

@@ -11,9 +11,10 @@ import json
 import os
 import struct
 import tempfile
+from dataclasses import fields
 from pathlib import Path
 
-from deepcloth.errors import ModelError
+from deepcloth.errors import ConfigError, ModelError
 
 MAX_HEADER = 100 * 1024 * 1024
 """The largest safetensors JSON header read (bytes); a bigger one is not a weights file of ours."""
@@ -118,3 +119,24 @@ def read_card(path: str | Path) -> dict | None:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
+
+
+def config_from_json(cls, text: str, what: str):
+    """A network config dataclass ``cls`` from the JSON stored with its weights (ModelError when it
+    is not JSON, has unknown keys or does not validate)."""
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError:
+        raise ModelError(f"The {what} config stored with the weights is not JSON.") from None
+    if not isinstance(d, dict):
+        raise ModelError(f"The {what} config stored with the weights is not a table.")
+    unknown = set(d) - {f.name for f in fields(cls)}
+    if unknown:
+        raise ModelError(f"The stored {what} config has unknown keys {sorted(unknown)}.")
+    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    try:
+        cfg = cls(**d)
+        cfg.validate()
+    except (ConfigError, TypeError) as err:
+        raise ModelError(f"The stored {what} config is invalid: {err}") from None
+    return cfg

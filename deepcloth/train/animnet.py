@@ -27,7 +27,8 @@ import numpy as np
 from deepcloth.errors import ConfigError, InputError
 from deepcloth.nets import animnet as an
 from deepcloth.nets.weights import write_card
-from deepcloth.train.paramnet import (
+from deepcloth.train.common import (
+    ScheduleConfig,
     epoch_order,
     hardware_line,
     load_checkpoint,
@@ -44,21 +45,14 @@ CURVES = "loss.png"
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """How AnimNet and PointNet are trained (stored in the checkpoint and the model card)."""
+class TrainConfig(ScheduleConfig):
+    """How AnimNet and PointNet are trained (stored in the checkpoint and the model card): the same
+    schedule for both."""
 
     epochs: int = 20
     """Passes over the training frames."""
     batch: int = 8
     """Frames per optimiser step."""
-    lr: float = 1e-3
-    lr_final: float = 2e-5
-    weight_decay: float = 0.0
-    seed: int = 0
-
-    def validate(self) -> None:
-        if self.epochs < 1 or self.batch < 1 or not self.lr > 0 or self.lr_final < 0:
-            raise ConfigError("Training needs ≥ 1 epoch, a batch ≥ 1, lr > 0 and lr_final ≥ 0.")
 
 
 @dataclass
