@@ -154,6 +154,9 @@ def animnet(
         None, "--max-epochs", help="Stop after this many epochs of this call (run again to resume)."
     ),
     threads: int = typer.Option(0, "--threads", help="CPU threads for torch (0: torch's default)."),
+    device: str = typer.Option(
+        "auto", "--device", help="auto (a CUDA GPU when torch sees one, else the CPU), cpu or cuda."
+    ),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML config; its representation: section applies."),
 ) -> None:
     """Train AnimNet (or its PointNet baseline) on the prepared sequences: checkpoints every epoch (a
@@ -197,6 +200,7 @@ def animnet(
                 max_epochs=max_epochs,
                 threads=threads,
                 command=command,
+                device=device,
             )
         if "weights" in card:
             m = card["metrics"]

@@ -225,20 +225,24 @@ def _frame_index(seqs: list[Sequence]) -> np.ndarray:
     return np.array([(i, k) for i, s in enumerate(seqs) for k in range(s.frames)], dtype=np.int64).reshape(-1, 2)
 
 
-def animnet_batch(seqs: list[Sequence], picks: np.ndarray, dynamics: int):
+def _device(net):
+    return next(net.parameters()).device
+
+
+def animnet_batch(seqs: list[Sequence], picks: np.ndarray, dynamics: int, device=None):
     import torch
 
     x = np.stack([seqs[i].animnet_inputs(dynamics)[k] for i, k in picks])
     y = np.stack([seqs[i].shift[k] for i, k in picks])
-    return torch.from_numpy(x), torch.from_numpy(y)
+    return torch.from_numpy(x).to(device), torch.from_numpy(y).to(device)
 
 
-def pointnet_batch(seq: Sequence, frames: np.ndarray, cfg: an.PointNetConfig):
+def pointnet_batch(seq: Sequence, frames: np.ndarray, cfg: an.PointNetConfig, device=None):
     import torch
 
     b, v = seq.pointnet_inputs(cfg)
     target = (seq.truth[frames] - seq.root[frames][:, None].astype(np.float64)).astype(np.float32)
-    return torch.from_numpy(b[frames]), torch.from_numpy(v[frames]), torch.from_numpy(target)
+    return tuple(torch.from_numpy(a).to(device) for a in (b[frames], v[frames], target))
 
 
 def predict_sequence(net, seq: Sequence, batch: int = 16, predictor=None) -> np.ndarray:
@@ -254,15 +258,15 @@ def predict_sequence(net, seq: Sequence, batch: int = 16, predictor=None) -> np.
         if an.network_name(net) == "pointnet":
             for s in range(0, seq.frames, batch):
                 fr = np.arange(s, min(s + batch, seq.frames))
-                b, v, _ = pointnet_batch(seq, fr, net.cfg)
-                out.append(net.predict(b, v).double().numpy() + seq.root[fr][:, None])
+                b, v, _ = pointnet_batch(seq, fr, net.cfg, _device(net))
+                out.append(net.predict(b, v).double().cpu().numpy() + seq.root[fr][:, None])
             return np.concatenate(out)
         x = seq.animnet_inputs(net.cfg.dynamics)
         for s in range(0, seq.frames, batch):
             if predictor is not None:
                 out.append(predictor(x[s : s + batch]))
             else:
-                out.append(net.predict(torch.from_numpy(x[s : s + batch])).numpy())
+                out.append(net.predict(torch.from_numpy(x[s : s + batch]).to(_device(net))).cpu().numpy())
     shift = tensor_to_shift(np.concatenate(out))
     _, v, _ = maps_to_arrays(
         seq.maps, _body(), seq.shape, seq.pose, seq.translation, shift=shift, body_vertices=seq.body_vertices
@@ -283,11 +287,11 @@ def evaluate_loss(net, seqs: list[Sequence], batch: int = 16) -> dict[str, float
             if an.network_name(net) == "pointnet":
                 for s in range(0, seq.frames, batch):
                     fr = np.arange(s, min(s + batch, seq.frames))
-                    losses.append(float(net.loss(*pointnet_batch(seq, fr, net.cfg))))
+                    losses.append(float(net.loss(*pointnet_batch(seq, fr, net.cfg, _device(net)))))
             else:
                 idx = np.array([(0, k) for k in range(seq.frames)])
                 for s in range(0, len(idx), batch):
-                    x, y = animnet_batch([seq], idx[s : s + batch], net.cfg.dynamics)
+                    x, y = animnet_batch([seq], idx[s : s + batch], net.cfg.dynamics, _device(net))
                     losses.append(float(net.loss(x, y)))
             v = predict_sequence(net, seq, batch)
             errs.append(np.linalg.norm(v - seq.truth, axis=-1).mean())
@@ -316,13 +320,15 @@ def train(
     max_epochs: int | None = None,
     threads: int = 0,
     command: str = "",
+    device: str = "auto",
     sequences: tuple[list[Sequence], list[Sequence]] | None = None,
 ) -> dict:
     """Train (or resume) ``network`` ('animnet' or 'pointnet') for ``layout`` on the prepared folder
     ``data``; writes into ``out`` the checkpoint, history, loss curves and, once every epoch is done,
     ``<network>_<layout>.safetensors`` and its model card ``<network>_<layout>.json``. ``max_epochs``
-    stops after that many epochs of this call (the checkpoint resumes). ``sequences`` passes the
-    loaded (train, val) sequences in. Returns the model card (or the progress so far)."""
+    stops after that many epochs of this call (the checkpoint resumes). ``device`` 'auto' trains on
+    CUDA when torch sees a GPU, else on the CPU. ``sequences`` passes the loaded (train, val)
+    sequences in. Returns the model card (or the progress so far)."""
     import torch
 
     from deepcloth.synth.prepare import PreparedSet
@@ -356,6 +362,10 @@ def train(
             b, v, t = pointnet_batch(tr[i], np.array([k]), net_cfg)
             bs.append(b), vs.append(v), rs.append(t - v[..., :3])
         net.set_normalisation(torch.cat(bs), torch.cat(vs, dim=1), torch.cat(rs, dim=1))
+    dev = torch.device(
+        "cuda" if device == "auto" and torch.cuda.is_available() else "cpu" if device == "auto" else device
+    )
+    net = net.to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     meta = dict(training=asdict(cfg), data=names_hash([s.name for s in tr]))
     ck_path = out / CHECKPOINT
@@ -372,7 +382,7 @@ def train(
         losses = []
         if network == "animnet":
             for s in range(0, len(order), cfg.batch):
-                x, y = animnet_batch(tr, frames[order[s : s + cfg.batch]], net_cfg.dynamics)
+                x, y = animnet_batch(tr, frames[order[s : s + cfg.batch]], net_cfg.dynamics, dev)
                 loss = net.loss(x, y)
                 opt.zero_grad()
                 loss.backward()
@@ -383,7 +393,7 @@ def train(
             for s in range(0, len(picks), cfg.batch):
                 chunk = picks[s : s + cfg.batch]
                 for i in np.unique(chunk[:, 0]):
-                    loss = net.loss(*pointnet_batch(tr[i], chunk[chunk[:, 0] == i, 1], net_cfg))
+                    loss = net.loss(*pointnet_batch(tr[i], chunk[chunk[:, 0] == i, 1], net_cfg, dev))
                     opt.zero_grad()
                     loss.backward()
                     opt.step()
