@@ -241,6 +241,14 @@ def skin_maps(
     )
 
 
+def blend_in(frames: int, blend_frames: int) -> np.ndarray:
+    """(T,) weight of AnimNet's correction per frame: 0 at frame 0 (the scan's pose), rising
+    smoothly to 1 at the end of the blend into the clip (``Motion.rest_frames``)."""
+    n = max(int(blend_frames), 1)
+    a = np.clip(np.arange(frames) / n, 0.0, 1.0)
+    return a * a * (3 - 2 * a)
+
+
 def animate_animnet(
     garments: list[TposeGarment],
     maps: list,
@@ -258,9 +266,10 @@ def animate_animnet(
 ) -> Animation:
     """The ``animnet`` method: every garment (decoded from its ``maps``, so it has their mesh's
     vertices) is skinned as ``animate_lbs`` does, AnimNet (``networks[layout]``, from
-    ``nets.animnet.load``) corrects the skinned shift maps frame by frame, the corrected maps are
-    decoded onto the same mesh (one topology for every frame) and collisions are resolved. The
-    fit's scale is applied after the network, which works on the unscaled body."""
+    ``nets.animnet.load``) corrects the skinned shift maps frame by frame (the correction fading in
+    over the blend from the scan's pose, ``blend_in``), the corrected maps are decoded onto the same
+    mesh (one topology for every frame) and collisions are resolved. The fit's scale is applied
+    after the network, which works on the unscaled body."""
     from deepcloth.garment.mesh_from_map import maps_to_arrays
     from deepcloth.garment.tensors import maps_arrays, shift_to_tensor, tensor_to_shift
     from deepcloth.nets.animnet import Predictor, sequence_inputs
@@ -313,7 +322,12 @@ def animate_animnet(
             net.cfg.dynamics,
         )
         run = predictors.setdefault(m.layout, Predictor(net))
-        shifts = [run(x[k : k + batch]) for k in range(0, len(x), batch)]
+        shifts = np.concatenate([run(x[k : k + batch]) for k in range(0, len(x), batch)])
+        # the clip starts at the scan's pose, where skinning reproduces the scanned garment: the
+        # network's correction fades in over the blend into the clip
+        w = blend_in(len(shifts), motion.rest_frames)[:, None, None, None]
+        skinned_t = x[:, net.skinned_channels()]
+        shifts = skinned_t + w * (shifts - skinned_t)
         timings["network"] += time.perf_counter() - t
         t = time.perf_counter()
         _, v, _ = maps_to_arrays(

@@ -209,9 +209,13 @@ def _module_classes():
             r = self.residual_of(inputs, target)
             self.out_scale.copy_(torch.stack([r[:, k][m[:, k]].abs().mean() for k in range(3)]).clamp_min(1e-4))
 
-        def skinned(self, inputs):
+        def skinned_channels(self) -> slice:
+            """Where the skinned shift map lies among the input channels."""
             g = self.cfg.garment_channels + 6
-            return inputs[:, g : g + 3]
+            return slice(g, g + 3)
+
+        def skinned(self, inputs):
+            return inputs[:, self.skinned_channels()]
 
         def residual_of(self, inputs, shift):
             return shift - self.skinned(inputs) if self.cfg.residual else shift
