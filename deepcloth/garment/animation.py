@@ -310,6 +310,10 @@ def animate_animnet(
                 "AnimNet needs the garment its maps decode to (encode's or edit's output)."
             )
         t = time.perf_counter()
+        if m.layout not in predictors:  # the ONNX export, once per network (not a per-frame cost)
+            predictors[m.layout] = Predictor(net)
+            timings["network_setup"] = timings.get("network_setup", 0.0) + time.perf_counter() - t
+        t = time.perf_counter()
         a = maps_arrays(m)
         x = sequence_inputs(
             a["tpose"],
@@ -321,7 +325,7 @@ def animate_animnet(
             motion.fps,
             net.cfg.dynamics,
         )
-        run = predictors.setdefault(m.layout, Predictor(net))
+        run = predictors[m.layout]
         shifts = np.concatenate([run(x[k : k + batch]) for k in range(0, len(x), batch)])
         # the clip starts at the scan's pose, where skinning reproduces the scanned garment: the
         # network's correction fades in over the blend into the clip
@@ -336,7 +340,7 @@ def animate_animnet(
             shape,
             motion.pose,
             trans,
-            shift=tensor_to_shift(np.concatenate(shifts)),
+            shift=tensor_to_shift(shifts),
             body_vertices=sk.body_vertices,
         )
         timings["decoding"] += time.perf_counter() - t
