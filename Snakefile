@@ -3,6 +3,7 @@
 #   snakemake -j 2                                   # examples/*.obj → results/<scan>/<stage>/
 #   snakemake -j 8 --config scans='scans/*.ply' deepcloth_config=my.yaml until=segment
 #   snakemake -n                                     # dry run: list the jobs
+#   snakemake -j 8 --config threads=2                # 4 jobs at a time, 2 threads each
 #   snakemake --executor slurm -j 100 ...            # cluster (pip install snakemake-executor-plugin-slurm)
 #
 # Each rule is one stage and shells out to `deepcloth stage <name>`. Its `params` hold what that
@@ -31,6 +32,9 @@ RESULTS = config.get("results", "results")
 DC_FILE = config.get("deepcloth_config", "")
 DC_SETS = list(config.get("set", []))
 UNTIL = config.get("until", list(registry.stages())[-1])
+# one process per core: each job's numeric libraries (torch, OpenMP, BLAS) get this many threads
+# (`--config threads=N` for fewer, bigger jobs; `snakemake -j N` runs N cores' worth of jobs)
+THREADS = int(config.get("threads", 1))
 
 if Path(SCANS_GLOB).is_dir():
     _paths = sorted(str(p) for p in Path(SCANS_GLOB).iterdir() if p.suffix.lower() in SUFFIXES)
@@ -63,6 +67,7 @@ def stage_shell(stage, extra=""):
     # anything it did not write, so the (still empty) stage folder goes first
     return (
         'rmdir "$(dirname {output:q})" 2>/dev/null || true; '
+        "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads} OPENBLAS_NUM_THREADS={threads}; "
         f'printf %s "${CONFIG_ENV}" | {DEEPCLOTH} -q stage {stage} --run {{params.run:q}}{extra} '
         "--no-saved-config --config /dev/stdin > {log:q} 2>&1"
     )
@@ -86,6 +91,7 @@ rule cleanup:
         f"{RESULTS}/logs/{{scan}}/cleanup.log",
     conda:
         "workflow/envs/deepcloth.yaml"
+    threads: THREADS
     params:
         key=stage_key("cleanup"),
         run=lambda wc: f"{RESULTS}/{wc.scan}",
@@ -104,6 +110,7 @@ if "align" in STAGES:
             f"{RESULTS}/logs/{{scan}}/align.log",
         conda:
             "workflow/envs/deepcloth.yaml"
+        threads: THREADS
         params:
             key=stage_key("align"),
             run=lambda wc: f"{RESULTS}/{wc.scan}",
@@ -122,6 +129,7 @@ if "segment" in STAGES:
             f"{RESULTS}/logs/{{scan}}/segment.log",
         conda:
             "workflow/envs/deepcloth.yaml"
+        threads: THREADS
         params:
             key=stage_key("segment"),
             run=lambda wc: f"{RESULTS}/{wc.scan}",
@@ -140,6 +148,7 @@ if "encode" in STAGES:
             f"{RESULTS}/logs/{{scan}}/encode.log",
         conda:
             "workflow/envs/deepcloth.yaml"
+        threads: THREADS
         params:
             key=stage_key("encode"),
             run=lambda wc: f"{RESULTS}/{wc.scan}",
@@ -158,6 +167,7 @@ if "edit" in STAGES:
             f"{RESULTS}/logs/{{scan}}/edit.log",
         conda:
             "workflow/envs/deepcloth.yaml"
+        threads: THREADS
         params:
             key=stage_key("edit"),
             run=lambda wc: f"{RESULTS}/{wc.scan}",
@@ -176,6 +186,7 @@ if "animate" in STAGES:
             f"{RESULTS}/logs/{{scan}}/animate.log",
         conda:
             "workflow/envs/deepcloth.yaml"
+        threads: THREADS
         params:
             key=stage_key("animate"),
             run=lambda wc: f"{RESULTS}/{wc.scan}",

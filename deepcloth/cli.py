@@ -285,6 +285,41 @@ def stage(
 
 
 @app.command()
+def retarget(
+    run_dir: Path = typer.Argument(..., help="Run folder whose garments (edit's, else encode's) to move."),
+    shape: list[str] = typer.Option(
+        ...,
+        "--shape",
+        help="Target body: Anny phenotypes NAME=VALUE in [0, 1] (repeatable or comma-separated; the others keep the "
+        "fitted values), or another run folder (its fitted body).",
+    ),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output folder (default <run>-retarget-<shape>)."),
+    motion: Optional[str] = typer.Option(None, "--motion", "-m", help="Motion to animate (default: the run's)."),
+    frames: Optional[int] = typer.Option(None, "--frames", help="Cut the animation to this many frames."),
+    set_: list[str] = typer.Option([], "--set", help="Override one key of the run's config: section.key=value."),
+) -> None:
+    """Put a run's recovered (and edited) garments on another body and animate them (paper Fig. 15b)."""
+    from deepcloth.commands.retarget import retarget_run
+
+    sets = [*set_, *_animate_sets(motion, None, frames, None)]
+    doc = retarget_run(run_dir, shape, out, sets, progress_factory=progress_factory())
+    if not STATE.quiet:
+        for name, st in doc["garments"].items():
+            stretch = (
+                f", stretch median {st['stretch_median']:.3f} p99 {st['stretch_p99']:.3f}"
+                if "stretch_median" in st
+                else ""
+            )
+            console.print(
+                f"{name}: inside the new body {100 * st['inside_before']:.2f} % of vertices before the push, "
+                f"{100 * st['inside_after']:.2f} % after{stretch}",
+                highlight=False,
+                markup=False,
+            )
+        console.print(f"results in {doc['out']}", highlight=False, markup=False)
+
+
+@app.command()
 def status(
     run_dir: Path = typer.Argument(..., help="Run folder."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),

@@ -12,9 +12,7 @@ import typer
 from deepcloth.commands.synth import dataclass_fields, dataclass_option, dataclass_values, progress_bar
 from deepcloth.errors import UsageError
 
-app = typer.Typer(
-    no_args_is_help=True, help="Train ParamNet and AnimNet (with its PointNet baseline) on prepared data."
-)
+app = typer.Typer(no_args_is_help=True, help="Train ParamNet, AnimNet (with its PointNet baseline) and 3DInferNet.")
 
 LAYOUTS = ("body_atlas", "cylinder")
 
@@ -207,6 +205,99 @@ def animnet(
             typer.echo(
                 f"{out / network / lay / card['weights']}: val vertex error {m['val_vertex_error_mm'] or float('nan'):.1f} mm "
                 f"(skinning {m['val_lbs_vertex_error_mm'] or float('nan'):.1f} mm), {card['wall_seconds']:.0f} s"
+            )
+        else:
+            typer.echo(f"{lay}: {card['epochs_done']}/{card['epochs']} epochs done; run again to resume.")
+
+
+def _infer_train_option(name: str, *flags: str):
+    return _schedule_option("deepcloth.train.infernet", name, *flags)
+
+
+def _infer_data_option(name: str, *flags: str):
+    return dataclass_option("deepcloth.train.infernet", "DataConfig", name, *flags)
+
+
+@app.command("infernet")
+def infernet(
+    data: Path = typer.Option(Path("runs/infer"), "--data", help="Folder of InferNet examples (built with --build)."),
+    out: Path = typer.Option(Path("runs/train/infernet"), "--out", help="Where the checkpoint, curves and weights go."),
+    layout: str = typer.Option("all", "--layout", help="body_atlas, cylinder or all (one network per family)."),
+    build: bool = typer.Option(
+        False,
+        "--build",
+        help="First build (or complete) the examples in --data: garment-space garments, posed, scanned.",
+    ),
+    garments: Optional[int] = _infer_data_option("garments", "--garments"),
+    poses: Optional[int] = _infer_data_option("poses", "--poses"),
+    anim: Optional[Path] = typer.Option(
+        None,
+        "--anim",
+        help="A motion dataset (with prepared tensors) whose simulated frames are added to the examples.",
+    ),
+    epochs: Optional[int] = _infer_train_option("epochs", "--epochs"),
+    batch: Optional[int] = _infer_train_option("batch", "--batch"),
+    lr: Optional[float] = _infer_train_option("lr", "--lr"),
+    seed: Optional[int] = _infer_train_option("seed", "--seed"),
+    restart: bool = typer.Option(False, "--restart", help="Ignore an existing checkpoint and start over."),
+    max_epochs: Optional[int] = typer.Option(
+        None, "--max-epochs", help="Stop after this many epochs of this call (run again to resume)."
+    ),
+    threads: int = typer.Option(0, "--threads", help="CPU threads for torch (0: torch's default)."),
+    device: str = typer.Option(
+        "auto", "--device", help="auto (a CUDA GPU when torch sees one, else the CPU), cpu or cuda."
+    ),
+) -> None:
+    """Train 3DInferNet (scan points → ParamNet code z): optionally build the examples first (resumable
+    chunk by chunk), checkpoints every epoch (a killed run resumes), validation on held-out garments,
+    loss curves as PNG, then the weights (safetensors) and the model card with the test split's
+    decoded surface error (docs/pipeline.md)."""
+    from deepcloth.train.infernet import DataConfig, TrainConfig, build_examples, train
+
+    layouts = LAYOUTS if layout == "all" else (layout,)
+    if any(lay not in LAYOUTS for lay in layouts):
+        raise UsageError(f"Unknown layout {layout!r}; choose body_atlas, cylinder or all.")
+    tcfg = TrainConfig(**dataclass_values(TrainConfig, epochs=epochs, batch=batch, lr=lr, seed=seed))
+    dcfg = DataConfig(**dataclass_values(DataConfig, garments=garments, poses=poses, seed=seed))
+    command = "deepcloth " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    for lay in layouts:
+        if build:
+            with progress_bar() as prog:
+                task = prog.add_task(f"examples {lay}", total=None)
+                build_examples(
+                    data,
+                    lay,
+                    dcfg,
+                    anim=anim,
+                    progress=lambda n, total, task=task: prog.update(task, completed=n, total=total),
+                )
+        with progress_bar() as prog:
+            task = prog.add_task(f"infernet {lay}", total=tcfg.epochs)
+
+            def tick(epoch, total, rec, task=task, lay=lay):
+                prog.update(
+                    task,
+                    completed=epoch,
+                    description=f"infernet {lay} (loss {rec['train_loss']:.3f}, val {rec.get('val_loss', float('nan')):.3f})",
+                )
+
+            card = train(
+                data,
+                out / lay,
+                lay,
+                cfg=tcfg,
+                restart=restart,
+                progress=tick,
+                max_epochs=max_epochs,
+                threads=threads,
+                command=command,
+                device=device,
+            )
+        if "weights" in card:
+            m = card["metrics"]
+            typer.echo(
+                f"{out / lay / card['weights']}: test L1 {m['test_loss']:.3f}, decoded "
+                f"{m.get('test_decoded_mean_mm', float('nan')):.1f} mm, {card['wall_seconds']:.0f} s"
             )
         else:
             typer.echo(f"{lay}: {card['epochs_done']}/{card['epochs']} epochs done; run again to resume.")

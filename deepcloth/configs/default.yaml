@@ -190,9 +190,21 @@ encode:
   min_distance: 0.002
   # A lower garment whose hem stays this far (m) above the knee joints or higher is shorts.
   shorts_knee_margin: 0.03
-  # How a scan garment reaches the garment space: 'direct' (inverse skinning and UV mapping). The
-  # learned 'infernet' comes with 3DInferNet.
+  # How a scan garment reaches the garment space: 'direct' (inverse skinning and UV mapping of what
+  # the scanner saw), 'infernet' (3DInferNet predicts the ParamNet code from the scan's points and
+  # the fitted body; the garment is that code's decode, complete where the scan is not) or 'auto'
+  # (per garment: where the scan covers less than ``auto_coverage`` of the garment InferNet expects,
+  # the direct map completed with InferNet's decode where the scanner saw nothing; else direct).
+  # docs/pipeline.md.
   method: direct
+  # 'auto' completes a garment with InferNet when the direct map covers less than this share of
+  # InferNet's decoded mask (``garment.encode.scan_coverage``).
+  auto_coverage: 0.85
+  # 3DInferNet weights (.safetensors) for upper garments, pants and jumpsuits ('' = the shipped
+  # ones).
+  weights_infernet_body_atlas: ''
+  # 3DInferNet weights for skirts and dresses ('' = the shipped ones).
+  weights_infernet_cylinder: ''
   # Give each garment its ParamNet code z and PCA coordinates s (what ``edit`` moves). Needs weights
   # of the garment's layout trained at the representation's resolution; where there are none the
   # code is left out and garments.json says why.

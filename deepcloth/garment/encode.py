@@ -271,8 +271,33 @@ def encode_direct(
     maps = tpose_maps(_Mesh, body, shape, kind=kind, config=representation)
     if not maps.mask.any():
         raise InputError(f"The {label} garment does not cover the fitted body anywhere the {kind} layout looks.")
-    before = int(maps.mask.sum())
     filled, added = fill_maps(maps, body, cfg)
+    return garment_from_maps(filled, label, body, fit, pv, pf, cfg, filled_texels=added, unposed=tv, samples=samples)
+
+
+def garment_from_maps(
+    maps: GarmentMaps,
+    label: str,
+    body,
+    fit,
+    piece_vertices: np.ndarray,
+    piece_faces: np.ndarray,
+    cfg: EncodeConfig = EncodeConfig(),
+    *,
+    filled_texels: int = 0,
+    unposed: np.ndarray | None = None,
+    samples: int = 20_000,
+) -> EncodedGarment:
+    """The T-pose garment that complete maps give (body atlas: texels nearer the fitted body than
+    ``cfg.min_distance`` raised to it), decoded, and measured against the scan piece it stands
+    for: the decoded garment skinned back into the scan's pose, area-uniform distances both ways
+    (mean, p99 in mm) and the share of the piece within 1 cm of it (``coverage``)."""
+    pv = np.asarray(piece_vertices, dtype=np.float64)
+    pf = np.asarray(piece_faces, dtype=np.int64)
+    shape = np.asarray(fit.shape, dtype=np.float64)
+    skinning, _ = fitted_skinning(body, fit.pose, shape, fit.translation, fit.scale)
+    filled, kind = maps, maps.garment_type
+    total = int(filled.mask.sum())
     sunk = 0
     if filled.layout == Layout.BODY_ATLAS.value and cfg.min_distance > 0:
         # a scan garment inside the fitted body is fit error (the body too wide there): the T-pose
@@ -292,10 +317,10 @@ def encode_direct(
     d_piece, d_dec = _surface_distances(pv, pf, posed, faces, samples)
     metrics = {
         "type": kind,
-        "texels": int(filled.mask.sum()),
-        "filled_texels": added,
-        "filled_share": round(added / max(before + added, 1), 4),
-        "raised_share": round(sunk / max(before + added, 1), 4),
+        "texels": total,
+        "filled_texels": int(filled_texels),
+        "filled_share": round(int(filled_texels) / max(total, 1), 4),
+        "raised_share": round(sunk / max(total, 1), 4),
         "vertices": int(len(verts)),
         "faces": int(len(faces)),
         "piece_to_decoded_mean_mm": round(1e3 * float(d_piece.mean()), 2),
@@ -304,4 +329,102 @@ def encode_direct(
         "decoded_to_piece_p99_mm": round(1e3 * float(np.percentile(d_dec, 99)), 2),
         "coverage": round(float((d_piece < 0.01).mean()), 4),
     }
+    tv = np.zeros((0, 3)) if unposed is None else unposed
     return EncodedGarment(label, kind, filled, verts, faces, uv, tv, metrics)
+
+
+def scan_coverage(direct_mask: np.ndarray, inferred_mask: np.ndarray) -> float:
+    """Share of the garment InferNet expects (its decoded mask) that the scan's own map covers:
+    ``|direct ∩ inferred| / |inferred|`` (1 when InferNet expects nothing)."""
+    inferred = np.asarray(inferred_mask, dtype=bool)
+    n = int(inferred.sum())
+    return 1.0 if n == 0 else float((inferred & np.asarray(direct_mask, dtype=bool)).sum() / n)
+
+
+SEEN_RADIUS = 0.025
+"""A garment point of InferNet's decode this close (m, posed) to scan surface that segment called
+skin, shoes or hair was seen not to be cloth: completion never adds it."""
+
+
+def seen_not_cloth(maps: GarmentMaps, body, fit, points: np.ndarray, radius: float = SEEN_RADIUS) -> np.ndarray:
+    """(R, R) bool: texels of ``maps`` whose decoded garment point, skinned into the scan's pose,
+    lies within ``radius`` of ``points`` (the scan's skin, shoes and hair)."""
+    from scipy.spatial import cKDTree
+
+    from deepcloth.garment.mesh_from_map import map_mesh
+
+    r = maps.resolution
+    out = np.zeros((r, r), dtype=bool)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0 or not maps.mask.any():
+        return out
+    shape = np.asarray(fit.shape, dtype=np.float64)
+    faces, verts, _ = maps_to_arrays(maps, body, shape)
+    which = map_mesh(maps, body, body_vertices=body.tpose_vertices(shape) if maps.layout == "body_atlas" else None)
+    idx = which.texel_vertices().reshape(r, r)
+    skinning, _ = fitted_skinning(body, fit.pose, shape, fit.translation, fit.scale)
+    tbv = body.tpose_vertices(shape)
+    posed = skin(verts, garment_weights(verts, faces, tbv, body.faces, body.skin_weights, 0.02), skinning)
+    near = cKDTree(pts).query(posed, distance_upper_bound=radius)[0] < radius
+    has = idx >= 0
+    out[has] = near[idx[has]]
+    return out
+
+
+def complete_maps(
+    direct: GarmentMaps, inferred: GarmentMaps, seen: np.ndarray | None = None
+) -> tuple[GarmentMaps, int]:
+    """The direct maps where the scan saw the garment, InferNet's decode where it did not: texels of
+    the inferred mask that the direct mask lacks (and ``seen`` does not mark as seen to be something
+    else) are added with InferNet's values shifted by the two maps' difference at the nearest texels
+    both have (grown outwards, :func:`grow_values`), so seen and inferred cloth meet without a step.
+    Returns the maps and the number of texels added."""
+    add = inferred.mask & ~direct.mask
+    if seen is not None:
+        add &= ~np.asarray(seen, dtype=bool)
+    if not add.any():
+        return direct, 0
+    both = direct.mask & inferred.mask
+    diff = np.where(both[..., None], direct.tpose - inferred.tpose, 0.0)
+    offset = grow_values(diff, both, add) if both.any() else np.zeros_like(diff)
+    tpose = np.array(direct.tpose, dtype=np.float64)
+    tpose[add] = inferred.tpose[add] + offset[add]
+    mask = direct.mask | add
+    done = replace(
+        direct,
+        mask=mask,
+        tpose=tpose,
+        field=bidistance(mask, direct.field_variant, direct.field_tau),
+        correspondence=None,
+    )
+    return done, int(add.sum())
+
+
+def encode_infernet(
+    piece_vertices: np.ndarray,
+    piece_faces: np.ndarray,
+    label: str,
+    kind: str,
+    body,
+    fit,
+    net,
+    space,
+    *,
+    representation: RepresentationConfig = DEFAULT_REPRESENTATION,
+    cfg: EncodeConfig = EncodeConfig(),
+    samples: int = 20_000,
+) -> tuple[EncodedGarment, np.ndarray]:
+    """(garment, z) of a scan piece through 3DInferNet (paper section 6): points sampled from the
+    piece and the fitted posed body → the ParamNet code z → complete T-pose maps of type ``kind`` on
+    the fitted shape (``nets.space.GarmentSpace.decode``) → the garment (:func:`garment_from_maps`)."""
+    from deepcloth.nets.infernet import piece_points, predict_code
+
+    shape = np.asarray(fit.shape, dtype=np.float64)
+    skinning, fitted_v = fitted_skinning(body, fit.pose, shape, fit.translation, fit.scale)
+    pts = piece_points(piece_vertices, piece_faces)
+    z = predict_code(net, pts, fitted_v, skinning[0])
+    maps = space.decode(z[None], kind, shape, body, representation)[0]
+    if not maps.mask.any():
+        raise InputError(f"InferNet's code of the {label} garment decodes to an empty map.")
+    e = garment_from_maps(maps, label, body, fit, piece_vertices, piece_faces, cfg, samples=samples)
+    return e, z

@@ -200,6 +200,18 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
     for e in entries:
         mesh = io.read_scan(e["mesh_path"])
         garments.append(TposeGarment(e["label"], e["type"], mesh.vertices, mesh.faces))
+    maps = None
+    if cfg.method == "animnet":
+        from deepcloth.garment.maps import load_maps
+
+        maps = [load_maps(e["maps_path"]) for e in entries]
+    return animate_garments(garments, maps, body, fit, frame, cfg, out, ctx)
+
+
+def animate_garments(garments, maps, body, fit, frame: Frame, cfg: Config, out: Path, ctx: Context) -> dict:
+    """Animate T-pose ``garments`` (with their ``maps`` for the animnet method) on the fitted body and
+    write every output of the stage into ``out``; returns the stage's metrics (``deepcloth retarget``
+    calls this with another body's fit)."""
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     motion = scan_motion(
@@ -222,9 +234,6 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
     )
     with ctx.progress(f"animating {len(garments)} garments over {n_frames} frames", n_frames * len(garments)) as adv:
         if cfg.method == "animnet":
-            from deepcloth.garment.maps import load_maps
-
-            maps = [load_maps(e["maps_path"]) for e in entries]
             nets = load_networks(cfg, {m.layout for m in maps})
             anim = animate_animnet(garments, maps, body, fit, motion, nets, progress=adv, **common)
         else:

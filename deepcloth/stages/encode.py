@@ -7,6 +7,15 @@ topology for every later frame). ``garments.json`` lists, per garment, its label
 files and metrics; ``<label>.ply`` is the T-pose mesh (UVs in ``<label>_maps.npz``'s decode),
 ``<label>_maps.npz`` the maps (``deepcloth.garment.maps.load_maps``).
 
+Method ``infernet`` (paper section 6, ``deepcloth.nets.infernet``): 3DInferNet reads points of
+the scan piece and of the fitted posed body and predicts the garment's ParamNet code z; its decode
+is the garment (complete where the scanner saw nothing; the type is the direct path's). Method
+``auto`` runs both; where the direct map covers less than ``auto_coverage`` of the garment InferNet
+expects (``garment.encode.scan_coverage``), the direct map is completed with InferNet's decode
+where the scanner saw nothing (never over scan surface segment called skin, shoes or hair), else
+the direct garment is kept. ``garments.json`` says per garment which method was used ('direct',
+'infernet' or 'completed') and that coverage.
+
 Then the garment space (``deepcloth.nets.space``, paper section 5): ParamNet's encoder gives the
 maps' latent code z and the PCA coordinates s (``<label>_code.npz``), and the code's decode is
 written beside the direct garment (``<label>_decoded.ply``) with how far the two are apart. The
@@ -35,9 +44,15 @@ from deepcloth.render.video import write_png
 from deepcloth.scan import io
 
 NAME = "encode"
-VERSION = 5
+VERSION = 6
 SECTIONS: tuple[str, ...] = ("body", "representation")
-INPUTS = {"garments": "segment.garments", "meshes": "segment.meshes", "fit": "align.fit"}
+INPUTS = {
+    "garments": "segment.garments",
+    "meshes": "segment.meshes",
+    "labels": "segment.labels",
+    "fit": "align.fit",
+    "scan": "cleanup.mesh",
+}
 OUTPUTS = {"garments": "garments.json", "preview": "preview.png"}
 FORMAT = 1
 
@@ -46,9 +61,20 @@ FORMAT = 1
 class Config(EncodeConfig):
     """The direct encode's settings plus the method."""
 
-    method: Literal["direct"] = "direct"
-    """How a scan garment reaches the garment space: 'direct' (inverse skinning and UV mapping).
-    The learned 'infernet' comes with 3DInferNet."""
+    method: Literal["direct", "infernet", "auto"] = "direct"
+    """How a scan garment reaches the garment space: 'direct' (inverse skinning and UV mapping of
+    what the scanner saw), 'infernet' (3DInferNet predicts the ParamNet code from the scan's points
+    and the fitted body; the garment is that code's decode, complete where the scan is not) or
+    'auto' (per garment: where the scan covers less than ``auto_coverage`` of the garment InferNet
+    expects, the direct map completed with InferNet's decode where the scanner saw nothing; else
+    direct). docs/pipeline.md."""
+    auto_coverage: float = 0.85
+    """'auto' completes a garment with InferNet when the direct map covers less than this share of
+    InferNet's decoded mask (``garment.encode.scan_coverage``)."""
+    weights_infernet_body_atlas: str = ""
+    """3DInferNet weights (.safetensors) for upper garments, pants and jumpsuits ('' = the shipped ones)."""
+    weights_infernet_cylinder: str = ""
+    """3DInferNet weights for skirts and dresses ('' = the shipped ones)."""
     code: bool = True
     """Give each garment its ParamNet code z and PCA coordinates s (what ``edit`` moves). Needs
     weights of the garment's layout trained at the representation's resolution; where there are
@@ -67,11 +93,53 @@ def weights_path(cfg: Config, layout: str) -> Path:
     return Path(given).expanduser() if given else default_weights(layout)
 
 
+def infernet_path(cfg: Config, layout: str) -> Path:
+    """The 3DInferNet weights a layout's garments are inferred with."""
+    from deepcloth.nets.infernet import default_weights
+
+    given = cfg.weights_infernet_body_atlas if layout == "body_atlas" else cfg.weights_infernet_cylinder
+    return Path(given).expanduser() if given else default_weights(layout)
+
+
 def weights(cfg: Config) -> list[Path]:
     """The weights files this config loads (their hashes are part of the cache key)."""
-    if not cfg.code:
-        return []
-    return [p for p in (weights_path(cfg, lay) for lay in ("body_atlas", "cylinder")) if p.is_file()]
+    layouts = ("body_atlas", "cylinder")
+    paths = [weights_path(cfg, lay) for lay in layouts] if cfg.code or cfg.method != "direct" else []
+    if cfg.method != "direct":
+        paths += [infernet_path(cfg, lay) for lay in layouts]
+    return [p for p in paths if p.is_file()]
+
+
+def infer_models(cfg: Config, layout: str, resolution: int, cache: dict):
+    """(InferNet, GarmentSpace) of a layout, or the reason there are none (a string). A weights
+    file the config names that does not exist is a MissingInputError; so are missing shipped
+    weights when ``method`` is 'infernet' (with 'auto' the garment stays direct)."""
+    from deepcloth.errors import MissingInputError
+    from deepcloth.nets import infernet
+    from deepcloth.nets.space import GarmentSpace
+
+    if layout in cache:
+        return cache[layout]
+    named = cfg.weights_infernet_body_atlas if layout == "body_atlas" else cfg.weights_infernet_cylinder
+    paths = (infernet_path(cfg, layout), weights_path(cfg, layout))
+    for p in paths:
+        if not p.is_file():
+            why = f"no 3DInferNet and ParamNet weights for the {layout} layout ({p} is missing)"
+            if named or cfg.method == "infernet":
+                raise MissingInputError(f"encode.method {cfg.method} needs {why}.")
+            cache[layout] = why
+            return why
+    space = GarmentSpace.load(paths[1], layout=layout)
+    if space.net.cfg.resolution != resolution:
+        why = f"ParamNet is trained at R{space.net.cfg.resolution}, the representation is R{resolution}"
+        if cfg.method == "infernet":
+            from deepcloth.errors import ConfigError
+
+            raise ConfigError(f"encode.method infernet: {why}; set representation.resolution to match.")
+        cache[layout] = why
+        return why
+    cache[layout] = (infernet.load(paths[0]), space)
+    return cache[layout]
 
 
 def encode_config(cfg: Config) -> EncodeConfig:
@@ -162,6 +230,51 @@ def code_garment(e, body, shape: np.ndarray, cfg: Config, rep, spaces: dict, out
     }
 
 
+def choose_method(e, piece_vertices, piece_faces, body, fit, cfg: Config, rep, models: dict, not_cloth):
+    """The garment of ``method`` 'infernet' or 'auto' for a direct encode ``e`` (its type is kept)
+    and what garments.json says about the choice: the method used ('direct', 'infernet', or
+    'completed': direct where the scan saw the garment, InferNet's decode where it saw nothing), the
+    scan's coverage of the garment InferNet expects and, where InferNet could not be used, why.
+    ``not_cloth`` are the scan's points segment called skin, shoes or hair."""
+    from deepcloth.garment.encode import (
+        complete_maps,
+        encode_infernet,
+        garment_from_maps,
+        scan_coverage,
+        seen_not_cloth,
+    )
+
+    got = infer_models(cfg, e.maps.layout, e.maps.resolution, models)
+    if isinstance(got, str):
+        return e, {"method": "direct", "infernet_skipped": got}
+    net, space = got
+    inferred, _ = encode_infernet(
+        piece_vertices,
+        piece_faces,
+        e.label,
+        e.garment_type,
+        body,
+        fit,
+        net,
+        space,
+        representation=rep,
+        cfg=encode_config(cfg),
+    )
+    cover = round(scan_coverage(e.maps.mask, inferred.maps.mask), 4)
+    if cfg.method == "infernet":
+        inferred.unposed = e.unposed
+        return inferred, {"method": "infernet", "scan_coverage": cover}
+    if cover >= cfg.auto_coverage:
+        return e, {"method": "direct", "scan_coverage": cover}
+    seen = seen_not_cloth(inferred.maps, body, fit, not_cloth)
+    maps, added = complete_maps(e.maps, inferred.maps, seen)
+    done = garment_from_maps(
+        maps, e.label, body, fit, piece_vertices, piece_faces, encode_config(cfg),
+        filled_texels=e.metrics["filled_texels"] + added, unposed=e.unposed,
+    )  # fmt: skip
+    return done, {"method": "completed", "scan_coverage": cover, "inferred_texels": added}
+
+
 def preview(pieces, encoded, body, fit) -> np.ndarray:
     """Row 1: the scan's garment pieces as segment cut them; row 2: each decoded garment skinned
     back into the scan's pose (what the garment space holds of them); row 3: the T-pose garments
@@ -189,13 +302,32 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
     labels = [lb for lb in pieces if lb in GARMENT_LABELS]
     if not labels:
         raise InputError("segment found no garment (upper, lower or skirt) on this scan; there is nothing to encode.")
-    encoded, listing, spaces = [], [], {}
+    encoded, listing, spaces, models = [], [], {}, {}
+
+    def not_cloth() -> np.ndarray:
+        """The cleaned scan's vertices segment called skin, shoes or hair."""
+        from deepcloth.garment.types import HAIR, SHOES, SKIN
+
+        mesh = io.read_scan(inputs["scan"])
+        try:
+            labels = np.load(inputs["labels"], allow_pickle=False)
+        except (OSError, ValueError) as err:
+            raise InputError(f"Cannot read segment's labels {inputs['labels']}: {err}.") from err
+        if labels.shape != (mesh.n_vertices,):
+            raise InputError(
+                f"segment's labels ({labels.shape}) do not match the cleaned scan ({mesh.n_vertices} vertices)."
+            )
+        return mesh.vertices[np.isin(labels, (SKIN, SHOES, HAIR))]
+
     with ctx.progress("encoding garments", len(labels)) as advance:
         for label in labels:
             v, f = pieces[label]
             e = encode_direct(
                 v, f, label, body, fit, dress=bool(seg.get("dress")), representation=rep, cfg=encode_config(cfg)
             )
+            chosen = {"method": "direct"}
+            if cfg.method != "direct":
+                e, chosen = choose_method(e, v, f, body, fit, cfg, rep, models, not_cloth())
             io.write_mesh(out / f"{label}.ply", e.vertices, e.faces)
             save_maps(e.maps, out / f"{label}_maps.npz")
             encoded.append(e)
@@ -207,6 +339,7 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
                     "mesh": f"{label}.ply",
                     "maps": f"{label}_maps.npz",
                     "metrics": e.metrics,
+                    **chosen,
                 }
             )
             if cfg.code:
@@ -222,6 +355,7 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
     write_png(out / OUTPUTS["preview"], preview(pieces, encoded, body, fit))
     metrics: dict[str, float | str] = {"garments": len(encoded)}
     metrics["types"] = ",".join(f"{e.label}:{e.garment_type}" for e in encoded)
+    metrics["methods"] = ",".join(f"{g['label']}:{g['method']}" for g in listing)
     for e in encoded:
         metrics[f"{e.label}_coverage"] = e.metrics["coverage"]
         metrics[f"{e.label}_mean_mm"] = e.metrics["piece_to_decoded_mean_mm"]

@@ -200,3 +200,40 @@ def test_rule_and_deepcloth_stage_write_byte_identical_outputs(batch, tmp_path):
                 assert untimed(ja) == untimed(jb), f"{stage}/{name} differs"
             else:
                 assert (a / name).read_bytes() == (b / name).read_bytes(), f"{stage}/{name} differs"
+
+
+def test_a_dry_run_over_two_scans_lists_every_stage_of_both(tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for name in ("a", "b"):
+        shutil.copy(EXAMPLE_SCAN, scans / f"{name}.obj")
+    r = snakemake("-n", "--config", f"scans={scans}", f"results={tmp_path / 'res'}", cwd=tmp_path)
+    assert scheduled(r) == {stage: 2 for stage in registry.stages()}
+    # each job names its scan's run folder and limits its numeric libraries to the rule's threads
+    text = r.stdout + r.stderr
+    for name in ("a", "b"):
+        for stage in registry.stages():
+            assert str(tmp_path / "res" / name / stage / "manifest.json") in text
+
+
+def test_the_readme_cluster_command_dry_runs(tmp_path):
+    """The README's SLURM command, as a dry run (the executor plugin is in the test extra)."""
+    pytest.importorskip("snakemake_executor_plugin_slurm")
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    shutil.copy(EXAMPLE_SCAN, scans / "a.obj")
+    r = snakemake(
+        "-n",
+        "--executor",
+        "slurm",
+        "-j",
+        "100",
+        "--default-resources",
+        "slurm_account=ACCOUNT",
+        "slurm_partition=PART",
+        "--config",
+        f"scans={scans}/*.obj",
+        f"results={tmp_path / 'res'}",
+        cwd=tmp_path,
+    )
+    assert scheduled(r) == {stage: 1 for stage in registry.stages()}

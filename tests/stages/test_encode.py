@@ -97,3 +97,77 @@ def test_no_garment_is_a_clear_error(tmp_path):
     seg.write_text("{not json")
     with pytest.raises(InputError):
         encode.read_segment(seg, tmp_path / "garments.npz")
+
+
+def _copy_run(example_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(example_run, run, symlinks=True)
+    return run
+
+
+def test_infernet_and_auto_on_the_bundled_scan(example_run, tmp_path):
+    """encode.method infernet: both garments come from InferNet's code and, skinned back into the
+    scan's pose, lie within a bound of the scan pieces (both ways); auto keeps the direct garment
+    where the scan covers what InferNet expects, and says so."""
+    from tests.conftest import run_cli
+
+    run = _copy_run(example_run, tmp_path)
+    r = run_cli("-q", "stage", "encode", "--run", run, "--set", "encode.method=infernet")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((run / "encode" / "garments.json").read_text())
+    assert doc["method"] == "infernet"
+    for g in doc["garments"]:
+        m = g["metrics"]
+        assert g["method"] == "infernet" and 0 < g["scan_coverage"] <= 1
+        # a learned code is not the scan's own shape; it is within a few centimetres of it
+        assert m["piece_to_decoded_mean_mm"] < 25 and m["decoded_to_piece_mean_mm"] < 25, (g["label"], m)
+        assert m["coverage"] > 0.5, (g["label"], m)
+    direct = json.loads((example_run / "encode" / "garments.json").read_text())
+    assert [g["type"] for g in doc["garments"]] == [g["type"] for g in direct["garments"]]
+    r = run_cli("-q", "stage", "encode", "--run", run, "--set", "encode.method=auto")
+    assert r.returncode == 0, r.stderr
+    auto = json.loads((run / "encode" / "garments.json").read_text())
+    for g in auto["garments"]:
+        assert g["method"] == ("direct" if g["scan_coverage"] >= encode.Config().auto_coverage else "completed")
+    # weights that are named but absent are a missing input, nothing cached
+    r = run_cli(
+        "-q", "stage", "encode", "--run", run, "--set", "encode.method=infernet",
+        "--set", f"encode.weights_infernet_body_atlas={tmp_path / 'none.safetensors'}",
+    )  # fmt: skip
+    assert r.returncode == 66 and "none.safetensors" in r.stderr
+
+
+def test_completion_adds_only_unseen_texels():
+    from dataclasses import replace
+
+    from deepcloth.garment.encode import complete_maps, scan_coverage
+
+    r = 16
+    base = np.zeros((r, r), dtype=bool)
+    base[2:14, 2:14] = True
+    inferred_mask = base.copy()
+    direct_mask = base.copy()
+    direct_mask[2:14, 9:14] = False  # the scan missed a third
+    maps = load_maps_like(r)
+    direct = replace(maps, mask=direct_mask, tpose=np.where(direct_mask[..., None], 0.05, 0.0))
+    inferred = replace(maps, mask=inferred_mask, tpose=np.where(inferred_mask[..., None], 0.03, 0.0))
+    assert abs(scan_coverage(direct.mask, inferred.mask) - 7 / 12) < 1e-9
+    seen = np.zeros((r, r), dtype=bool)
+    seen[2:4, 9:14] = True  # the scanner saw skin there
+    done, added = complete_maps(direct, inferred, seen)
+    assert added == 10 * 5
+    assert done.mask[5, 12] and not done.mask[3, 12]
+    # inferred values shifted onto the direct map's level: no step at the seam
+    assert np.allclose(done.tpose[done.mask], 0.05)
+    assert done.field[5, 12] > 0 and done.field[3, 12] < 0
+
+
+def load_maps_like(r):
+    """A small body-atlas GarmentMaps to edit."""
+    from deepcloth.garment.maps import GarmentMaps
+    from deepcloth.garment.masks import bidistance
+
+    mask = np.zeros((r, r), dtype=bool)
+    return GarmentMaps("upper", "body_atlas", r, mask, np.zeros((r, r, 1)), bidistance(mask), np.full(6, 0.5))
