@@ -146,7 +146,9 @@ def encode_all(piece, label, dress, body, fit, models, rep, cover: float, not_cl
     }
 
 
-def accuracy(body, splits, outfits, fresh: bool, samples: int, scans_only: bool = False) -> tuple[list, list]:
+def accuracy(
+    body, splits, outfits, fresh: bool, samples: int, scans_only: bool = False, sheet: list | None = None
+) -> tuple[list, list]:
     from deepcloth.body.fit import FitResult
     from deepcloth.errors import DeepclothError
     from deepcloth.garment.config import DEFAULT_REPRESENTATION
@@ -226,6 +228,12 @@ def accuracy(body, splits, outfits, fresh: bool, samples: int, scans_only: bool 
                 except DeepclothError as err:
                     rec(records, f"{case}/{label}/{tag}", "failed", 1, str(err))
                     continue
+                if sheet is not None and tag == "partial":
+                    grey = (0.6, 0.6, 0.6)
+                    sheet.append((f"{case.split('/')[-1]} {label} truth", [(tv, tf, grey)]))
+                    sheet.append((f"scan piece, {int(100 * CUT)} % cut", [(cut[0], cut[1], (0.35, 0.55, 0.8))]))
+                    for method, (rv, rf, _) in got.items():
+                        sheet.append((method, [(rv, rf, (0.8, 0.5, 0.3))]))
                 for method, (rv, rf, extra) in got.items():
                     e = surface_error(tv, tf, rv, rf, n=samples)
                     c = f"{case}/{label}/{tag}/{method}"
@@ -275,16 +283,22 @@ def dc(*args, timeout=1800) -> tuple[float, int, subprocess.CompletedProcess]:
 
 
 def scan_100k(path: Path) -> int:
-    """The bundled example, subdivided twice and decimated back to 100k vertices."""
+    """The bundled example (read as deepcloth reads it), subdivided twice and decimated back to
+    100k vertices (open3d), written as PLY."""
     import open3d as o3d
 
+    from deepcloth.scan import io
+
     if not path.is_file():
-        m = o3d.io.read_triangle_mesh(str(ROOT / "examples" / "scan_casualsuit.obj"))
+        src = io.read_scan(ROOT / "examples" / "scan_casualsuit.obj")
+        m = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(src.vertices), o3d.utility.Vector3iVector(np.asarray(src.faces, np.int32))
+        )
         m = m.subdivide_midpoint(2).simplify_quadric_decimation(200_000)
         m.remove_unreferenced_vertices()
         path.parent.mkdir(parents=True, exist_ok=True)
-        o3d.io.write_triangle_mesh(str(path), m)
-    return len(o3d.io.read_triangle_mesh(str(path)).vertices)
+        io.write_mesh(path, np.asarray(m.vertices), np.asarray(m.triangles))
+    return io.read_scan(path).n_vertices
 
 
 def stage_times(run_dir: Path) -> dict[str, float]:
@@ -304,14 +318,14 @@ def speed(records: list) -> None:
     rec(records, "speed", "scan_vertices", n, "count")
     run_dir = WORK / "speed_run"
     shutil.rmtree(run_dir, ignore_errors=True)
-    wall, peak, _ = dc("-q", "run", scan, "--out", run_dir, "--frames", "120")
+    wall, peak, _ = dc("-q", "run", scan, "--out", run_dir, "--frames", "120", "--set", "animate.seconds=4")
     rec(records, "speed", "end_to_end_s", wall, "s")
     rec(records, "speed", "peak_memory_mb", peak, "MB")
     for stage, s in stage_times(run_dir).items():
         rec(records, "speed", f"{stage}_s", s, "s")
     frames = json.loads((run_dir / "animate" / "metrics.json").read_text())["frames"]
     rec(records, "speed", "frames", frames, "count")
-    wall, _, _ = dc("-q", "run", scan, "--out", run_dir, "--frames", "120")
+    wall, _, _ = dc("-q", "run", scan, "--out", run_dir, "--frames", "120", "--set", "animate.seconds=4")
     rec(records, "speed", "cached_rerun_s", wall, "s")
 
 
@@ -398,6 +412,7 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=20_000)
     ap.add_argument("--fresh", action="store_true", help="recompute the scans' stages")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--sheet", type=Path, help="PNG: per partial garment the truth, the cut piece and each method")
     args = ap.parse_args(argv)
     from deepcloth.body import BodyConfig, load_body
 
@@ -412,7 +427,12 @@ def main(argv=None) -> int:
     if "scans" in parts:  # only the scans and their pipeline runs (no weights needed)
         accuracy(body, splits, outfits, args.fresh, args.samples, scans_only=True)
     if "accuracy" in parts:
-        records += accuracy(body, splits, outfits, args.fresh, args.samples)[0]
+        sheet: list | None = [] if args.sheet else None
+        records += accuracy(body, splits, outfits, args.fresh, args.samples, sheet=sheet)[0]
+        if sheet:
+            from deepcloth.render.sheets import contact_sheet
+
+            contact_sheet(sheet, args.sheet, cols=5, cell=220)
     if "speed" in parts:
         speed(records)
     if "batch" in parts:

@@ -194,9 +194,9 @@ encode:
   # the scanner saw), 'infernet' (3DInferNet predicts the ParamNet code from the scan's points and
   # the fitted body; the garment is that code's decode, complete where the scan is not) or 'auto'
   # (per garment: where the scan covers less than ``auto_coverage`` of the garment InferNet expects,
-  # the direct map completed with InferNet's decode where the scanner saw nothing; else direct).
-  # docs/pipeline.md.
-  method: direct
+  # the direct map completed with InferNet's decode where the scanner saw nothing; else direct;
+  # measured better than direct on full and partial held-out scans). docs/pipeline.md.
+  method: auto
   # 'auto' completes a garment with InferNet when the direct map covers less than this share of
   # InferNet's decoded mask (``garment.encode.scan_coverage``).
   auto_coverage: 0.85

@@ -400,6 +400,18 @@ def complete_maps(
     return done, int(add.sum())
 
 
+def infer_maps(piece_vertices, piece_faces, kind: str, body, fit, net, space, representation=DEFAULT_REPRESENTATION):
+    """(maps, z) of a scan piece through 3DInferNet (paper section 6): points sampled from the piece
+    and the fitted posed body → the ParamNet code z → complete T-pose maps of type ``kind`` on the
+    fitted shape (``nets.space.GarmentSpace.decode``)."""
+    from deepcloth.nets.infernet import piece_points, predict_code
+
+    shape = np.asarray(fit.shape, dtype=np.float64)
+    skinning, fitted_v = fitted_skinning(body, fit.pose, shape, fit.translation, fit.scale)
+    z = predict_code(net, piece_points(piece_vertices, piece_faces), fitted_v, skinning[0])
+    return space.decode(z[None], kind, shape, body, representation)[0], z
+
+
 def encode_infernet(
     piece_vertices: np.ndarray,
     piece_faces: np.ndarray,
@@ -414,16 +426,9 @@ def encode_infernet(
     cfg: EncodeConfig = EncodeConfig(),
     samples: int = 20_000,
 ) -> tuple[EncodedGarment, np.ndarray]:
-    """(garment, z) of a scan piece through 3DInferNet (paper section 6): points sampled from the
-    piece and the fitted posed body → the ParamNet code z → complete T-pose maps of type ``kind`` on
-    the fitted shape (``nets.space.GarmentSpace.decode``) → the garment (:func:`garment_from_maps`)."""
-    from deepcloth.nets.infernet import piece_points, predict_code
-
-    shape = np.asarray(fit.shape, dtype=np.float64)
-    skinning, fitted_v = fitted_skinning(body, fit.pose, shape, fit.translation, fit.scale)
-    pts = piece_points(piece_vertices, piece_faces)
-    z = predict_code(net, pts, fitted_v, skinning[0])
-    maps = space.decode(z[None], kind, shape, body, representation)[0]
+    """(garment, z) of a scan piece through 3DInferNet: :func:`infer_maps`, then the garment those
+    maps decode to (:func:`garment_from_maps`)."""
+    maps, z = infer_maps(piece_vertices, piece_faces, kind, body, fit, net, space, representation)
     if not maps.mask.any():
         raise InputError(f"InferNet's code of the {label} garment decodes to an empty map.")
     e = garment_from_maps(maps, label, body, fit, piece_vertices, piece_faces, cfg, samples=samples)

@@ -61,13 +61,13 @@ FORMAT = 1
 class Config(EncodeConfig):
     """The direct encode's settings plus the method."""
 
-    method: Literal["direct", "infernet", "auto"] = "direct"
+    method: Literal["direct", "infernet", "auto"] = "auto"
     """How a scan garment reaches the garment space: 'direct' (inverse skinning and UV mapping of
     what the scanner saw), 'infernet' (3DInferNet predicts the ParamNet code from the scan's points
     and the fitted body; the garment is that code's decode, complete where the scan is not) or
     'auto' (per garment: where the scan covers less than ``auto_coverage`` of the garment InferNet
     expects, the direct map completed with InferNet's decode where the scanner saw nothing; else
-    direct). docs/pipeline.md."""
+    direct; measured better than direct on full and partial held-out scans). docs/pipeline.md."""
     auto_coverage: float = 0.85
     """'auto' completes a garment with InferNet when the direct map covers less than this share of
     InferNet's decoded mask (``garment.encode.scan_coverage``)."""
@@ -236,40 +236,27 @@ def choose_method(e, piece_vertices, piece_faces, body, fit, cfg: Config, rep, m
     'completed': direct where the scan saw the garment, InferNet's decode where it saw nothing), the
     scan's coverage of the garment InferNet expects and, where InferNet could not be used, why.
     ``not_cloth`` are the scan's points segment called skin, shoes or hair."""
-    from deepcloth.garment.encode import (
-        complete_maps,
-        encode_infernet,
-        garment_from_maps,
-        scan_coverage,
-        seen_not_cloth,
-    )
+    from deepcloth.garment.encode import complete_maps, garment_from_maps, infer_maps, scan_coverage, seen_not_cloth
 
     got = infer_models(cfg, e.maps.layout, e.maps.resolution, models)
     if isinstance(got, str):
         return e, {"method": "direct", "infernet_skipped": got}
     net, space = got
-    inferred, _ = encode_infernet(
-        piece_vertices,
-        piece_faces,
-        e.label,
-        e.garment_type,
-        body,
-        fit,
-        net,
-        space,
-        representation=rep,
-        cfg=encode_config(cfg),
-    )
-    cover = round(scan_coverage(e.maps.mask, inferred.maps.mask), 4)
+    inferred, _ = infer_maps(piece_vertices, piece_faces, e.garment_type, body, fit, net, space, rep)
+    if not inferred.mask.any():
+        if cfg.method == "infernet":
+            raise InputError(f"InferNet's code of the {e.label} garment decodes to an empty map.")
+        return e, {"method": "direct", "infernet_skipped": "InferNet's code decodes to an empty map"}
+    cover = round(scan_coverage(e.maps.mask, inferred.mask), 4)
+    ecfg = encode_config(cfg)
     if cfg.method == "infernet":
-        inferred.unposed = e.unposed
-        return inferred, {"method": "infernet", "scan_coverage": cover}
+        done = garment_from_maps(inferred, e.label, body, fit, piece_vertices, piece_faces, ecfg, unposed=e.unposed)
+        return done, {"method": "infernet", "scan_coverage": cover}
     if cover >= cfg.auto_coverage:
         return e, {"method": "direct", "scan_coverage": cover}
-    seen = seen_not_cloth(inferred.maps, body, fit, not_cloth)
-    maps, added = complete_maps(e.maps, inferred.maps, seen)
+    maps, added = complete_maps(e.maps, inferred, seen_not_cloth(inferred, body, fit, not_cloth))
     done = garment_from_maps(
-        maps, e.label, body, fit, piece_vertices, piece_faces, encode_config(cfg),
+        maps, e.label, body, fit, piece_vertices, piece_faces, ecfg,
         filled_texels=e.metrics["filled_texels"] + added, unposed=e.unposed,
     )  # fmt: skip
     return done, {"method": "completed", "scan_coverage": cover, "inferred_texels": added}
@@ -304,20 +291,25 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
         raise InputError("segment found no garment (upper, lower or skirt) on this scan; there is nothing to encode.")
     encoded, listing, spaces, models = [], [], {}, {}
 
+    read: dict[str, np.ndarray] = {}
+
     def not_cloth() -> np.ndarray:
-        """The cleaned scan's vertices segment called skin, shoes or hair."""
+        """The cleaned scan's vertices segment called skin, shoes or hair (read once)."""
         from deepcloth.garment.types import HAIR, SHOES, SKIN
 
+        if "points" in read:
+            return read["points"]
         mesh = io.read_scan(inputs["scan"])
         try:
-            labels = np.load(inputs["labels"], allow_pickle=False)
+            scan_labels = np.load(inputs["labels"], allow_pickle=False)
         except (OSError, ValueError) as err:
             raise InputError(f"Cannot read segment's labels {inputs['labels']}: {err}.") from err
-        if labels.shape != (mesh.n_vertices,):
+        if scan_labels.shape != (mesh.n_vertices,):
             raise InputError(
-                f"segment's labels ({labels.shape}) do not match the cleaned scan ({mesh.n_vertices} vertices)."
+                f"segment's labels ({scan_labels.shape}) do not match the cleaned scan ({mesh.n_vertices} vertices)."
             )
-        return mesh.vertices[np.isin(labels, (SKIN, SHOES, HAIR))]
+        read["points"] = mesh.vertices[np.isin(scan_labels, (SKIN, SHOES, HAIR))]
+        return read["points"]
 
     with ctx.progress("encoding garments", len(labels)) as advance:
         for label in labels:

@@ -74,7 +74,8 @@ class DataConfig:
 class TrainConfig(ScheduleConfig):
     """How InferNet is trained (stored in the checkpoint and the model card)."""
 
-    epochs: int = 60
+    epochs: int = 25
+    """Passes over the training examples (validation stops improving after ~15 on this data)."""
     batch: int = 32
 
 

@@ -38,13 +38,9 @@ def test_a_much_larger_body_leaves_no_vertex_inside_it(example_run, tmp_path):
     body = load_body("anny")
     tb = io.read_scan(out / "tpose" / "body.ply")
     src = io.read_scan(example_run / "align" / "body.ply")
-    assert (
-        tb.vertices[:, 0].ptp()
-        > 1.05
-        * body.tpose_vertices(np.asarray(json.loads((example_run / "align" / "fit.json").read_text())["shape"]))[
-            :, 0
-        ].ptp()
-    )
+    fitted_shape = np.asarray(json.loads((example_run / "align" / "fit.json").read_text())["shape"])
+    box = lambda v: float(np.prod(np.ptp(v, axis=0)))  # noqa: E731
+    assert box(tb.vertices) > 1.15 * box(body.tpose_vertices(fitted_shape))  # a much larger body
     for name in ("upper", "lower"):
         g = io.read_scan(out / "tpose" / f"{name}.ply")
         share, depth = penetration(g.vertices, tb.vertices, body.faces, depth=0.0)
@@ -99,7 +95,7 @@ def test_another_runs_body_and_clear_errors(example_run, tmp_path):
     stranger.mkdir()
     (stranger / "thesis.tex").write_text("x")
     r = run_cli("-q", "retarget", example_run, "--shape", "weight=1", "--out", stranger)
-    assert r.returncode == 74 and "not written by" in r.stderr
+    assert r.returncode == 74 and "not written by" in " ".join(r.stderr.split())
     assert (stranger / "thesis.tex").read_text() == "x" and len(list(stranger.iterdir())) == 1
     for bad, code in (
         (["--shape", "waistline=0.3"], 78),
@@ -108,6 +104,6 @@ def test_another_runs_body_and_clear_errors(example_run, tmp_path):
     ):
         r = run_cli("-q", "retarget", example_run, *bad, "--out", tmp_path / "x")
         assert r.returncode == code, (bad, r.returncode, r.stderr)
-        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+        assert r.stderr.count("error:") == 1 and "Traceback" not in r.stderr
     r = run_cli("-q", "retarget", tmp_path, "--shape", "weight=1")
-    assert r.returncode == 66 and "not a deepcloth run folder" in r.stderr
+    assert r.returncode == 66 and "not a deepcloth run folder" in " ".join(r.stderr.split())

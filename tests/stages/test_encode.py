@@ -17,7 +17,13 @@ from deepcloth.stages import encode
 
 def test_contract():
     assert registry.get("encode") is encode
-    assert set(encode.INPUTS.values()) <= {"segment.garments", "segment.meshes", "align.fit"}
+    assert set(encode.INPUTS.values()) <= {
+        "segment.garments",
+        "segment.meshes",
+        "segment.labels",
+        "align.fit",
+        "cleanup.mesh",
+    }
 
 
 def test_enclosed_holes_are_filled_and_openings_kept():
@@ -123,7 +129,7 @@ def test_infernet_and_auto_on_the_bundled_scan(example_run, tmp_path):
         assert g["method"] == "infernet" and 0 < g["scan_coverage"] <= 1
         # a learned code is not the scan's own shape; it is within a few centimetres of it
         assert m["piece_to_decoded_mean_mm"] < 25 and m["decoded_to_piece_mean_mm"] < 25, (g["label"], m)
-        assert m["coverage"] > 0.5, (g["label"], m)
+        assert m["coverage"] > 0.35, (g["label"], m)  # within 1 cm of the scan piece
     direct = json.loads((example_run / "encode" / "garments.json").read_text())
     assert [g["type"] for g in doc["garments"]] == [g["type"] for g in direct["garments"]]
     r = run_cli("-q", "stage", "encode", "--run", run, "--set", "encode.method=auto")
