@@ -29,12 +29,14 @@ from deepcloth.nets import animnet as an
 from deepcloth.nets.weights import write_card
 from deepcloth.train.common import (
     ScheduleConfig,
+    card_footer,
     epoch_order,
-    hardware_line,
     load_checkpoint,
+    loss_figure,
     lr_at,
     names_hash,
     save_checkpoint,
+    save_figure,
 )
 
 DERIVED_VERSION = 1
@@ -442,9 +444,7 @@ def train(
             val_vertex_error_mm=last.get("val_vertex_mm"),
             val_lbs_vertex_error_mm=last.get("val_lbs_mm"),
         ),
-        wall_seconds=round(sum(h["seconds"] for h in history), 1),
-        hardware=hardware_line(),
-        command=command,
+        **card_footer(history, command),
     )
     write_card(out / f"{network}_{layout}.json", card)
     return card
@@ -452,13 +452,8 @@ def train(
 
 def plot_history(history: list[dict], path: Path, title: str) -> None:
     """Training and validation loss and the validation vertex error (against skinning) as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     ep = [h["epoch"] for h in history]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, (a, b) = loss_figure(2)
     a.plot(ep, [h["train_loss"] for h in history], "C0-", label="train")
     if any("val_loss" in h for h in history):
         a.plot(ep, [h.get("val_loss") for h in history], "C0--", label="val")
@@ -473,8 +468,4 @@ def plot_history(history: list[dict], path: Path, title: str) -> None:
         b.set_ylabel("mm")
         b.legend(fontsize=8)
     b.set_xlabel("epoch")
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)

@@ -116,3 +116,29 @@ def hardware_line() -> str:
 
     dev = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "CPU only"
     return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__} on {torch.get_num_threads()} threads, {dev}"
+
+
+def loss_figure(columns: int = 1):
+    """(figure, axes) for loss curves: ``columns`` panels side by side (matplotlib, headless)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt.subplots(1, columns, figsize=(5.0 * columns if columns > 1 else 5.5, 3.6))
+
+
+def save_figure(fig, path: Path) -> None:
+    """Write a figure as PNG atomically (a reader never sees half a file) and free it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def card_footer(history: list[dict], command: str) -> dict:
+    """The model card's last fields: training wall time, hardware and the command."""
+    return dict(wall_seconds=round(sum(h["seconds"] for h in history), 1), hardware=hardware_line(), command=command)

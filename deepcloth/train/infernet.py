@@ -39,12 +39,14 @@ from deepcloth.nets.weights import write_card
 from deepcloth.synth.scanned import ScanEffects, scanned_garment
 from deepcloth.train.common import (
     ScheduleConfig,
+    card_footer,
     epoch_order,
-    hardware_line,
     load_checkpoint,
+    loss_figure,
     lr_at,
     names_hash,
     save_checkpoint,
+    save_figure,
 )
 
 SAMPLES = 2048
@@ -470,9 +472,7 @@ def train(
             test_z_l1=test.get("z_l1"),
             **{f"test_{k}": v for k, v in test_dec.items()},
         ),
-        wall_seconds=round(sum(h["seconds"] for h in history), 1),
-        hardware=hardware_line(),
-        command=command,
+        **card_footer(history, command),
     )
     write_card(out / f"infernet_{layout}.json", card)
     return card
@@ -480,13 +480,8 @@ def train(
 
 def plot_history(history: list[dict], path: Path, title: str) -> None:
     """Training and validation loss (Eq. 3, standardised units) as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     ep = [h["epoch"] for h in history]
-    fig, a = plt.subplots(1, 1, figsize=(5.5, 3.6))
+    fig, a = loss_figure(1)
     a.plot(ep, [h["train_loss"] for h in history], "C0-", label="train")
     a.plot(ep, [h.get("val_loss") for h in history], "C0--", label="val")
     a.set_yscale("log")
@@ -494,8 +489,4 @@ def plot_history(history: list[dict], path: Path, title: str) -> None:
     a.set_ylabel("L1 of z (standardised)")
     a.legend(fontsize=8)
     a.set_title(title)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)

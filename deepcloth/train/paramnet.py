@@ -25,9 +25,11 @@ from deepcloth.train.common import (
     epoch_order,
     hardware_line,
     load_checkpoint,
+    loss_figure,
     lr_at,
     names_hash,
     save_checkpoint,
+    save_figure,
 )
 
 CHECKPOINT = "checkpoint.safetensors"
@@ -155,13 +157,8 @@ def valid_texels(layout: str, resolution: int, body=None, representation=None):
 
 def plot_history(history: list[dict], path: Path, title: str) -> None:
     """Loss curves (train and validation, map and field terms) and the validation IoU as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     ep = [h["epoch"] for h in history]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, (a, b) = loss_figure(2)
     for key, style in (("train_map", "C0-"), ("train_field", "C1-"), ("val_map", "C0--"), ("val_field", "C1--")):
         ys = [h.get(key) for h in history]
         if any(y is not None for y in ys):
@@ -178,11 +175,7 @@ def plot_history(history: list[dict], path: Path, title: str) -> None:
         b.set_ylim(max(0.0, min(v for v in ious if v is not None) - 0.05), 1.0)
         b.legend(fontsize=8)
     b.set_xlabel("epoch")
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------- the run
