@@ -372,23 +372,33 @@ def seen_not_cloth(maps: GarmentMaps, body, fit, points: np.ndarray, radius: flo
 
 
 def complete_maps(
-    direct: GarmentMaps, inferred: GarmentMaps, seen: np.ndarray | None = None
+    direct: GarmentMaps, inferred: GarmentMaps, seen: np.ndarray | None = None, trim: int = 0
 ) -> tuple[GarmentMaps, int]:
     """The direct maps where the scan saw the garment, InferNet's decode where it did not: texels of
     the inferred mask that the direct mask lacks (and ``seen`` does not mark as seen to be something
     else) are added with InferNet's values shifted by the two maps' difference at the nearest texels
     both have (grown outwards, :func:`grow_values`), so seen and inferred cloth meet without a step.
-    Returns the maps and the number of texels added."""
+    With ``trim`` > 0 the direct map's last ``trim`` texels next to an added region (a scan's torn
+    border) take the shifted inferred values too; off by default: ``trim=2`` smoothed the seam on the
+    procedural pair it was tried on but made the held-out MakeHuman outfits and the composites worse
+    (docs/pipeline.md). Returns the maps and the number of texels added."""
+    import cv2
+
     add = inferred.mask & ~direct.mask
     if seen is not None:
         add &= ~np.asarray(seen, dtype=bool)
     if not add.any():
         return direct, 0
-    both = direct.mask & inferred.mask
+    border = np.zeros_like(add)
+    if trim > 0:
+        grown = cv2.dilate(add.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=int(trim)).astype(bool)
+        border = grown & direct.mask & inferred.mask
+    both = direct.mask & inferred.mask & ~border
     diff = np.where(both[..., None], direct.tpose - inferred.tpose, 0.0)
-    offset = grow_values(diff, both, add) if both.any() else np.zeros_like(diff)
+    offset = grow_values(diff, both, add | border) if both.any() else np.zeros_like(diff)
     tpose = np.array(direct.tpose, dtype=np.float64)
-    tpose[add] = inferred.tpose[add] + offset[add]
+    new = add | border
+    tpose[new] = inferred.tpose[new] + offset[new]
     mask = direct.mask | add
     done = replace(
         direct,
