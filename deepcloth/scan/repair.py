@@ -149,12 +149,14 @@ def clean(
         with _step(progress, "thinning a large mesh"):
             v, faces, colors = prethin(v, faces, colors, 2 * cfg.target_faces, steps)
         normals_in = None
+        clustered = steps["prethin"].get("clustered")
         log.warning(
-            "The scan has %s faces: thinned to %s by fast quadric simplification before repair "
+            "The scan has %s faces: thinned to %s by %sfast quadric simplification before repair "
             "(cleanup.prethin_faces = %s), "
             "then decimated to about %s (cleanup.target_faces).",
             f"{scan.n_faces:,}",
             f"{len(faces):,}",
+            f"vertex clustering on a {clustered['voxel_mm']:g} mm grid and " if clustered else "",
             f"{cfg.prethin_faces:,}",
             f"{cfg.target_faces:,}",
         )
@@ -286,16 +288,42 @@ def small_components(v: np.ndarray, f: np.ndarray, min_fraction: float) -> tuple
     return small[inv], int(small.sum())
 
 
+CLUSTER_VERTICES = 1_000_000
+"""A mesh with more than twice this many vertices is first clustered to about this many (see
+:func:`prethin`)."""
+
+
+def _area(v: np.ndarray, f: np.ndarray, chunk: int = 1_000_000) -> float:
+    """Total triangle area, a million faces at a time (no per-face array of a huge mesh)."""
+    return float(sum(geom.face_areas(v, f[i : i + chunk]).sum() for i in range(0, len(f), chunk)))
+
+
 def prethin(
     v: np.ndarray, f: np.ndarray, colors: np.ndarray | None, target_faces: int, steps: dict | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Thin a very large mesh to about ``target_faces`` with fast quadric simplification
-    (``fast_simplification``, Forstmann's method: seconds and linear memory for millions of faces,
-    where pymeshlab's edge collapse takes minutes and several GB). Colours follow each kept
-    vertex's nearest input vertex."""
+    (``fast_simplification``, Forstmann's method: seconds for millions of faces, where pymeshlab's
+    edge collapse takes minutes and several GB). Its memory grows by ~300 bytes a face (2.7 GB for
+    9M faces), so a mesh of more than 2 × ``CLUSTER_VERTICES`` vertices is first clustered
+    (open3d's vertex clustering, averaging each voxel's vertices; linear memory) on a grid whose
+    voxel leaves about ``CLUSTER_VERTICES`` vertices — finer than anything the decimation to
+    ``target_faces`` keeps. Colours follow each kept vertex's nearest input vertex."""
     import fast_simplification
 
     t = time.perf_counter()
+    vin, fin = v, f
+    clustered = None
+    if len(v) > 2 * CLUSTER_VERTICES:
+        import open3d as o3d
+
+        voxel = float(np.sqrt(_area(v, f) / CLUSTER_VERTICES))
+        m = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(np.asarray(v, np.float64)), o3d.utility.Vector3iVector(np.asarray(f, np.int32))
+        )
+        m = m.simplify_vertex_clustering(voxel_size=voxel, contraction=o3d.geometry.SimplificationContraction.Average)
+        v, f = np.asarray(m.vertices), np.asarray(m.triangles)
+        del m
+        clustered = {"voxel_mm": round(1e3 * voxel, 3), "vertices": int(len(v)), "faces": int(len(f))}
     reduction = 1.0 - min(1.0, float(target_faces) / max(len(f), 1))
     vv, ff = fast_simplification.simplify(
         np.ascontiguousarray(v, np.float32), np.ascontiguousarray(f, np.int32), target_reduction=reduction, agg=4
@@ -307,13 +335,15 @@ def prethin(
     if colors is not None:
         from scipy.spatial import cKDTree
 
-        cc = np.asarray(colors)[cKDTree(v).query(vv)[1]]
+        cc = np.asarray(colors)[cKDTree(vin).query(vv)[1]]
     if steps is not None:
         steps["prethin"] = {
-            "vertices_removed": int(len(v) - len(vv)),
-            "faces_removed": int(len(f) - len(ff)),
+            "vertices_removed": int(len(vin) - len(vv)),
+            "faces_removed": int(len(fin) - len(ff)),
             "seconds": round(time.perf_counter() - t, 4),
         }
+        if clustered is not None:
+            steps["prethin"]["clustered"] = clustered
     return vv, ff, cc
 
 

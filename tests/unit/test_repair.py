@@ -274,7 +274,8 @@ def test_a_large_mesh_is_thinned_first_with_a_warning(person, caplog):
 @pytest.mark.slow
 def test_a_5m_vertex_scan_cleans_in_bounded_time_and_memory(tmp_path):
     """R18: a generated 4.5M-vertex, 9M-face scan (the bundled example subdivided four times) goes
-    through cleanup in a subprocess under 4.5 GB peak RSS (measured ~4.0 GB, 45 s on 2 cores)."""
+    through cleanup in a subprocess under 3 GB peak RSS and 60 s (measured 1.8 GB, ~40 s on 2 cores:
+    vertex clustering before the quadric thinning), and the cleaned mesh is still the person."""
     import subprocess
     import sys
 
@@ -287,11 +288,13 @@ def test_a_5m_vertex_scan_cleans_in_bounded_time_and_memory(tmp_path):
     big = tmp_path / "big.ply"
     trimesh.Trimesh(v, f, process=False).export(big)
     code = (
-        "import resource, sys; from deepcloth.scan import io, repair; "
+        "import resource, sys, time; from deepcloth.scan import io, repair; t = time.perf_counter(); "
         f"c = repair.clean(io.read_scan({str(big)!r})); "
-        "print(len(c.faces), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+        "print(len(c.faces), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter() - t, "
+        "c.report['steps']['prethin']['clustered']['voxel_mm'], c.report['height_m'])"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
-    faces, rss_kb = map(int, r.stdout.split())
-    assert faces <= 200_000 and rss_kb < 4.5 * 1024 * 1024
+    faces, rss_kb, seconds, voxel_mm, height = r.stdout.split()
+    assert int(faces) <= 200_000 and int(rss_kb) < 3 * 1024 * 1024 and float(seconds) < 60, r.stdout
+    assert 0.5 < float(voxel_mm) < 3 and 1.5 < float(height) < 2.0, r.stdout
