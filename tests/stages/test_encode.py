@@ -177,3 +177,19 @@ def load_maps_like(r):
 
     mask = np.zeros((r, r), dtype=bool)
     return GarmentMaps("upper", "body_atlas", r, mask, np.zeros((r, r, 1)), bidistance(mask), np.full(6, 0.5))
+
+
+def test_auto_without_infernet_weights_keeps_direct_and_says_why(monkeypatch, tmp_path):
+    from deepcloth.errors import MissingInputError
+    from deepcloth.nets import infernet
+
+    monkeypatch.setattr(infernet, "default_weights", lambda layout: tmp_path / f"none_{layout}.safetensors")
+    why = encode.infer_models(encode.Config(method="auto"), "body_atlas", 128, {})
+    assert isinstance(why, str) and "none_body_atlas" in why
+    with pytest.raises(MissingInputError):
+        encode.infer_models(encode.Config(method="infernet"), "body_atlas", 128, {})
+    # the shipped weights are found and trained at the default resolution; another resolution is a reason
+    monkeypatch.undo()
+    got = encode.infer_models(encode.Config(method="auto"), "cylinder", 128, {})
+    assert not isinstance(got, str) and got[0].cfg.layout == "cylinder"
+    assert "R64" in encode.infer_models(encode.Config(method="auto"), "cylinder", 64, {})
