@@ -28,22 +28,20 @@ from deepcloth.errors import ConfigError, InputError
 from deepcloth.nets import animnet as an
 from deepcloth.nets.weights import write_card
 from deepcloth.train.common import (
+    CHECKPOINT,
     ScheduleConfig,
     card_footer,
+    end_epoch,
     epoch_order,
     load_checkpoint,
     loss_figure,
     lr_at,
     names_hash,
-    save_checkpoint,
     save_figure,
 )
 
 DERIVED_VERSION = 1
 """Bumped when what ``derive_sequence`` caches changes meaning."""
-CHECKPOINT = "checkpoint.safetensors"
-HISTORY = "history.json"
-CURVES = "loss.png"
 
 
 @dataclass(frozen=True)
@@ -409,12 +407,7 @@ def train(
             **{f"val_{k}": v for k, v in val.items()},
             seconds=round(time.perf_counter() - t0, 2),
         )
-        history.append(rec)
-        save_checkpoint(ck_path, net, opt, epoch + 1, history, meta, network=network)
-        (out / HISTORY).write_text(json.dumps(history, indent=1) + "\n")
-        plot_history(history, out / CURVES, f"{network} {layout}")
-        if progress is not None:
-            progress(epoch + 1, cfg.epochs, rec)
+        end_epoch(out, rec, history, net, opt, meta, network, plot_history, f"{network} {layout}", progress, cfg.epochs)
     if len(history) < cfg.epochs:
         return dict(epochs_done=len(history), epochs=cfg.epochs, history=history[-1:] if history else [])
     net.eval()

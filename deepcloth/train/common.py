@@ -13,6 +13,11 @@ from pathlib import Path
 from deepcloth.errors import ConfigError
 from deepcloth.nets.weights import load_tensors, read_metadata, save_tensors
 
+CHECKPOINT = "checkpoint.safetensors"
+HISTORY = "history.json"
+CURVES = "loss.png"
+"""What every training folder holds while it trains (the weights and card come at the end)."""
+
 
 @dataclass(frozen=True)
 class ScheduleConfig:
@@ -142,3 +147,16 @@ def save_figure(fig, path: Path) -> None:
 def card_footer(history: list[dict], command: str) -> dict:
     """The model card's last fields: training wall time, hardware and the command."""
     return dict(wall_seconds=round(sum(h["seconds"] for h in history), 1), hardware=hardware_line(), command=command)
+
+
+def end_epoch(
+    out: Path, rec: dict, history: list, net, opt, meta: dict, network: str, plot, title: str, progress, total: int
+):
+    """After an epoch: its record into the history, the resumable checkpoint, the history as JSON,
+    the loss curves (``plot(history, path, title)``) and the caller's progress callback."""
+    history.append(rec)
+    save_checkpoint(out / CHECKPOINT, net, opt, len(history), history, meta, network=network)
+    (out / HISTORY).write_text(json.dumps(history, indent=1) + "\n")
+    plot(history, out / CURVES, title)
+    if progress is not None:
+        progress(len(history), total, rec)

@@ -38,14 +38,15 @@ from deepcloth.nets import infernet as inf
 from deepcloth.nets.weights import write_card
 from deepcloth.synth.scanned import ScanEffects, scanned_garment
 from deepcloth.train.common import (
+    CHECKPOINT,
     ScheduleConfig,
     card_footer,
+    end_epoch,
     epoch_order,
     load_checkpoint,
     loss_figure,
     lr_at,
     names_hash,
-    save_checkpoint,
     save_figure,
 )
 
@@ -53,9 +54,6 @@ SAMPLES = 2048
 """Garment points stored per example (training draws ``Config.points`` of them)."""
 CHUNK = 20
 """Garments per stored chunk (the unit a killed build resumes from)."""
-CHECKPOINT = "checkpoint.safetensors"
-HISTORY = "history.json"
-CURVES = "loss.png"
 KINDS = {"body_atlas": ("upper", "pants", "jumpsuit"), "cylinder": ("skirt", "dress")}
 
 
@@ -425,12 +423,9 @@ def train(
             **{f"val_{k}": v for k, v in val.items()},
             seconds=round(time.perf_counter() - t0, 2),
         )
-        history.append(rec)
-        save_checkpoint(ck, net, opt, epoch + 1, history, meta, network="infernet")
-        (out / HISTORY).write_text(json.dumps(history, indent=1) + "\n")
-        plot_history(history, out / CURVES, f"infernet {layout}")
-        if progress is not None:
-            progress(epoch + 1, cfg.epochs, rec)
+        end_epoch(
+            out, rec, history, net, opt, meta, "infernet", plot_history, f"infernet {layout}", progress, cfg.epochs
+        )
     if len(history) < cfg.epochs:
         return dict(epochs_done=len(history), epochs=cfg.epochs, history=history[-1:] if history else [])
     net = net.cpu().eval()

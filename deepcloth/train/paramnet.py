@@ -21,23 +21,21 @@ from deepcloth.errors import ConfigError, InputError
 from deepcloth.nets import paramnet as pn
 from deepcloth.nets.weights import write_card
 from deepcloth.train.common import (
+    CHECKPOINT,
     ScheduleConfig,
+    end_epoch,
     epoch_order,
     hardware_line,
     load_checkpoint,
     loss_figure,
     lr_at,
     names_hash,
-    save_checkpoint,
     save_figure,
 )
 
-CHECKPOINT = "checkpoint.safetensors"
 MIN_DIRECTION_R2 = 0.5
 """A style direction becomes a named edit when it predicts its parameter on the validation garments
 with at least this r²."""
-HISTORY = "history.json"
-CURVES = "loss.png"
 
 
 @dataclass(frozen=True)
@@ -270,12 +268,9 @@ def train(
             **{f"val_{k}": x for k, x in v.items()},
             seconds=time.perf_counter() - t0,
         )
-        history.append(rec)
-        save_checkpoint(ck_path, net, opt, epoch + 1, history, meta)
-        (out / HISTORY).write_text(json.dumps(history, indent=1) + "\n")
-        plot_history(history, out / CURVES, f"ParamNet {layout}")
-        if progress is not None:
-            progress(epoch + 1, cfg.epochs, rec)
+        end_epoch(
+            out, rec, history, net, opt, meta, "paramnet", plot_history, f"ParamNet {layout}", progress, cfg.epochs
+        )
     done = len(history) >= cfg.epochs
     if not done:
         return dict(epochs_done=len(history), epochs=cfg.epochs, checkpoint=str(ck_path))

@@ -142,3 +142,31 @@ def test_scanner_effects_remove_what_they_say():
     )
     assert 0.25 < miss_wall < 0.45, miss_wall
     assert abs(missing_share(shell.vertices, shell.faces, pts2) - miss_wall) < 1e-9
+
+
+def test_examples_build_resume_and_training_resumes_into_weights_and_a_card(tmp_path, monkeypatch):
+    """Ten garment-space garments, one scanned pose each (chunks of 4: a rebuild keeps them), then two
+    epochs in two calls: the second resumes the checkpoint and writes the weights and model card."""
+    import json
+
+    from deepcloth.train import infernet as ti
+
+    monkeypatch.setattr(ti, "CHUNK", 4)
+    cfg = ti.DataConfig(garments=10, poses=1, seed=3)
+    files = ti.build_examples(tmp_path / "data", "body_atlas", cfg)
+    assert [f.name for f in files] == ["space_000.npz", "space_001.npz", "space_002.npz"]
+    stamp = files[0].stat().st_mtime_ns
+    assert ti.build_examples(tmp_path / "data", "body_atlas", cfg) == files and files[0].stat().st_mtime_ns == stamp
+    data = ti.load_examples(tmp_path / "data" / "body_atlas")
+    assert data["garment"].shape[1:] == (ti.SAMPLES, 6) and set(data["split"]) == {"train", "val", "test"}
+    assert data["z"].shape[1] == 256 and np.isfinite(data["missing"]).all()
+    tcfg = ti.TrainConfig(epochs=2, batch=4)
+    part = ti.train(tmp_path / "data", tmp_path / "out", "body_atlas", cfg=tcfg, max_epochs=1, test_decodes=0)
+    assert part["epochs_done"] == 1
+    card = ti.train(tmp_path / "data", tmp_path / "out", "body_atlas", cfg=tcfg, test_decodes=1)
+    history = json.loads((tmp_path / "out" / "history.json").read_text())
+    assert [h["epoch"] for h in history] == [1, 2] and history[1]["lr"] < history[0]["lr"]
+    assert card["data"]["train_examples"] == int((data["split"] == "train").sum())
+    assert card["metrics"]["test_examples"] == 1 and np.isfinite(card["metrics"]["test_decoded_mean_mm"])
+    net = inf.load(tmp_path / "out" / "infernet_body_atlas.safetensors")
+    assert net.cfg.layout == "body_atlas" and (tmp_path / "out" / "loss.png").is_file()
