@@ -16,6 +16,12 @@ app = typer.Typer(no_args_is_help=True, help="Train ParamNet, AnimNet (with its 
 
 LAYOUTS = ("body_atlas", "cylinder")
 
+# the options every trainer takes (one definition, so their names and help never drift apart)
+RESTART = typer.Option(False, "--restart", help="Ignore an existing checkpoint and start over.")
+MAX_EPOCHS = typer.Option(None, "--max-epochs", help="Stop after this many epochs of this call (run again to resume).")
+THREADS = typer.Option(0, "--threads", help="CPU threads for torch (0: torch's default).")
+DEVICE = typer.Option("auto", "--device", help="auto (a CUDA GPU when torch sees one, else the CPU), cpu or cuda.")
+
 
 def _schedule_option(module: str, name: str, *flags: str):
     """An option for a training config field: the network's own ``TrainConfig`` where it sets the
@@ -67,11 +73,9 @@ def paramnet(
     width: Optional[int] = _net_option("width", "--width"),
     latent: Optional[int] = _net_option("latent", "--latent"),
     field_target: Optional[str] = _net_option("field_target", "--field-target"),
-    restart: bool = typer.Option(False, "--restart", help="Ignore an existing checkpoint and start over."),
-    max_epochs: Optional[int] = typer.Option(
-        None, "--max-epochs", help="Stop after this many epochs of this call (run again to resume)."
-    ),
-    threads: int = typer.Option(0, "--threads", help="CPU threads for torch (0: torch's default)."),
+    restart: bool = RESTART,
+    max_epochs: Optional[int] = MAX_EPOCHS,
+    threads: int = THREADS,
     config: Optional[Path] = typer.Option(None, "--config", help="YAML config; its representation: section applies."),
 ) -> None:
     """Train ParamNet: checkpoints every epoch (a killed run resumes), validation on the val split, loss
@@ -147,14 +151,10 @@ def animnet(
     seed: Optional[int] = _anim_train_option("seed", "--seed"),
     width: Optional[int] = _anim_net_option("width", "--width"),
     dynamics: Optional[int] = _anim_net_option("dynamics", "--dynamics"),
-    restart: bool = typer.Option(False, "--restart", help="Ignore an existing checkpoint and start over."),
-    max_epochs: Optional[int] = typer.Option(
-        None, "--max-epochs", help="Stop after this many epochs of this call (run again to resume)."
-    ),
-    threads: int = typer.Option(0, "--threads", help="CPU threads for torch (0: torch's default)."),
-    device: str = typer.Option(
-        "auto", "--device", help="auto (a CUDA GPU when torch sees one, else the CPU), cpu or cuda."
-    ),
+    restart: bool = RESTART,
+    max_epochs: Optional[int] = MAX_EPOCHS,
+    threads: int = THREADS,
+    device: str = DEVICE,
     config: Optional[Path] = typer.Option(None, "--config", help="YAML config; its representation: section applies."),
 ) -> None:
     """Train AnimNet (or its PointNet baseline) on the prepared sequences: checkpoints every epoch (a
@@ -239,14 +239,10 @@ def infernet(
     batch: Optional[int] = _infer_train_option("batch", "--batch"),
     lr: Optional[float] = _infer_train_option("lr", "--lr"),
     seed: Optional[int] = _infer_train_option("seed", "--seed"),
-    restart: bool = typer.Option(False, "--restart", help="Ignore an existing checkpoint and start over."),
-    max_epochs: Optional[int] = typer.Option(
-        None, "--max-epochs", help="Stop after this many epochs of this call (run again to resume)."
-    ),
-    threads: int = typer.Option(0, "--threads", help="CPU threads for torch (0: torch's default)."),
-    device: str = typer.Option(
-        "auto", "--device", help="auto (a CUDA GPU when torch sees one, else the CPU), cpu or cuda."
-    ),
+    restart: bool = RESTART,
+    max_epochs: Optional[int] = MAX_EPOCHS,
+    threads: int = THREADS,
+    device: str = DEVICE,
 ) -> None:
     """Train 3DInferNet (scan points → ParamNet code z): optionally build the examples first (resumable
     chunk by chunk), checkpoints every epoch (a killed run resumes), validation on held-out garments,

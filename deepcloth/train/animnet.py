@@ -28,16 +28,16 @@ from deepcloth.errors import ConfigError, InputError
 from deepcloth.nets import animnet as an
 from deepcloth.nets.weights import write_card
 from deepcloth.train.common import (
-    CHECKPOINT,
     ScheduleConfig,
     card_footer,
     end_epoch,
     epoch_order,
-    load_checkpoint,
     loss_figure,
     lr_at,
     names_hash,
+    resume,
     save_figure,
+    train_device,
 )
 
 DERIVED_VERSION = 1
@@ -362,17 +362,11 @@ def train(
             b, v, t = pointnet_batch(tr[i], np.array([k]), net_cfg)
             bs.append(b), vs.append(v), rs.append(t - v[..., :3])
         net.set_normalisation(torch.cat(bs), torch.cat(vs, dim=1), torch.cat(rs, dim=1))
-    dev = torch.device(
-        "cuda" if device == "auto" and torch.cuda.is_available() else "cpu" if device == "auto" else device
-    )
+    dev = train_device(device)
     net = net.to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     meta = dict(training=asdict(cfg), data=names_hash([s.name for s in tr]))
-    ck_path = out / CHECKPOINT
-    start, history = 0, []
-    if ck_path.is_file() and not restart:
-        start, history = load_checkpoint(ck_path, net, opt, meta, network=network)
-    stop = cfg.epochs if max_epochs is None else min(cfg.epochs, start + int(max_epochs))
+    start, history, stop = resume(out, net, opt, meta, network, cfg, restart, max_epochs)
     for epoch in range(start, stop):
         t0 = time.perf_counter()
         for g in opt.param_groups:

@@ -160,3 +160,23 @@ def end_epoch(
     plot(history, out / CURVES, title)
     if progress is not None:
         progress(len(history), total, rec)
+
+
+def train_device(device: str = "auto"):
+    """The torch device to train on: 'auto' is CUDA when torch sees a GPU, else the CPU."""
+    import torch
+
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def resume(out: Path, net, opt, meta: dict, network: str, cfg: ScheduleConfig, restart: bool, max_epochs):
+    """(first epoch, history, epoch to stop before) of a run in ``out``: its checkpoint restored unless
+    ``restart``; ``max_epochs`` caps how many epochs this call trains."""
+    start, history = 0, []
+    ck = out / CHECKPOINT
+    if ck.is_file() and not restart:
+        start, history = load_checkpoint(ck, net, opt, meta, network=network)
+    stop = cfg.epochs if max_epochs is None else min(cfg.epochs, start + int(max_epochs))
+    return start, history, stop

@@ -38,16 +38,16 @@ from deepcloth.nets import infernet as inf
 from deepcloth.nets.weights import write_card
 from deepcloth.synth.scanned import ScanEffects, scanned_garment
 from deepcloth.train.common import (
-    CHECKPOINT,
     ScheduleConfig,
     card_footer,
     end_epoch,
     epoch_order,
-    load_checkpoint,
     loss_figure,
     lr_at,
     names_hash,
+    resume,
     save_figure,
+    train_device,
 )
 
 SAMPLES = 2048
@@ -386,18 +386,12 @@ def train(
     net.set_normalisation(
         torch.from_numpy(tr["garment"][:, :256]), torch.from_numpy(tr["body"]), torch.from_numpy(tr["z"])
     )
-    dev = torch.device(
-        "cuda" if device == "auto" and torch.cuda.is_available() else "cpu" if device == "auto" else device
-    )
+    dev = train_device(device)
     net = net.to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sources = sorted(set(tr["source"].tolist()))
     meta = dict(training=asdict(cfg), data=names_hash(sources))
-    ck = out / CHECKPOINT
-    start, history = 0, []
-    if ck.is_file() and not restart:
-        start, history = load_checkpoint(ck, net, opt, meta, network="infernet")
-    stop = cfg.epochs if max_epochs is None else min(cfg.epochs, start + int(max_epochs))
+    start, history, stop = resume(out, net, opt, meta, "infernet", cfg, restart, max_epochs)
     n = len(tr["z"])
     for epoch in range(start, stop):
         t0 = time.perf_counter()

@@ -26,11 +26,12 @@ from deepcloth.train.common import (
     end_epoch,
     epoch_order,
     hardware_line,
-    load_checkpoint,
     loss_figure,
     lr_at,
     names_hash,
+    resume,
     save_figure,
+    train_device,
 )
 
 MIN_DIRECTION_R2 = 0.5
@@ -233,16 +234,13 @@ def train(
 
     net = pn.create(net_cfg, seed=cfg.seed)
     net.set_normalisation(tr.tpose, tr.field, tr.mask)
-    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = train_device()
     net.to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start, history = 0, []
-    if ck_path.is_file() and not restart:
-        start, history = load_checkpoint(ck_path, net, opt, meta)
-        if history and progress is not None:
-            progress(start, cfg.epochs, history[-1])
+    start, history, stop = resume(out, net, opt, meta, "paramnet", cfg, restart, max_epochs)
+    if history and progress is not None:
+        progress(start, cfg.epochs, history[-1])
     valid = valid_texels(layout, res, _body(), ps.config)
-    stop = cfg.epochs if max_epochs is None else min(cfg.epochs, start + int(max_epochs))
     for epoch in range(start, stop):
         t0 = time.perf_counter()
         net.train()
