@@ -48,8 +48,76 @@ RESOLVED = dc_config.to_plain(RESOLVED_SECTIONS)
 # the ones `deepcloth run` computes; a cluster job re-reads this Snakefile and sets it again
 CONFIG_ENV = "DEEPCLOTH_SNAKEMAKE_CONFIG"
 os.environ[CONFIG_ENV] = json.dumps(RESOLVED, sort_keys=True)
-# the deepcloth of this environment: on PATH, else the interpreter running Snakemake
-DEEPCLOTH = config.get("deepcloth") or shutil.which("deepcloth") or f"{shlex.quote(sys.executable)} -m deepcloth.cli"
+# the deepcloth of this environment: the stage worker's client (deepcloth/pipeline/worker.py: it
+# runs the command in the worker started below when one answers, else in its own process), or the
+# command given as `--config deepcloth=...`
+DEEPCLOTH = config.get("deepcloth") or f"{shlex.quote(sys.executable)} -m deepcloth.pipeline.worker"
+# one worker process for the local jobs (`--config worker=0` to start each stage from scratch):
+# it imports torch, Anny, open3d and the stages once and forks a child per job, which saves each
+# job 4-6 s of start-up; cluster jobs (and a worker that is gone) run the CLI in their own process
+WORKER = bool(int(config.get("worker", 1))) and not config.get("deepcloth")
+_worker = {}
+# breadth first: of the jobs ready to run, an earlier stage first (every scan's align before the
+# first animate), so the scans move through the chain side by side and no core idles at the end
+# while one scan's last stages run alone
+PRIORITY = {stage: len(STAGES) - i for i, stage in enumerate(STAGES)}
+
+
+def start_worker():
+    import socket
+    import subprocess
+    import tempfile
+    import time
+
+    from deepcloth.pipeline import worker
+
+    folder = tempfile.mkdtemp(prefix="deepcloth-worker-")
+    path = os.path.join(folder, "socket")
+    env = dict(os.environ, **{v: str(THREADS) for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deepcloth.pipeline.worker", "serve", "--socket", path, "--parent", str(os.getpid())],
+        env=env,
+        stdin=subprocess.DEVNULL,
+    )
+    _worker.update(proc=proc, folder=folder)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            probe.connect(path)
+        except OSError:
+            time.sleep(0.2)
+            continue
+        finally:
+            probe.close()
+        os.environ[worker.ENV] = path
+        return
+    print("deepcloth worker did not start; every stage starts in its own process", file=sys.stderr)
+
+
+def stop_worker():
+    proc = _worker.get("proc")
+    if proc is not None and proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except Exception:
+            proc.kill()
+    if _worker.get("folder"):
+        shutil.rmtree(_worker["folder"], ignore_errors=True)
+
+
+onstart:
+    if WORKER and workflow.local_exec:
+        start_worker()
+
+
+onsuccess:
+    stop_worker()
+
+
+onerror:
+    stop_worker()
 
 
 def stage_key(stage):
@@ -89,6 +157,7 @@ rule cleanup:
         f"{RESULTS}/{{scan}}/cleanup/manifest.json",
     log:
         f"{RESULTS}/logs/{{scan}}/cleanup.log",
+    priority: PRIORITY["cleanup"]
     conda:
         "workflow/envs/deepcloth.yaml"
     threads: THREADS
@@ -108,6 +177,7 @@ if "align" in STAGES:
             f"{RESULTS}/{{scan}}/align/manifest.json",
         log:
             f"{RESULTS}/logs/{{scan}}/align.log",
+        priority: PRIORITY["align"]
         conda:
             "workflow/envs/deepcloth.yaml"
         threads: THREADS
@@ -127,6 +197,7 @@ if "segment" in STAGES:
             f"{RESULTS}/{{scan}}/segment/manifest.json",
         log:
             f"{RESULTS}/logs/{{scan}}/segment.log",
+        priority: PRIORITY["segment"]
         conda:
             "workflow/envs/deepcloth.yaml"
         threads: THREADS
@@ -146,6 +217,7 @@ if "encode" in STAGES:
             f"{RESULTS}/{{scan}}/encode/manifest.json",
         log:
             f"{RESULTS}/logs/{{scan}}/encode.log",
+        priority: PRIORITY["encode"]
         conda:
             "workflow/envs/deepcloth.yaml"
         threads: THREADS
@@ -165,6 +237,7 @@ if "edit" in STAGES:
             f"{RESULTS}/{{scan}}/edit/manifest.json",
         log:
             f"{RESULTS}/logs/{{scan}}/edit.log",
+        priority: PRIORITY["edit"]
         conda:
             "workflow/envs/deepcloth.yaml"
         threads: THREADS
@@ -184,6 +257,7 @@ if "animate" in STAGES:
             f"{RESULTS}/{{scan}}/animate/manifest.json",
         log:
             f"{RESULTS}/logs/{{scan}}/animate.log",
+        priority: PRIORITY["animate"]
         conda:
             "workflow/envs/deepcloth.yaml"
         threads: THREADS

@@ -23,8 +23,9 @@ Parts (``--parts``, all by default):
   with ``animate.frames=120`` in a fresh process: stage by stage (s), ``end_to_end_s`` (the process),
   ``peak_memory_mb`` (its max RSS), then the same command again: ``cached_rerun_s``.
 - ``batch``: four of the virtual scans through the whole chain (``animate.frames=60``), one
-  ``deepcloth run`` after another, then ``snakemake -j 2`` over the same scans in new folders:
-  ``sequential_s``, ``snakemake_j2_s`` and their ratio.
+  ``deepcloth run`` after another, then ``snakemake -j 2`` over the same scans in new folders, with
+  the stage worker (default) and without (``--config worker=0``): ``sequential_s``,
+  ``snakemake_j2_s`` and ``ratio``, ``snakemake_j2_no_worker_s`` and ``ratio_no_worker``.
 - ``retarget``: the example's garments on three other Anny bodies (``deepcloth retarget``, 30 frames):
   stretch (edge length over the same edge on the source body: median, p99), the share of garment
   vertices inside the new body before and after the push, and frames still penetrating after resolving.
@@ -342,19 +343,21 @@ def batch(body, records: list) -> None:
     for outfit in BATCH:
         dc("-q", "run", folder / f"{outfit}.ply", "--out", WORK / "batch" / "seq" / outfit, "--config", cfg)
     seq = time.perf_counter() - t
-    t = time.perf_counter()
-    r = subprocess.run(
-        [sys.executable, "-m", "snakemake", "-s", str(ROOT / "Snakefile"), "-d", str(WORK / "batch"), "-j", "2",
-         "--config", f"scans={folder}", f"results={WORK / 'batch' / 'snake'}", f"deepcloth_config={cfg}"],
-        capture_output=True, text=True, cwd=ROOT, env={**os.environ, "WARP_QUIET": "1"}, timeout=3600,
-    )  # fmt: skip
-    par = time.perf_counter() - t
-    if r.returncode != 0:
-        raise RuntimeError(f"snakemake failed: {(r.stdout + r.stderr)[-600:]}")
     rec(records, "batch", "scans", len(BATCH), "count")
     rec(records, "batch", "sequential_s", seq, "s")
-    rec(records, "batch", "snakemake_j2_s", par, "s")
-    rec(records, "batch", "ratio", par / seq, "x")
+    for worker, name in ((1, "snakemake_j2_s"), (0, "snakemake_j2_no_worker_s")):
+        t = time.perf_counter()
+        r = subprocess.run(
+            [sys.executable, "-m", "snakemake", "-s", str(ROOT / "Snakefile"), "-d", str(WORK / "batch"), "-j", "2",
+             "--config", f"scans={folder}", f"results={WORK / 'batch' / f'snake{worker}'}", f"deepcloth_config={cfg}",
+             f"worker={worker}"],
+            capture_output=True, text=True, cwd=ROOT, env={**os.environ, "WARP_QUIET": "1"}, timeout=3600,
+        )  # fmt: skip
+        par = time.perf_counter() - t
+        if r.returncode != 0:
+            raise RuntimeError(f"snakemake failed: {(r.stdout + r.stderr)[-600:]}")
+        rec(records, "batch", name, par, "s")
+        rec(records, "batch", "ratio" if worker else "ratio_no_worker", par / seq, "x")
 
 
 def retarget(records: list) -> None:

@@ -26,6 +26,15 @@ from deepcloth.errors import EXIT_CODES, DeepclothError, StorageError
 
 console = Console(stderr=True)
 out_console = Console()
+
+
+def reset_consoles() -> None:
+    """Re-read the terminal and the environment (width, colour, ``NO_COLOR``) into the two consoles,
+    in place: what a process forked by the stage worker does once it has its job's descriptors."""
+    console.__init__(stderr=True)
+    out_console.__init__()
+
+
 log = logging.getLogger("deepcloth")
 
 app = typer.Typer(

@@ -71,6 +71,10 @@ def batch(tmp_path_factory):
     common = ["--config", f"scans={scans}/*.obj", f"results={root / 'the results'}", "until=align"]
     r = snakemake("-j", "1", *common, cwd=root)
     assert r.returncode == 0, r.stdout + r.stderr
+    # the jobs ran in the stage worker (deepcloth/pipeline/worker.py), which is gone afterwards
+    assert "deepcloth worker ready on" in r.stderr, r.stderr
+    socket_path = r.stderr.split("deepcloth worker ready on ", 1)[1].split()[0]
+    assert not os.path.exists(socket_path)
     return root, common
 
 
