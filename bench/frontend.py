@@ -3,11 +3,15 @@
 Cases: virtual scans with ground truth (random Anny shapes and poses, the procedural outfits; made by
 ``deepcloth.synth.virtual_scan`` into runs/frontend/virtual), virtual scans of Anny bodies in the bundled
 MakeHuman outfits (``mh_*``, artist garments segment was never tuned on; runs/frontend/virtual_mh),
-the two shared MakeHuman composites (outfits this code was never tuned on) and the unclothed
-GarmentCode bodies (another body model and topology). Every scan goes through cleanup's library
+the two shared MakeHuman composites (outfits this code was never tuned on), the unclothed
+GarmentCode bodies (another body model and topology) and A-pose virtual scans (``apose``: arms 29-46
+degrees below horizontal, every procedural and MakeHuman outfit; runs/frontend/virtual_apose) and
+one A-pose on which align used to lose an arm inside the trunk, in five outfits (``lostarm``).
+Refused scans are listed with align's sentence. Every scan goes through cleanup's library
 (``deepcloth.scan.repair.clean``) first, as in the pipeline.
 
-    python bench/frontend.py [--quick] [--json FILE] [--count N] [--mh-count N] [--groups G,...]
+    python bench/frontend.py [--quick] [--json FILE] [--count N] [--mh-count N] [--apose-count N]
+                             [--groups G,...] [--max-unexplained X]
 """
 
 from __future__ import annotations
@@ -42,11 +46,11 @@ def _transfer(src_points, src_labels, dst_points):
     return src_labels[i]
 
 
-def virtual_cases(body, count: int, out: Path, outfits=None, group: str = "virtual"):
+def virtual_cases(body, count: int, out: Path, outfits=None, group: str = "virtual", seed=0, arms=None):
     from deepcloth.synth.virtual_scan import make_scan_set, read_virtual_scan
 
     cases = []
-    for folder in make_scan_set(body, out, count, seed=0, outfits=outfits):
+    for folder in make_scan_set(body, out, count, seed=seed, outfits=outfits, arms=arms):
         v, f, lab, truth = read_virtual_scan(folder)
         c = _clean(v, f, folder.name)
         # the virtual scans are already in the pipeline frame; cleanup re-anchors them
@@ -64,6 +68,43 @@ def virtual_cases(body, count: int, out: Path, outfits=None, group: str = "virtu
                 joints=c.frame.apply(truth["joints"]),
                 merge=None,
                 shift=shift,
+            )
+        )
+    return cases
+
+
+LOST_ARM = ("mh_male_casualsuit02", "mh_male_casualsuit03", "mh_female_casualsuit01", "dress", "tank_skirt")
+"""Outfits of the ``lostarm`` group: one A-pose (38 degrees) on which align used to leave an arm inside the
+trunk, in five outfits."""
+
+
+def lost_arm_cases(body, outfits=LOST_ARM):
+    """The A-pose scene of ``tests/unit/test_fit.py::_apose_scan`` (shape, pose, facing from seed
+    [77, 3]) in each outfit, scanned (not cached: a few seconds each)."""
+    from deepcloth.synth import virtual_scan as vs
+
+    cases = []
+    for name in outfits:
+        rng = np.random.default_rng([77, 3])
+        shape = vs.random_shape(body, rng)
+        pose = vs.random_pose(body, rng, arms="down")
+        sj = body.semantic_joints()
+        lift = rng.uniform(0.5, 0.8)
+        pose[sj["l_shoulder"], 1], pose[sj["r_shoulder"], 1] = lift, -lift
+        parts, truth = vs.anny_scene(body, shape, pose, vs.outfit_named(name), seed=3, yaw=float(rng.uniform(0, 6.28)))
+        scan = vs.virtual_scan(parts, vs.ScanConfig(), seed=3, truth=truth)
+        c = _clean(scan.vertices, scan.faces, name)
+        cases.append(
+            dict(
+                case=f"lostarm/{name}",
+                kind="lostarm",
+                v=c.vertices,
+                f=c.faces,
+                colours=c.colors,
+                labels=_transfer(c.frame.apply(scan.vertices), scan.labels, c.vertices),
+                body_vertices=c.frame.apply(truth["body_vertices"]),
+                joints=c.frame.apply(truth["joints"]),
+                merge=None,
             )
         )
     return cases
@@ -139,21 +180,24 @@ def _merge_composite(labels):
     return m[labels]
 
 
-def run_case(body, case, records):
+def run_case(body, case, records, fit_overrides=None):
     from deepcloth.body.fit import FitConfig, chamfer_mm, fit_body, vertex_error_mm
     from deepcloth.garment.types import SCAN_LABELS
     from deepcloth.segment.labels import SegmentConfig, accuracy, iou, segment_scan
 
     name = case["case"]
+    fit_overrides = fit_overrides or {}
 
     def rec(metric, value, unit):
         if value is not None:
             records.append({"bench": BENCH, "case": name, "metric": metric, "value": float(value), "unit": unit})
 
     t = time.perf_counter()
-    fit = fit_body(body, case["v"], case["f"], FitConfig())
+    fit = fit_body(body, case["v"], case["f"], FitConfig(**fit_overrides))
     rec("align_time", time.perf_counter() - t, "s")
     rec("align_residual", fit.metrics["residual_mean_mm"], "mm")
+    rec("align_unexplained", 100 * fit.metrics["unexplained_share"], "%")
+    rec("align_restarted", fit.metrics["restarted"], "count")
     if case["body_vertices"] is not None:
         rec("align_vertex_error", vertex_error_mm(fit.vertices, case["body_vertices"]), "mm")
         sj = body.semantic_joints()
@@ -181,6 +225,7 @@ def table(records):
         "align_joint_error",
         "align_chamfer",
         "align_residual",
+        "align_unexplained",
         "align_time",
         "segment_accuracy",
         "segment_time",
@@ -200,7 +245,7 @@ def table(records):
         row.append(" ".join(f"{k}={v:.2f}" for k, v in ious))
         rows.append(row)
     # means per kind
-    for kind in ("virtual", "makehuman", "composite", "garmentcode"):
+    for kind in ("virtual", "makehuman", "composite", "garmentcode", "apose", "lostarm"):
         sel = [c for c in cases if c.startswith(kind + "/")]
         if len(sel) > 1:
             row = [f"mean {kind} ({len(sel)})"]
@@ -233,7 +278,17 @@ def main(argv=None) -> int:
         help="virtual scans in MakeHuman outfits in the full run (cycling the 5 outfits)",
     )
     ap.add_argument(
-        "--groups", default="virtual,makehuman,composite,garmentcode", help="comma-separated case groups to run"
+        "--groups",
+        default="virtual,makehuman,composite,garmentcode,apose,lostarm",
+        help="comma-separated case groups to run (apose: A-pose virtual scans, procedural and MakeHuman outfits; "
+        "lostarm: the A-pose align used to lose an arm on, in five outfits)",
+    )
+    ap.add_argument("--apose-count", type=int, default=10, help="A-pose virtual scans in the full run")
+    ap.add_argument(
+        "--max-unexplained",
+        type=float,
+        default=None,
+        help="align.max_unexplained for the fits (1 switches the lost-limb restarts and refusal off)",
     )
     ap.add_argument("--json", type=Path, help="write the records here")
     ap.add_argument("--rig", default=None, help="Anny rig to fit (default: the one rig, deepcloth.body.RIG)")
@@ -251,7 +306,7 @@ def main(argv=None) -> int:
     )
     args = ap.parse_args(argv)
     groups = {g.strip() for g in args.groups.split(",") if g.strip()}
-    known = {"virtual", "makehuman", "composite", "garmentcode"}
+    known = {"virtual", "makehuman", "composite", "garmentcode", "apose", "lostarm"}
     if not groups <= known:
         ap.error(f"unknown group(s) {sorted(groups - known)}; known: {', '.join(sorted(known))}")
     from deepcloth.body import BodyConfig, load_body
@@ -270,12 +325,27 @@ def main(argv=None) -> int:
         cases += comp[:1] if args.quick else comp
     if "garmentcode" in groups and not args.quick:
         cases += body_cases()
+    if "apose" in groups:
+        from deepcloth.synth.virtual_scan import OUTFITS
+
+        cases += virtual_cases(
+            body,
+            1 if args.quick else args.apose_count,
+            ROOT / "runs" / "frontend" / "virtual_apose",
+            outfits=(*OUTFITS, *MAKEHUMAN_OUTFITS),
+            group="apose",
+            seed=3,
+            arms="A",
+        )
+    if "lostarm" in groups:
+        cases += lost_arm_cases(body, LOST_ARM[:1] if args.quick else LOST_ARM)
+    overrides = {} if args.max_unexplained is None else {"max_unexplained": args.max_unexplained}
     records: list[dict] = []
     from deepcloth.errors import DeepclothError
 
     for case in cases:
         try:
-            run_case(body, case, records)
+            run_case(body, case, records, overrides)
         except DeepclothError as err:  # a refused scan is a result too
             records.append({"bench": BENCH, "case": case["case"], "metric": "failed", "value": 1.0, "unit": str(err)})
         print(f"done {case['case']}", file=sys.stderr, flush=True)
@@ -284,6 +354,10 @@ def main(argv=None) -> int:
         f"{len(cases)} scans"
     )
     print(table(records))
+    refused = [r for r in records if r["metric"] == "failed"]
+    print(f"refused: {len(refused)} of {len(cases)}")
+    for r in refused:
+        print(f"  {r['case']}: {r['unit']}")
     if args.json:
         args.json.write_text(json.dumps(records, indent=1) + "\n")
     return 0

@@ -8,7 +8,11 @@ Method (torch on the CPU, float32 inside, float64 numpy outside):
 1. **Checks**: a person is between 0.5 m and 2.6 m tall, at least 8 cm deep and not as deep as tall
    (a cube, a flat plane fail with an ``InputError``); after the fit, a scan that the body cannot
    explain (the 30 % of its points nearest the body farther than ``max_residual_mm``) is refused
-   the same way.
+   the same way. The fit must also explain every limb: scan surface farther than
+   ``unexplained_mm`` from the body next to its arms or chest (an arm the fit left inside the
+   trunk; skirts, which stand off the legs, do not count) above ``max_unexplained`` of the scan
+   restarts the lost side's arms from the other arm poses, and a fit that still leaves it is
+   refused (``InputError``, exit 65) rather than passed on.
 2. **Initialisation by multi-start**: the facing direction from the horizontal principal axes of the
    scan (four yaws, upright or upside down in case cleanup misread the up axis) times five arm
    poses (down, A, horizontal, raised, up), sized to the scan's height and ranked by a robust
@@ -36,7 +40,7 @@ against ``body.forward`` once per fit (a ``ModelError`` when a body model disagr
 
 Code: :func:`fit_body` runs :class:`_BodyFit`, whose ``run`` reads as the method above — scan
 targets, body sample and skinner, hypotheses, rigid refinement, first stage from several starts,
-the last two stages, result and refusal — one method or function per step. ``FitResult.to_json`` /
+the last two stages, the lost-arm restarts, result and refusal — one method or function per step. ``FitResult.to_json`` /
 ``FitResult.from_json`` write and read align's ``fit.json``.
 """
 
@@ -102,6 +106,16 @@ class FitConfig:
     max_residual_mm: float = 20.0
     """Refuse the scan as 'not a person' when the 30 % of its points nearest the fitted body stay
     farther than this from it (skin and tight clothes must fit; a skirt or a coat may stand off)."""
+    unexplained_mm: float = 60.0
+    """A scan point farther than this from the fitted body, whose nearest body point lies on an arm
+    or on the trunk above the pelvis, is *unexplained*: no garment stands that far off the arms and
+    chest, but a limb the fit lost does (an arm left inside the trunk). Skirts and coats below the
+    pelvis, which stand off the legs, are not counted."""
+    max_unexplained: float = 0.01
+    """Largest share of the scan's area that may be unexplained. Above it the fit starts again from
+    the other arm poses (each of the lost side's arms set to each initial arm pose, the stages that
+    follow run again) and keeps the start that explains the scan; a fit still above it is refused
+    (exit 65) rather than passed on with a limb lost."""
     seed: int = 0
     """Seed of the random draws (scan and body points, their subsets, the skinning check's pose)."""
 
@@ -118,7 +132,9 @@ class FitConfig:
         for key in ("outside_weight", "inside_weight", "scan_weight", "clothes_weight", "pose_prior", "shape_prior"):
             if not getattr(self, key) >= 0:
                 raise ConfigError(f"align.{key} must be >= 0; got {getattr(self, key)}.")
-        for key in ("robust_sigma", "max_residual_mm"):
+        if not 0 <= self.max_unexplained <= 1:
+            raise ConfigError(f"align.max_unexplained must be a share in [0, 1]; got {self.max_unexplained}.")
+        for key in ("robust_sigma", "max_residual_mm", "unexplained_mm"):
             if not getattr(self, key) > 0:
                 raise ConfigError(f"align.{key} must be > 0; got {getattr(self, key)}.")
         if not 0 <= self.seed < 2**63:
@@ -453,6 +469,8 @@ _ARMS = {
     "up": np.radians(-65),
 }
 """Arm poses of the initial hypotheses: the shoulders' rotation about the body's front axis."""
+_RESTART_ORDER = ("A", "horizontal", "down", "raised", "up")
+"""The order a lost arm is restarted in (A-pose, the usual scanning pose, first)."""
 
 _STAGE_TARGETS = [
     ["l_shoulder", "r_shoulder", "l_hip", "r_hip", "spine"],
@@ -607,7 +625,7 @@ class _BodyFit:
         refined = self._refine_rigid(self._chosen(hyps))
         t_init = time.perf_counter() - t_init
         starts = self._first_stage(refined)
-        st = self._last_stages(starts)
+        st = self._explain_arms(self._last_stages(starts))
         return self._result(st, len(refined), len(starts), t_init, t_start)
 
     # -- the body side ---------------------------------------------------------------------------
@@ -843,6 +861,68 @@ class _BodyFit:
         st = min((self._stage(x, 1, self.cfg.steps[1]) for x in finalists), key=lambda x: x.data)
         return self._stage(st, 2, self.cfg.steps[2])
 
+    # -- every limb explained ----------------------------------------------------------------------
+
+    def _unexplained_of(self, st: _Start) -> dict:
+        """:func:`unexplained` of the scan's fit points against the start's skinned body points."""
+        import torch
+
+        with torch.no_grad():
+            pts, joints = st.skin(st.P, st.s, torch.zeros(3))
+            scale = torch.exp(st.log_scale)
+            pts = (scale * pts + st.t).numpy().astype(np.float64)
+            pelvis = (scale * joints[self.sj["pelvis"]] + st.t).numpy().astype(np.float64)
+        root = Rotation.from_rotvec(st.P.detach().numpy()[0].astype(np.float64))
+        return unexplained(self.scan.points, pts, None, self.body.regions[self.bi], pelvis, root, self.cfg)
+
+    def _restart(self, st: _Start, sides: list[str], angle: float, name: str) -> _Start:
+        """A copy of ``st`` (pose, shape, translation, scale; a new optimiser) with the shoulders of
+        ``sides`` ('l', 'r') set to the arm pose ``angle`` of :data:`_ARMS` and their elbows straight."""
+        import torch
+
+        P = st.P.detach().clone()
+        for side in sides:
+            sgn = 1.0 if side == "l" else -1.0
+            P[self.sj[f"{side}_shoulder"]] = torch.tensor([0.0, sgn * angle, 0.0])
+            P[self.sj[f"{side}_elbow"]] = 0.0
+        return _Start(
+            arms=f"{st.arms}, {'+'.join(sides)} {name}",
+            rot=st.rot,
+            skin=st.skin,
+            bones=set(st.bones),
+            P=P.requires_grad_(True),
+            s=st.s.detach().clone().requires_grad_(True),
+            t=st.t.detach().clone().requires_grad_(True),
+            log_scale=st.log_scale.detach().clone().requires_grad_(self.cfg.fit_scale),
+        )
+
+    def _explain_arms(self, st: _Start) -> _Start:
+        """The fit as it is when the scan around its arms and chest is explained; else the lost
+        side's arms restarted from the initial arm poses (:data:`_RESTART_ORDER`, until one explains
+        the scan) through the second stage, the start that leaves least unexplained (then the
+        better data terms) through the third. The result may
+        still leave too much unexplained: :meth:`_result` refuses it."""
+        cfg = self.cfg
+        first = self._unexplained_of(st)
+        if first["share"] <= cfg.max_unexplained:
+            return st
+        lost = [side for side in ("l", "r") if first[side] > cfg.max_unexplained / 2] or ["l", "r"]
+        log.info(
+            "%.1f %% of the scan unexplained around the %s arm(s): restarting them from other arm poses",
+            100 * first["share"],
+            "+".join(lost),
+        )
+        tried = []
+        for name in _RESTART_ORDER:  # the usual scanning poses first; stop at one that explains the scan
+            x = self._stage(self._restart(st, lost, _ARMS[name], name), 1, cfg.steps[1])
+            tried.append((round(self._unexplained_of(x)["share"], 3), x.data, name, x))
+            if tried[-1][0] <= cfg.max_unexplained / 4:
+                break
+        best = min(tried, key=lambda c: c[:2])
+        if best[0] >= first["share"]:
+            return st
+        return self._stage(best[3], 2, cfg.steps[2])
+
     # -- the result --------------------------------------------------------------------------------
 
     def _result(self, st: _Start, n_rigid: int, n_starts: int, t_init: float, t_start: float) -> FitResult:
@@ -876,7 +956,56 @@ class _BodyFit:
             "loss": st.loss,
         }
         metrics["residual_p30_mm"] = _check_explained(res, cfg)
+        un = unexplained(
+            scan.points, verts, body.faces, body.regions, joints[self.sj["pelvis"]], Rotation.from_rotvec(pose[0]), cfg
+        )
+        metrics["unexplained_share"] = un["share"]
+        metrics["restarted"] = int("," in st.arms)
+        if un["share"] > cfg.max_unexplained:
+            sides = [name for key, name in (("l", "left"), ("r", "right")) if un[key] > cfg.max_unexplained / 2]
+            where = f"the body's {' and '.join(sides)} arm" if sides else "the arms and chest"
+            raise InputError(
+                f"The body fit leaves {100 * un['share']:.1f} % of the scan more than {cfg.unexplained_mm:.0f} mm "
+                f"from the body around {where}, even when started again from other arm poses: a limb the "
+                f"fit cannot place (an unusual pose?), so it is refused rather than passed on "
+                f"(align.max_unexplained {cfg.max_unexplained:g})."
+            )
         return FitResult(pose, shape, translation, scale, verts, joints, metrics)
+
+
+def unexplained(
+    points: np.ndarray,
+    body_points: np.ndarray,
+    body_faces: np.ndarray | None,
+    regions: np.ndarray,
+    pelvis: np.ndarray,
+    root: Rotation,
+    cfg: FitConfig,
+) -> dict:
+    """The share of ``points`` (area-uniform scan samples) farther than ``cfg.unexplained_mm`` from
+    the body whose nearest body point lies on an arm or on the trunk above the ``pelvis`` joint —
+    the scan a lost arm leaves unexplained — in all (``share``) and on each side of the body
+    (``l``, ``r``: along the root's lateral axis, +X of the zero pose). ``body_points`` are the
+    body's vertices (distances to its surface when ``body_faces`` is given, else to the points);
+    ``regions`` their :data:`deepcloth.body.base.REGIONS` index."""
+    from deepcloth.body.base import REGIONS
+
+    if body_faces is not None:
+        dist = residuals(points, body_points, body_faces)
+        _, nn = cKDTree(body_points).query(points)
+    else:
+        dist, nn = cKDTree(body_points).query(points)
+    reg = np.asarray(regions)[nn]
+    arms = np.isin(reg, [REGIONS.index(r) for r in ("upper_arm", "forearm", "hand")])
+    chest = (reg == REGIONS.index("torso")) & (points[:, 2] > pelvis[2])
+    lost = (dist > cfg.unexplained_mm / 1000.0) & (arms | chest)
+    side = (points - pelvis) @ root.apply([1.0, 0.0, 0.0])
+    n = max(len(points), 1)
+    return {
+        "share": float(lost.sum() / n),
+        "l": float((lost & (side > 0)).sum() / n),
+        "r": float((lost & (side <= 0)).sum() / n),
+    }
 
 
 def _scale_check(verts: np.ndarray, targets: np.ndarray, scale: float) -> float:

@@ -123,6 +123,16 @@ align:
   # Refuse the scan as 'not a person' when the 30 % of its points nearest the fitted body stay
   # farther than this from it (skin and tight clothes must fit; a skirt or a coat may stand off).
   max_residual_mm: 20.0
+  # A scan point farther than this from the fitted body, whose nearest body point lies on an arm or
+  # on the trunk above the pelvis, is *unexplained*: no garment stands that far off the arms and
+  # chest, but a limb the fit lost does (an arm left inside the trunk). Skirts and coats below the
+  # pelvis, which stand off the legs, are not counted.
+  unexplained_mm: 60.0
+  # Largest share of the scan's area that may be unexplained. Above it the fit starts again from the
+  # other arm poses (each of the lost side's arms set to each initial arm pose, the stages that
+  # follow run again) and keeps the start that explains the scan; a fit still above it is refused
+  # (exit 65) rather than passed on with a limb lost.
+  max_unexplained: 0.01
   # Seed of the random draws (scan and body points, their subsets, the skinning check's pose).
   seed: 0
 

@@ -709,12 +709,14 @@ def read_virtual_scan(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray,
 
 
 def random_pose(body, rng: np.random.Generator, arms: str | None = None) -> np.ndarray:
-    """A plausible standing pose: arms down, out or up, bent elbows, legs a little apart, a turn
+    """A plausible standing pose: arms down, out or up (or ``arms="A"``: an A-pose, the arms 29-46
+    degrees below horizontal, the usual scanning pose), bent elbows, legs a little apart, a turn
     of the trunk and head; axis-angles in the protocol's T-pose world axes."""
     sj = body.semantic_joints()
     pose = np.zeros((len(body.bone_names), 3))
     arms = arms or rng.choice(["down", "down", "out", "up"])
-    lift = {"down": rng.uniform(0.9, 1.25), "out": rng.uniform(0.2, 0.6), "up": rng.uniform(-0.9, -0.5)}[arms]
+    lifts = {"down": rng.uniform(0.9, 1.25), "out": rng.uniform(0.2, 0.6), "up": rng.uniform(-0.9, -0.5)}
+    lift = rng.uniform(0.5, 0.8) if arms == "A" else lifts[arms]  # the draws of the other poses as before
     for side, sgn in (("l", 1.0), ("r", -1.0)):
         pose[sj[f"{side}_shoulder"]] = [
             rng.uniform(-0.25, 0.25),
@@ -745,10 +747,12 @@ def make_scan_set(
     outfits: tuple[str, ...] | None = None,
     cfg: ScanConfig = ScanConfig(),
     progress=None,
+    arms: str | None = None,
 ) -> list[Path]:
-    """Write ``count`` virtual scans of random Anny shapes and poses, cycling through ``outfits``
-    (names of ``OUTFITS`` or ``MAKEHUMAN_OUTFITS``; default: all of ``OUTFITS``), into
-    ``out/scan_XXX/``. Existing complete folders are kept."""
+    """Write ``count`` virtual scans of random Anny shapes and poses (``arms``: every scan's arm pose,
+    see :func:`random_pose`; default drawn per scan), cycling through ``outfits`` (names of
+    ``OUTFITS`` or ``MAKEHUMAN_OUTFITS``; default: all of ``OUTFITS``), into ``out/scan_XXX/``.
+    Existing complete folders are kept."""
     out = Path(out)
     names = list(outfits or OUTFITS)
     unknown = [n for n in names if n not in OUTFITS and n not in MAKEHUMAN_OUTFITS]
@@ -765,7 +769,7 @@ def make_scan_set(
         rng = np.random.default_rng([seed, i])
         outfit = outfit_named(names[i % len(names)])
         shape = random_shape(body, rng)
-        pose = random_pose(body, rng)
+        pose = random_pose(body, rng, arms)
         parts, truth = anny_scene(body, shape, pose, outfit, seed=seed * 1000 + i, yaw=float(rng.uniform(0, 2 * np.pi)))
         scan = virtual_scan(parts, cfg, seed=seed * 1000 + i, truth=truth)
         write_virtual_scan(scan, folder)

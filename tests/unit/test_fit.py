@@ -221,3 +221,92 @@ def test_fit_result_refuses_a_bad_fit_json(body, tmp_path, case):
         path.write_text(text if text is not None else json.dumps(doc))
     with pytest.raises(InputError, match="body fit"):
         FitResult.from_json(path, body)
+
+
+# ------------------------------------------------------------------ every limb explained (R: no silent lost arm)
+def test_unexplained_counts_far_scan_around_the_arms_and_chest_only():
+    """Scan points far from the body count when their nearest body point is an arm or the trunk
+    above the pelvis, on the side they lie; far cloth around the legs (a skirt) and near points do not."""
+    from scipy.spatial.transform import Rotation
+
+    from deepcloth.body.base import REGIONS
+    from deepcloth.body.fit import unexplained
+
+    reg = {name: REGIONS.index(name) for name in REGIONS}
+    body_pts = np.array([[0.3, 0, 1.3], [0.0, 0, 1.2], [0.0, 0, 0.8], [0.1, 0, 0.5], [-0.3, 0, 1.3]])
+    regions = np.array([reg["upper_arm"], reg["torso"], reg["torso"], reg["thigh"], reg["forearm"]])
+    pelvis = np.array([0.0, 0.0, 0.95])
+    cfg = FitConfig()
+    near = body_pts + [0, 0.02, 0]
+    lost_arm = np.array([[0.3, 0.15, 1.3]] * 3)  # 15 cm off the +X upper arm
+    skirt = np.array([[0.1, 0.12, 0.5], [0.0, 0.12, 0.8]])  # far from a thigh and the trunk below the pelvis
+    chest = np.array([[-0.01, 0.2, 1.2]])  # 20 cm in front of the chest, just on the -X side
+    points = np.vstack([near, lost_arm, skirt, chest])
+    u = unexplained(points, body_pts, None, regions, pelvis, Rotation.identity(), cfg)
+    n = len(points)
+    assert u["share"] == pytest.approx(4 / n)
+    assert u["l"] == pytest.approx(3 / n) and u["r"] == pytest.approx(1 / n)
+    turned = unexplained(points, body_pts, None, regions, pelvis, Rotation.from_rotvec([0, 0, np.pi]), cfg)
+    assert turned["l"] == pytest.approx(1 / n) and turned["r"] == pytest.approx(3 / n)
+    assert unexplained(near, body_pts, None, regions, pelvis, Rotation.identity(), cfg)["share"] == 0.0
+
+
+def test_refuses_a_fit_that_leaves_the_scan_beside_the_chest_unexplained(body):
+    """A body with a ball held 14-32 cm in front of (or behind) its chest: no arm pose explains the
+    ball, so the fit is refused with one sentence rather than passed on."""
+    import trimesh
+
+    v, _ = _known(body, yaw=0.0)
+    chest_z = float(v[:, 2].max()) * 0.72
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.09)
+    bv = np.asarray(ball.vertices) + [0.0, 0.35, chest_z]
+    verts = np.vstack([v, bv])
+    faces = np.vstack([body.faces, np.asarray(ball.faces) + len(v)])
+    with pytest.raises(InputError, match=r"more than 60 mm from the body around .*refused rather than passed on"):
+        fit_body(body, verts, faces)
+    # the same scan is accepted (with the ball unexplained) when the check is switched off
+    fit = fit_body(body, verts, faces, FitConfig(max_unexplained=1.0))
+    assert fit.metrics["unexplained_share"] > 0.01
+
+
+def _apose_scan(body):
+    """A virtual scan of Anny in an A-pose (arms 38 degrees below horizontal) in a MakeHuman suit
+    on which the fit used to choose the arms-down start and leave the left arm inside the trunk
+    (body vertex error 63 mm, accepted without a word)."""
+    from deepcloth.synth import virtual_scan as vs
+
+    rng = np.random.default_rng([77, 3])
+    shape = vs.random_shape(body, rng)
+    pose = vs.random_pose(body, rng, arms="down")
+    sj = body.semantic_joints()
+    lift = rng.uniform(0.5, 0.8)
+    pose[sj["l_shoulder"], 1], pose[sj["r_shoulder"], 1] = lift, -lift
+    outfit = vs.outfit_named("mh_male_casualsuit02")
+    parts, truth = vs.anny_scene(body, shape, pose, outfit, seed=3, yaw=float(rng.uniform(0, 6.28)))
+    scan = vs.virtual_scan(parts, vs.ScanConfig(), seed=3, truth=truth)
+    return scan.vertices, scan.faces, np.asarray(truth["body_vertices"])
+
+
+def _arm_errors_mm(body, fit, truth) -> list[float]:
+    from deepcloth.body.base import REGIONS
+
+    rest_x = body.tpose_vertices(body.default_shape())[:, 0]
+    arms = np.isin(body.regions, [REGIONS.index(r) for r in ("upper_arm", "forearm", "hand")])
+    return [
+        float(np.linalg.norm(fit.vertices[m] - truth[m], axis=1).mean() * 1000)
+        for m in (arms & (rest_x > 0), arms & (rest_x < 0))
+    ]
+
+
+def test_an_arm_the_fit_would_lose_is_fitted_outside_the_trunk_or_refused(body):
+    v, f, truth = _apose_scan(body)
+    lost = fit_body(body, v, f, FitConfig(max_unexplained=1.0))  # the check off: the old behaviour
+    assert max(_arm_errors_mm(body, lost, truth)) > 60.0 and lost.metrics["unexplained_share"] > 0.03
+    try:
+        fit = fit_body(body, v, f)
+    except InputError as e:
+        assert "refused rather than passed on" in str(e)
+        return
+    assert fit.metrics["restarted"] == 1 and fit.metrics["unexplained_share"] <= FitConfig().max_unexplained
+    assert max(_arm_errors_mm(body, fit, truth)) < 35.0
+    assert vertex_error_mm(fit.vertices, truth) < 25.0
