@@ -79,20 +79,13 @@ trunk, in five outfits."""
 
 
 def lost_arm_cases(body, outfits=LOST_ARM):
-    """The A-pose scene of ``tests/unit/test_fit.py::_apose_scan`` (shape, pose, facing from seed
-    [77, 3]) in each outfit, scanned (not cached: a few seconds each)."""
+    """``virtual_scan.apose_scan(seed=3)`` in each outfit (not cached: a few seconds each)."""
     from deepcloth.synth import virtual_scan as vs
 
     cases = []
     for name in outfits:
-        rng = np.random.default_rng([77, 3])
-        shape = vs.random_shape(body, rng)
-        pose = vs.random_pose(body, rng, arms="down")
-        sj = body.semantic_joints()
-        lift = rng.uniform(0.5, 0.8)
-        pose[sj["l_shoulder"], 1], pose[sj["r_shoulder"], 1] = lift, -lift
-        parts, truth = vs.anny_scene(body, shape, pose, vs.outfit_named(name), seed=3, yaw=float(rng.uniform(0, 6.28)))
-        scan = vs.virtual_scan(parts, vs.ScanConfig(), seed=3, truth=truth)
+        scan = vs.apose_scan(body, name, seed=3)
+        truth = scan.truth
         c = _clean(scan.vertices, scan.faces, name)
         cases.append(
             dict(

@@ -731,6 +731,21 @@ def random_pose(body, rng: np.random.Generator, arms: str | None = None) -> np.n
     return pose
 
 
+def apose_scan(body, outfit: str, seed: int = 3) -> VirtualScan:
+    """A virtual scan of Anny in an A-pose: shape, pose and facing drawn from ``[77, seed]`` (the arms
+    :func:`random_pose`'s "down" draws, then lifted 29-46 degrees below horizontal), in ``outfit``
+    (a name of ``OUTFITS`` or ``MAKEHUMAN_OUTFITS``). Seed 3 is the pose on which align used to leave
+    an arm inside the trunk (``bench/frontend.py`` group ``lostarm``, ``tests/unit/test_fit.py``)."""
+    rng = np.random.default_rng([77, seed])
+    shape = random_shape(body, rng)
+    pose = random_pose(body, rng, arms="down")
+    sj = body.semantic_joints()
+    lift = rng.uniform(0.5, 0.8)
+    pose[sj["l_shoulder"], 1], pose[sj["r_shoulder"], 1] = lift, -lift
+    parts, truth = anny_scene(body, shape, pose, outfit_named(outfit), seed=seed, yaw=float(rng.uniform(0, 6.28)))
+    return virtual_scan(parts, ScanConfig(), seed=seed, truth=truth)
+
+
 def random_shape(body, rng: np.random.Generator) -> np.ndarray:
     """A shape vector within the body model's usual range (Anny: phenotypes in [0.15, 0.85])."""
     s = np.asarray(body.default_shape(), np.float64).copy()
