@@ -604,7 +604,11 @@ def reconstruct_points(
     steps["normals_estimate"] = {"estimated": bool(estimated), "seconds": round(time.perf_counter() - t, 4)}
     t = time.perf_counter()
     try:
-        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=int(poisson_depth))
+        # one thread: open3d's threaded Poisson does not give the same surface twice (the cache and
+        # R27 need the same bytes for the same input), and on a few cores it is no slower
+        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pcd, depth=int(poisson_depth), n_threads=1
+        )
     except RuntimeError as err:
         raise StageError(f"Poisson reconstruction failed: {str(err)[:120]}.") from None
     dens = np.asarray(dens)

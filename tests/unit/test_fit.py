@@ -294,8 +294,7 @@ def _arm_errors_mm(body, fit, truth) -> list[float]:
 def test_an_arm_the_fit_would_lose_is_fitted_outside_the_trunk_or_refused(body):
     v, f, truth = _apose_scan(body)
     lost = fit_body(body, v, f, FitConfig(max_unexplained=1.0))  # the check off: the old behaviour
-    # lost an arm on every run so far (the virtual scan itself varies a little from run to run);
-    # where it does, the measure sees it
+    # lost an arm on every run so far; where it does, the measure sees it
     if max(_arm_errors_mm(body, lost, truth)) > 60.0:
         assert lost.metrics["unexplained_share"] > 0.03
     try:

@@ -127,6 +127,9 @@ def test_point_cloud_reconstruction_with_outliers_and_no_normals(person):
     _, _, tri = trimesh.proximity.closest_point(person, centres)
     agree = np.einsum("ij,ij->i", rec.face_normals[::10], person.face_normals[tri]) > 0
     assert agree.mean() > 0.97
+    # the same points give the same surface, bit for bit (the cache and R27 rely on it)
+    v2, f2, _ = reconstruct_points(np.concatenate([pts, noise]), None, None, {}, poisson_depth=7)
+    assert np.array_equal(v, v2) and np.array_equal(f, f2)
 
 
 def test_too_few_points_refused():

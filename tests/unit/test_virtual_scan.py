@@ -216,3 +216,12 @@ def test_top_over_a_skirt_hangs_over_its_waistband(body):
 
     _, i = cKDTree(cyl(skirt.vertices)).query(cyl(under))
     assert np.all(_radius(under, centre) < _radius(skirt.vertices[i], centre) + 0.002)
+
+
+def test_same_seed_same_scan(scene):
+    """A virtual scan is a function of its scene and seed (benchmarks regrow their scan sets)."""
+    parts, truth = scene
+    a = V.virtual_scan(parts, FAST, seed=5, truth=truth)
+    b = V.virtual_scan(parts, FAST, seed=5, truth=truth)
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+    assert np.array_equal(a.labels, b.labels)
