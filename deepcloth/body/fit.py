@@ -281,6 +281,11 @@ def _facing_deg(rotvec) -> float:
     return float(np.degrees(np.arctan2(f[1], f[0])) % 360.0)
 
 
+def _up(rotvec) -> float:
+    """The vertical component of the body's up axis under a root rotation (< 0: upside down)."""
+    return float(Rotation.from_rotvec(rotvec).apply([0.0, 0.0, 1.0])[2])
+
+
 def _gm(r2, sigma):
     return r2 / (r2 + sigma * sigma)
 
@@ -469,8 +474,9 @@ _ARMS = {
     "up": np.radians(-65),
 }
 """Arm poses of the initial hypotheses: the shoulders' rotation about the body's front axis."""
-_RESTART_ORDER = ("A", "horizontal", "down", "raised", "up")
-"""The order a lost arm is restarted in (A-pose, the usual scanning pose, first)."""
+_RESTART_ORDER = ("horizontal", "raised", "A", "up", "down")
+"""The order a lost arm is restarted in: from above first (an arm started out of the trunk settles
+down into its sleeve; one started at the lost arm's own angle falls back into the trunk)."""
 
 _STAGE_TARGETS = [
     ["l_shoulder", "r_shoulder", "l_hip", "r_hip", "spine"],
@@ -689,9 +695,17 @@ class _BodyFit:
 
     @staticmethod
     def _chosen(hyps: list[_Hypothesis]) -> list[_Hypothesis]:
-        """The hypotheses worth a rigid fit: the best three and the best one of every other arm pose."""
+        """The hypotheses worth a rigid fit: the best three and the best one of every other arm pose;
+        when the best stands upside down, also the best upright one of every arm pose (a wide A-pose
+        upside down, arms as legs, can look the same to the ranking)."""
         best_arms = {h.arms for h in hyps[:3]}
-        return hyps[:3] + [next(h for h in hyps if h.arms == a) for a in _ARMS if a not in best_arms]
+        chosen = hyps[:3] + [next(h for h in hyps if h.arms == a) for a in _ARMS if a not in best_arms]
+        if _up(hyps[0].rot) < 0:
+            for a in _ARMS:
+                h = next((h for h in hyps if h.arms == a and _up(h.rot) > 0), None)
+                if h is not None and not any(h is c for c in chosen):
+                    chosen.append(h)
+        return chosen
 
     def _refine_rigid(self, chosen: list[_Hypothesis]) -> list[_Hypothesis]:
         """``init_steps`` of Adam on the root rotation and translation of each hypothesis (the size
@@ -843,6 +857,12 @@ class _BodyFit:
         for h in refined[1:]:
             if h.arms != best.arms and h.arms not in {o.arms for o in others}:
                 others.append(h)
+        if _up(best.rot) < 0:  # the best two upright arm poses too (see _chosen)
+            upright = []
+            for h in refined:
+                if _up(h.rot) > 0 and h.arms not in {u.arms for u in upright}:
+                    upright.append(h)
+            states += [self._stage(self._start(h), 0, n) for h in upright[:2]]
         w = Rotation.from_rotvec(facing.rot)
         for h in others[:2]:  # other arms, their own rigid fit turned to the winner's facing
             r = Rotation.from_rotvec(h.rot)
@@ -899,8 +919,8 @@ class _BodyFit:
     def _explain_arms(self, st: _Start) -> _Start:
         """The fit as it is when the scan around its arms and chest is explained; else the lost
         side's arms restarted from the initial arm poses (:data:`_RESTART_ORDER`, until one explains
-        the scan) through the second stage, the start that leaves least unexplained (then the
-        better data terms) through the third. The result may
+        the scan) through the first two stages' schedules, the start that leaves least unexplained
+        (then the better data terms) through the third. The result may
         still leave too much unexplained: :meth:`_result` refuses it."""
         cfg = self.cfg
         first = self._unexplained_of(st)
@@ -914,7 +934,10 @@ class _BodyFit:
         )
         tried = []
         for name in _RESTART_ORDER:  # the usual scanning poses first; stop at one that explains the scan
-            x = self._stage(self._restart(st, lost, _ARMS[name], name), 1, cfg.steps[1])
+            # the first stage's schedule first (weak outside term, wide robust scale: the arm finds
+            # its sleeve), then the second
+            x = self._stage(self._restart(st, lost, _ARMS[name], name), 0, cfg.steps[0])
+            x = self._stage(x, 1, cfg.steps[1])
             tried.append((round(self._unexplained_of(x)["share"], 3), x.data, name, x))
             if tried[-1][0] <= cfg.max_unexplained / 4:
                 break

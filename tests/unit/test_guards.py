@@ -12,7 +12,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 PKG = ROOT / "deepcloth"
-USER_FACING = ("deepcloth/cli.py", "deepcloth/commands/")
+# programs, not library: the CLI, its sub-apps, and the stage worker (a `python -m` entry point whose
+# client exits with its job's exit code and whose forked children end with os._exit)
+USER_FACING = ("deepcloth/cli.py", "deepcloth/commands/", "deepcloth/pipeline/worker.py")
 
 PRINTS_OR_EXITS = {
     "print": "prints",
