@@ -696,15 +696,16 @@ class _BodyFit:
     @staticmethod
     def _chosen(hyps: list[_Hypothesis]) -> list[_Hypothesis]:
         """The hypotheses worth a rigid fit: the best three and the best one of every other arm pose;
-        when the best stands upside down, also the best upright one of every arm pose (a wide A-pose
-        upside down, arms as legs, can look the same to the ranking)."""
+        when the best stands upside down, also the best upright ones of the two best upright arm
+        poses (a wide A-pose upside down, arms as legs, can look the same to the ranking)."""
         best_arms = {h.arms for h in hyps[:3]}
         chosen = hyps[:3] + [next(h for h in hyps if h.arms == a) for a in _ARMS if a not in best_arms]
         if _up(hyps[0].rot) < 0:
-            for a in _ARMS:
-                h = next((h for h in hyps if h.arms == a and _up(h.rot) > 0), None)
-                if h is not None and not any(h is c for c in chosen):
-                    chosen.append(h)
+            upright: list[_Hypothesis] = []
+            for h in hyps:
+                if _up(h.rot) > 0 and h.arms not in {u.arms for u in upright}:
+                    upright.append(h)
+            chosen += [h for h in upright[:2] if not any(h is c for c in chosen)]
         return chosen
 
     def _refine_rigid(self, chosen: list[_Hypothesis]) -> list[_Hypothesis]:
@@ -847,7 +848,9 @@ class _BodyFit:
     def _first_stage(self, refined: list[_Hypothesis]) -> list[_Start]:
         """The first stage from the best hypothesis and from it turned by 180 degrees (front/back
         is what a rigid fit cannot settle), then from the best two other arm poses, each turned to
-        the facing that explained the scan better."""
+        the facing that explained the scan better — or, when the best stands upside down, from the
+        best two upright arm poses instead (a wide A-pose upside down, arms as legs, can win the
+        rigid ranking)."""
         n = self.cfg.steps[0]
         best = refined[0]
         turned = (Rotation.from_rotvec([0.0, 0.0, np.pi]) * Rotation.from_rotvec(best.rot)).as_rotvec()
@@ -857,12 +860,12 @@ class _BodyFit:
         for h in refined[1:]:
             if h.arms != best.arms and h.arms not in {o.arms for o in others}:
                 others.append(h)
-        if _up(best.rot) < 0:  # the best two upright arm poses too (see _chosen)
+        if _up(best.rot) < 0:  # upside down: the two other starts are the best two upright arm poses
             upright = []
             for h in refined:
                 if _up(h.rot) > 0 and h.arms not in {u.arms for u in upright}:
                     upright.append(h)
-            states += [self._stage(self._start(h), 0, n) for h in upright[:2]]
+            return states + [self._stage(self._start(h), 0, n) for h in upright[:2]]
         w = Rotation.from_rotvec(facing.rot)
         for h in others[:2]:  # other arms, their own rigid fit turned to the winner's facing
             r = Rotation.from_rotvec(h.rot)

@@ -294,14 +294,15 @@ def _arm_errors_mm(body, fit, truth) -> list[float]:
 def test_an_arm_the_fit_would_lose_is_fitted_outside_the_trunk_or_refused(body):
     v, f, truth = _apose_scan(body)
     lost = fit_body(body, v, f, FitConfig(max_unexplained=1.0))  # the check off: the old behaviour
-    # lost an arm on every run so far; where it does, the measure sees it
-    if max(_arm_errors_mm(body, lost, truth)) > 60.0:
+    lost_arm = max(_arm_errors_mm(body, lost, truth)) > 60.0  # so far on every run
+    if lost_arm:  # the measure sees it
         assert lost.metrics["unexplained_share"] > 0.03
     try:
         fit = fit_body(body, v, f)
     except InputError as e:
         assert "refused rather than passed on" in str(e)
         return
-    assert fit.metrics["restarted"] == 1 and fit.metrics["unexplained_share"] <= FitConfig().max_unexplained
+    assert fit.metrics["restarted"] == int(lost_arm)
+    assert fit.metrics["unexplained_share"] <= FitConfig().max_unexplained
     assert max(_arm_errors_mm(body, fit, truth)) < 35.0
     assert vertex_error_mm(fit.vertices, truth) < 25.0
