@@ -464,6 +464,8 @@ class _Start:
     loss: float = float("nan")
     data: float = float("nan")
     """The data terms (inside + scan-to-body) after the last stage: what starts are ranked by."""
+    restarted: bool = False
+    """Its arms were restarted because the fit left a limb unexplained (:meth:`_BodyFit._explain_arms`)."""
 
 
 _ARMS = {
@@ -474,6 +476,18 @@ _ARMS = {
     "up": np.radians(-65),
 }
 """Arm poses of the initial hypotheses: the shoulders' rotation about the body's front axis."""
+
+
+def _best_upright(hyps: list[_Hypothesis], k: int = 2) -> list[_Hypothesis]:
+    """The first upright hypothesis of each of the first ``k`` arm poses among the upright ones of
+    ``hyps`` (sorted best first)."""
+    out: list[_Hypothesis] = []
+    for h in hyps:
+        if _up(h.rot) > 0 and h.arms not in {u.arms for u in out}:
+            out.append(h)
+    return out[:k]
+
+
 _RESTART_ORDER = ("horizontal", "raised", "A", "up", "down")
 """The order a lost arm is restarted in: from above first (an arm started out of the trunk settles
 down into its sleeve; one started at the lost arm's own angle falls back into the trunk)."""
@@ -701,11 +715,7 @@ class _BodyFit:
         best_arms = {h.arms for h in hyps[:3]}
         chosen = hyps[:3] + [next(h for h in hyps if h.arms == a) for a in _ARMS if a not in best_arms]
         if _up(hyps[0].rot) < 0:
-            upright: list[_Hypothesis] = []
-            for h in hyps:
-                if _up(h.rot) > 0 and h.arms not in {u.arms for u in upright}:
-                    upright.append(h)
-            chosen += [h for h in upright[:2] if not any(h is c for c in chosen)]
+            chosen += [h for h in _best_upright(hyps) if not any(h is c for c in chosen)]
         return chosen
 
     def _refine_rigid(self, chosen: list[_Hypothesis]) -> list[_Hypothesis]:
@@ -861,11 +871,7 @@ class _BodyFit:
             if h.arms != best.arms and h.arms not in {o.arms for o in others}:
                 others.append(h)
         if _up(best.rot) < 0:  # upside down: the two other starts are the best two upright arm poses
-            upright = []
-            for h in refined:
-                if _up(h.rot) > 0 and h.arms not in {u.arms for u in upright}:
-                    upright.append(h)
-            return states + [self._stage(self._start(h), 0, n) for h in upright[:2]]
+            return states + [self._stage(self._start(h), 0, n) for h in _best_upright(refined)]
         w = Rotation.from_rotvec(facing.rot)
         for h in others[:2]:  # other arms, their own rigid fit turned to the winner's facing
             r = Rotation.from_rotvec(h.rot)
@@ -917,14 +923,15 @@ class _BodyFit:
             s=st.s.detach().clone().requires_grad_(True),
             t=st.t.detach().clone().requires_grad_(True),
             log_scale=st.log_scale.detach().clone().requires_grad_(self.cfg.fit_scale),
+            restarted=True,
         )
 
     def _explain_arms(self, st: _Start) -> _Start:
         """The fit as it is when the scan around its arms and chest is explained; else the lost
         side's arms restarted from the initial arm poses (:data:`_RESTART_ORDER`, until one explains
         the scan) through the first two stages' schedules, the start that leaves least unexplained
-        (then the better data terms) through the third. The result may
-        still leave too much unexplained: :meth:`_result` refuses it."""
+        (then the better data terms) through the third. The result may still leave too much
+        unexplained: :meth:`_result` refuses it."""
         cfg = self.cfg
         first = self._unexplained_of(st)
         if first["share"] <= cfg.max_unexplained:
@@ -936,7 +943,7 @@ class _BodyFit:
             "+".join(lost),
         )
         tried = []
-        for name in _RESTART_ORDER:  # the usual scanning poses first; stop at one that explains the scan
+        for name in _RESTART_ORDER:  # from above; stop at the first that explains the scan
             # the first stage's schedule first (weak outside term, wide robust scale: the arm finds
             # its sleeve), then the second
             x = self._stage(self._restart(st, lost, _ARMS[name], name), 0, cfg.steps[0])
@@ -986,7 +993,7 @@ class _BodyFit:
             scan.points, verts, body.faces, body.regions, joints[self.sj["pelvis"]], Rotation.from_rotvec(pose[0]), cfg
         )
         metrics["unexplained_share"] = un["share"]
-        metrics["restarted"] = int("," in st.arms)
+        metrics["restarted"] = int(st.restarted)
         if un["share"] > cfg.max_unexplained:
             sides = [name for key, name in (("l", "left"), ("r", "right")) if un[key] > cfg.max_unexplained / 2]
             where = f"the body's {' and '.join(sides)} arm" if sides else "the arms and chest"
