@@ -64,10 +64,8 @@ PRIORITY = {stage: len(STAGES) - i for i, stage in enumerate(STAGES)}
 
 
 def start_worker():
-    import socket
     import subprocess
     import tempfile
-    import time
 
     from deepcloth.pipeline import worker
 
@@ -80,19 +78,10 @@ def start_worker():
         stdin=subprocess.DEVNULL,
     )
     _worker.update(proc=proc, folder=folder)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            probe.connect(path)
-        except OSError:
-            time.sleep(0.2)
-            continue
-        finally:
-            probe.close()
+    if worker.listening(path, 120, proc):
         os.environ[worker.ENV] = path
-        return
-    print("deepcloth worker did not start; every stage starts in its own process", file=sys.stderr)
+    else:
+        print("deepcloth worker did not start; every stage starts in its own process", file=sys.stderr)
 
 
 def stop_worker():

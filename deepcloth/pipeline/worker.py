@@ -64,6 +64,24 @@ def _say(line: str) -> None:
     sys.stderr.flush()
 
 
+def listening(path: str, timeout: float, proc=None) -> bool:
+    """Whether a worker accepts connections on ``path`` within ``timeout`` seconds (False at once
+    when ``proc``, its ``subprocess.Popen``, has exited)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            return False
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            probe.connect(path)
+            return True
+        except OSError:
+            time.sleep(0.2)
+        finally:
+            probe.close()
+    return False
+
+
 # --------------------------------------------------------------------------- client
 def call(argv: list[str], path: str | None = None) -> int | None:
     """Run ``deepcloth <argv>`` in the worker at ``path`` (default: ``$DEEPCLOTH_WORKER``) with this

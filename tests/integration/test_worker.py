@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -53,18 +52,7 @@ def served(tmp_path_factory):
         # as if started from a colour terminal: its jobs must still write plain logs
         env={**ENV, "FORCE_COLOR": "1", "TERM": "xterm-256color"}, cwd=REPO, stdin=subprocess.DEVNULL,
     )  # fmt: skip
-    deadline = time.monotonic() + 180
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, "the worker exited before it listened"
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            probe.connect(path)
-            break
-        except OSError:
-            time.sleep(0.2)
-        finally:
-            probe.close()
-    else:
+    if not worker.listening(path, 180, proc):
         proc.kill()
         pytest.fail("the worker did not listen within 180 s")
     assert oct(os.stat(path).st_mode & 0o777) == "0o600"
