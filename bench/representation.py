@@ -10,10 +10,15 @@ directions pooled), ``to_rec_*`` (samples of the original to the reconstruction:
 ``to_orig_*`` (samples of the reconstruction to the original: what it invented), ``area_off_5mm``
 (share of the area farther than 5 mm from the other surface, pooled; ``to_rec_`` / ``to_orig_``
 per side), ``spurious_boundary_edges`` (boundary edges of the reconstruction not lying within two
-texels of the garment's own boundary: tears of any cause), ``longest_edge_mm``,
-``bridging_triangles`` (triangles with an edge longer than two texels of the body there,
-``metrics.texel_spacing_at``; ``bridging_off_5mm`` of them reach more than 5 mm off the original;
-``bridging_triangles_median_texel`` against the atlas's median texel instead). ``artist_*``: the same,
+local texels of the garment's own boundary, the local texel being the body's there,
+``metrics.texel_spacing_at``, at least the atlas's median: tears of any cause;
+``spurious_boundary_edges_median_texel`` within two median texels, as first measured), ``longest_edge_mm``,
+``bridging_triangles`` (triangles with an edge longer than twice the larger of the body's texel and
+the spacing of the map's own samples there, ``metrics.sample_spacing_at``: triangles joining samples
+that are not neighbours; ``bridging_off_5mm`` of them reach more than 5 mm off the original;
+``bridging_triangles_body_texel`` / ``bridging_body_texel_off_5mm`` against the local body texel
+alone, as first measured, which also counts triangles between neighbouring samples of cloth
+standing off a thin limb; ``bridging_triangles_median_texel`` against the atlas's median texel). ``artist_*``: the same,
 with the reconstruction laid on MakeHuman's default body (the maps decoded on it, same
 triangulation) against the artist's mesh as shipped (``.mhclo`` on that body, Anny's frame).
 ``where_<what>/<place>``: where the flaws lie (``invented``/``lost``: share of that side's area more
@@ -86,6 +91,7 @@ def main() -> None:
         longest_edge_mm,
         open_seam_edges,
         roundtrip_error,
+        sample_spacing_at,
         sampled_surface_distances,
         seam_tears,
         spurious_edges,
@@ -142,14 +148,30 @@ def main() -> None:
             smp = sampled_surface_distances(mesh.vertices, mesh.faces, out.vertices, out.faces, args.samples)
             for k, val in distance_summary(smp).items():
                 rec(case, k, val, "ratio" if "area_off" in k else "mm")
-            spur = spurious_edges(mesh, out, 2 * h)
             lo = maps_layout(maps, body)
-            bridge = bridging_faces(out, texel_spacing_at(lo, tv, r, out.visual.uv), k=2)
+            body_texel = texel_spacing_at(lo, tv, r, out.visual.uv)
+            local = np.maximum(body_texel, h)
+            spur = spurious_edges(mesh, out, 2 * local)
             rec(case, "spurious_boundary_edges", len(spur), "count")
+            rec(case, "spurious_boundary_edges_median_texel", len(spurious_edges(mesh, out, 2 * h)), "count")
             rec(case, "longest_edge_mm", longest_edge_mm(out), "mm")
+            # the map's own sample spacing: the decoded points of the masked texels
+            tvx = map_mesh(maps, body).texel_vertices().reshape(r, r)
+            pts = np.full((r, r, 3), np.nan)
+            pts[tvx >= 0] = np.asarray(out.vertices)[tvx[tvx >= 0]]
+            samples = sample_spacing_at(pts, lo.rasterize(r).island, out.visual.uv)
+            bridge = bridging_faces(out, np.maximum(body_texel, samples), k=2)
             rec(case, "bridging_triangles", bridge.sum(), "count")
             off = triangle_max_distance(mesh, out, bridge) > 0.005
             rec(case, "bridging_off_5mm", off.sum(), "count")
+            body_bridge = bridging_faces(out, body_texel, k=2)
+            rec(case, "bridging_triangles_body_texel", body_bridge.sum(), "count")
+            rec(
+                case,
+                "bridging_body_texel_off_5mm",
+                (triangle_max_distance(mesh, out, body_bridge) > 0.005).sum(),
+                "count",
+            )
             rec(case, "bridging_triangles_median_texel", bridging_faces(out, h, k=2).sum(), "count")
             if maps.layout == "body_atlas":
                 tri = np.asarray(out.vertices)[np.asarray(out.faces)[bridge]]
@@ -177,7 +199,8 @@ def main() -> None:
                 sa = sampled_surface_distances(ref.vertices, ref.faces, av, out.faces, args.samples)
                 for k, val in distance_summary(sa).items():
                     rec(case, f"artist_{k}", val, "ratio" if "area_off" in k else "mm")
-                rec(case, "artist_spurious_boundary_edges", len(spurious_edges(ref, art, 2 * h)), "count")
+                rec(case, "artist_spurious_boundary_edges", len(spurious_edges(ref, art, 2 * local)), "count")
+                rec(case, "artist_spurious_boundary_edges_median_texel", len(spurious_edges(ref, art, 2 * h)), "count")
                 rec(case, "artist_longest_edge_mm", longest_edge_mm(art), "mm")
             # the first (vertex-based) metrics
             rec(case, "roundtrip_mean", err["mean"], "mm")
@@ -309,17 +332,20 @@ def _print(records, resolutions, machine):
     print()
     print(
         "| garment | R | old mean | old p99 | old seam tears | old extra boundary "
-        "| surface mean | surface p99 | surface max | area > 5 mm % | spurious boundary edges | longest edge "
-        "| bridging triangles | of them > 5 mm off | (median texel) | time s |"
+        "| surface mean | surface p99 | surface max | area > 5 mm % | spurious boundary edges | (median texel) "
+        "| longest edge | bridging triangles | of them > 5 mm off | (body texel) | (of them > 5 mm off) "
+        "| (median texel) | time s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for case, m in rows:
         name, res = case.rsplit("/R", 1)
         print(
             f"| {name} | {res} | {m['roundtrip_mean']:.2f} | {m['roundtrip_p99']:.1f} | {int(m['seam_tears'])} | "
             f"{int(m['extra_boundary'])} | {m['surface_mean']:.2f} | {m['surface_p99']:.1f} | {m['surface_max']:.1f} | "
-            f"{100 * m['area_off_5mm']:.2f} | {int(m['spurious_boundary_edges'])} | {m['longest_edge_mm']:.1f} | "
-            f"{int(m['bridging_triangles'])} | {int(m['bridging_off_5mm'])} | {int(m['bridging_triangles_median_texel'])} | "
+            f"{100 * m['area_off_5mm']:.2f} | {int(m['spurious_boundary_edges'])} | "
+            f"{int(m['spurious_boundary_edges_median_texel'])} | {m['longest_edge_mm']:.1f} | "
+            f"{int(m['bridging_triangles'])} | {int(m['bridging_off_5mm'])} | {int(m['bridging_triangles_body_texel'])} | "
+            f"{int(m['bridging_body_texel_off_5mm'])} | {int(m['bridging_triangles_median_texel'])} | "
             f"{m['convert_time']:.2f} |"
         )
     print()

@@ -34,6 +34,7 @@ from deepcloth.garment.metrics import texel_spacing_at
 from deepcloth.geometry import (
     boundary_edges,
     boundary_loops,
+    closest_points,
     components,
     edge_manifold_faces,
     edges,
@@ -63,6 +64,9 @@ class MapMesh:
     resolution: int
     seam_vertex: np.ndarray
     """(N,) bool: the vertex lies on a body seam (a stitched gutter entry)."""
+    hem_vertex: np.ndarray
+    """(N,) bool: the vertex carries the garment's own edge past its last masked texel
+    (:data:`HEM_STEP`, the hem strip)."""
 
     def positions(
         self,
@@ -504,12 +508,108 @@ def _fill_seam_holes(faces, ref, dec, px, seam, vert_isl, h0, hl, res):
     return _clean(np.concatenate([faces, np.asarray(new, dtype=np.int64)]))
 
 
+HEM_STEP = 0.5
+"""How far (texels) the decode carries a garment's own edge past its last masked texels. A texel
+is in the mask when its ray meets the garment, so the true edge lies between the last texel in and
+the first one out: on average half a texel beyond the grid, which the grid alone loses."""
+
+
+def _hem_outward(faces, tex, gutter, mask, ras, step):
+    """The boundary vertices of the texel grid that face unmasked texels of their own island (a
+    garment edge: hem, cuff, neckline, an opening; seam edges, on gutter entries, are left out) and
+    the grid step toward those neighbours. Returns None or (boundary edges, vertices (K,), their
+    texel (row, col) (K, 2), step (K, 2), fraction of that step to go (K,))."""
+    if len(faces) == 0 or step <= 0:
+        return None
+    be = boundary_edges(faces)
+    be = be[~gutter[be[:, 0]] & ~gutter[be[:, 1]]]
+    if len(be) == 0:
+        return None
+    r = ras.resolution
+    verts = np.unique(be)
+    row, col = tex[verts] // r, tex[verts] % r
+    steps = np.asarray(_OFFSETS, dtype=np.float64)
+    unit = steps / np.linalg.norm(steps, axis=1, keepdims=True)
+    open_nb = []
+    for di, dj in _OFFSETS:
+        rr, cc = row + di, col + dj
+        inb = (rr >= 0) & (rr < r) & (cc >= 0) & (cc < r)
+        rr, cc = np.clip(rr, 0, r - 1), np.clip(cc, 0, r - 1)
+        open_nb.append(inb & ras.valid[rr, cc] & ~mask[rr, cc] & (ras.island[rr, cc] == ras.island[row, col]))
+    open_nb = np.stack(open_nb, 1)
+    direction = open_nb.astype(np.float64) @ unit  # away from the mask, toward its open neighbours
+    cosang = np.where(open_nb, direction @ unit.T, -np.inf)
+    best = np.argmax(cosang, axis=1)
+    good = open_nb.any(1) & (np.linalg.norm(direction, axis=1) > 1e-9)
+    if not good.any():
+        return None
+    st = steps[best[good]].astype(np.int64)
+    return be, verts[good], np.stack([row[good], col[good]], 1), st, step / np.linalg.norm(st, axis=1)
+
+
+def _add_strip(faces, rep, be, verts):
+    """Two triangles per boundary edge to the new copies of its ends (appended after the ``len(rep)``
+    entries; an end without a copy makes one of them degenerate, dropped)."""
+    n = len(rep)
+    new_of = np.full(n, -1, dtype=np.int64)
+    new_of[verts] = n + np.arange(len(verts))
+    a, b = be[:, 0], be[:, 1]
+    a2 = np.where(new_of[a] >= 0, new_of[a], a)
+    b2 = np.where(new_of[b] >= 0, new_of[b], b)
+    strip = np.concatenate([np.stack([b, a, a2], 1), np.stack([b, a2, b2], 1)])
+    return _clean(np.concatenate([faces, strip])), np.concatenate([rep, n + np.arange(len(verts))])
+
+
+def _atlas_hem(faces, rep, tex, gutter, mask, ras, layout, body_vertices, ref, uv, vm, step):
+    """Body atlas: each hem vertex's body point lies ``step`` texels toward its open neighbour
+    (projected onto the body), its value is its texel's. Returns (faces, rep, None or the new
+    entries' (face, bary, uv, value rows))."""
+    out = _hem_outward(faces, tex, gutter, mask, ras, step)
+    if out is None:
+        return faces, rep, None
+    be, verts, rc, st, t = out
+    o = rc + st
+    fo, bo = ras.face[o[:, 0], o[:, 1]], ras.bary[o[:, 0], o[:, 1]]
+    p_o, _ = layout.surface(body_vertices, fo, bo)
+    cl = closest_points(body_vertices, layout.faces, ref[verts] + t[:, None] * (p_o - ref[verts]))
+    uv_new = uv[verts] + t[:, None] * (layout.point_uv(fo, bo) - uv[verts])
+    faces, rep = _add_strip(faces, rep, be, verts)
+    return faces, rep, (cl.face, cl.bary, uv_new, vm[verts])
+
+
+def _cylinder_hem(faces, tex, mask, ras, uv, vm, step):
+    """Cylinder: a texel stores a 3D position, so each hem vertex carries it on along the grid,
+    ``step`` texels past its texel on the line through the texel behind it (skipped where that one
+    is not in the mask). Returns (faces, None or the new entries' (uv, value rows))."""
+    r = ras.resolution
+    out = _hem_outward(faces, tex, np.zeros(len(uv), dtype=bool), mask, ras, step)
+    if out is None:
+        return faces, None
+    be, verts, rc, st, t = out
+    back = rc - st
+    inb = ((back >= 0) & (back < r)).all(1)
+    back = np.clip(back, 0, r - 1)
+    keep = inb & mask[back[:, 0], back[:, 1]]
+    if not keep.any():
+        return faces, None
+    verts, rc, st, t, back = verts[keep], rc[keep], st[keep], t[keep], back[keep]
+    own, behind = rc[:, 0] * r + rc[:, 1], back[:, 0] * r + back[:, 1]
+    k = np.arange(len(verts))
+    rows = sp.csr_matrix(
+        (np.concatenate([1.0 + t, -t]), (np.concatenate([k, k]), np.concatenate([own, behind]))), shape=(len(k), r * r)
+    )
+    uv_new = uv[verts] + t[:, None] * st[:, ::-1] * np.array([1.0, -1.0]) / r  # (row, col) -> (u, v)
+    faces, _ = _add_strip(faces, np.arange(len(uv)), be, verts)
+    return faces, (uv_new, rows)
+
+
 def build_map_mesh(
     mask: np.ndarray,
     layout,
     resolution: int,
     body_vertices: np.ndarray | None = None,
     tpose_distance: np.ndarray | None = None,
+    hem_step: float = HEM_STEP,
 ) -> MapMesh:
     """Triangulate ``mask`` on ``layout`` at ``resolution`` (stitched across atlas seams).
 
@@ -545,6 +645,9 @@ def build_map_mesh(
         ref = np.concatenate([uv, np.zeros((len(uv), 1))], axis=1)
         nrm = None
     faces = _grid_triangles(tex, isl, dec if atlas else ref, r)
+    n_grid = len(tex)
+    ext = None
+    rep = np.arange(len(tex))
     if atlas and len(faces):
         el = np.stack([np.linalg.norm(ref[faces[:, i]] - ref[faces[:, (i + 1) % 3]], axis=1) for i in range(3)], 1)
         h = float(np.median(el[:, :2]))
@@ -553,8 +656,25 @@ def build_map_mesh(
         faces, rep = _stitch(faces, ref, gutter, h)
         hl = np.maximum(texel_spacing_at(layout, body_vertices, r, uv), h)
         faces = _close(faces, rep, ref, dec, uv * r, gutter, isl, h, hl, r)
-    else:
-        rep = np.arange(len(tex))
+        faces, rep, ext = _atlas_hem(
+            faces, rep, tex, gutter, m, ras, layout, np.asarray(body_vertices, np.float64), ref, uv, vm, hem_step
+        )
+        if ext is not None:
+            face, bary = np.concatenate([face, ext[0]]), np.concatenate([bary, ext[1]])
+    elif not atlas:
+        faces, ext = _cylinder_hem(faces, tex, m, ras, uv, vm, hem_step)
+        if ext is not None:
+            ext = (np.full(len(ext[0]), -1, dtype=np.int64), np.zeros((len(ext[0]), 3)), ext[0], ext[1])
+            face, bary = np.concatenate([face, ext[0]]), np.concatenate([bary, ext[1]])
+    if ext is not None:
+        k = len(ext[2])
+        uv = np.concatenate([uv, ext[2]])
+        vm = sp.vstack([vm, ext[3]]).tocsr()
+        gutter = np.concatenate([gutter, np.zeros(k, dtype=bool)])
+        tex = np.concatenate([tex, np.full(k, -1, dtype=np.int64)])
+        if not atlas:
+            rep = np.arange(len(tex))
+    hem = np.arange(len(tex)) >= n_grid  # the entries _hem_strip added
     used = np.unique(faces) if len(faces) else np.unique(rep)
     new_id = np.full(len(tex), -1, dtype=np.int64)
     new_id[used] = np.arange(len(used))
@@ -565,6 +685,8 @@ def build_map_mesh(
     avg = sp.csr_matrix((1.0 / cnt[owner[ok]], (owner[ok], np.nonzero(ok)[0])), shape=(len(used), len(tex)))
     seam_v = np.zeros(len(used), dtype=bool)
     seam_v[owner[ok & gutter]] = True
+    hem_v = np.zeros(len(used), dtype=bool)
+    hem_v[owner[ok & hem]] = True
     out_faces = new_id[faces] if len(faces) else np.zeros((0, 3), dtype=np.int64)
     out_faces, src = _split_pinches(out_faces, len(used))
     return MapMesh(
@@ -577,6 +699,7 @@ def build_map_mesh(
         layout=layout.name,
         resolution=r,
         seam_vertex=seam_v[src],
+        hem_vertex=hem_v[src],
     )
 
 
@@ -643,6 +766,7 @@ def maps_to_mesh(
     mesh.visual = trimesh.visual.TextureVisuals(uv=uv)
     mm = map_mesh(maps, body, _decode_mask(maps, body, field), _tpose_body(maps, body, shape, shift, body_vertices))
     mesh.vertex_attributes["seam"] = mm.seam_vertex.astype(np.float64)
+    mesh.vertex_attributes["hem"] = mm.hem_vertex.astype(np.float64)
     return mesh
 
 

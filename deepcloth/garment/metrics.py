@@ -223,23 +223,31 @@ def boundary_distance(original, points: np.ndarray) -> np.ndarray:
     return _point_segment_distance(np.asarray(points, dtype=np.float64).reshape(-1, 3), boundary_segments(original))
 
 
-def spurious_edges(original, reconstructed, tolerance: float) -> np.ndarray:
+def spurious_edges(original, reconstructed, tolerance) -> np.ndarray:
     """Boundary edges (B, 2, 3) of ``reconstructed`` that do not lie along a boundary of ``original``:
-    one of their two ends or their midpoint is farther than ``tolerance`` (m; e.g. two texel
-    spacings) from every boundary edge of the original. Each is a tear, whatever its cause (an
-    unstitched seam, a missed texel, a notch where a hem crosses a seam)."""
+    one of their two ends or their midpoint is farther than ``tolerance`` from every boundary edge
+    of the original. ``tolerance`` (m) is one number (e.g. two median texel spacings) or one per
+    vertex of ``reconstructed`` (e.g. two local texel sizes; an edge takes the larger of its ends').
+    Each is a tear, whatever its cause (an unstitched seam, a missed texel, a notch where a hem
+    crosses a seam)."""
     rv, rf = _arrays(reconstructed)
     if len(rf) == 0:
         return np.zeros((0, 2, 3))
-    seg = rv[boundary_edges(rf)]
+    be = boundary_edges(rf)
+    seg = rv[be]
     if len(seg) == 0:
         return seg.reshape(0, 2, 3)
+    tol = np.asarray(tolerance, dtype=np.float64)
+    if tol.ndim:
+        if tol.shape != (len(rv),):
+            raise InputError(f"tolerance must be one number or one per vertex ({len(rv)}), got shape {tol.shape}.")
+        tol = tol[be].max(1)
     probe = np.stack([seg[:, 0], seg.mean(1), seg[:, 1]], axis=1)
     d = boundary_distance(original, probe.reshape(-1, 3)).reshape(-1, 3).max(1)
-    return seg[d > tolerance]
+    return seg[d > tol]
 
 
-def spurious_boundary_edges(original, reconstructed, tolerance: float) -> int:
+def spurious_boundary_edges(original, reconstructed, tolerance) -> int:
     """Number of :func:`spurious_edges` (goal 0)."""
     return int(len(spurious_edges(original, reconstructed, tolerance)))
 
@@ -300,6 +308,36 @@ def _texel_size_field(layout, body_vertices: np.ndarray, r: int):
     if len(ii) == 0:
         raise InputError("The layout covers no two neighbouring texels at this resolution.")
     return size[ii, jj], cKDTree(np.stack([ii, jj], 1))
+
+
+def sample_spacing_at(points: np.ndarray, island: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(N,) spacing (m) of a map's own samples at UV points ``uv`` (N, 2): ``points`` (R, R, 3) are
+    the decoded garment points of the masked texels (NaN elsewhere), ``island`` (R, R) the layout's
+    island of each texel; for the masked texel nearest each point, the largest distance from its
+    point to those of its four neighbours on the same island. Where loose cloth stands off a thin
+    limb (a trouser hem round the ankle) neighbouring samples lie several body texels apart on the
+    garment; a triangle between them is coarse sampling, not a bridge: :func:`bridging_faces`
+    judges edges against the larger of this and the body's texel size."""
+    from scipy.spatial import cKDTree
+
+    from deepcloth.garment.layout import uv_to_pixel
+
+    p = np.asarray(points, dtype=np.float64)
+    isl = np.asarray(island)
+    r = p.shape[0]
+    have = np.isfinite(p).all(-1)
+    size = np.zeros((r, r))
+    for di, dj in ((0, 1), (1, 0)):
+        lo, hi = (slice(0, r - di), slice(0, r - dj)), (slice(di, r), slice(dj, r))
+        ok = have[lo] & have[hi] & (isl[lo] == isl[hi])
+        d = np.where(ok, np.linalg.norm(np.nan_to_num(p[hi] - p[lo]), axis=-1), 0.0)
+        size[lo] = np.maximum(size[lo], d)
+        size[hi] = np.maximum(size[hi], d)
+    ii, jj = np.nonzero(have & (size > 0))
+    if len(ii) == 0:
+        raise InputError("The map has no two neighbouring samples to measure a spacing on.")
+    _, k = cKDTree(np.stack([ii, jj], 1)).query(uv_to_pixel(np.asarray(uv, dtype=np.float64).reshape(-1, 2), r))
+    return size[ii[k], jj[k]]
 
 
 def bridging_faces(reconstructed, texel_spacing, k: float = 2.0) -> np.ndarray:

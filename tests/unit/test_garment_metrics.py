@@ -15,6 +15,7 @@ from deepcloth.garment.metrics import (
     bridging_triangles,
     longest_edge_mm,
     roundtrip_error,
+    sample_spacing_at,
     seam_tears,
     spurious_boundary_edges,
     spurious_edges,
@@ -122,6 +123,33 @@ def test_a_cut_gives_spurious_boundary_edges_the_own_boundary_none():
     assert spurious_boundary_edges(g, cut, 1.5 * H) == 19
     seg = spurious_edges(g, cut, 1.5 * H)
     assert seg.shape == (19, 2, 3) and seg[..., 0].max() == pytest.approx(10 * H)
+
+
+def test_spurious_tolerance_per_vertex_takes_the_larger_end():
+    # the slit lies 5 to 9 spacings inside the grid; a tolerance of 20 spacings at the vertices
+    # with x < 0.1 spares every slit edge touching one of them, the right half stays spurious
+    g = grid()
+    slit = grid(skip={(i, 10) for i in range(5, 15)})
+    tol = np.where(slit.vertices[:, 0] < 0.1, 0.2, 2 * H)
+    assert spurious_boundary_edges(slit, slit, tol) == 0
+    left = spurious_edges(g, slit, tol)
+    assert 0 < len(left) < 22 and (left[..., 0].min(1) >= 0.1 - 1e-9).all()
+    with pytest.raises(InputError):
+        spurious_edges(g, slit, np.ones(3))
+
+
+def test_sample_spacing_is_the_distance_between_neighbouring_samples():
+    # samples 1 cm apart across, 3 cm apart down, on one island; a second island beside them
+    r = 16
+    ii, jj = np.meshgrid(np.arange(r), np.arange(r), indexing="ij")
+    pts = np.stack([0.03 * ii, 0.01 * jj, np.zeros_like(ii, dtype=float)], -1).astype(float)
+    island = np.where(jj < 8, 0, 1)
+    pts[:, 8:] += [0.0, 1.0, 0.0]  # far away in 3D: not a neighbour
+    pts[0, 0] = np.nan  # an unmasked texel
+    uv = np.array([[(4 + 0.5) / r, 1 - (5 + 0.5) / r]])  # texel (row 5, column 4)
+    assert sample_spacing_at(pts, island, uv)[0] == pytest.approx(0.03)
+    with pytest.raises(InputError):
+        sample_spacing_at(np.full((r, r, 3), np.nan), island, uv)
 
 
 def test_a_closed_original_makes_every_boundary_edge_spurious():

@@ -22,7 +22,7 @@ from deepcloth.garment import (
 from deepcloth.garment.layout import BodyAtlasLayout, CylinderLayout, rasterize_atlas, texel_uv
 from deepcloth.garment.metrics import roundtrip_error, seam_tears
 from deepcloth.garment.procedural_simple import CylinderBody, _rodrigues, cylinder_shell, tube_faces
-from deepcloth.geometry import boundary_edges
+from deepcloth.geometry import boundary_edges, closest_points
 
 
 @pytest.fixture(scope="module")
@@ -103,8 +103,49 @@ def test_cylinder_band_roundtrip_is_stitched_and_accurate(body, shell):
     assert rec.euler_number == 0
     assert seam_tears(shell, rec, 0.02, rec.vertex_attributes["seam"] > 0) == 0
     assert seam_tears(shell, rec, 0.02) == 0
+    # every texel vertex lies on the shell; the hem vertices lie past the last texel row, within
+    # the half texel the strip adds (a texel is 1/(0.65*128) m = 12 mm high)
+    hem = rec.vertex_attributes["hem"] > 0
+    assert hem.any() and not hem[rec.vertex_attributes["seam"] > 0].any()
+    d = closest_points(shell.vertices, shell.faces, rec.vertices).distance
+    assert np.percentile(d[~hem], 99) < 1e-4
+    assert d[hem].max() < 0.5 * 0.012 + 1e-3
     err = roundtrip_error(shell, rec)
-    assert err["to_orig_p99"] < 0.1 and err["mean"] < 0.5
+    assert err["mean"] < 0.5
+
+
+def test_hem_strip_brings_the_edge_to_the_true_hem(body):
+    """The mask ends at the last texel whose ray meets the garment; the true hem lies on average
+    half a texel beyond it. The strip carries the edge there: over hems at four phases of the texel
+    grid (quarter texels apart), the rim of the reconstruction lies about half as far from the true
+    hems as the grid's last texels, and never much more than half a texel past them."""
+    from deepcloth.garment.mesh_from_map import build_map_mesh
+
+    lay = BodyAtlasLayout(body)
+    tv = body.tpose_vertices()
+    texel = 1.0 / (0.65 * 128)
+    gaps = {0.0: [], 0.5: []}
+    for k in range(4):
+        lo_z, hi_z = -0.2 + k * texel / 4, 0.3 + k * texel / 4
+        maps = tpose_maps(cylinder_shell(0.17, lo_z, hi_z), body, resolution=128)
+        for step in gaps:
+            mm = build_map_mesh(maps.mask, lay, 128, tv, maps.tpose[..., 0], hem_step=step)
+            v = mm.positions(maps.tpose, lay, tv)
+            rim = np.unique(boundary_edges(mm.faces))
+            rim = rim[~mm.seam_vertex[rim]]  # the seam's own end points stay where they are
+            if step > 0:
+                rim = rim[mm.hem_vertex[rim]]
+            gaps[step].append(np.minimum(np.abs(v[rim, 2] - lo_z), np.abs(v[rim, 2] - hi_z)))
+            if step == 0.0:
+                assert not mm.hem_vertex.any()
+                grid_faces, grid_rim = len(mm.faces), len(rim)
+            else:
+                # every rim vertex of the grid off the seam got its hem vertex, two triangles per hem edge
+                assert mm.hem_vertex.sum() == grid_rim == len(rim)
+                assert len(mm.faces) > grid_faces
+    without, with_strip = np.concatenate(gaps[0.0]), np.concatenate(gaps[0.5])
+    assert with_strip.mean() < 0.6 * without.mean()
+    assert with_strip.max() <= 0.65 * texel
 
 
 def test_seam_stitching_adds_no_boundary_edges(body):
@@ -268,7 +309,14 @@ def test_cylinder_layout_skirt_position_roundtrip(body):
     assert maps.mask[inner].all() and not maps.mask[(rad < 0.13) | (rad > 0.72)].any()
     rec = maps_to_mesh(maps, body)
     err = roundtrip_error(skirt, rec)
-    assert err["to_orig_p99"] < 1.0 and err["mean"] < 3.0
+    assert err["mean"] < 3.0
+    # the texels' vertices lie on the skirt; the hem strip's carry the waist and hem on along the
+    # grid, at most about half a texel (2 drop_max / R) past them
+    hem = rec.vertex_attributes["hem"] > 0
+    d = closest_points(skirt.vertices, skirt.faces, rec.vertices).distance
+    assert hem.sum() > 200 and np.percentile(d[~hem], 99) < 1e-3
+    assert d[hem].max() < 0.65 * 2 * maps.drop_max / 128
+    assert rec.vertices[hem][:, 2].min() < -0.5 and rec.vertices[~hem][:, 2].min() > -0.5
     assert rec.euler_number == 0  # an annulus: no seam, no hole
     # posed: the position map relative to the posed root, back to the same skirt moved along
     t = np.array([0.3, -0.1, 0.2])
