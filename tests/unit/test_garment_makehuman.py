@@ -104,6 +104,40 @@ def test_roundtrip_on_makehuman_garment(body, garments, name):
     assert maps.correspondence.vertex_reached.mean() > 0.95
 
 
+def test_trouser_hems_across_the_ankle_seam_are_not_bridged(body, garments):
+    """Where a trouser hem crosses the ankle seam, three seam entries of one island corner are
+    close on the body but span the hem opening on the cloth, 40 mm off the ankle: the decode drops
+    such blocks. The male trousers then have no triangle joining samples that are not neighbours
+    (two bridged the ankles before), no tear, and hem vertices along their own edge."""
+    from deepcloth.garment.maps import maps_layout
+    from deepcloth.garment.mesh_from_map import map_mesh
+    from deepcloth.garment.metrics import (
+        boundary_distance,
+        bridging_faces,
+        sample_spacing_at,
+        spurious_edges,
+        texel_spacing_at,
+    )
+
+    g = garments["male_casualsuit02/pants"]
+    tv = body.tpose_vertices()
+    mesh = g.on_body(tv)
+    maps = tpose_maps(mesh, body, kind="pants", resolution=128)
+    rec = maps_to_mesh(maps, body)
+    lo = maps_layout(maps, body)
+    h = texel_spacing(lo, tv, 128)
+    v = np.asarray(rec.vertices)
+    tvx = map_mesh(maps, body).texel_vertices().reshape(128, 128)
+    pts = np.full((128, 128, 3), np.nan)
+    pts[tvx >= 0] = v[tvx[tvx >= 0]]
+    body_texel = texel_spacing_at(lo, tv, 128, rec.visual.uv)
+    samples = sample_spacing_at(pts, lo.rasterize(128).island, rec.visual.uv)
+    assert bridging_faces(rec, np.maximum(body_texel, samples)).sum() == 0
+    assert len(spurious_edges(mesh, rec, 2 * np.maximum(body_texel, h))) == 0
+    hem = rec.vertex_attributes["hem"] > 0
+    assert hem.sum() > 50 and np.percentile(boundary_distance(mesh, v[hem]), 90) < h
+
+
 def test_posed_makehuman_garment_shift_map_roundtrip(body, garments):
     g = garments["male_casualsuit02/upper"]
     tv = body.tpose_vertices()
