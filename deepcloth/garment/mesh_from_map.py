@@ -653,10 +653,10 @@ def build_map_mesh(
         h = float(np.median(el[:, :2]))
         faces = faces[el.max(1) <= 3.5 * h]
         if tpose_distance is not None and len(faces):
-            # a block of three seam entries where the island border turns: on the body it is short,
-            # on cloth standing off the body (a trouser hem round the ankle) it can span the opening
+            # a block with seam entries where the island border turns: on the body it is short, on
+            # cloth standing off the body (a trouser hem round the ankle) it can span the opening
             ed = np.stack([np.linalg.norm(dec[faces[:, i]] - dec[faces[:, (i + 1) % 3]], axis=1) for i in range(3)], 1)
-            faces = faces[~(gutter[faces].all(1) & (ed.max(1) > 3.5 * h))]
+            faces = faces[~(gutter[faces].any(1) & (ed.max(1) > 3.5 * h))]
         faces = _orient_islands(faces, isl, ref, nrm)
         faces, rep = _stitch(faces, ref, gutter, h)
         hl = np.maximum(texel_spacing_at(layout, body_vertices, r, uv), h)

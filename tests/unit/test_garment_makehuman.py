@@ -105,7 +105,7 @@ def test_roundtrip_on_makehuman_garment(body, garments, name):
 
 
 def test_trouser_hems_across_the_ankle_seam_are_not_bridged(body, garments):
-    """Where a trouser hem crosses the ankle seam, three seam entries of one island corner are
+    """Where a trouser hem crosses the ankle seam, the seam entries of one island corner are
     close on the body but span the hem opening on the cloth, 40 mm off the ankle: the decode drops
     such blocks. The male trousers then have no triangle joining samples that are not neighbours
     (two bridged the ankles before), no tear, and hem vertices along their own edge."""
