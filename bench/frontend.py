@@ -5,13 +5,20 @@ Cases: virtual scans with ground truth (random Anny shapes and poses, the proced
 MakeHuman outfits (``mh_*``, artist garments segment was never tuned on; runs/frontend/virtual_mh),
 the two shared MakeHuman composites (outfits this code was never tuned on), the unclothed
 GarmentCode bodies (another body model and topology) and A-pose virtual scans (``apose``: arms 29-46
-degrees below horizontal, every procedural and MakeHuman outfit; runs/frontend/virtual_apose) and
-one A-pose on which align used to lose an arm inside the trunk, in five outfits (``lostarm``).
+degrees below horizontal, every procedural and MakeHuman outfit; runs/frontend/virtual_apose),
+one A-pose on which align used to lose an arm inside the trunk, in five outfits (``lostarm``), and
+coloured virtual scans (``colour``: seed 5, one per procedural and MakeHuman outfit, painted by
+``virtual_scan.paint_parts``; runs/frontend/virtual_colour), segmented with and without the colour
+cue on the same fit (``segment_accuracy`` / ``segment_accuracy_without_colour``), and coloured scans in
+tops that fit like a second skin (``tight``: ``virtual_scan.HARD_OUTFITS``, seed 6;
+runs/frontend/virtual_tight), the same; the colour cue was tuned on those two, so ``heldout_colour``
+holds both again on new seeds (8 and 9; runs/frontend/heldout_colour, heldout_tight), never tuned on.
 Refused scans are listed with align's sentence. Every scan goes through cleanup's library
 (``deepcloth.scan.repair.clean``) first, as in the pipeline.
 
     python bench/frontend.py [--quick] [--json FILE] [--count N] [--mh-count N] [--apose-count N]
-                             [--groups G,...] [--max-unexplained X]
+                             [--colour-count N] [--tight-count N] [--groups G,...]
+                             [--max-unexplained X]
 """
 
 from __future__ import annotations
@@ -31,11 +38,16 @@ SHARED = ROOT.parent / "shared" / "data"
 BENCH = "frontend"
 
 
-def _clean(v, f, name):
+def _clean(v, f, name, colours=None):
     from deepcloth.scan import io, repair
 
     scan = io.Scan(
-        vertices=np.asarray(v, np.float64), faces=np.asarray(f, np.int64), kind="mesh", source=Path(name), format="obj"
+        vertices=np.asarray(v, np.float64),
+        faces=np.asarray(f, np.int64),
+        kind="mesh",
+        source=Path(name),
+        format="obj",
+        colors=None if colours is None else np.asarray(colours, np.float64),
     )
     c = repair.clean(scan)
     return c
@@ -46,13 +58,16 @@ def _transfer(src_points, src_labels, dst_points):
     return src_labels[i]
 
 
-def virtual_cases(body, count: int, out: Path, outfits=None, group: str = "virtual", seed=0, arms=None):
-    from deepcloth.synth.virtual_scan import make_scan_set, read_virtual_scan
+def virtual_cases(
+    body, count: int, out: Path, outfits=None, group: str = "virtual", seed=0, arms=None, colour: bool = False
+):
+    from deepcloth.synth.virtual_scan import ScanConfig, make_scan_set, read_scan_colours, read_virtual_scan
 
     cases = []
-    for folder in make_scan_set(body, out, count, seed=seed, outfits=outfits, arms=arms):
+    cfg = ScanConfig(colour=colour)
+    for folder in make_scan_set(body, out, count, seed=seed, outfits=outfits, arms=arms, cfg=cfg):
         v, f, lab, truth = read_virtual_scan(folder)
-        c = _clean(v, f, folder.name)
+        c = _clean(v, f, folder.name, read_scan_colours(folder) if colour else None)
         # the virtual scans are already in the pipeline frame; cleanup re-anchors them
         moved = c.frame.apply(v)
         shift = c.frame.apply(np.zeros((1, 3)))[0] - np.zeros(3)
@@ -210,6 +225,14 @@ def run_case(body, case, records, fit_overrides=None):
     rec("segment_accuracy", accuracy(pred, truth), "fraction")
     for cname, k in classes.items():
         rec(f"segment_iou_{cname}", iou(pred, truth, k), "fraction")
+    if case["colours"] is not None:  # the same fit, segmented without the colour cue
+        cfg = SegmentConfig(use_colour=False)
+        plain = segment_scan(case["v"], case["f"], fit.vertices, body, fit.shape, case["colours"], cfg).labels
+        if case["merge"] == "composite":
+            plain = _merge_composite(plain)
+        rec("segment_accuracy_without_colour", accuracy(plain, truth), "fraction")
+        for cname, k in classes.items():
+            rec(f"segment_iou_without_colour_{cname}", iou(plain, truth, k), "fraction")
 
 
 def table(records):
@@ -221,6 +244,7 @@ def table(records):
         "align_unexplained",
         "align_time",
         "segment_accuracy",
+        "segment_accuracy_without_colour",
         "segment_time",
     ]
     cases = list(dict.fromkeys(r["case"] for r in records))
@@ -231,21 +255,35 @@ def table(records):
         row = [c]
         for m in metrics:
             v = by.get((c, m))
-            row.append("" if v is None else (f"{v:.3f}" if m == "segment_accuracy" else f"{v:.1f}"))
+            row.append("" if v is None else (f"{v:.3f}" if m.startswith("segment_accuracy") else f"{v:.1f}"))
         ious = [
-            (r["metric"][12:], r["value"]) for r in records if r["case"] == c and r["metric"].startswith("segment_iou_")
+            (r["metric"][12:], r["value"])
+            for r in records
+            if r["case"] == c and r["metric"].startswith("segment_iou_") and "without" not in r["metric"]
         ]
         row.append(" ".join(f"{k}={v:.2f}" for k, v in ious))
         rows.append(row)
     # means per kind
-    for kind in ("virtual", "makehuman", "composite", "garmentcode", "apose", "lostarm"):
+    for kind in (
+        "virtual",
+        "makehuman",
+        "composite",
+        "garmentcode",
+        "apose",
+        "lostarm",
+        "colour",
+        "tight",
+        "heldout_colour",
+    ):
         sel = [c for c in cases if c.startswith(kind + "/")]
         if len(sel) > 1:
             row = [f"mean {kind} ({len(sel)})"]
             for m in metrics:
                 vals = [by[(c, m)] for c in sel if (c, m) in by]
                 row.append(
-                    "" if not vals else (f"{np.mean(vals):.3f}" if m == "segment_accuracy" else f"{np.mean(vals):.1f}")
+                    ""
+                    if not vals
+                    else (f"{np.mean(vals):.3f}" if m.startswith("segment_accuracy") else f"{np.mean(vals):.1f}")
                 )
             row.append("")
             rows.append(row)
@@ -274,8 +312,12 @@ def main(argv=None) -> int:
         "--groups",
         default="virtual,makehuman,composite,garmentcode,apose,lostarm",
         help="comma-separated case groups to run (apose: A-pose virtual scans, procedural and MakeHuman outfits; "
-        "lostarm: the A-pose align used to lose an arm on, in five outfits)",
+        "lostarm: the A-pose align used to lose an arm on, in five outfits; colour: the virtual and makehuman "
+        "scans again, coloured, segmented with and without the colour cue; tight: coloured scans in tops that fit "
+        "like a second skin, the same; heldout_colour: both again on new seeds, never tuned on)",
     )
+    ap.add_argument("--colour-count", type=int, default=10, help="coloured virtual scans in the full run")
+    ap.add_argument("--tight-count", type=int, default=6, help="coloured virtual scans in tight tops in the full run")
     ap.add_argument("--apose-count", type=int, default=10, help="A-pose virtual scans in the full run")
     ap.add_argument(
         "--max-unexplained",
@@ -299,7 +341,17 @@ def main(argv=None) -> int:
     )
     args = ap.parse_args(argv)
     groups = {g.strip() for g in args.groups.split(",") if g.strip()}
-    known = {"virtual", "makehuman", "composite", "garmentcode", "apose", "lostarm"}
+    known = {
+        "virtual",
+        "makehuman",
+        "composite",
+        "garmentcode",
+        "apose",
+        "lostarm",
+        "colour",
+        "tight",
+        "heldout_colour",
+    }
     if not groups <= known:
         ap.error(f"unknown group(s) {sorted(groups - known)}; known: {', '.join(sorted(known))}")
     from deepcloth.body import BodyConfig, load_body
@@ -332,6 +384,51 @@ def main(argv=None) -> int:
         )
     if "lostarm" in groups:
         cases += lost_arm_cases(body, LOST_ARM[:1] if args.quick else LOST_ARM)
+    if "colour" in groups:
+        from deepcloth.synth.virtual_scan import OUTFITS
+
+        cases += virtual_cases(
+            body,
+            2 if args.quick else args.colour_count,
+            ROOT / "runs" / "frontend" / "virtual_colour",
+            outfits=(*OUTFITS, *MAKEHUMAN_OUTFITS),
+            group="colour",
+            seed=5,
+            colour=True,
+        )
+    if "heldout_colour" in groups:  # never tuned on: one coloured scan per outfit and tight tops, new seeds
+        from deepcloth.synth.virtual_scan import HARD_OUTFITS, OUTFITS
+
+        cases += virtual_cases(
+            body,
+            2 if args.quick else args.colour_count,
+            ROOT / "runs" / "frontend" / "heldout_colour",
+            outfits=(*OUTFITS, *MAKEHUMAN_OUTFITS),
+            group="heldout_colour",
+            seed=8,
+            colour=True,
+        )
+        cases += virtual_cases(
+            body,
+            1 if args.quick else args.tight_count,
+            ROOT / "runs" / "frontend" / "heldout_tight",
+            outfits=tuple(HARD_OUTFITS),
+            group="heldout_colour",
+            seed=9,
+            colour=True,
+        )
+    if "tight" in groups:
+        from deepcloth.synth.virtual_scan import HARD_OUTFITS
+
+        cases += virtual_cases(
+            body,
+            2 if args.quick else args.tight_count,
+            ROOT / "runs" / "frontend" / "virtual_tight",
+            outfits=tuple(HARD_OUTFITS),
+            group="tight",
+            seed=6,
+            colour=True,
+        )
     overrides = {} if args.max_unexplained is None else {"max_unexplained": args.max_unexplained}
     records: list[dict] = []
     from deepcloth.errors import DeepclothError

@@ -174,6 +174,14 @@ segment:
   min_component: 150
   # Use vertex colours when the scan has them.
   use_colour: true
+  # Weight of each class's colour model in the second labelling (scans with colour; 0.3 until
+  # 2026-12-22, before the models came from the bare face and the cloth standing off the body).
+  colour_weight: 1.0
+  # Cost added to skin where a point's colour is unlike the bare face's (scans with colour).
+  skin_colour_weight: 4.0
+  # Distance from the face's colour (robust standard deviations, :func:`skin_colour_distance`) at
+  # which a point is half-way to 'not skin' by colour.
+  skin_colour_sigmas: 5.0
   # Refuse a scan whose median distance to the fitted body exceeds this (not a fitted person).
   max_body_distance_mm: 150.0
   # Garments with fewer faces are not written as meshes.

@@ -95,6 +95,14 @@ class SegmentConfig:
     """Smaller connected pieces of a label are merged into their surroundings."""
     use_colour: bool = True
     """Use vertex colours when the scan has them."""
+    colour_weight: float = 1.0
+    """Weight of each class's colour model in the second labelling (scans with colour; 0.3 until
+    2026-12-22, before the models came from the bare face and the cloth standing off the body)."""
+    skin_colour_weight: float = 4.0
+    """Cost added to skin where a point's colour is unlike the bare face's (scans with colour)."""
+    skin_colour_sigmas: float = 5.0
+    """Distance from the face's colour (robust standard deviations, :func:`skin_colour_distance`)
+    at which a point is half-way to 'not skin' by colour."""
     max_body_distance_mm: float = 150.0
     """Refuse a scan whose median distance to the fitted body exceeds this (not a fitted person)."""
 
@@ -588,15 +596,29 @@ def segment_scan(
         c = c / 255.0 if c.max() > 1.5 else c
         dc = np.linalg.norm(c[edges[:, 0]] - c[edges[:, 1]], axis=1)
         w = w * np.exp(-((dc / 0.1) ** 2))
+        if cfg.skin_colour_weight > 0:
+            # the person's skin colour, from the bare face (never covered): a point whose colour is
+            # far from it is not skin, however close to the body it lies (a top that fits like a
+            # second skin); a garment in a skin-like colour gets no help from colour
+            unlike = skin_colour_distance(c, face & (np.abs(d) < 0.015))
+            if unlike is not None:
+                U[:, SKIN] += cfg.skin_colour_weight * _sigmoid(unlike - cfg.skin_colour_sigmas)
     labels = mrf_labels(U, edges, w)
     if has_colour:
-        # one Gaussian colour model per class, from the first labelling; then re-solve
+        # one Gaussian colour model per class, from the first labelling, then re-solve: skin's from
+        # the bare face where there is one, a garment's from its points that stand off the body (a
+        # garment's label spilt onto bare skin near its border does not take the skin's colour in)
         Uc = U.copy()
+        bare_face = face & (np.abs(d) < 0.015)
         for k in range(K):
             sel = labels == k
+            if k == SKIN and bare_face.sum() > 50:
+                sel = bare_face
+            elif k != SKIN and (sel & (d > 0.005)).sum() > 100:
+                sel = sel & (d > 0.005)
             if sel.sum() > 30:
                 mu, var = c[sel].mean(0), c[sel].var(0) + 1e-3
-                Uc[:, k] += 0.3 * (((c - mu) ** 2) / var).sum(1) / 3
+                Uc[:, k] += cfg.colour_weight * (((c - mu) ** 2) / var).sum(1) / 3
         labels = mrf_labels(Uc, edges, w)
     labels = clean_components(labels, edges, cfg.min_component)
     # a shoe covers the whole foot: a foot mostly labelled shoes is a shoe
@@ -619,6 +641,25 @@ def segment_scan(
     if hem_z is not None:  # rest-pose height of the top / legwear border above the pelvis joint
         metrics["hem_height"] = float(hem_z - z_pelvis)
     return Segmentation(labels, d, region, skirt, metrics, dress)
+
+
+def skin_colour_distance(colours: np.ndarray, skin: np.ndarray, min_points: int = 50) -> np.ndarray | None:
+    """(N,) how unlike the ``skin`` points' colour each point's colour is, in robust standard
+    deviations (median and MAD of the skin points): chromaticity ``r/s``, ``g/s`` (``s = r + g + b``)
+    count fully, log-brightness at half (exposure and shading change it more than the hue). None
+    when fewer than ``min_points`` skin points are given."""
+    c = np.asarray(colours, np.float64)
+    sel = np.asarray(skin, bool)
+    if sel.sum() < min_points:
+        return None
+    tot = c.sum(1) + 1e-3
+    x = np.stack([c[:, 0] / tot, c[:, 1] / tot, np.log(tot)], 1)
+    med = np.median(x[sel], axis=0)
+    mad = 1.4826 * np.median(np.abs(x[sel] - med), axis=0)
+    scale = np.maximum(mad, [0.008, 0.008, 0.1])
+    z = (x - med) / scale
+    z[:, 2] *= 0.5
+    return np.linalg.norm(z, axis=1)
 
 
 def garment_meshes(

@@ -53,6 +53,8 @@ class Part:
     """Index into ``SCAN_LABELS``."""
     vertices: np.ndarray
     faces: np.ndarray
+    colours: np.ndarray | None = None
+    """(V, 3) albedo in [0, 1] (:func:`paint_parts`), or None for an uncoloured scene."""
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,9 @@ class Outfit:
     makehuman: str | None = None
     """A bundled MakeHuman outfit (``deepcloth.garment.makehuman.OUTFITS``) worn instead of the
     procedural upper/lower/skirt pieces, or None."""
+    tight: bool = False
+    """The top fits like a second skin (a compression or sports top): 2-4 mm off the body, no
+    looseness, instead of the usual 10 mm and more."""
 
 
 OUTFITS: dict[str, Outfit] = {
@@ -90,6 +95,16 @@ OUTFITS: dict[str, Outfit] = {
 }
 """The procedural outfits (the default set of :func:`make_scan_set`)."""
 
+HARD_OUTFITS: dict[str, Outfit] = {
+    o.name: o
+    for o in (
+        Outfit("tight_longsleeve_pants", "longsleeve", "pants", tight=True, looseness=0.01),
+        Outfit("tight_tank_shorts", "tank", "shorts", tight=True, looseness=0.012),
+    )
+}
+"""Outfits the front end finds hard (issue 16's harder set; not in the default set of
+:func:`make_scan_set`): tops that fit like a second skin."""
+
 MAKEHUMAN_OUTFITS: dict[str, Outfit] = {
     f"mh_{o}": Outfit(f"mh_{o}", upper=None, lower=None, makehuman=o) for o in _mh.OUTFITS
 }
@@ -99,10 +114,14 @@ procedural shoes and hair."""
 
 def outfit_named(name: str) -> Outfit:
     """The procedural or MakeHuman outfit called ``name``."""
-    found = OUTFITS.get(name) or MAKEHUMAN_OUTFITS.get(name)
+    found = OUTFITS.get(name) or HARD_OUTFITS.get(name) or MAKEHUMAN_OUTFITS.get(name)
     if found is None:
-        raise InputError(f"Unknown outfit {name!r}; known: {', '.join([*OUTFITS, *MAKEHUMAN_OUTFITS])}.")
+        raise InputError(f"Unknown outfit {name!r}; known: {', '.join(_known())}.")
     return found
+
+
+def _known() -> list[str]:
+    return [*OUTFITS, *HARD_OUTFITS, *MAKEHUMAN_OUTFITS]
 
 
 @dataclass(frozen=True)
@@ -129,6 +148,85 @@ class ScanConfig:
     """Octree depth of the screened Poisson reconstruction."""
     trim_quantile: float = 0.03
     """Poisson vertices of the lowest-density quantile are removed (hallucinated surface)."""
+    colour: bool = False
+    """Record colour, as a real (textured) scan does: the parts are painted (:func:`paint_parts`,
+    from a random stream of its own, so the geometry is the same as without colour), each camera
+    sees them with its own exposure and the surface's shading, plus sensor noise; the
+    reconstruction carries the colours (``VirtualScan.colours``)."""
+    exposure: float = 0.15
+    """Per-camera brightness gain drawn from 1 +- this (colour scans)."""
+    colour_noise: float = 0.02
+    """Standard deviation of the per-point colour noise (colour scans, RGB in [0, 1])."""
+
+
+# ------------------------------------------------------------------------------------------------
+# Colour
+
+SKIN_TONES = np.array(
+    [
+        [0.96, 0.80, 0.69],
+        [0.90, 0.70, 0.56],
+        [0.80, 0.58, 0.44],
+        [0.63, 0.43, 0.30],
+        [0.45, 0.30, 0.21],
+        [0.30, 0.20, 0.14],
+    ]
+)
+"""Albedos of skin from light to dark (sRGB in [0, 1])."""
+HAIR_COLOURS = np.array(
+    [[0.08, 0.06, 0.05], [0.25, 0.16, 0.09], [0.45, 0.30, 0.16], [0.80, 0.66, 0.42], [0.55, 0.22, 0.10]]
+)
+"""Black, dark brown, brown, blond and red hair."""
+
+
+def _hsv(h: float, s: float, v: float) -> np.ndarray:
+    import colorsys
+
+    return np.array(colorsys.hsv_to_rgb(h % 1.0, s, v))
+
+
+def paint_parts(parts: list[Part], rng: np.random.Generator) -> list[Part]:
+    """The parts with an albedo each: the body one of :data:`SKIN_TONES` (a little uneven), hair one
+    of :data:`HAIR_COLOURS`, shoes dark or white, and every garment its own colour (any hue, 15 % of
+    them close to the skin's tone, a light pattern of smooth blotches or stripes). Garments of one
+    outfit differ in hue, brightness or both, as most outfits do; a dress's parts share one colour."""
+    skin = SKIN_TONES[rng.integers(len(SKIN_TONES))] * rng.uniform(0.92, 1.08)
+    hair = HAIR_COLOURS[rng.integers(len(HAIR_COLOURS))]
+    shoes = np.full(3, 0.08) if rng.random() < 0.6 else np.full(3, 0.85)
+    used: list[np.ndarray] = []
+    by_name: dict[str, np.ndarray] = {}
+    out = []
+    for p in parts:
+        label = SCAN_LABELS[p.label]
+        if label == "skin":
+            base, pattern = skin, 0.03
+        elif label == "hair":
+            base, pattern = hair, 0.03
+        elif label == "shoes":
+            base, pattern = shoes, 0.02
+        else:
+            key = "dress" if p.name.startswith("dress") else p.name
+            if key not in by_name:
+                for _ in range(20):  # a colour apart from the outfit's others
+                    if rng.random() < 0.15:
+                        c = np.clip(skin * rng.uniform(0.85, 1.15, 3), 0, 1)
+                    else:
+                        c = _hsv(rng.random(), rng.uniform(0.15, 0.9), rng.uniform(0.15, 0.95))
+                    if all(np.linalg.norm(c - u) > 0.25 for u in used):
+                        break
+                used.append(c)
+                by_name[key] = c
+            base, pattern = by_name[key], rng.uniform(0.03, 0.12)
+        v = np.asarray(p.vertices, np.float64)
+        if label not in ("skin", "hair", "shoes") and rng.random() < 0.3:  # stripes
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            tex = np.sin(2 * np.pi * (v @ axis) / rng.uniform(0.02, 0.08))[:, None]
+        else:
+            tex = 2.0 * _smooth_field(v, rng)[:, None] - 1.0
+        col = np.clip(base[None] * (1.0 + pattern * tex), 0.0, 1.0)
+        out.append(Part(p.name, p.label, p.vertices, p.faces, col))
+    return out
 
 
 # ------------------------------------------------------------------------------------------------
@@ -321,6 +419,8 @@ def dress_body(
 
     if outfit.upper:
         off = base + outfit.looseness * (0.6 * field_ + 0.8 * hem) + 0.004
+        if outfit.tight:
+            off = 0.002 + 0.002 * field_
         mask = masks[outfit.upper]
         if hull is not None:
             # worn with a skirt: the top reaches 4-10 cm below the waist
@@ -475,6 +575,14 @@ def scan_parts(parts: list[Part], cfg: ScanConfig, rng: np.random.Generator):
 
     Returns ``points`` (N, 3), ``normals`` (N, 3) facing the camera that saw each point (estimated
     from the points themselves, as a real pipeline must), and ``labels`` (N,) of the part hit."""
+    points, normals, labels, _ = _scan(parts, cfg, rng, None)
+    return points, normals, labels
+
+
+def _scan(parts: list[Part], cfg: ScanConfig, rng: np.random.Generator, colour_rng: np.random.Generator | None):
+    """:func:`scan_parts`, and the colour each point was seen in when ``colour_rng`` is given and every
+    part has colours (else None): the albedo at the hit times the camera's exposure and the shading
+    (0.6 + 0.4 cos of the angle between ray and surface), plus noise."""
     import open3d as o3d
 
     # the whole scene as one mesh, each triangle knowing its part's label
@@ -487,10 +595,12 @@ def scan_parts(parts: list[Part], cfg: ScanConfig, rng: np.random.Generator):
     normal = face_normals(allv.astype(np.float32), allf)
     center = 0.5 * (allv.min(0) + allv.max(0))
     height = float(allv[:, 2].max() - allv[:, 2].min())
-    pts, lab, eyes = [], [], []
+    coloured = colour_rng is not None and all(p.colours is not None for p in parts)
+    allc = np.concatenate([p.colours for p in parts]) if coloured else None
+    pts, lab, eyes, cols = [], [], [], []
     for eye, target in _cameras(center, height, cfg, rng):
         rays = _rays(eye, target, cfg)
-        t, tri, _ = scene.cast_first(rays[:, :3], rays[:, 3:])
+        t, tri, bary = scene.cast_first(rays[:, :3], rays[:, 3:])
         ok = np.isfinite(t)
         cosang = np.abs(np.einsum("ij,ij->i", normal[np.maximum(tri, 0)], rays[:, 3:]))
         ok &= cosang > cfg.grazing_cos
@@ -499,6 +609,12 @@ def scan_parts(parts: list[Part], cfg: ScanConfig, rng: np.random.Generator):
         pts.append(rays[ok, :3] + rays[ok, 3:] * tt[:, None])
         lab.append(face_label[tri[ok]])
         eyes.append(np.broadcast_to(eye, (ok.sum(), 3)))
+        if coloured:
+            albedo = np.einsum("nk,nkc->nc", bary[ok], allc[allf[tri[ok]]])
+            gain = 1.0 + colour_rng.uniform(-cfg.exposure, cfg.exposure)
+            shade = 0.6 + 0.4 * cosang[ok, None]
+            noise = colour_rng.normal(0, cfg.colour_noise, (ok.sum(), 3))
+            cols.append(np.clip(albedo * gain * shade + noise, 0.0, 1.0))
     points = np.concatenate(pts)
     labels = np.concatenate(lab)
     eye = np.concatenate(eyes)
@@ -507,7 +623,7 @@ def scan_parts(parts: list[Part], cfg: ScanConfig, rng: np.random.Generator):
     normals = np.asarray(pcd.normals)
     flip = np.einsum("ij,ij->i", normals, eye - points) < 0
     normals[flip] *= -1
-    return points, normals, labels
+    return points, normals, labels, (np.concatenate(cols) if coloured else None)
 
 
 def reconstruct(
@@ -515,10 +631,18 @@ def reconstruct(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Screened Poisson surface of an oriented point cloud; low-density vertices trimmed and pieces
     under 2 % of the largest one dropped. Returns (vertices, faces)."""
+    v, f, _ = _poisson(points, normals, depth, trim_quantile, None)
+    return v, f
+
+
+def _poisson(points, normals, depth, trim_quantile, colours):
+    """:func:`reconstruct`, with the vertex colours Poisson interpolates from ``colours`` (or None)."""
     import open3d as o3d
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pcd.normals = o3d.utility.Vector3dVector(normals)
+    if colours is not None:
+        pcd.colors = o3d.utility.Vector3dVector(np.asarray(colours, np.float64))
     # one thread: open3d's threaded Poisson does not give the same surface twice for the same points
     mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth, n_threads=1)
     dens = np.asarray(dens)
@@ -532,7 +656,8 @@ def reconstruct(
     f = np.asarray(mesh.triangles).astype(np.int64)
     if len(f) == 0:
         raise InputError("Poisson reconstruction of the virtual scan produced no surface.")
-    return v, f
+    c = np.clip(np.asarray(mesh.vertex_colors, np.float64), 0.0, 1.0) if colours is not None else None
+    return v, f, c
 
 
 @dataclass
@@ -546,21 +671,29 @@ class VirtualScan:
     parts: list[Part]
     truth: dict = field(default_factory=dict)
     """Body parameters and truth arrays (``body_vertices``, ``joints``), JSON-able except arrays."""
+    colours: np.ndarray | None = None
+    """(V, 3) vertex colours in [0, 1] (``ScanConfig.colour``), or None."""
 
 
 def virtual_scan(
     parts: list[Part], cfg: ScanConfig = ScanConfig(), seed: int = 0, truth: dict | None = None
 ) -> VirtualScan:
-    """Scan a scene of labelled parts into a fused, noisy, holed, reconstructed mesh with labels."""
+    """Scan a scene of labelled parts into a fused, noisy, holed, reconstructed mesh with labels
+    (and colours, with ``cfg.colour``: unpainted parts are painted first)."""
     rng = np.random.default_rng(seed)
-    points, normals, labels = scan_parts(parts, cfg, rng)
+    colour_rng = None
+    if cfg.colour:
+        colour_rng = np.random.default_rng([seed, 7])
+        if any(p.colours is None for p in parts):
+            parts = paint_parts(parts, colour_rng)
+    points, normals, labels, colours = _scan(parts, cfg, rng, colour_rng)
     if len(points) < 1000:
         raise InputError("the virtual cameras saw almost nothing of the scene.")
-    v, f = reconstruct(points, normals, cfg.poisson_depth, cfg.trim_quantile)
+    v, f, c = _poisson(points, normals, cfg.poisson_depth, cfg.trim_quantile, colours)
     _, idx = cKDTree(points).query(v, k=5)
     votes = labels[idx]
     lab = np.array([np.bincount(r, minlength=len(SCAN_LABELS)).argmax() for r in votes], dtype=np.int64)
-    return VirtualScan(v, f, lab, parts, dict(truth or {}))
+    return VirtualScan(v, f, lab, parts, dict(truth or {}), c)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -576,7 +709,7 @@ def to_pipeline_frame(parts: list[Part], truth_points: dict[str, np.ndarray] | N
     shift = np.array(
         [-0.5 * (allv[:, 0].min() + allv[:, 0].max()), -0.5 * (allv[:, 1].min() + allv[:, 1].max()), -allv[:, 2].min()]
     )
-    out = [Part(p.name, p.label, p.vertices @ R.T + shift, p.faces) for p in parts]
+    out = [Part(p.name, p.label, p.vertices @ R.T + shift, p.faces, p.colours) for p in parts]
     moved = {k: np.asarray(v) @ R.T + shift for k, v in (truth_points or {}).items()}
     return out, moved, R, shift
 
@@ -676,7 +809,12 @@ def write_virtual_scan(scan: VirtualScan, folder: Path) -> dict[str, Path]:
         "truth": folder / "truth.json",
         "arrays": folder / "truth.npz",
     }
-    trimesh.Trimesh(scan.vertices, scan.faces, process=False).export(files["scan"])
+    mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+    if scan.colours is not None:
+        mesh.visual.vertex_colors = np.concatenate(
+            [np.round(255 * scan.colours), np.full((len(scan.colours), 1), 255)], axis=1
+        ).astype(np.uint8)
+    mesh.export(files["scan"])
     np.save(files["labels"], scan.labels)
     arrays = {k: np.asarray(v) for k, v in scan.truth.items() if isinstance(v, np.ndarray)}
     meta = {k: v for k, v in scan.truth.items() if not isinstance(v, np.ndarray)}
@@ -689,6 +827,16 @@ def write_virtual_scan(scan: VirtualScan, folder: Path) -> dict[str, Path]:
     np.savez_compressed(files["arrays"], **arrays)
     files["truth"].write_text(json.dumps(meta, indent=1))
     return files
+
+
+def read_scan_colours(folder: Path) -> np.ndarray | None:
+    """(V, 3) vertex colours in [0, 1] of a folder's ``scan.ply``, or None if it has none."""
+    import trimesh
+
+    m = trimesh.load(Path(folder) / "scan.ply", process=False, force="mesh")
+    if getattr(m.visual, "kind", None) != "vertex":
+        return None
+    return np.asarray(m.visual.vertex_colors, np.float64)[:, :3] / 255.0
 
 
 def read_virtual_scan(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
@@ -771,23 +919,25 @@ def make_scan_set(
     Existing complete folders are kept."""
     out = Path(out)
     names = list(outfits or OUTFITS)
-    unknown = [n for n in names if n not in OUTFITS and n not in MAKEHUMAN_OUTFITS]
+    unknown = [n for n in names if n not in _known()]
     if unknown:
-        raise InputError(f"Unknown outfit(s) {unknown}; known: {', '.join([*OUTFITS, *MAKEHUMAN_OUTFITS])}.")
+        raise InputError(f"Unknown outfit(s) {unknown}; known: {', '.join(_known())}.")
     folders = []
     for i in range(count):
         folder = out / f"scan_{i:03d}"
         folders.append(folder)
         if (folder / "truth.json").is_file() and (folder / "scan.ply").is_file():
-            if progress is not None:
-                progress(1)
-            continue
+            meta = json.loads((folder / "truth.json").read_text())
+            if bool(meta.get("colour", False)) == cfg.colour:
+                if progress is not None:
+                    progress(1)
+                continue
         rng = np.random.default_rng([seed, i])
         outfit = outfit_named(names[i % len(names)])
         shape = random_shape(body, rng)
         pose = random_pose(body, rng, arms)
         parts, truth = anny_scene(body, shape, pose, outfit, seed=seed * 1000 + i, yaw=float(rng.uniform(0, 2 * np.pi)))
-        scan = virtual_scan(parts, cfg, seed=seed * 1000 + i, truth=truth)
+        scan = virtual_scan(parts, cfg, seed=seed * 1000 + i, truth={**truth, "colour": cfg.colour})
         write_virtual_scan(scan, folder)
         if progress is not None:
             progress(1)

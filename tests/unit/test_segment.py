@@ -13,6 +13,7 @@ from deepcloth.garment.types import SKIN, UPPER
 from deepcloth.geometry import edges as mesh_edges
 from deepcloth.geometry import vertex_normals
 from deepcloth.segment.labels import (
+    SegmentConfig,
     accuracy,
     clean_components,
     garment_meshes,
@@ -258,3 +259,43 @@ def test_head_shift_recovers_the_fitted_heads_slide_from_the_face():
     est = head_shift(d, n)
     assert np.linalg.norm(est + slide) < 0.003
     assert np.allclose(head_shift(np.zeros(50), n[:50]), 0.0)
+
+
+def test_a_coloured_scan_uses_colour_to_tell_a_tight_top_from_skin(body):
+    """A long-sleeve top that fits like a second skin (2-4 mm off the body) reads as skin from its
+    distance alone; the colour of the bare face says what skin looks like, and the top is not it."""
+    from deepcloth.synth import virtual_scan as V
+
+    rng = np.random.default_rng(1)
+    outfit = V.HARD_OUTFITS["tight_longsleeve_pants"]
+    parts, truth = V.anny_scene(
+        body, V.random_shape(body, rng), V.random_pose(body, rng, "down"), outfit, seed=1, yaw=0.5
+    )
+    cfg = V.ScanConfig(cameras_per_ring=6, resolution=(80, 130), poisson_depth=7, colour=True)
+    scan = V.virtual_scan(parts, cfg, seed=1, truth=truth)
+    args = (scan.vertices, scan.faces, truth["body_vertices"], body, np.asarray(truth["shape"]))
+    plain = segment_scan(*args)
+    coloured = segment_scan(*args, scan.colours)
+    assert coloured.metrics["colour"] == 1 and plain.metrics["colour"] == 0
+    assert iou(plain.labels, scan.labels, UPPER) < 0.6  # mostly skin by geometry
+    assert iou(coloured.labels, scan.labels, UPPER) > 0.9
+    assert accuracy(coloured.labels, scan.labels) > accuracy(plain.labels, scan.labels) + 0.1
+    off = segment_scan(*args, scan.colours, SegmentConfig(use_colour=False))
+    assert np.array_equal(off.labels, plain.labels)
+
+
+def test_skin_colour_distance_weighs_hue_above_brightness():
+    from deepcloth.segment.labels import skin_colour_distance
+
+    rng = np.random.default_rng(0)
+    skin = np.array([0.85, 0.68, 0.56]) * rng.uniform(0.8, 1.1, (400, 1)) + rng.normal(0, 0.01, (400, 3))
+    darker = skin[:50] * 0.6  # the same skin in shadow
+    green = np.tile([0.2, 0.6, 0.25], (50, 1))  # a garment
+    c = np.clip(np.concatenate([skin, darker, green]), 0, 1)
+    sel = np.zeros(len(c), bool)
+    sel[:400] = True
+    dist = skin_colour_distance(c, sel)
+    assert np.median(dist[:400]) < 1.5
+    assert np.median(dist[400:450]) < np.median(dist[450:]) / 3
+    assert dist[450:].min() > 10
+    assert skin_colour_distance(c, np.zeros(len(c), bool)) is None

@@ -225,3 +225,25 @@ def test_same_seed_same_scan(scene):
     b = V.virtual_scan(parts, FAST, seed=5, truth=truth)
     assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
     assert np.array_equal(a.labels, b.labels)
+
+
+def test_coloured_scan_has_the_same_geometry_and_each_part_its_colour(scene, tmp_path):
+    parts, truth = scene
+    plain = V.virtual_scan(parts, FAST, seed=2, truth=truth)
+    cfg = V.ScanConfig(**{**FAST.__dict__, "colour": True})
+    col = V.virtual_scan(parts, cfg, seed=2, truth=truth)
+    # painting and exposure draw from a stream of their own: the surface is the same
+    assert plain.colours is None and np.array_equal(plain.vertices, col.vertices)
+    assert col.colours.shape == (len(col.vertices), 3) and 0 <= col.colours.min() and col.colours.max() <= 1
+    # each label's vertices share a colour, far from the other labels' (the garments have their own)
+    mean = {k: col.colours[col.labels == k].mean(0) for k in np.unique(col.labels)}
+    spread = {k: np.linalg.norm(col.colours[col.labels == k] - mean[k], axis=1).mean() for k in mean}
+    skin, upper, lower = (SCAN_LABELS.index(n) for n in ("skin", "upper", "lower"))
+    assert np.linalg.norm(mean[upper] - mean[lower]) > 2 * max(spread[upper], spread[lower])
+    assert np.linalg.norm(mean[upper] - mean[skin]) > spread[upper]
+    # written into the PLY, read back to within 8-bit rounding
+    V.write_virtual_scan(col, tmp_path / "c")
+    back = V.read_scan_colours(tmp_path / "c")
+    assert np.abs(back - col.colours).max() <= 0.5 / 255 + 1e-9
+    V.write_virtual_scan(plain, tmp_path / "p")
+    assert V.read_scan_colours(tmp_path / "p") is None
