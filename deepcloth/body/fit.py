@@ -110,7 +110,8 @@ class FitConfig:
     """A scan point farther than this from the fitted body, whose nearest body point lies on an arm
     or on the trunk above the pelvis, is *unexplained*: no garment stands that far off the arms and
     chest, but a limb the fit lost does (an arm left inside the trunk). Skirts and coats below the
-    pelvis, which stand off the legs, are not counted."""
+    pelvis, which stand off the legs, are not counted. Given for a person 1.7 m tall; a shorter
+    scan (a child) gets a threshold shorter in proportion (``unexplained_mm()``)."""
     max_unexplained: float = 0.01
     """Largest share of the scan's area that may be unexplained. Above it the fit starts again from
     the other arm poses (each of the lost side's arms set to each initial arm pose, the stages that
@@ -902,7 +903,9 @@ class _BodyFit:
             pts = (scale * pts + st.t).numpy().astype(np.float64)
             pelvis = (scale * joints[self.sj["pelvis"]] + st.t).numpy().astype(np.float64)
         root = Rotation.from_rotvec(st.P.detach().numpy()[0].astype(np.float64))
-        return unexplained(self.scan.points, pts, None, self.body.regions[self.bi], pelvis, root, self.cfg)
+        return unexplained(
+            self.scan.points, pts, None, self.body.regions[self.bi], pelvis, root, self.cfg, self.scan.info["height"]
+        )
 
     def _restart(self, st: _Start, sides: list[str], angle: float, name: str) -> _Start:
         """A copy of ``st`` (pose, shape, translation, scale; a new optimiser) with the shoulders of
@@ -989,8 +992,16 @@ class _BodyFit:
             "loss": st.loss,
         }
         metrics["residual_p30_mm"] = _check_explained(res, cfg)
+        height = float(scan.info["height"])
         un = unexplained(
-            scan.points, verts, body.faces, body.regions, joints[self.sj["pelvis"]], Rotation.from_rotvec(pose[0]), cfg
+            scan.points,
+            verts,
+            body.faces,
+            body.regions,
+            joints[self.sj["pelvis"]],
+            Rotation.from_rotvec(pose[0]),
+            cfg,
+            height,
         )
         metrics["unexplained_share"] = un["share"]
         metrics["restarted"] = int(st.restarted)
@@ -998,12 +1009,27 @@ class _BodyFit:
             sides = [name for key, name in (("l", "left"), ("r", "right")) if un[key] > cfg.max_unexplained / 2]
             where = f"the body's {' and '.join(sides)} arm" if sides else "the arms and chest"
             raise InputError(
-                f"The body fit leaves {100 * un['share']:.1f} % of the scan more than {cfg.unexplained_mm:.0f} mm "
+                f"The body fit leaves {100 * un['share']:.1f} % of the scan more than "
+                f"{unexplained_mm(cfg, height):.0f} mm "
                 f"from the body around {where}, even when started again from other arm poses: a limb the "
                 f"fit cannot place (an unusual pose?), so it is refused rather than passed on "
                 f"(align.max_unexplained {cfg.max_unexplained:g})."
             )
         return FitResult(pose, shape, translation, scale, verts, joints, metrics)
+
+
+REFERENCE_HEIGHT_M = 1.7
+"""The height ``FitConfig.unexplained_mm`` is given for: shorter people (children) get a threshold
+shorter in proportion, taller ones keep it."""
+
+
+def unexplained_mm(cfg: FitConfig, height: float | None = None) -> float:
+    """The unexplained distance (mm) for a scan ``height`` (m) tall: ``cfg.unexplained_mm`` scaled by
+    ``height / REFERENCE_HEIGHT_M`` below that height (a child's arm lost along a dress lies 3-4 cm
+    from its hips, not 6), unscaled above it or without a height."""
+    if height is None or not height > 0:
+        return float(cfg.unexplained_mm)
+    return float(cfg.unexplained_mm) * min(1.0, float(height) / REFERENCE_HEIGHT_M)
 
 
 def unexplained(
@@ -1014,13 +1040,14 @@ def unexplained(
     pelvis: np.ndarray,
     root: Rotation,
     cfg: FitConfig,
+    height: float | None = None,
 ) -> dict:
-    """The share of ``points`` (area-uniform scan samples) farther than ``cfg.unexplained_mm`` from
-    the body whose nearest body point lies on an arm or on the trunk above the ``pelvis`` joint —
-    the scan a lost arm leaves unexplained — in all (``share``) and on each side of the body
-    (``l``, ``r``: along the root's lateral axis, +X of the zero pose). ``body_points`` are the
-    body's vertices (distances to its surface when ``body_faces`` is given, else to the points);
-    ``regions`` their :data:`deepcloth.body.base.REGIONS` index."""
+    """The share of ``points`` (area-uniform scan samples) farther than :func:`unexplained_mm` (for a
+    scan ``height`` m tall) from the body whose nearest body point lies on an arm or on the trunk
+    above the ``pelvis`` joint — the scan a lost arm leaves unexplained — in all (``share``) and on
+    each side of the body (``l``, ``r``: along the root's lateral axis, +X of the zero pose).
+    ``body_points`` are the body's vertices (distances to its surface when ``body_faces`` is given,
+    else to the points); ``regions`` their :data:`deepcloth.body.base.REGIONS` index."""
     from deepcloth.body.base import REGIONS
 
     if body_faces is not None:
@@ -1031,7 +1058,7 @@ def unexplained(
     reg = np.asarray(regions)[nn]
     arms = np.isin(reg, [REGIONS.index(r) for r in ("upper_arm", "forearm", "hand")])
     chest = (reg == REGIONS.index("torso")) & (points[:, 2] > pelvis[2])
-    lost = (dist > cfg.unexplained_mm / 1000.0) & (arms | chest)
+    lost = (dist > unexplained_mm(cfg, height) / 1000.0) & (arms | chest)
     side = (points - pelvis) @ root.apply([1.0, 0.0, 0.0])
     n = max(len(points), 1)
     return {

@@ -126,7 +126,8 @@ align:
   # A scan point farther than this from the fitted body, whose nearest body point lies on an arm or
   # on the trunk above the pelvis, is *unexplained*: no garment stands that far off the arms and
   # chest, but a limb the fit lost does (an arm left inside the trunk). Skirts and coats below the
-  # pelvis, which stand off the legs, are not counted.
+  # pelvis, which stand off the legs, are not counted. Given for a person 1.7 m tall; a shorter scan
+  # (a child) gets a threshold shorter in proportion (``unexplained_mm()``).
   unexplained_mm: 60.0
   # Largest share of the scan's area that may be unexplained. Above it the fit starts again from the
   # other arm poses (each of the lost side's arms set to each initial arm pose, the stages that

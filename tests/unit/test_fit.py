@@ -251,6 +251,26 @@ def test_unexplained_counts_far_scan_around_the_arms_and_chest_only():
     assert unexplained(near, body_pts, None, regions, pelvis, Rotation.identity(), cfg)["share"] == 0.0
 
 
+def test_unexplained_distance_scales_down_with_a_short_scan():
+    """A child's arm lost along a dress lies 3-4 cm from its hips, not 6: below 1.7 m the distance
+    shrinks with the scan's height; above it, and without a height, it stays."""
+    from scipy.spatial.transform import Rotation
+
+    from deepcloth.body.base import REGIONS
+    from deepcloth.body.fit import unexplained, unexplained_mm
+
+    cfg = FitConfig()
+    assert unexplained_mm(cfg) == unexplained_mm(cfg, 1.9) == 60.0
+    assert unexplained_mm(cfg, 0.85) == pytest.approx(30.0)
+    body_pts = np.array([[0.15, 0, 0.65], [0.0, 0, 0.6]])
+    regions = np.array([REGIONS.index("forearm"), REGIONS.index("torso")])
+    points = np.array([[0.15, 0.04, 0.65], [0.0, 0.01, 0.6]])  # 4 cm off the forearm, 1 cm off the chest
+    args = (points, body_pts, None, regions, np.array([0.0, 0.0, 0.45]), Rotation.identity(), cfg)
+    assert unexplained(*args)["share"] == 0.0
+    assert unexplained(*args, 1.75)["share"] == 0.0
+    assert unexplained(*args, 0.85)["share"] == pytest.approx(0.5)
+
+
 def test_refuses_a_fit_that_leaves_the_scan_beside_the_chest_unexplained(body):
     """A body with a ball held 14-32 cm in front of (or behind) its chest: no arm pose explains the
     ball, so the fit is refused with one sentence rather than passed on."""
