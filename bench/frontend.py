@@ -235,6 +235,10 @@ def run_case(body, case, records, fit_overrides=None):
             rec(f"segment_iou_without_colour_{cname}", iou(plain, truth, k), "fraction")
 
 
+GROUPS = ("virtual", "makehuman", "composite", "garmentcode", "apose", "lostarm", "colour", "tight", "heldout_colour")
+"""The case groups (``--groups``), in the order of the table's means."""
+
+
 def table(records):
     metrics = [
         "align_vertex_error",
@@ -264,17 +268,7 @@ def table(records):
         row.append(" ".join(f"{k}={v:.2f}" for k, v in ious))
         rows.append(row)
     # means per kind
-    for kind in (
-        "virtual",
-        "makehuman",
-        "composite",
-        "garmentcode",
-        "apose",
-        "lostarm",
-        "colour",
-        "tight",
-        "heldout_colour",
-    ):
+    for kind in GROUPS:
         sel = [c for c in cases if c.startswith(kind + "/")]
         if len(sel) > 1:
             row = [f"mean {kind} ({len(sel)})"]
@@ -341,17 +335,7 @@ def main(argv=None) -> int:
     )
     args = ap.parse_args(argv)
     groups = {g.strip() for g in args.groups.split(",") if g.strip()}
-    known = {
-        "virtual",
-        "makehuman",
-        "composite",
-        "garmentcode",
-        "apose",
-        "lostarm",
-        "colour",
-        "tight",
-        "heldout_colour",
-    }
+    known = set(GROUPS)
     if not groups <= known:
         ap.error(f"unknown group(s) {sorted(groups - known)}; known: {', '.join(sorted(known))}")
     from deepcloth.body import BodyConfig, load_body
@@ -370,65 +354,32 @@ def main(argv=None) -> int:
         cases += comp[:1] if args.quick else comp
     if "garmentcode" in groups and not args.quick:
         cases += body_cases()
-    if "apose" in groups:
-        from deepcloth.synth.virtual_scan import OUTFITS
+    from deepcloth.synth.virtual_scan import HARD_OUTFITS, OUTFITS
 
-        cases += virtual_cases(
-            body,
-            1 if args.quick else args.apose_count,
-            ROOT / "runs" / "frontend" / "virtual_apose",
-            outfits=(*OUTFITS, *MAKEHUMAN_OUTFITS),
-            group="apose",
-            seed=3,
-            arms="A",
-        )
+    every = (*OUTFITS, *MAKEHUMAN_OUTFITS)
+    # group, folder under runs/frontend, outfits, seed, quick count, full count, arms, colour
+    scan_groups = [
+        ("apose", "virtual_apose", every, 3, 1, args.apose_count, "A", False),
+        ("colour", "virtual_colour", every, 5, 2, args.colour_count, None, True),
+        # never tuned on: one coloured scan per outfit and tight tops, on new seeds
+        ("heldout_colour", "heldout_colour", every, 8, 2, args.colour_count, None, True),
+        ("heldout_colour", "heldout_tight", tuple(HARD_OUTFITS), 9, 1, args.tight_count, None, True),
+        ("tight", "virtual_tight", tuple(HARD_OUTFITS), 6, 2, args.tight_count, None, True),
+    ]
+    for group, folder, outfits, seed, quick, full, arms, colour in scan_groups:
+        if group in groups:
+            cases += virtual_cases(
+                body,
+                quick if args.quick else full,
+                ROOT / "runs" / "frontend" / folder,
+                outfits=outfits,
+                group=group,
+                seed=seed,
+                arms=arms,
+                colour=colour,
+            )
     if "lostarm" in groups:
         cases += lost_arm_cases(body, LOST_ARM[:1] if args.quick else LOST_ARM)
-    if "colour" in groups:
-        from deepcloth.synth.virtual_scan import OUTFITS
-
-        cases += virtual_cases(
-            body,
-            2 if args.quick else args.colour_count,
-            ROOT / "runs" / "frontend" / "virtual_colour",
-            outfits=(*OUTFITS, *MAKEHUMAN_OUTFITS),
-            group="colour",
-            seed=5,
-            colour=True,
-        )
-    if "heldout_colour" in groups:  # never tuned on: one coloured scan per outfit and tight tops, new seeds
-        from deepcloth.synth.virtual_scan import HARD_OUTFITS, OUTFITS
-
-        cases += virtual_cases(
-            body,
-            2 if args.quick else args.colour_count,
-            ROOT / "runs" / "frontend" / "heldout_colour",
-            outfits=(*OUTFITS, *MAKEHUMAN_OUTFITS),
-            group="heldout_colour",
-            seed=8,
-            colour=True,
-        )
-        cases += virtual_cases(
-            body,
-            1 if args.quick else args.tight_count,
-            ROOT / "runs" / "frontend" / "heldout_tight",
-            outfits=tuple(HARD_OUTFITS),
-            group="heldout_colour",
-            seed=9,
-            colour=True,
-        )
-    if "tight" in groups:
-        from deepcloth.synth.virtual_scan import HARD_OUTFITS
-
-        cases += virtual_cases(
-            body,
-            2 if args.quick else args.tight_count,
-            ROOT / "runs" / "frontend" / "virtual_tight",
-            outfits=tuple(HARD_OUTFITS),
-            group="tight",
-            seed=6,
-            colour=True,
-        )
     overrides = {} if args.max_unexplained is None else {"max_unexplained": args.max_unexplained}
     records: list[dict] = []
     from deepcloth.errors import DeepclothError
