@@ -22,7 +22,11 @@ def scans(
         help="Comma-separated outfits to cycle through (default: the procedural ones): "
         "tshirt_pants, longsleeve_shorts, tank_skirt, dress, loose_tshirt_shorts; or the "
         "bundled MakeHuman outfits: mh_male_casualsuit01, mh_male_casualsuit02, "
-        "mh_male_casualsuit03, mh_female_casualsuit01, mh_female_sportsuit01.",
+        "mh_male_casualsuit03, mh_female_casualsuit01, mh_female_sportsuit01; or tops that fit "
+        "like a second skin: tight_longsleeve_pants, tight_tank_shorts.",
+    ),
+    colour: bool = typer.Option(
+        False, "--colour/--no-colour", help="Record colour (each part painted; scan.ply gets vertex colours)."
     ),
     cameras: Optional[int] = dataclass_option(*_SCAN, "cameras_per_ring", "--cameras", suffix="(3 rings)"),
     noise_mm: Optional[float] = dataclass_option(*_SCAN, "noise_mm", suffix="(mm)"),
@@ -43,7 +47,7 @@ def scans(
     if cameras < 1 or poisson_depth < 5 or noise_mm < 0:
         raise UsageError("Use at least 1 camera, a Poisson depth of at least 5 and a noise >= 0.")
     names = tuple(s.strip() for s in outfits.split(",")) if outfits else None
-    cfg = ScanConfig(**given)
+    cfg = ScanConfig(**given, colour=colour)
     body = load_body("anny")
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()) as bar:
         task = bar.add_task("virtual scans", total=count)

@@ -266,3 +266,25 @@ def test_garment_maps_and_show_write_maps_and_pictures(tmp_path):
     assert (tmp_path / "pic_garment.png").stat().st_size > 1000
     r = dc("garment", "maps", "--makehuman", "nosuchoutfit", "--out", tmp_path)
     assert r.returncode == 65 and "unknown MakeHuman outfit" in r.stderr
+
+
+def test_synth_scans_with_colour_writes_a_coloured_scan(tmp_path):
+    import trimesh
+
+    from deepcloth.synth.virtual_scan import read_scan_colours
+
+    out = tmp_path / "scans"
+    args = ("synth", "scans", out, "--count", "1", "--cameras", "3", "--poisson-depth", "6")
+    r = dc(*args, "--colour", "--outfits", "tight_tank_shorts")
+    assert r.returncode == 0, r.stderr
+    colours = read_scan_colours(out / "scan_000")
+    mesh = trimesh.load(out / "scan_000" / "scan.ply", process=False, force="mesh")
+    assert colours is not None and colours.shape == (len(mesh.vertices), 3) and colours.std(0).max() > 0.05
+    meta = json.loads((out / "scan_000" / "truth.json").read_text())
+    assert meta["colour"] is True and meta["outfit"] == "tight_tank_shorts"
+    # the same folder asked for without colour is made again, not kept
+    r = dc(*args, "--outfits", "tight_tank_shorts")
+    assert r.returncode == 0, r.stderr
+    assert read_scan_colours(out / "scan_000") is None
+    r = dc(*args, "--outfits", "no_such_outfit")
+    assert r.returncode != 0 and "Unknown outfit" in (r.stderr + r.stdout) and "Traceback" not in r.stderr
