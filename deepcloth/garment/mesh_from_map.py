@@ -9,7 +9,9 @@ its distances), so its mesh reaches the island border.
 Across a seam the two sides then run along the same body curve with different samples; the
 stitcher merges entries that fall on the same body point and inserts every seam vertex of one side
 into the facing boundary edge of the other (T-junction removal), so the sides share their edges
-and the garment has no tear along a UV island border.
+and the garment has no tear along a UV island border. Last, the hem strip carries the garment's
+own edges (hems, cuffs, openings) half a texel past the last masked texels, where on average the
+true edge lies.
 
 The triangulation depends on the mask, the layout and the garment's own T-pose distance map, never
 on the pose: ``MapMesh`` is built once per garment and ``positions()`` evaluates it for any frame,
@@ -618,7 +620,9 @@ def build_map_mesh(
     (R, R) or (R, R, 1), the garment's own T-pose distance map (body atlas), puts each grid quad's
     diagonal on the shorter one of the decoded T-pose garment (body point + distance * normal; loose
     cloth and distance steps between neighbours otherwise get long bridging triangles) and makes the
-    seam-hole fill measure its new edges there too; without it only the body counts."""
+    seam-hole fill measure its new edges there too, and drops grid blocks with a seam entry that span
+    more than 3.5 texels on it; without it only the body counts. ``hem_step`` (texels; 0: none) is
+    how far the hem strip carries the garment's own edges past the last masked texels."""
     r = int(resolution)
     ras = layout.rasterize(r)
     m = np.asarray(mask, dtype=bool)
