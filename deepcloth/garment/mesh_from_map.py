@@ -186,6 +186,11 @@ def _entries(mask, ras, layout):
     )
 
 
+def _side_lengths(points, faces):
+    """(M, 3) lengths of each triangle's sides (a-b, b-c, c-a) on ``points``."""
+    return np.linalg.norm(points[faces] - points[np.roll(faces, -1, axis=1)], axis=-1)
+
+
 def _grid_triangles(tex, isl, ref, r):
     """Triangles of each island's grid of entries (shorter diagonal on the points ``ref``)."""
     tris = []
@@ -549,40 +554,39 @@ def _hem_outward(faces, tex, gutter, mask, ras, step):
     return be, verts[good], np.stack([row[good], col[good]], 1), st, step / np.linalg.norm(st, axis=1)
 
 
-def _add_strip(faces, rep, be, verts):
-    """Two triangles per boundary edge to the new copies of its ends (appended after the ``len(rep)``
-    entries; an end without a copy makes one of them degenerate, dropped)."""
-    n = len(rep)
+def _add_strip(faces, n, be, verts):
+    """Two triangles per boundary edge to the new copies of its ends (entries ``n``, ``n + 1``, ...
+    after the ``n`` there are; an end without a copy makes one of them degenerate, dropped)."""
     new_of = np.full(n, -1, dtype=np.int64)
     new_of[verts] = n + np.arange(len(verts))
     a, b = be[:, 0], be[:, 1]
     a2 = np.where(new_of[a] >= 0, new_of[a], a)
     b2 = np.where(new_of[b] >= 0, new_of[b], b)
     strip = np.concatenate([np.stack([b, a, a2], 1), np.stack([b, a2, b2], 1)])
-    return _clean(np.concatenate([faces, strip])), np.concatenate([rep, n + np.arange(len(verts))])
+    return _clean(np.concatenate([faces, strip]))
 
 
-def _atlas_hem(faces, rep, tex, gutter, mask, ras, layout, body_vertices, ref, uv, vm, step):
+def _atlas_hem(faces, tex, gutter, mask, ras, layout, body_vertices, ref, uv, vm, step):
     """Body atlas: each hem vertex's body point lies ``step`` texels toward its open neighbour
-    (projected onto the body), its value is its texel's. Returns (faces, rep, None or the new
-    entries' (face, bary, uv, value rows))."""
+    (projected onto the body), its value is its texel's. Returns (faces, None or the new entries'
+    (face, bary, uv, value rows))."""
     out = _hem_outward(faces, tex, gutter, mask, ras, step)
     if out is None:
-        return faces, rep, None
+        return faces, None
     be, verts, rc, st, t = out
     o = rc + st
     fo, bo = ras.face[o[:, 0], o[:, 1]], ras.bary[o[:, 0], o[:, 1]]
     p_o, _ = layout.surface(body_vertices, fo, bo)
     cl = closest_points(body_vertices, layout.faces, ref[verts] + t[:, None] * (p_o - ref[verts]))
     uv_new = uv[verts] + t[:, None] * (layout.point_uv(fo, bo) - uv[verts])
-    faces, rep = _add_strip(faces, rep, be, verts)
-    return faces, rep, (cl.face, cl.bary, uv_new, vm[verts])
+    return _add_strip(faces, len(uv), be, verts), (cl.face, cl.bary, uv_new, vm[verts])
 
 
 def _cylinder_hem(faces, tex, mask, ras, uv, vm, step):
     """Cylinder: a texel stores a 3D position, so each hem vertex carries it on along the grid,
     ``step`` texels past its texel on the line through the texel behind it (skipped where that one
-    is not in the mask). Returns (faces, None or the new entries' (uv, value rows))."""
+    is not in the mask). Returns (faces, None or the new entries' (face -1, bary 0, uv, value
+    rows))."""
     r = ras.resolution
     out = _hem_outward(faces, tex, np.zeros(len(uv), dtype=bool), mask, ras, step)
     if out is None:
@@ -601,8 +605,8 @@ def _cylinder_hem(faces, tex, mask, ras, uv, vm, step):
         (np.concatenate([1.0 + t, -t]), (np.concatenate([k, k]), np.concatenate([own, behind]))), shape=(len(k), r * r)
     )
     uv_new = uv[verts] + t[:, None] * st[:, ::-1] * np.array([1.0, -1.0]) / r  # (row, col) -> (u, v)
-    faces, _ = _add_strip(faces, np.arange(len(uv)), be, verts)
-    return faces, (uv_new, rows)
+    k = len(verts)
+    return _add_strip(faces, len(uv), be, verts), (np.full(k, -1, np.int64), np.zeros((k, 3)), uv_new, rows)
 
 
 def build_map_mesh(
@@ -653,37 +657,30 @@ def build_map_mesh(
     ext = None
     rep = np.arange(len(tex))
     if atlas and len(faces):
-        el = np.stack([np.linalg.norm(ref[faces[:, i]] - ref[faces[:, (i + 1) % 3]], axis=1) for i in range(3)], 1)
+        el = _side_lengths(ref, faces)
         h = float(np.median(el[:, :2]))
         faces = faces[el.max(1) <= 3.5 * h]
         if tpose_distance is not None and len(faces):
             # a block with seam entries where the island border turns: on the body it is short, on
             # cloth standing off the body (a trouser hem round the ankle) it can span the opening
-            ed = np.stack([np.linalg.norm(dec[faces[:, i]] - dec[faces[:, (i + 1) % 3]], axis=1) for i in range(3)], 1)
-            faces = faces[~(gutter[faces].any(1) & (ed.max(1) > 3.5 * h))]
+            faces = faces[~(gutter[faces].any(1) & (_side_lengths(dec, faces).max(1) > 3.5 * h))]
         faces = _orient_islands(faces, isl, ref, nrm)
         faces, rep = _stitch(faces, ref, gutter, h)
         hl = np.maximum(texel_spacing_at(layout, body_vertices, r, uv), h)
         faces = _close(faces, rep, ref, dec, uv * r, gutter, isl, h, hl, r)
-        faces, rep, ext = _atlas_hem(
-            faces, rep, tex, gutter, m, ras, layout, np.asarray(body_vertices, np.float64), ref, uv, vm, hem_step
+        faces, ext = _atlas_hem(
+            faces, tex, gutter, m, ras, layout, np.asarray(body_vertices, np.float64), ref, uv, vm, hem_step
         )
-        if ext is not None:
-            face, bary = np.concatenate([face, ext[0]]), np.concatenate([bary, ext[1]])
     elif not atlas:
         faces, ext = _cylinder_hem(faces, tex, m, ras, uv, vm, hem_step)
-        if ext is not None:
-            ext = (np.full(len(ext[0]), -1, dtype=np.int64), np.zeros((len(ext[0]), 3)), ext[0], ext[1])
-            face, bary = np.concatenate([face, ext[0]]), np.concatenate([bary, ext[1]])
-    if ext is not None:
+    if ext is not None:  # the hem strip's entries, each its own vertex
         k = len(ext[2])
-        uv = np.concatenate([uv, ext[2]])
+        face, bary, uv = np.concatenate([face, ext[0]]), np.concatenate([bary, ext[1]]), np.concatenate([uv, ext[2]])
         vm = sp.vstack([vm, ext[3]]).tocsr()
         gutter = np.concatenate([gutter, np.zeros(k, dtype=bool)])
+        rep = np.concatenate([rep, len(tex) + np.arange(k)])
         tex = np.concatenate([tex, np.full(k, -1, dtype=np.int64)])
-        if not atlas:
-            rep = np.arange(len(tex))
-    hem = np.arange(len(tex)) >= n_grid  # the entries _hem_strip added
+    hem = np.arange(len(tex)) >= n_grid  # the hem strip's entries
     used = np.unique(faces) if len(faces) else np.unique(rep)
     new_id = np.full(len(tex), -1, dtype=np.int64)
     new_id[used] = np.arange(len(used))

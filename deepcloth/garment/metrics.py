@@ -291,22 +291,32 @@ their pixels: the same body and resolution are asked again for every garment dec
 
 def _texel_size_field(layout, body_vertices: np.ndarray, r: int):
     """(sizes (K,) of the valid texels with a same-island neighbour, a cKDTree over their pixels)."""
-    from scipy.spatial import cKDTree
-
     ras = layout.rasterize(r)
-    isl = ras.island
     pos = np.zeros((r, r, 3))
     pos[ras.valid], _ = layout.surface(body_vertices, ras.face[ras.valid], ras.bary[ras.valid])
+    field = _neighbour_spacing(pos, ras.valid, ras.island)
+    if field is None:
+        raise InputError("The layout covers no two neighbouring texels at this resolution.")
+    return field
+
+
+def _neighbour_spacing(points: np.ndarray, have: np.ndarray, island: np.ndarray):
+    """Over a texel grid of ``points`` (R, R, 3) present where ``have``: for each present texel with
+    a present 4-neighbour on its ``island``, the largest distance to such a neighbour. Returns
+    (sizes (K,), cKDTree over those texels' pixels) or None when no texel has such a neighbour."""
+    from scipy.spatial import cKDTree
+
+    r = points.shape[0]
     size = np.zeros((r, r))
-    for axis in (0, 1):
-        lo = (slice(None, -1), slice(None)) if axis == 0 else (slice(None), slice(None, -1))
-        hi = (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None))
-        d = np.where((isl[lo] >= 0) & (isl[lo] == isl[hi]), np.linalg.norm(pos[hi] - pos[lo], axis=-1), 0.0)
+    for di, dj in ((0, 1), (1, 0)):
+        lo, hi = (slice(0, r - di), slice(0, r - dj)), (slice(di, r), slice(dj, r))
+        ok = have[lo] & have[hi] & (island[lo] == island[hi])
+        d = np.where(ok, np.linalg.norm(np.nan_to_num(points[hi] - points[lo]), axis=-1), 0.0)
         size[lo] = np.maximum(size[lo], d)
         size[hi] = np.maximum(size[hi], d)
-    ii, jj = np.nonzero(ras.valid & (size > 0))
+    ii, jj = np.nonzero(have & (size > 0))
     if len(ii) == 0:
-        raise InputError("The layout covers no two neighbouring texels at this resolution.")
+        return None
     return size[ii, jj], cKDTree(np.stack([ii, jj], 1))
 
 
@@ -318,26 +328,15 @@ def sample_spacing_at(points: np.ndarray, island: np.ndarray, uv: np.ndarray) ->
     limb (a trouser hem round the ankle) neighbouring samples lie several body texels apart on the
     garment; a triangle between them is coarse sampling, not a bridge: :func:`bridging_faces`
     judges edges against the larger of this and the body's texel size."""
-    from scipy.spatial import cKDTree
-
     from deepcloth.garment.layout import uv_to_pixel
 
     p = np.asarray(points, dtype=np.float64)
-    isl = np.asarray(island)
-    r = p.shape[0]
-    have = np.isfinite(p).all(-1)
-    size = np.zeros((r, r))
-    for di, dj in ((0, 1), (1, 0)):
-        lo, hi = (slice(0, r - di), slice(0, r - dj)), (slice(di, r), slice(dj, r))
-        ok = have[lo] & have[hi] & (isl[lo] == isl[hi])
-        d = np.where(ok, np.linalg.norm(np.nan_to_num(p[hi] - p[lo]), axis=-1), 0.0)
-        size[lo] = np.maximum(size[lo], d)
-        size[hi] = np.maximum(size[hi], d)
-    ii, jj = np.nonzero(have & (size > 0))
-    if len(ii) == 0:
+    field = _neighbour_spacing(p, np.isfinite(p).all(-1), np.asarray(island))
+    if field is None:
         raise InputError("The map has no two neighbouring samples to measure a spacing on.")
-    _, k = cKDTree(np.stack([ii, jj], 1)).query(uv_to_pixel(np.asarray(uv, dtype=np.float64).reshape(-1, 2), r))
-    return size[ii[k], jj[k]]
+    size, tree = field
+    _, k = tree.query(uv_to_pixel(np.asarray(uv, dtype=np.float64).reshape(-1, 2), p.shape[0]))
+    return size[k]
 
 
 def bridging_faces(reconstructed, texel_spacing, k: float = 2.0) -> np.ndarray:

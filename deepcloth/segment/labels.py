@@ -591,6 +591,7 @@ def segment_scan(
     crease = 1.0 - np.einsum("ij,ij->i", sn[edges[:, 0]], sn[edges[:, 1]])
     w = cfg.smoothness / (1.0 + (dd / (cfg.hem_step_mm / 1000)) ** 2) * np.exp(-crease / 0.3)
     has_colour = colours is not None and cfg.use_colour and len(colours) == len(v)
+    bare_face = face & (np.abs(d) < 0.015)  # where the skin's colour is read
     if has_colour:
         c = np.asarray(colours, np.float64)
         c = c / 255.0 if c.max() > 1.5 else c
@@ -600,7 +601,7 @@ def segment_scan(
             # the person's skin colour, from the bare face (never covered): a point whose colour is
             # far from it is not skin, however close to the body it lies (a top that fits like a
             # second skin); a garment in a skin-like colour gets no help from colour
-            unlike = skin_colour_distance(c, face & (np.abs(d) < 0.015))
+            unlike = skin_colour_distance(c, bare_face)
             if unlike is not None:
                 U[:, SKIN] += cfg.skin_colour_weight * _sigmoid(unlike - cfg.skin_colour_sigmas)
     labels = mrf_labels(U, edges, w)
@@ -609,7 +610,6 @@ def segment_scan(
         # the bare face where there is one, a garment's from its points that stand off the body (a
         # garment's label spilt onto bare skin near its border does not take the skin's colour in)
         Uc = U.copy()
-        bare_face = face & (np.abs(d) < 0.015)
         for k in range(K):
             sel = labels == k
             if k == SKIN and bare_face.sum() > 50:

@@ -627,16 +627,15 @@ def _scan(parts: list[Part], cfg: ScanConfig, rng: np.random.Generator, colour_r
 
 
 def reconstruct(
-    points: np.ndarray, normals: np.ndarray, depth: int = 8, trim_quantile: float = 0.03
-) -> tuple[np.ndarray, np.ndarray]:
+    points: np.ndarray,
+    normals: np.ndarray,
+    depth: int = 8,
+    trim_quantile: float = 0.03,
+    colours: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Screened Poisson surface of an oriented point cloud; low-density vertices trimmed and pieces
-    under 2 % of the largest one dropped. Returns (vertices, faces)."""
-    v, f, _ = _poisson(points, normals, depth, trim_quantile, None)
-    return v, f
-
-
-def _poisson(points, normals, depth, trim_quantile, colours):
-    """:func:`reconstruct`, with the vertex colours Poisson interpolates from ``colours`` (or None)."""
+    under 2 % of the largest one dropped. Returns (vertices, faces, the vertex colours Poisson
+    interpolates from the points' ``colours``, or None without them)."""
     import open3d as o3d
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
@@ -689,7 +688,7 @@ def virtual_scan(
     points, normals, labels, colours = _scan(parts, cfg, rng, colour_rng)
     if len(points) < 1000:
         raise InputError("the virtual cameras saw almost nothing of the scene.")
-    v, f, c = _poisson(points, normals, cfg.poisson_depth, cfg.trim_quantile, colours)
+    v, f, c = reconstruct(points, normals, cfg.poisson_depth, cfg.trim_quantile, colours)
     _, idx = cKDTree(points).query(v, k=5)
     votes = labels[idx]
     lab = np.array([np.bincount(r, minlength=len(SCAN_LABELS)).argmax() for r in votes], dtype=np.int64)
