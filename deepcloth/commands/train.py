@@ -73,6 +73,7 @@ def paramnet(
     width: Optional[int] = _net_option("width", "--width"),
     latent: Optional[int] = _net_option("latent", "--latent"),
     field_target: Optional[str] = _net_option("field_target", "--field-target"),
+    field_weight: Optional[float] = _net_option("field_weight", "--field-weight"),
     restart: bool = RESTART,
     max_epochs: Optional[int] = MAX_EPOCHS,
     threads: int = THREADS,
@@ -93,7 +94,9 @@ def paramnet(
     command = "deepcloth " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     for lay in layouts:
         ncfg = Config(
-            **dataclass_values(Config, width=width, latent=latent, field_target=field_target),
+            **dataclass_values(
+                Config, width=width, latent=latent, field_target=field_target, field_weight=field_weight
+            ),
             layout=lay,
             resolution=res,
         )

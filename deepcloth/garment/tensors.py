@@ -85,19 +85,26 @@ def tensors_to_maps(
     """Network outputs -> maps: ``tpose`` (B, C, R, R) and ``field`` (B, 1, R, R) tensors or arrays of
     garments of type ``kind`` on the body ``shape`` (S,) or (B, S). The mask is ``field > 0`` on
     the layout's valid texels (``body`` is needed for the body atlas), the T-pose map is zeroed
-    outside it, and the field is kept as predicted. The maps have no correspondence."""
+    outside it, and the field is kept as predicted. The maps have no correspondence.
+
+    On the cylinder ``tpose`` may also have one channel, the distance along each texel's ray (what
+    ParamNet writes): a T-pose cylinder texel stores its ray's hit, so the position is the point at
+    that distance on the ray of this garment type's layout."""
     gt = garment_type(kind)
     tp, fd = _hwc(tpose), _hwc(field)[..., 0]
     if tp.ndim != 4 or fd.ndim != 3 or tp.shape[:3] != fd.shape:
         raise ConfigError(f"tensors_to_maps needs (B, C, R, R) and (B, 1, R, R), got {tp.shape} and {fd.shape}.")
     b, r = tp.shape[0], tp.shape[1]
-    if tp.shape[-1] != tpose_channels(gt.layout):
+    atlas = gt.layout == Layout.BODY_ATLAS.value
+    if tp.shape[-1] != tpose_channels(gt.layout) and (atlas or tp.shape[-1] != 1):
         raise ConfigError(f"{gt.value} maps have {tpose_channels(gt.layout)} T-pose channel(s), got {tp.shape[-1]}.")
     y0 = config.y0(gt)
     lo = make_layout(gt.layout, body, y0=y0, drop_max=config.drop_max, normal_smoothing=config.normal_smoothing)
     valid = lo.rasterize(r).valid
+    if tp.shape[-1] == 1 and not atlas:
+        org, d = lo.texel_rays(r, np.zeros(3))
+        tp = org[None] + tp * d[None]
     shapes = np.broadcast_to(np.asarray(shape, dtype=np.float64), (b, np.asarray(shape).shape[-1]))
-    atlas = gt.layout == Layout.BODY_ATLAS.value
     out = []
     for i in range(b):
         mask = (fd[i] > 0) & valid

@@ -1,7 +1,13 @@
 """ParamNet (paper section 5): a garment's masked T-pose UV map ↔ a latent code z.
 
-One network per layout family. The encoder reads the T-pose map (normal distance on the body
-atlas, position on the cylinder), zeroed outside the mask, and the mask's bi-distance field; it is
+One network per layout family. The map it reads and writes is the distance along each texel's
+ray: the normal distance on the body atlas, and on the cylinder the horizontal distance of the
+stored position from the axis (a T-pose cylinder texel stores where its horizontal ray from the axis
+meets the garment, so that one number is the whole position: ``tensors_to_maps`` puts it back on the
+ray of the garment type's layout). The 3-channel positions asked the network to draw x = r cos θ and
+y = r sin θ over the disk and a height it could only get wrong; their per-channel spread (0.1–0.25 m)
+made a normalised error of 0.1 some 25–80 mm (docs/paramnet.md). The encoder reads that map, zeroed
+outside the mask, and the mask's bi-distance field; it is
 ResNet-18 shaped (a stride-2 stem and a stride-2 pool, then four stages of two basic residual blocks
 at widths w, 2w, 4w, 8w), and a linear layer turns the last 4×4 feature map into z. The decoder is
 a linear layer back to 8w×4×4 and stacked ×2 up-sampling + convolution blocks to the resolution,
@@ -19,8 +25,9 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
 from deepcloth.errors import ConfigError, ModelError
-from deepcloth.garment.tensors import tpose_channels
 from deepcloth.garment.types import Layout
 
 
@@ -29,7 +36,7 @@ class Config:
     """ParamNet's shape. Everything here is stored in the weights file's metadata."""
 
     layout: str = Layout.BODY_ATLAS.value
-    """Layout family: 'body_atlas' (1-channel normal distance) or 'cylinder' (3-channel position)."""
+    """Layout family: 'body_atlas' (upper garments, pants, jumpsuits) or 'cylinder' (skirts, dresses)."""
     resolution: int = 128
     """Map size R (a power of two ≥ 16); the representation's resolution."""
     latent: int = 256
@@ -62,7 +69,9 @@ class Config:
 
     @property
     def map_channels(self) -> int:
-        return tpose_channels(self.layout)
+        """Channels of the map the network reads and writes: one distance along the texel's ray in
+        both families (the cylinder's 3-channel positions are turned into it by ``ray_distance``)."""
+        return 1
 
     def to_json(self) -> str:
         d = asdict(self)
@@ -136,6 +145,16 @@ def _module_class():
             cfg.validate()
             self.cfg = cfg
             w, c = cfg.width, cfg.map_channels
+            # the cylinder texels' horizontal ray directions (cos θ, sin θ), fixed by the resolution
+            # (not stored: the layout gives them back)
+            if cfg.layout == Layout.CYLINDER.value:
+                from deepcloth.garment.layout import CylinderLayout
+
+                _, d = CylinderLayout().texel_rays(cfg.resolution, np.zeros(3))
+                rays = torch.from_numpy(np.moveaxis(d[..., :2], -1, 0).astype(np.float32))[None]
+            else:
+                rays = torch.zeros(1, 0, cfg.resolution, cfg.resolution)
+            self.register_buffer("rays", rays, persistent=False)
             widths = [w * 2**i for i in range(len(cfg.blocks))]
             stem = [nn.Conv2d(c + 1, w, 3, 2, 1, bias=False), group_norm(nn, w), nn.ReLU(inplace=True), nn.MaxPool2d(2)]
             stages, cin = [], w
@@ -165,10 +184,19 @@ def _module_class():
             self.register_buffer("map_scale", torch.ones(c))
             self.register_buffer("field_scale", torch.ones(1))
 
+        def ray_distance(self, tpose):
+            """(B, C, R, R) T-pose maps as the garment representation holds them → (B, 1, R, R) the
+            distance along each texel's ray the network works in (the body atlas's map as it is;
+            on the cylinder the position's horizontal component along the texel's direction)."""
+            if self.cfg.layout != Layout.CYLINDER.value:
+                return tpose
+            return (tpose[:, :2] * self.rays).sum(1, keepdim=True)
+
         # -- normalisation ---------------------------------------------------------------------
         def set_normalisation(self, tpose, field, mask) -> None:
-            """Per-channel offset and scale of the map over the masked texels, and the field's
-            scale, from training batches (B, C, R, R), (B, 1, R, R), (B, 1, R, R)."""
+            """Offset and scale of the map over the masked texels, and the field's scale, from
+            training batches (B, C, R, R), (B, 1, R, R), (B, 1, R, R)."""
+            tpose = self.ray_distance(tpose)
             m = mask.bool().expand_as(tpose)
             vals = [tpose[:, k][m[:, k]] for k in range(tpose.shape[1])]
             off = torch.stack([v.mean() if v.numel() else torch.zeros(()) for v in vals])
@@ -190,11 +218,12 @@ def _module_class():
         def _in(self, tpose, field, mask):
             off = self.map_offset.view(1, -1, 1, 1)
             sc = self.map_scale.view(1, -1, 1, 1)
-            return torch.cat([(tpose - off) / sc * mask, self.field_repr(field, mask)], dim=1)
+            return torch.cat([(self.ray_distance(tpose) - off) / sc * mask, self.field_repr(field, mask)], dim=1)
 
         # -- the two halves ----------------------------------------------------------------------
         def encode(self, tpose, field, mask):
-            """(B, C, R, R) map in metres, (B, 1, R, R) field, (B, 1, R, R) mask → (B, N) z."""
+            """(B, C, R, R) map in metres (as the representation holds it), (B, 1, R, R) field,
+            (B, 1, R, R) mask → (B, N) z."""
             h = self.encoder(self._in(tpose, field, mask))
             return self.to_latent(h.flatten(1))
 
@@ -205,7 +234,8 @@ def _module_class():
             return self.map_head(h), self.field_head(h)
 
         def decode(self, z):
-            """(B, N) z → (B, C, R, R) map in metres and (B, 1, R, R) field."""
+            """(B, N) z → (B, 1, R, R) distance map in metres (``tensors_to_maps`` makes it the
+            garment's maps) and (B, 1, R, R) field."""
             m, f = self.decode_normalised(z)
             off = self.map_offset.view(1, -1, 1, 1)
             sc = self.map_scale.view(1, -1, 1, 1)
@@ -215,13 +245,13 @@ def _module_class():
             return self.decode_normalised(self.encode(tpose, field, mask))
 
         def loss(self, tpose, field, mask):
-            """Eq. 2: masked L1 of the map (mean over the masked texels and channels) + the field's
+            """Eq. 2: masked L1 of the map (mean over the masked texels) + the field's
             L1 (mean over every texel), both normalised; returns (total, map term, field term)."""
             pm, pf = self(tpose, field, mask)
             off = self.map_offset.view(1, -1, 1, 1)
             sc = self.map_scale.view(1, -1, 1, 1)
-            gt = (tpose - off) / sc
-            n = (mask.sum() * tpose.shape[1]).clamp_min(1.0)
+            gt = (self.ray_distance(tpose) - off) / sc
+            n = mask.sum().clamp_min(1.0)
             l_map = ((pm - gt).abs() * mask).sum() / n
             err = (pf - self.field_repr(field, mask)).abs()
             if self.cfg.boundary_weight > 0:

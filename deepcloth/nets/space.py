@@ -53,9 +53,42 @@ def default_weights(layout: str) -> Path:
     return WEIGHTS_DIR / f"paramnet_{layout}.safetensors"
 
 
+RIDGE_GRID = (0.01, 0.1, 1.0, 10.0, 100.0)
+"""Ridge strengths tried per direction, times the number of garments (the PCA coordinates are
+unit-variance); the one with the smallest 5-fold cross-validated error on the training garments is
+kept (a fixed 0.01 fitted 96 skirts' length with train r² 0.88 and validation r² 0.46)."""
+RIDGE_FOLDS = 5
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, lam: float) -> np.ndarray:
+    """Least squares of y on x (last column the constant, not penalised) with ridge ``lam``."""
+    reg = np.eye(x.shape[1]) * lam
+    reg[-1, -1] = 0.0
+    return np.linalg.solve(x.T @ x + reg, x.T @ y)
+
+
+def _ridge_strength(x: np.ndarray, y: np.ndarray) -> float:
+    """The ridge strength of ``RIDGE_GRID`` (× garments) with the least cross-validated squared error
+    (folds by garment order, ``i % RIDGE_FOLDS``)."""
+    n = len(y)
+    fold = np.arange(n) % RIDGE_FOLDS
+    best, best_err = RIDGE_GRID[0] * n, np.inf
+    for g in RIDGE_GRID:
+        lam, err = g * n, 0.0
+        for k in range(RIDGE_FOLDS):
+            tr, te = fold != k, fold == k
+            if te.sum() == 0 or tr.sum() < 2:
+                continue
+            err += float(((x[te] @ _ridge(x[tr], y[tr], g * tr.sum()) - y[te]) ** 2).sum())
+        if err < best_err:
+            best, best_err = lam, err
+    return best
+
+
 def fit_directions(s: np.ndarray, kinds: list[str], styles: list[dict[str, float]], min_count: int = 8) -> dict:
     """{kind: {param: (gradient (n,), offset, r2)}} from training garments' PCA coordinates ``s``
-    (M, n), kinds and style dicts; kinds with fewer than ``min_count`` garments get none."""
+    (M, n), kinds and style dicts (ridge regression, its strength chosen by cross-validation on
+    these garments); kinds with fewer than ``min_count`` garments get none."""
     s = np.asarray(s, dtype=np.float64)
     out: dict[str, dict[str, tuple[np.ndarray, float, float]]] = {}
     for kind in sorted(set(kinds)):
@@ -65,11 +98,7 @@ def fit_directions(s: np.ndarray, kinds: list[str], styles: list[dict[str, float
         x = np.hstack([s[idx], np.ones((len(idx), 1))])
         for p in styles[idx[0]]:
             y = np.array([styles[i][p] for i in idx], dtype=np.float64)
-            # ridge-regularised least squares (the PCA coordinates are unit-variance)
-            lam = 1e-2 * len(idx)
-            reg = np.eye(x.shape[1]) * lam
-            reg[-1, -1] = 0.0
-            coef = np.linalg.solve(x.T @ x + reg, x.T @ y)
+            coef = _ridge(x, y, _ridge_strength(x, y))
             pred = x @ coef
             ss = float(((y - y.mean()) ** 2).sum())
             r2 = 1.0 - float(((y - pred) ** 2).sum()) / ss if ss > 0 else 0.0

@@ -302,11 +302,14 @@ def train(
     )
     from deepcloth.train.probe import StyleProbe, features
 
+    # the probe reads maps as the network writes them (distance along the texel's ray)
+    with torch.no_grad():
+        tr_map, va_map = (net.ray_distance(d.tpose.to(net.rays.device)).cpu() for d in (tr, va))
     probe = StyleProbe.fit(
-        features(tr.tpose, tr.field, tr.mask),
+        features(tr_map, tr.field, tr.mask),
         tr.kinds,
         styles,
-        features(va.tpose, va.field, va.mask) if len(va) else np.zeros((0, 1)),
+        features(va_map, va.field, va.mask) if len(va) else np.zeros((0, 1)),
         va.kinds,
         [dict(zip(n, v.tolist())) for n, v in zip(va.style_names, va.style_values)],
     )

@@ -47,7 +47,8 @@ def test_shapes_and_losses_on_tiny_maps():
         z = net.encode(t, f, m)
         assert z.shape == (3, 8)
         mp, fd = net.decode(z)
-        assert mp.shape == (3, c, 16, 16) and fd.shape == (3, 1, 16, 16)
+        # both families write one distance along the texel's ray
+        assert mp.shape == (3, 1, 16, 16) and fd.shape == (3, 1, 16, 16)
         loss, lm, lf = net.loss(t, f, m)
         assert torch.isfinite(loss) and float(loss.detach()) == pytest.approx(
             float(lm.detach()) + float(lf.detach()), rel=1e-5
@@ -60,6 +61,34 @@ def test_shapes_and_losses_on_tiny_maps():
     net.eval()
     with torch.no_grad():
         assert float(net.loss(t, f, m)[1]) == pytest.approx(float(net.loss(t2, f, m)[1]), rel=1e-6)
+
+
+def test_cylinder_positions_are_one_distance_along_the_texel_ray():
+    """A T-pose cylinder texel stores its ray's hit: the network's distance and ``tensors_to_maps``
+    give the same positions back, on the ray of the garment type's layout (skirt and dress differ)."""
+    from deepcloth.garment.config import DEFAULT_REPRESENTATION as rep
+    from deepcloth.garment.layout import CylinderLayout
+    from deepcloth.garment.tensors import tensors_to_maps
+
+    r = 32
+    net = pn.create(pn.Config(layout="cylinder", resolution=r, latent=8, width=8, blocks=(1, 1)))
+    rng = np.random.default_rng(0)
+    for kind in ("skirt", "dress"):
+        org, d = CylinderLayout(y0=rep.y0(kind)).texel_rays(r, np.zeros(3))
+        dist = rng.uniform(0.1, 0.4, (r, r))
+        pos = org + dist[..., None] * d
+        t = torch.tensor(np.moveaxis(pos, -1, 0)[None], dtype=torch.float32)
+        got = net.ray_distance(t)
+        assert got.shape == (1, 1, r, r)
+        np.testing.assert_allclose(got[0, 0].numpy(), dist, atol=1e-6)
+        field = torch.ones(1, 1, r, r)
+        maps = tensors_to_maps(got, field, kind=kind, shape=np.zeros(3))[0]
+        inside = maps.mask
+        assert inside.sum() > 0.7 * r * r
+        np.testing.assert_allclose(maps.tpose[inside], pos[inside], atol=1e-5)
+    # the 3-channel positions are still accepted, and the body atlas takes no 1-channel shortcut of it
+    with pytest.raises(ConfigError):
+        tensors_to_maps(torch.zeros(1, 3, r, r), torch.ones(1, 1, r, r), kind="tshirt", shape=np.zeros(3))
 
 
 def test_config_is_checked():
@@ -256,3 +285,32 @@ def test_training_resumes_after_a_stop_exactly_where_it_was(tmp_path):
     # a checkpoint of another training config is not silently continued
     with pytest.raises(ConfigError, match="restart"):
         train(data, tmp_path / "b", "body_atlas", TINY, TrainConfig(epochs=5, batch=4, pca_dims=4))
+
+
+def test_style_directions_choose_their_ridge_by_cross_validation():
+    """As many garments as a kind has in training (96) and 32 PCA coordinates: the parameter's
+    coordinates are found, and the cross-validated ridge predicts held-out garments about as well as
+    the best strength of the grid would (chosen with the held-out answers)."""
+    from deepcloth.nets import space as sp
+
+    rng = np.random.default_rng(0)
+    n, dims = 96, 32
+
+    def draw(m):
+        s = rng.standard_normal((m, dims))
+        y = 0.5 + 0.15 * s[:, 0] + 0.05 * s[:, 1] + rng.normal(0, 0.08, m)
+        return s, [{"length": float(v)} for v in y], y
+
+    s_tr, st_tr, y_tr = draw(n)
+    s_te, st_te, y_te = draw(400)
+    dirs = sp.fit_directions(s_tr, ["skirt"] * n, st_tr)
+    grad = dirs["skirt"]["length"][0]
+    assert list(np.argsort(-np.abs(grad))[:2]) == [0, 1] and grad[0] > 0 and grad[1] > 0
+    held = sp.direction_r2(dirs, s_te, ["skirt"] * 400, st_te)["skirt"]["length"]
+    x, xt = (np.hstack([a, np.ones((len(a), 1))]) for a in (s_tr, s_te))
+    grid = []
+    for g in sp.RIDGE_GRID:
+        pred = xt @ sp._ridge(x, y_tr, g * n)
+        grid.append(1 - ((y_te - pred) ** 2).sum() / ((y_te - y_te.mean()) ** 2).sum())
+    assert held > 0.6 and held >= max(grid) - 0.02, (held, grid)
+    assert max(grid) - min(grid) > 0.3  # the strength matters here: a wrong one would fail the line above

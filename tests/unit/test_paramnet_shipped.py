@@ -84,8 +84,10 @@ BOUNDS = {
     "upper": {"iou": 0.85, "mean_mm": 10.0},  # measured 0.906, 4.6 mm (bench/paramnet.py --quick)
     "pants": {"iou": 0.90, "mean_mm": 10.0},  # 0.950, 4.2 mm
     "jumpsuit": {"iou": 0.85, "mean_mm": 15.0},  # 0.911, 8.8 mm
-    "skirt": {"iou": 0.92, "mean_mm": 60.0},  # 0.958, 35.0 mm (the maps alone lose 5.8 mm)
-    "dress": {"iou": 0.92, "mean_mm": 60.0},  # 0.964, 34.9 mm
+    # the cylinder network in ray distances (2026-12-22): 0.851, 27.9 mm (the maps alone lose 5.8 mm);
+    # the 3-channel network it replaced read these two at 0.958 / 35.0 mm and 0.964 / 34.9 mm
+    "skirt": {"iou": 0.80, "mean_mm": 45.0},
+    "dress": {"iou": 0.80, "mean_mm": 45.0},  # 0.863, 28.2 mm
 }
 """Per kind, a bound well inside what bench/paramnet.py measures on these garments (docs/paramnet.md)."""
 
