@@ -385,7 +385,10 @@ def transfer_edit(direct, before, after, body, min_change: int = 12, local: bool
     keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_change
     region = cv2.dilate(keep[lab].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     mask = np.where(region, after.mask, direct.mask) & valid
-    delta = after.tpose - before.tpose
+    # the decodes' difference only where both hold the texel (outside its mask a decode's map is 0:
+    # a texel the direct garment has and the unedited decode lacks took the whole edited value as a
+    # "difference", and a skirt lengthened by skirt_length=+0.4 flared to twice its radius there)
+    delta = np.where((before.mask & after.mask)[..., None], after.tpose - before.tpose, 0.0)
     if local:
         near = cv2.dilate(region.astype(np.uint8), np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)).astype(bool)
         delta = np.where(near[..., None], delta, 0.0)

@@ -103,6 +103,11 @@ def _kind(t: str) -> str:
     return data_kind(t)
 
 
+UNCHANGED_MM = 1.0
+"""An edited garment none of whose surface moved farther than this (mm) is reported unchanged (a
+warning naming why, and ``unchanged`` in garments.json)."""
+
+
 def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[str, float | str]:
     from deepcloth.body.fit import FitResult
     from deepcloth.garment.encode import decode_garment
@@ -162,7 +167,23 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
             change = surface_error(ov, of, v, f, n=20_000)
             style0 = space.predict_style(s0, g["type"])
             style1 = space.predict_style(s1, g["type"])
+            unchanged = change["surface_max"] < UNCHANGED_MM
+            if unchanged:
+                outside = [f"{k} {style1[k]:+.2f}" for k in style1 if not -0.05 <= style1[k] <= 1.05]
+                ctx.log.warning(
+                    "edit: %s left the %s garment unchanged (no point moved by %g mm)%s.",
+                    ", ".join(f"{n}={x:+g}" for n, x in mine),
+                    g["label"],
+                    UNCHANGED_MM,
+                    (
+                        f": the edit asks for {', '.join(outside)}, outside the 0-1 range of the garments the space "
+                        "was trained on, and the space holds nothing beyond it"
+                    )
+                    if outside
+                    else ": the decoded edit moves no border by a texel; ask for more",
+                )
             entry.update(
+                unchanged=bool(unchanged),
                 edited=True,
                 edits=[f"{n}={x:+g}" for n, x in mine],
                 s_before=np.round(s0, 4).tolist(),
@@ -183,6 +204,7 @@ def run(inputs: dict[str, Path], cfg: Config, out: Path, ctx: Context) -> dict[s
     _write_listing(out, listing, [f"{n}={x:+g}" for n, x in edits])
     write_png(out / OUTPUTS["preview"], _preview(rows, body, shape))
     metrics["edited"] = sum(1 for e in listing if e.get("edited"))
+    metrics["unchanged"] = sum(1 for e in listing if e.get("unchanged"))
     return metrics
 
 

@@ -93,6 +93,14 @@ def test_transfer_edit_changes_the_garment_only_where_the_decodes_differ():
     assert np.allclose(out.tpose[far][direct.mask[far]], np.maximum(direct.tpose[far][direct.mask[far]], 0.002))
     glob = transfer_edit(direct, direct, after, body, local=False)
     assert np.allclose(glob.tpose[far][direct.mask[far]], np.maximum(direct.tpose[far][direct.mask[far]] + 0.01, 0.002))
+    # texels the direct garment has and the unedited decode lacks (its map is 0 there) keep their
+    # value: the edited decode's whole value is no difference (it doubled a skirt's radius)
+    before = replace(direct.with_mask(cut), tpose=np.where(cut[..., None], direct.tpose, 0.0))
+    grown = replace(direct, tpose=direct.tpose + 0.01)
+    kept = transfer_edit(direct, before, grown, body, local=True)
+    lost = direct.mask & ~cut
+    assert kept.mask[lost].all()
+    np.testing.assert_allclose(kept.tpose[lost], np.maximum(direct.tpose[lost], 0.002))
 
 
 SHIPPED = (WEIGHTS_DIR / "paramnet_body_atlas.safetensors").is_file()
@@ -127,6 +135,17 @@ def test_run_with_an_edit_shortens_the_sleeves_and_nothing_else(example_run, tmp
     torso = (np.abs(d.a_points[:, 0]) < 0.12) & (d.a_points[:, 2] < top - 0.10)
     assert np.median(d.a_to_b[torso]) < 0.001
     assert np.percentile(d.a_to_b[torso], 99) < 0.012, np.percentile(d.a_to_b[torso], 99)
+
+
+@pytest.mark.skipif(not SHIPPED, reason="no shipped ParamNet weights")
+def test_an_edit_that_moves_nothing_says_so(example_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(example_run, run)
+    r = _dc("run", EXAMPLE_SCAN, "--out", run, "--until", "edit", "--edit", "upper.pc31=+0.01")
+    assert r.returncode == 0, r.stderr
+    by = {g["label"]: g for g in json.loads((run / "edit" / "garments.json").read_text())["garments"]}
+    assert by["upper"]["edited"] and by["upper"]["unchanged"]
+    assert "left the upper garment unchanged" in " ".join(r.stderr.split())
 
 
 @pytest.mark.skipif(not SHIPPED, reason="no shipped ParamNet weights")
