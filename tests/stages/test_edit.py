@@ -110,14 +110,20 @@ def _dc(*args):
     return run_cli(*args, timeout=1200)
 
 
+def _edit_run(example_run, tmp_path, *edits, quiet=False):
+    """A copy of the example's run, run again through edit with ``edits``: (run folder, result)."""
+    run = tmp_path / "run"
+    shutil.copytree(example_run, run)
+    flags = [a for e in edits for a in ("--edit", e)]
+    return run, _dc(*(["-q"] if quiet else []), "run", EXAMPLE_SCAN, "--out", run, "--until", "edit", *flags)
+
+
 @pytest.mark.skipif(not SHIPPED, reason="no shipped ParamNet weights")
 def test_run_with_an_edit_shortens_the_sleeves_and_nothing_else(example_run, tmp_path):
     from deepcloth.garment.metrics import sampled_surface_distances
     from deepcloth.scan.io import read_scan
 
-    run = tmp_path / "run"
-    shutil.copytree(example_run, run)
-    r = _dc("-q", "run", EXAMPLE_SCAN, "--out", run, "--until", "edit", "--edit", "sleeve_length=-0.5")
+    run, r = _edit_run(example_run, tmp_path, "sleeve_length=-0.5", quiet=True)
     assert r.returncode == 0, r.stderr
     doc = json.loads((run / "edit" / "garments.json").read_text())
     by = {g["label"]: g for g in doc["garments"]}
@@ -139,9 +145,7 @@ def test_run_with_an_edit_shortens_the_sleeves_and_nothing_else(example_run, tmp
 
 @pytest.mark.skipif(not SHIPPED, reason="no shipped ParamNet weights")
 def test_an_edit_that_moves_nothing_says_so(example_run, tmp_path):
-    run = tmp_path / "run"
-    shutil.copytree(example_run, run)
-    r = _dc("run", EXAMPLE_SCAN, "--out", run, "--until", "edit", "--edit", "upper.pc31=+0.01")
+    run, r = _edit_run(example_run, tmp_path, "upper.pc31=+0.01")
     assert r.returncode == 0, r.stderr
     by = {g["label"]: g for g in json.loads((run / "edit" / "garments.json").read_text())["garments"]}
     assert by["upper"]["edited"] and by["upper"]["unchanged"]
@@ -150,9 +154,7 @@ def test_an_edit_that_moves_nothing_says_so(example_run, tmp_path):
 
 @pytest.mark.skipif(not SHIPPED, reason="no shipped ParamNet weights")
 def test_an_unknown_edit_is_a_config_error_naming_the_edits(example_run, tmp_path):
-    run = tmp_path / "run"
-    shutil.copytree(example_run, run)
-    r = _dc("run", EXAMPLE_SCAN, "--out", run, "--until", "edit", "--edit", "collar_size=0.2")
+    _, r = _edit_run(example_run, tmp_path, "collar_size=0.2")
     assert r.returncode == 78, r.stderr
     text = " ".join(r.stderr.split())
     assert "collar_size" in text and "sleeve_length" in text and "Traceback" not in text
