@@ -5,8 +5,9 @@ ray: the normal distance on the body atlas, and on the cylinder the horizontal d
 stored position from the axis (a T-pose cylinder texel stores where its horizontal ray from the axis
 meets the garment, so that one number is the whole position: ``tensors_to_maps`` puts it back on the
 ray of the garment type's layout). The 3-channel positions asked the network to draw x = r cos θ and
-y = r sin θ over the disk and a height it could only get wrong; their per-channel spread (0.1–0.25 m)
-made a normalised error of 0.1 some 25–80 mm (docs/paramnet.md). The encoder reads that map, zeroed
+y = r sin θ over the disk and a height it could only get wrong, each normalised by its spread
+(0.10–0.28 m against 0.056 m for the distance): on the committed test skirt its map missed by 83 mm
+mean where both masks have the texel (docs/paramnet.md). The encoder reads that map, zeroed
 outside the mask, and the mask's bi-distance field; it is
 ResNet-18 shaped (a stride-2 stem and a stride-2 pool, then four stages of two basic residual blocks
 at widths w, 2w, 4w, 8w), and a linear layer turns the last 4×4 feature map into z. The decoder is
