@@ -302,9 +302,9 @@ def train(
     )
     from deepcloth.train.probe import StyleProbe, features
 
-    # the probe reads maps as the network writes them (distance along the texel's ray)
+    # the probe reads maps as the network writes them (distance along the texel's ray); the net is on the CPU here
     with torch.no_grad():
-        tr_map, va_map = (net.ray_distance(d.tpose.to(net.rays.device)).cpu() for d in (tr, va))
+        tr_map, va_map = (net.ray_distance(d.tpose) for d in (tr, va))
     probe = StyleProbe.fit(
         features(tr_map, tr.field, tr.mask),
         tr.kinds,
