@@ -37,10 +37,10 @@ by ``maps_to_arrays``) animated over its sequence: ``ms_per_frame`` (skinning + 
 writing, per frame and garment, median over repeats after an untimed warm-up) and its parts
 ``skinning_ms``, ``collision_ms``, ``writing_ms`` (GLB + PC2 + MDD + one PLY per frame, as the
 stage writes them), ``glb_ms``, ``pc2_ms``, ``mdd_ms``, ``ply_ms``; ``body_ms`` (posing the body,
-shared by all garments); ``scene_build_ms`` and ``closest_query_ms`` (inside collision resolving:
-the posed body's BVH, which open3d builds at a scene's first query, and one closest-point query of
-every garment vertex; resolving makes that query, then smaller ones per pass on the vertices it
-moves); ``weights_s`` (once per garment), ``vertices``, ``frames``; ``sim_ms_per_frame`` (the
+shared by all garments); ``scene_update_ms`` and ``closest_query_ms`` (inside collision resolving:
+the posed body's BVH refitted to the frame — ``DeformingScene`` builds it once per sequence — and
+one signed closest-point query of every garment vertex; resolving makes that query, then smaller
+ones per pass on the vertices it moves); ``weights_s`` (once per garment), ``vertices``, ``frames``; ``sim_ms_per_frame`` (the
 newton simulation's ``sim_seconds / frames`` from the sequence record, measured when the data set
 was made, on the simulated mesh) and ``sim_over_lbs`` (their ratio).
 
@@ -188,7 +188,7 @@ def speed(body, npz: Path, rec: dict, repeats: int, frames: int | None) -> dict:
     from deepcloth.garment.animation import TposeGarment, animate_lbs
     from deepcloth.garment.maps import tpose_maps
     from deepcloth.garment.mesh_from_map import maps_to_arrays
-    from deepcloth.geometry import MeshScene
+    from deepcloth.geometry import DeformingScene
     from deepcloth.scan import io
     from deepcloth.synth.dataset import read_shard
 
@@ -230,22 +230,20 @@ def speed(body, npz: Path, rec: dict, repeats: int, frames: int | None) -> dict:
     once(motion.slice(0, 3), record=False)  # warm-up: imports, the garment's one-ring matrix, exporters
     for _ in range(repeats):
         anim = once(motion, record=True)
-    # inside collision resolving: the posed body's BVH, one per frame (open3d builds it at the first
-    # query), and one closest-point query of every garment vertex (resolving makes that one, then
-    # smaller ones per pass on the vertices it moves)
+    # inside collision resolving: the posed body's BVH refitted to each frame (built once per
+    # sequence), and one signed closest-point query of every garment vertex (resolving makes that
+    # one, then smaller ones per pass on the vertices it moves)
     skinned = anim.skinned[kind]
     for _ in range(repeats):
         first = second = 0.0
+        sc = DeformingScene(anim.body_faces, anim.body[0])
         for k in range(t):
             t0 = time.perf_counter()
-            MeshScene(anim.body[k], anim.body_faces).closest(skinned[k])
+            sc.update(anim.body[k])
             t1 = time.perf_counter()
-            sc = MeshScene(anim.body[k], anim.body_faces)
-            sc.closest(skinned[k][:1])
-            t2 = time.perf_counter()
-            sc.closest(skinned[k])
-            first, second = first + (t1 - t0), second + (time.perf_counter() - t2)
-        parts.setdefault("scene", []).append(first - second)
+            sc.closest_signed(skinned[k], trust_above=0.004)
+            first, second = first + (t1 - t0), second + (time.perf_counter() - t1)
+        parts.setdefault("scene", []).append(first)
         parts.setdefault("query", []).append(second)
     med = {k: float(np.median(v)) for k, v in parts.items()}
     ms = {k: 1e3 * v / t for k, v in med.items()}
@@ -266,7 +264,7 @@ def speed(body, npz: Path, rec: dict, repeats: int, frames: int | None) -> dict:
         "mdd_ms": ms["mdd"],
         "ply_ms": ms["ply"],
         "body_ms": ms["body"],
-        "scene_build_ms": ms["scene"],
+        "scene_update_ms": ms["scene"],
         "closest_query_ms": ms["query"],
         "weights_s": med["weights"],
         "sim_ms_per_frame": sim_ms,
@@ -393,7 +391,7 @@ def main() -> None:
             ("mdd_ms", "ms"),
             ("ply_ms", "ms"),
             ("body_ms", "ms"),
-            ("scene_build_ms", "ms"),
+            ("scene_update_ms", "ms"),
             ("closest_query_ms", "ms"),
             ("weights_s", "s"),
             ("vertices", "count"),
@@ -506,7 +504,7 @@ def _print(records, motions, sp, e2e, machine, load_before, load_after, wall, qu
         for k, label in (
             ("skinning_ms", "skinning"),
             ("collision_ms", "collision resolving"),
-            ("scene_build_ms", "  of which: the body's BVH (one per frame)"),
+            ("scene_update_ms", "  of which: the body's BVH refitted to the frame"),
             ("closest_query_ms", "  of which: one closest-point query of all garment vertices"),
             ("glb_ms", "write GLB"),
             ("pc2_ms", "write PC2"),
@@ -521,8 +519,8 @@ def _print(records, motions, sp, e2e, machine, load_before, load_after, wall, qu
         top = max(parts, key=parts.get)
         print(
             f"weights once per garment: {m['weights_s']:.2f} s; most time goes to {top.removesuffix('_ms')} "
-            f"({100 * parts[top] / max(m['ms_per_frame'], 1e-9):.0f} %); in resolving, the body's BVH takes "
-            f"{100 * m['scene_build_ms'] / max(m['collision_ms'], 1e-9):.0f} % and one full closest-point query "
+            f"({100 * parts[top] / max(m['ms_per_frame'], 1e-9):.0f} %); in resolving, the body's BVH refit takes "
+            f"{100 * m['scene_update_ms'] / max(m['collision_ms'], 1e-9):.0f} % and one full closest-point query "
             f"{100 * m['closest_query_ms'] / max(m['collision_ms'], 1e-9):.0f} %. newton simulation of the same garment "
             f"and motion: {m['sim_ms_per_frame']:.0f} ms/frame (from its record, {sp['sim_vertices']} vertices) = "
             f"{m['sim_over_lbs']:.0f}x lbs"

@@ -1,14 +1,14 @@
 """Garment–body collision resolving after skinning (the ``animate`` stage), and what is left of
 it. Every garment vertex gets its signed distance to the posed body (``deepcloth.geometry``'s
-scene, see ``_signed``); those inside or closer than ``margin`` move out along the body's smooth
+``DeformingScene``: one BVH per sequence, refitted to each frame; the side by pseudonormals); those inside or closer than ``margin`` move out along the body's smooth
 normal (interpolated area-weighted vertex normals: they vary continuously across body edges and
 creases, where face normals jump and would push neighbouring garment vertices apart or across
 each other) to ``margin``; a few passes then blend the displacements toward their one-ring
 average, each followed by a re-projection, so the body stays a hard constraint and the last
 operation is a projection. Vertices that start farther out than ``margin`` never move, and none
 ends deeper than it started (in a gap narrower than two margins a vertex keeps its best verified
-position). A posed body that intersects itself (skinned armpits) has no single inside; there the
-nearest surface decides. :func:`intersection_volume` measures the volume the body shares with the
+position). A posed body that intersects itself (skinned armpits, thighs pressed together) has no
+single inside; there the nearest surface decides. :func:`intersection_volume` measures the volume the body shares with the
 garment thickened into a closed shell (manifold3d)."""
 
 from __future__ import annotations
@@ -22,26 +22,20 @@ import numpy as np
 from deepcloth.errors import ConfigError, InputError
 from deepcloth.geometry import (
     Closest,
-    MeshScene,
+    DeformingScene,
     boundary_edges,
     edges,
     one_ring_average,
     one_ring_matrix,
     remove_unused,
-    scene_for,
     vertex_normals,
 )
 
 _TOL = 1e-5
-"""m: a vertex counts as on the margin when it is at most this much short of it (float32 embree
+"""m: a vertex counts as on the margin when it is at most this much short of it (float32 BVH
 queries are exact to ~0.1 µm at 1 m)."""
 _FINAL_STEPS = 4
 """Exact projection steps after the last smoothing pass, at most (one almost always suffices)."""
-_ON_EDGE = 1e-5
-"""A closest point with a barycentric below this lies on an edge or a corner of its triangle."""
-_SIDE_COS = 0.5
-"""Below this cosine between the offset to the closest point and its triangle's normal, the side
-is checked by ray parity (see ``_signed``)."""
 _MIN_COS = 0.5
 """Below this cosine between the smooth and the triangle normal the push uses the triangle normal."""
 
@@ -160,20 +154,15 @@ def _ring(faces: np.ndarray, n: int):
 # --------------------------------------------------------------------------------------- queries
 
 
-def _signed(scene: MeshScene, points: np.ndarray, check_below: float) -> tuple[Closest, np.ndarray]:
+def _signed(scene: DeformingScene, points: np.ndarray, check_below: float) -> tuple[Closest, np.ndarray]:
     """Closest points and signed distances (negative inside). Where the closest point lies inside
     its triangle, that triangle's side is exact. On an edge or a corner it can be wrong at a sharp
-    feature (neighbouring normals far apart), so there the scene's ray-parity inside test decides
-    for every point the side would put below ``check_below`` (those that would move or count as
-    inside) and for every point whose offset makes more than 60° with the triangle's normal; a
-    point the side puts farther out than that, at less than 60°, is trusted (its offset lies in
-    the cone of the neighbouring normals, so a wrong side needs normals over 120° apart)."""
-    c = scene.closest(points)
-    d = c.signed()
-    amb = (c.bary.min(axis=1) < _ON_EDGE) & ((d < check_below) | (np.abs(c.side) < _SIDE_COS * c.distance))
-    if amb.any():
-        d[amb] = np.where(scene.inside(points[amb]), -c.distance[amb], c.distance[amb])
-    return c, d
+    feature (neighbouring normals far apart), so there the feature's angle-weighted pseudonormal
+    (``DeformingScene``) decides for every point the side would put below ``check_below`` (those
+    that would move or count as inside) and for every point whose offset makes more than 60° with
+    the triangle's normal; a point the side puts farther out than that, at less than 60°, is
+    trusted (a wrong side needs neighbouring normals over 120° apart)."""
+    return scene.closest_signed(points, trust_above=check_below)
 
 
 def _take(c: Closest, sel) -> Closest:
@@ -183,28 +172,24 @@ def _take(c: Closest, sel) -> Closest:
 class _Body:
     """One posed body: its scene, and smooth normals computed only around the triangles asked for."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, scene: MeshScene):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, scene: DeformingScene):
         self.v, self.f, self.scene = vertices, faces, scene
         self._vn = np.zeros_like(vertices)
         self._have = np.zeros(len(vertices), dtype=bool)
 
     def smooth_normals(self, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """(K, 3) unit interpolated vertex normals at points of ``face`` with ``bary``. Vertex
-        normals are computed on first use for the corners asked for and their one-ring (later
-        passes land nearby), from the triangles around them only: the same area-weighted normals
-        as the whole mesh's, at a fraction of the cost."""
+        normals are computed on first use for the corners asked for (``vertex_normals(at=…)``:
+        the same area-weighted normals as the whole mesh's, from those vertices' triangles only)
+        and kept for the later passes, which land nearby."""
         corners = self.f[face]
-        missing = np.zeros(len(self.v), dtype=bool)
-        missing[corners.ravel()] = True
-        missing &= ~self._have
-        if missing.any():
-            grown = np.zeros_like(missing)
-            grown[self.f[missing[self.f].any(axis=1)].ravel()] = True
-            grown &= ~self._have
-            self._vn[grown] = vertex_normals(self.v, self.f[grown[self.f].any(axis=1)])[grown]
-            self._have |= grown
+        need = np.unique(corners)
+        need = need[~self._have[need]]
+        if len(need):
+            self._vn[need] = vertex_normals(self.v, self.f, at=need)
+            self._have[need] = True
         n = np.einsum("kj,kjc->kc", bary, self._vn[corners])
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
 
 
 def _push(x: np.ndarray, idx: np.ndarray, c: Closest, d: np.ndarray, body: _Body, margin: float) -> np.ndarray:
@@ -276,17 +261,17 @@ def _resolve(x0: np.ndarray, ring, body: _Body, cfg: CollisionConfig) -> tuple[n
 
 
 def resolve(
-    garment_v, garment_f, body_v, body_f, cfg: CollisionConfig = DEFAULT_COLLISION, scene: MeshScene | None = None
+    garment_v, garment_f, body_v, body_f, cfg: CollisionConfig = DEFAULT_COLLISION, scene: DeformingScene | None = None
 ) -> tuple[np.ndarray, CollisionStats]:
     """Move the garment's vertices (N, 3) out of the closed body mesh (see the module text): those
     inside or closer than ``cfg.margin`` end at the margin, the others do not move. ``scene`` is a
-    :class:`MeshScene` of the body when the caller has one (default: ``scene_for``). Returns the
+    :class:`DeformingScene` already at the body's vertices when the caller has one. Returns the
     new (N, 3) vertices and what changed."""
     gv = _vertices(garment_v, "garment vertices")
     gf = _faces(garment_f, len(gv), "garment faces", allow_empty=True)
     bv = _vertices(body_v, "body vertices")
     bf = _faces(body_f, len(bv), "body faces")
-    body = _Body(bv, bf, scene if scene is not None else scene_for(bv, bf))
+    body = _Body(bv, bf, scene if scene is not None else DeformingScene(bf, bv))
     return _resolve(gv, _ring(gf, len(gv)), body, cfg)
 
 
@@ -294,7 +279,7 @@ def resolve_sequence(
     frames, garment_f, body_frames, body_f, cfg: CollisionConfig = DEFAULT_COLLISION, progress=None
 ) -> tuple[np.ndarray, list[CollisionStats]]:
     """:func:`resolve` on every frame of a garment (T, N, 3) skinned onto a body (T, V, 3) with
-    fixed topologies; one body scene per frame, the garment's one-ring matrix built once.
+    fixed topologies; one body scene refitted per frame, the garment's one-ring matrix built once.
     ``progress(1)`` is called after each frame when given. Returns (T, N, 3) and T stats."""
     return resolve_outfit([(frames, garment_f)], body_frames, body_f, cfg, progress)[0]
 
@@ -303,7 +288,7 @@ def resolve_outfit(
     garments, body_frames, body_f, cfg: CollisionConfig = DEFAULT_COLLISION, progress=None
 ) -> list[tuple[np.ndarray, list[CollisionStats]]]:
     """:func:`resolve_sequence` for several garments (a list of (frames (T, N, 3), faces)) on one
-    body: each frame's body scene is built once and serves every garment. ``progress(1)`` is
+    body: the body's scene is built once, refitted to each frame and serves every garment. ``progress(1)`` is
     called per garment and frame. Returns, per garment, (T, N, 3) and T stats."""
     b = _frames(body_frames, "body frames")
     bf = _faces(body_f, b.shape[1], "body faces")
@@ -314,8 +299,9 @@ def resolve_outfit(
             raise InputError(f"The garment has {len(g)} frames but the body {len(b)}.")
         gf = _faces(garment_f, g.shape[1], "garment faces", allow_empty=True)
         items.append((g, _ring(gf, g.shape[1]), np.empty_like(g), []))
+    scene = DeformingScene(bf)  # one BVH for the sequence, refitted to every frame
     for t in range(len(b)):
-        body = _Body(b[t], bf, MeshScene(b[t], bf))
+        body = _Body(b[t], bf, scene.update(b[t]))
         for g, ring, out, stats in items:
             out[t], s = _resolve(g[t], ring, body, cfg)
             stats.append(s)
@@ -330,7 +316,7 @@ def penetration(garment_v, body_v, body_f, depth: float = DEFAULT_COLLISION.dept
     gv = _vertices(garment_v, "garment vertices")
     bv = _vertices(body_v, "body vertices")
     bf = _faces(body_f, len(bv), "body faces")
-    _, d = _signed(scene_for(bv, bf), gv, 0.0)
+    _, d = _signed(DeformingScene(bf, bv), gv, 0.0)
     return float(np.mean(d < -depth)), float(max(0.0, -d.min()))
 
 

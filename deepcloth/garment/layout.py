@@ -114,8 +114,9 @@ def surface_frames(
     bary = np.asarray(bary, dtype=np.float64)
     corners = faces[face_idx]  # (N, 3)
     pts = np.einsum("...nkc,nk->...nc", v[..., corners, :], bary)
-    vn = vertex_normals(v, faces) if normals is None else normals
-    n = np.einsum("...nkc,nk->...nc", vn[..., corners, :], bary)
+    # the vertex normals of the corners asked for only, unless the caller has them all
+    vc = vertex_normals(v, faces, at=corners) if normals is None else normals[..., corners, :]
+    n = np.einsum("...nkc,nk->...nc", vc, bary)
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     used, inv = np.unique(face_idx, return_inverse=True)  # tangents of the faces asked for only
     ft = face_tangents(v, faces[used], face_uvs[used])[..., inv.reshape(-1), :]
@@ -327,7 +328,9 @@ class BodyAtlasLayout:
 
     def surface(self, vertices: np.ndarray, face_idx: np.ndarray, bary: np.ndarray):
         """Points (…, N, 3) and frames (…, N, 3, 3) of body locations, for (V, 3) or (T, V, 3)."""
-        return surface_frames(vertices, self.faces, self.face_uvs, face_idx, bary, normals=self.normals(vertices))
+        # unsmoothed normals are computed at the corners asked for only (surface_frames' default)
+        normals = self.normals(vertices) if self.normal_smoothing else None
+        return surface_frames(vertices, self.faces, self.face_uvs, face_idx, bary, normals=normals)
 
     def texel_surface(self, vertices: np.ndarray, resolution: int = DEFAULT_REPRESENTATION.resolution):
         """Per covered texel (row-major order of ``np.nonzero(raster.valid)``): points and frames."""

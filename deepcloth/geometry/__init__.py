@@ -6,7 +6,9 @@ smoothing, vertex normals and areas, area-weighted sampling.
 
 ``query``: distances and rays against a triangle mesh through open3d's ``RaycastingScene``
 (embree) — closest points with triangle and barycentrics, signed distance and inside tests, first
-and all ray hits — behind :class:`MeshScene`, which is cached by mesh content (``scene_for``).
+and all ray hits — behind :class:`MeshScene`, which is cached by mesh content (``scene_for``); and
+:class:`DeformingScene` for a mesh whose vertices move over a sequence (warp's BVH, refitted per
+frame; closest points with pseudonormal signs).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from deepcloth.geometry.mesh import (
     vertex_areas,
     vertex_normals,
 )
-from deepcloth.geometry.query import Closest, MeshScene, closest_points, scene_for, signed_distance
+from deepcloth.geometry.query import Closest, DeformingScene, MeshScene, closest_points, scene_for, signed_distance
 
 __all__ = [
     "area_sample",
@@ -55,6 +57,7 @@ __all__ = [
     "vertex_areas",
     "vertex_normals",
     "Closest",
+    "DeformingScene",
     "MeshScene",
     "closest_points",
     "scene_for",

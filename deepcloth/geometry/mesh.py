@@ -219,22 +219,49 @@ def face_normals(vertices: np.ndarray, faces, *, unit: bool = True) -> np.ndarra
     """(…, F, 3) triangle normals of (V, 3) or (T, V, 3) vertices (unit, or area-scaled ×2)."""
     v = np.asarray(vertices, dtype=np.float64)
     f = _faces(faces)
-    tri = v[..., f, :]
-    fn = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    a, b, c = v[..., f[:, 0], :], v[..., f[:, 1], :], v[..., f[:, 2], :]
+    e1, e2 = b - a, c - a
+    # the cross product by components (np.cross costs three times as much on large batches)
+    fn = np.stack(
+        [
+            e1[..., 1] * e2[..., 2] - e1[..., 2] * e2[..., 1],
+            e1[..., 2] * e2[..., 0] - e1[..., 0] * e2[..., 2],
+            e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0],
+        ],
+        axis=-1,
+    )
     if unit:
         fn = fn / np.maximum(np.linalg.norm(fn, axis=-1, keepdims=True), 1e-12)
     return fn
 
 
-def vertex_normals(vertices: np.ndarray, faces, *, default: tuple[float, float, float] | None = None) -> np.ndarray:
+def vertex_normals(
+    vertices: np.ndarray, faces, *, default: tuple[float, float, float] | None = None, at=None
+) -> np.ndarray:
     """Area-weighted unit vertex normals; (V, 3) or (T, V, 3) vertices (a batch is one sparse
     product, no loop over frames). A vertex whose triangles have no area has no usable normal: it
-    gets ~0, or ``default`` when given (e.g. +Z for scans)."""
+    gets ~0, or ``default`` when given (e.g. +Z for scans). With ``at`` (an integer array of
+    vertex indices, any shape) only those vertices' normals are computed, from their own
+    triangles (the same values as the whole mesh's, at a fraction of the cost when few are asked
+    for), and returned as (…, *at.shape, 3)."""
     v = np.asarray(vertices, dtype=np.float64)
     f = _faces(faces)
+    n_v = v.shape[-2]
+    rows = f
+    if at is not None:
+        at = np.asarray(at, dtype=np.int64)
+        want, inv = np.unique(at, return_inverse=True)
+        pos = np.full(n_v, -1, dtype=np.int64)
+        pos[want] = np.arange(len(want))
+        rows = pos[f]  # (F, 3): each corner's row among the wanted vertices, -1 if not wanted
+        keep = (rows[:, 0] >= 0) | (rows[:, 1] >= 0) | (rows[:, 2] >= 0)  # (.any(axis=1) is 10x slower)
+        f, rows = f[keep], rows[keep]
+        n_v = len(want)
     fn = face_normals(v, f, unit=False)  # (..., F, 3)
-    n_v, n_f = v.shape[-2], len(f)
-    incidence = sp.csr_matrix((np.ones(3 * n_f), (f.ravel(), np.repeat(np.arange(n_f), 3))), shape=(n_v, n_f))
+    n_f = len(f)
+    r = rows.ravel()
+    use = r >= 0
+    incidence = sp.csr_matrix((np.ones(int(use.sum())), (r[use], np.repeat(np.arange(n_f), 3)[use])), shape=(n_v, n_f))
     if v.ndim == 2:
         n = incidence @ fn
     else:
@@ -243,6 +270,8 @@ def vertex_normals(vertices: np.ndarray, faces, *, default: tuple[float, float, 
     n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     if default is not None:
         n[np.einsum("...i,...i->...", n, n) < 0.25] = default
+    if at is not None:
+        n = n[..., inv.reshape(at.shape), :]
     return n
 
 

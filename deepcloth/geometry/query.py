@@ -123,6 +123,151 @@ class MeshScene:
         return ray[order], t[order], prim[order], uv[order, 0], uv[order, 1]
 
 
+ON_FEATURE = 1e-4
+"""A closest point whose barycentric is below this at one corner lies on the opposite edge, at
+two corners on the remaining vertex (float32 queries put a point on an edge within ~1e-6)."""
+
+
+TRUST_COS = 0.5
+"""See ``DeformingScene.closest_signed``'s ``trust_above``: cos 60°."""
+
+
+class DeformingScene:
+    """A triangle mesh whose vertices move while its triangles stay (a posed body over a motion):
+    closest points through warp's BVH, and the side of each point by the angle-weighted
+    pseudonormal of its closest feature (Bærentzen and Aanæs 2005: the face's normal inside a
+    triangle, the sum of the two faces' normals on an edge, the angle-weighted sum of the
+    one-ring's on a vertex), which is exact for a closed, consistently oriented mesh also beyond
+    a sharp edge or corner, where the closest triangle's own normal can point the wrong way.
+    Where the mesh intersects itself the nearest surface decides. The feature's pseudonormal is
+    taken from the closest triangle's own neighbours only (warp's signed query sums the normals
+    of every feature at the same distance, so a point midway between two separate surfaces read
+    as inside). The first :meth:`update` builds the BVH, later ones refit it to the new vertices
+    (0.6 against 11 ms for a rebuild of the 27k-triangle Anny body), so a sequence pays one build.
+    Queries run in float32 (~0.1 µm at 1 m); point, normal and distance are evaluated in float64
+    on the stored vertices."""
+
+    REBUILD_EVERY = 64
+    """Updates between full rebuilds (refitting keeps the tree's topology, which loosens as the
+    mesh moves far from where it was built)."""
+
+    def __init__(self, faces: np.ndarray, vertices: np.ndarray | None = None):
+        from deepcloth.geometry import kernels
+
+        self._bvh = kernels
+        self._wp = kernels.wp
+        self.faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+        self._indices = self._wp.array(self.faces.astype(np.int32).ravel(), dtype=self._wp.int32, device="cpu")
+        self._mesh = None
+        self._updates = 0
+        self.vertices = None
+        # each vertex's triangles, padded with -1 (the pseudonormals' one-rings)
+        f = self.faces.ravel()
+        order = np.argsort(f, kind="stable")
+        n_v = int(f.max()) + 1 if len(f) else 0
+        count = np.bincount(f, minlength=n_v)
+        start = np.concatenate([[0], np.cumsum(count)[:-1]])
+        rank = np.arange(len(f)) - np.repeat(start, count)
+        self._ring = np.full((n_v, int(count.max()) if len(count) else 0), -1, dtype=np.int64)
+        self._ring[f[order], rank] = order // 3
+        if vertices is not None:
+            self.update(vertices)
+
+    def update(self, vertices: np.ndarray) -> DeformingScene:
+        """Move the mesh to ``vertices`` (V, 3), same count and triangles."""
+        wp = self._wp
+        v = np.asarray(vertices, dtype=np.float64)
+        if self.vertices is not None and v.shape != self.vertices.shape:
+            raise ValueError(f"DeformingScene.update: {v.shape} vertices where {self.vertices.shape} were built.")
+        self.vertices = v
+        v32 = np.ascontiguousarray(v, dtype=np.float32)
+        if self._mesh is None or self._updates >= self.REBUILD_EVERY:
+            self._points = wp.array(v32, dtype=wp.vec3, device="cpu")
+            self._mesh = wp.Mesh(points=self._points, indices=self._indices)
+            self._updates = 0
+        else:
+            self._points.assign(v32)
+            self._mesh.refit()
+            self._updates += 1
+        return self
+
+    def _unit_normals(self, faces: np.ndarray) -> np.ndarray:
+        tri = self.vertices[self.faces[faces]]
+        n = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+        return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
+
+    def _pseudonormals(self, face: np.ndarray, bary: np.ndarray, low: np.ndarray) -> np.ndarray:
+        """(K, 3) pseudonormals of the closest features of K points on an edge or a vertex
+        (``low``: which of their barycentrics vanish)."""
+        corners = self.faces[face]  # (K, 3)
+        out = np.zeros((len(face), 3))
+        on_vertex = low.sum(1) >= 2
+        if on_vertex.any():
+            vi = corners[on_vertex, np.argmax(bary[on_vertex], axis=1)]
+            ring = self._ring[vi]  # (k, M)
+            ok = ring >= 0
+            fr = np.where(ok, ring, 0)
+            tri = self.vertices[self.faces[fr]]  # (k, M, 3, 3)
+            at = self.faces[fr] == vi[:, None, None]  # where the vertex sits in each triangle
+            me = np.einsum("kmj,kmjc->kmc", at, tri)
+            nxt = np.einsum("kmj,kmjc->kmc", np.roll(at, 1, axis=-1), tri)  # the corner after it
+            prv = np.einsum("kmj,kmjc->kmc", np.roll(at, -1, axis=-1), tri)  # the corner before it
+            e1, e2 = nxt - me, prv - me
+            cos = np.einsum("kmc,kmc->km", e1, e2) / np.maximum(
+                np.linalg.norm(e1, axis=-1) * np.linalg.norm(e2, axis=-1), 1e-30
+            )
+            w = np.where(ok, np.arccos(np.clip(cos, -1.0, 1.0)), 0.0)
+            out[on_vertex] = np.einsum("km,kmc->kc", w, self._unit_normals(fr))
+        on_edge = ~on_vertex
+        if on_edge.any():
+            k = np.argmax(low[on_edge], axis=1)  # the corner opposite the edge
+            c = corners[on_edge]
+            a, b = c[np.arange(len(c)), (k + 1) % 3], c[np.arange(len(c)), (k + 2) % 3]
+            ring = self._ring[a]
+            fr = np.where(ring >= 0, ring, 0)
+            both = (ring >= 0) & (self.faces[fr] == b[:, None, None]).any(-1)
+            out[on_edge] = np.einsum("km,kmc->kc", both.astype(np.float64), self._unit_normals(fr))
+        return out
+
+    def closest_signed(self, points: np.ndarray, trust_above: float | None = None) -> tuple[Closest, np.ndarray]:
+        """(closest points, (N,) signed distance: negative inside). With ``trust_above`` (m), a
+        point whose closest point lies on an edge or a vertex keeps its triangle's side when that
+        puts it farther out than ``trust_above`` with its offset less than 60° from the triangle's
+        normal (the offset then lies in the cone of the neighbouring normals: a wrong side needs
+        normals over 120° apart), which skips most of the pseudonormals; None decides every such
+        point by its feature's pseudonormal."""
+        wp = self._wp
+        q = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        n = len(q)
+        face = wp.empty(n, dtype=wp.int32, device="cpu")
+        uv = wp.empty(n, dtype=wp.vec2, device="cpu")
+        if n:
+            pts = wp.array(np.ascontiguousarray(q, dtype=np.float32), dtype=wp.vec3, device="cpu")
+            wp.launch(self._bvh.closest, dim=n, inputs=[self._mesh.id, pts, 1.0e6, face, uv], device="cpu")
+        f = face.numpy().astype(np.int64)
+        uvs = uv.numpy().astype(np.float64)
+        # warp's (u, v) weigh the triangle's first two corners
+        bary = np.clip(np.stack([uvs[:, 0], uvs[:, 1], 1.0 - uvs[:, 0] - uvs[:, 1]], axis=1), 0.0, 1.0)
+        bary /= np.maximum(bary.sum(1, keepdims=True), 1e-12)
+        tri = self.vertices[self.faces[f]]  # (N, 3, 3)
+        p = np.einsum("nk,nkc->nc", bary, tri)
+        nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
+        off = q - p
+        dist = np.linalg.norm(off, axis=1)
+        side = np.einsum("ij,ij->i", off, nrm)
+        c = Closest(point=p, face=f, bary=bary, normal=nrm, distance=dist, side=side)
+        # inside a triangle its normal is the pseudonormal; on an edge or a vertex, the feature's
+        low = bary < ON_FEATURE
+        feat = low[:, 0] | low[:, 1] | low[:, 2]
+        if trust_above is not None:
+            feat &= (side < trust_above) | (np.abs(side) < TRUST_COS * dist)
+        s = side.copy()
+        if feat.any():
+            s[feat] = np.einsum("ij,ij->i", off[feat], self._pseudonormals(f[feat], bary[feat], low[feat]))
+        return c, np.where(s < 0, -dist, dist)
+
+
 _SCENES: OrderedDict[bytes, MeshScene] = OrderedDict()
 _CACHE_SIZE = 8
 

@@ -54,11 +54,13 @@ def test_no_module_imports_a_private_helper_of_another():
 
 
 def test_geometry_depends_on_nothing_of_deepcloth_but_errors():
+    # deepcloth._warp (warp's banner kept quiet) imports nothing of deepcloth either
     for path in _modules(PKG / "geometry"):
         for module, _, line in _imports(path):
             assert not module.startswith("deepcloth.") or module.startswith(
-                ("deepcloth.geometry", "deepcloth.errors")
+                ("deepcloth.geometry", "deepcloth.errors", "deepcloth._warp")
             ), f"{path.name}:{line} imports {module}"
+    assert not [m for m, _, _ in _imports(PKG / "_warp.py") if m.startswith("deepcloth")]
 
 
 def test_geometry_helpers_have_one_implementation():

@@ -226,9 +226,11 @@ def test_resolve_sequence_matches_resolve_frame_by_frame():
     assert out.shape == frames.shape and len(stats) == 3 and calls == [1, 1, 1]
     assert all(isinstance(s, CollisionStats) for s in stats)
     for t in range(3):
+        # the sequence refits one BVH, the frame builds its own: the float32 queries agree to ~µm
         ref, s = resolve(frames[t], gf, body[t], bf, CFG)
-        np.testing.assert_allclose(out[t], ref, atol=1e-12)
-        assert s == stats[t]
+        np.testing.assert_allclose(out[t], ref, atol=1e-6)
+        assert s.moved == stats[t].moved
+        np.testing.assert_allclose(list(s.to_dict().values()), list(stats[t].to_dict().values()), atol=1e-6)
         assert sphere_distance(out[t], center=body[t].mean(0)).min() > 0
     assert stats[2].deep_before > 0
 
