@@ -13,6 +13,8 @@ from hashlib import blake2b
 
 import numpy as np
 
+from deepcloth.geometry.mesh import face_normals
+
 
 @dataclass
 class Closest:
@@ -192,9 +194,9 @@ class DeformingScene:
         return self
 
     def _unit_normals(self, faces: np.ndarray) -> np.ndarray:
-        tri = self.vertices[self.faces[faces]]
-        n = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
-        return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
+        """(…, 3) unit normals of the triangles ``faces`` (any shape) at the current vertices."""
+        faces = np.asarray(faces)
+        return face_normals(self.vertices, self.faces[faces.reshape(-1)]).reshape(faces.shape + (3,))
 
     def _pseudonormals(self, face: np.ndarray, bary: np.ndarray, low: np.ndarray) -> np.ndarray:
         """(K, 3) pseudonormals of the closest features of K points on an edge or a vertex
@@ -251,8 +253,7 @@ class DeformingScene:
         bary /= np.maximum(bary.sum(1, keepdims=True), 1e-12)
         tri = self.vertices[self.faces[f]]  # (N, 3, 3)
         p = np.einsum("nk,nkc->nc", bary, tri)
-        nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
+        nrm = self._unit_normals(f)
         off = q - p
         dist = np.linalg.norm(off, axis=1)
         side = np.einsum("ij,ij->i", off, nrm)
