@@ -179,15 +179,18 @@ class _Body:
 
     def smooth_normals(self, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """(K, 3) unit interpolated vertex normals at points of ``face`` with ``bary``. Vertex
-        normals are computed on first use for the corners asked for (``vertex_normals(at=…)``:
-        the same area-weighted normals as the whole mesh's, from those vertices' triangles only)
-        and kept for the later passes, which land nearby."""
+        normals are computed on first use for the corners asked for and their one-ring
+        (``vertex_normals(at=…)``: the same area-weighted normals as the whole mesh's, from those
+        vertices' triangles only) and kept for the later passes, which land nearby."""
         corners = self.f[face]
         need = np.unique(corners)
         need = need[~self._have[need]]
         if len(need):
-            self._vn[need] = vertex_normals(self.v, self.f, at=need)
-            self._have[need] = True
+            ring = self.scene.vertex_faces[need]
+            grown = np.unique(self.f[ring[ring >= 0]])
+            grown = grown[~self._have[grown]]
+            self._vn[grown] = vertex_normals(self.v, self.f, at=grown)
+            self._have[grown] = True
         n = np.einsum("kj,kjc->kc", bary, self._vn[corners])
         return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
 

@@ -163,15 +163,15 @@ class DeformingScene:
         self._mesh = None
         self._updates = 0
         self.vertices = None
-        # each vertex's triangles, padded with -1 (the pseudonormals' one-rings)
+        # each vertex's triangles, padded with -1 (the pseudonormals' one-rings): vertex_faces (V, M)
         f = self.faces.ravel()
         order = np.argsort(f, kind="stable")
         n_v = int(f.max()) + 1 if len(f) else 0
         count = np.bincount(f, minlength=n_v)
         start = np.concatenate([[0], np.cumsum(count)[:-1]])
         rank = np.arange(len(f)) - np.repeat(start, count)
-        self._ring = np.full((n_v, int(count.max()) if len(count) else 0), -1, dtype=np.int64)
-        self._ring[f[order], rank] = order // 3
+        self.vertex_faces = np.full((n_v, int(count.max()) if len(count) else 0), -1, dtype=np.int64)
+        self.vertex_faces[f[order], rank] = order // 3
         if vertices is not None:
             self.update(vertices)
 
@@ -206,7 +206,7 @@ class DeformingScene:
         on_vertex = low.sum(1) >= 2
         if on_vertex.any():
             vi = corners[on_vertex, np.argmax(bary[on_vertex], axis=1)]
-            ring = self._ring[vi]  # (k, M)
+            ring = self.vertex_faces[vi]  # (k, M)
             ok = ring >= 0
             fr = np.where(ok, ring, 0)
             tri = self.vertices[self.faces[fr]]  # (k, M, 3, 3)
@@ -225,7 +225,7 @@ class DeformingScene:
             k = np.argmax(low[on_edge], axis=1)  # the corner opposite the edge
             c = corners[on_edge]
             a, b = c[np.arange(len(c)), (k + 1) % 3], c[np.arange(len(c)), (k + 2) % 3]
-            ring = self._ring[a]
+            ring = self.vertex_faces[a]
             fr = np.where(ring >= 0, ring, 0)
             both = (ring >= 0) & (self.faces[fr] == b[:, None, None]).any(-1)
             out[on_edge] = np.einsum("km,kmc->kc", both.astype(np.float64), self._unit_normals(fr))

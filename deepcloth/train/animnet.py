@@ -153,6 +153,17 @@ def derive_sequence(maps, seq: dict, body) -> dict[str, np.ndarray]:
     )
 
 
+def _same_topology(derived: dict, maps, body) -> bool:
+    """The cached arrays were decoded by today's decoder: the garment's maps give the same
+    triangles now (the decoder's topology changes with its code, e.g. the hem strip of 2026-12-22,
+    while the shards' hashes stay the same)."""
+    from deepcloth.garment.mesh_from_map import maps_to_arrays
+
+    faces = maps_to_arrays(maps, body)[0]
+    cached = np.asarray(derived.get("faces"))
+    return cached.shape == faces.shape and np.array_equal(cached, faces)
+
+
 def load_sequences(
     ps,
     split: str,
@@ -181,7 +192,7 @@ def load_sequences(
         if cache.is_file():
             try:
                 derived = read_shard(cache)
-                if str(derived.get("key")) != key:
+                if str(derived.get("key")) != key or not _same_topology(derived, maps, body):
                     derived = None
             except (InputError, OSError, ValueError):
                 derived = None

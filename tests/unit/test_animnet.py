@@ -159,3 +159,22 @@ def test_config_is_checked():
         an.Config(dynamics=7).validate()
     with pytest.raises(ModelError):
         an.Config.from_json('{"width": 8, "colour": 1}')
+
+
+def test_a_derived_cache_of_another_decoder_is_made_again(prepared, atlas_sequences):
+    # the cache is keyed by the shards' hashes; a decoder whose topology changed since (the hem
+    # strip of 2026-12-22) must not hand back truth and faces of the old triangulation
+    from deepcloth.synth.dataset import read_shard, write_shard
+    from deepcloth.train.animnet import load_sequences
+
+    name = atlas_sequences[0].name
+    cache = prepared.folder / "animnet" / f"{name}.npz"
+    old = read_shard(cache)
+    stale = {k: np.asarray(v) for k, v in old.items()}
+    stale["faces"] = stale["faces"][:-5]
+    stale["truth"] = stale["truth"][:, :-3]
+    write_shard(cache, stale)
+    again = [s for s in load_sequences(prepared, "test", "body_atlas") if s.name == name][0]
+    np.testing.assert_array_equal(again.faces, atlas_sequences[0].faces)
+    assert again.truth.shape == atlas_sequences[0].truth.shape
+    assert read_shard(cache)["faces"].shape == old["faces"].shape
