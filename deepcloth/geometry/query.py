@@ -13,6 +13,7 @@ from hashlib import blake2b
 
 import numpy as np
 
+from deepcloth.errors import InputError
 from deepcloth.geometry.mesh import face_normals
 
 
@@ -156,7 +157,7 @@ class DeformingScene:
     def __init__(self, faces: np.ndarray, vertices: np.ndarray | None = None):
         from deepcloth.geometry import kernels
 
-        self._bvh = kernels
+        self._kernels = kernels
         self._wp = kernels.wp
         self.faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
         self._indices = self._wp.array(self.faces.astype(np.int32).ravel(), dtype=self._wp.int32, device="cpu")
@@ -180,7 +181,7 @@ class DeformingScene:
         wp = self._wp
         v = np.asarray(vertices, dtype=np.float64)
         if self.vertices is not None and v.shape != self.vertices.shape:
-            raise ValueError(f"DeformingScene.update: {v.shape} vertices where {self.vertices.shape} were built.")
+            raise InputError(f"DeformingScene.update: {v.shape} vertices where {self.vertices.shape} were built.")
         self.vertices = v
         v32 = np.ascontiguousarray(v, dtype=np.float32)
         if self._mesh is None or self._updates >= self.REBUILD_EVERY:
@@ -245,7 +246,7 @@ class DeformingScene:
         uv = wp.empty(n, dtype=wp.vec2, device="cpu")
         if n:
             pts = wp.array(np.ascontiguousarray(q, dtype=np.float32), dtype=wp.vec3, device="cpu")
-            wp.launch(self._bvh.closest, dim=n, inputs=[self._mesh.id, pts, 1.0e6, face, uv], device="cpu")
+            wp.launch(self._kernels.closest, dim=n, inputs=[self._mesh.id, pts, 1.0e6, face, uv], device="cpu")
         f = face.numpy().astype(np.int64)
         uvs = uv.numpy().astype(np.float64)
         # warp's (u, v) weigh the triangle's first two corners
