@@ -172,10 +172,10 @@ def _take(c: Closest, sel) -> Closest:
 class _Body:
     """One posed body: its scene, and smooth normals computed only around the triangles asked for."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, scene: DeformingScene):
-        self.v, self.f, self.scene = vertices, faces, scene
-        self._vn = np.zeros_like(vertices)
-        self._have = np.zeros(len(vertices), dtype=bool)
+    def __init__(self, scene: DeformingScene):
+        self.v, self.f, self.scene = scene.vertices, scene.faces, scene
+        self._vn = np.zeros_like(self.v)
+        self._have = np.zeros(len(self.v), dtype=bool)
 
     def smooth_normals(self, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """(K, 3) unit interpolated vertex normals at points of ``face`` with ``bary``. Vertex
@@ -274,7 +274,7 @@ def resolve(
     gf = _faces(garment_f, len(gv), "garment faces", allow_empty=True)
     bv = _vertices(body_v, "body vertices")
     bf = _faces(body_f, len(bv), "body faces")
-    body = _Body(bv, bf, scene if scene is not None else DeformingScene(bf, bv))
+    body = _Body(scene if scene is not None else DeformingScene(bf, bv))
     return _resolve(gv, _ring(gf, len(gv)), body, cfg)
 
 
@@ -304,7 +304,7 @@ def resolve_outfit(
         items.append((g, _ring(gf, g.shape[1]), np.empty_like(g), []))
     scene = DeformingScene(bf)  # one BVH for the sequence, refitted to every frame
     for t in range(len(b)):
-        body = _Body(b[t], bf, scene.update(b[t]))
+        body = _Body(scene.update(b[t]))
         for g, ring, out, stats in items:
             out[t], s = _resolve(g[t], ring, body, cfg)
             stats.append(s)
