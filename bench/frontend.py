@@ -13,11 +13,17 @@ cue on the same fit (``segment_accuracy`` / ``segment_accuracy_without_colour``)
 tops that fit like a second skin (``tight``: ``virtual_scan.HARD_OUTFITS``, seed 6;
 runs/frontend/virtual_tight), the same; the colour cue was tuned on those two, so ``heldout_colour``
 holds both again on new seeds (8 and 9; runs/frontend/heldout_colour, heldout_tight), never tuned on.
+Layered and one-piece outfits (``layered``: ``virtual_scan.LAYERED_OUTFITS`` — bib overalls over a
+T-shirt, an open jacket over a shirt and over a tucked-in top with a skirt, knee socks — coloured,
+seed 10; runs/frontend/virtual_layered), and the same on seed 11 (``heldout_layered``;
+runs/frontend/heldout_layered), never tuned on; ``heldout2`` holds one coloured scan per outfit and the
+tight tops again on new seeds (12 and 13), because ``heldout_colour`` was looked at while the layered work
+was tuned (2026-12-25).
 Refused scans are listed with align's sentence. Every scan goes through cleanup's library
 (``deepcloth.scan.repair.clean``) first, as in the pipeline.
 
     python bench/frontend.py [--quick] [--json FILE] [--count N] [--mh-count N] [--apose-count N]
-                             [--colour-count N] [--tight-count N] [--groups G,...]
+                             [--colour-count N] [--tight-count N] [--layered-count N] [--groups G,...]
                              [--max-unexplained X]
 """
 
@@ -235,7 +241,20 @@ def run_case(body, case, records, fit_overrides=None):
             rec(f"segment_iou_without_colour_{cname}", iou(plain, truth, k), "fraction")
 
 
-GROUPS = ("virtual", "makehuman", "composite", "garmentcode", "apose", "lostarm", "colour", "tight", "heldout_colour")
+GROUPS = (
+    "virtual",
+    "makehuman",
+    "composite",
+    "garmentcode",
+    "apose",
+    "lostarm",
+    "colour",
+    "tight",
+    "heldout_colour",
+    "layered",
+    "heldout_layered",
+    "heldout2",
+)
 """The case groups (``--groups``), in the order of the table's means."""
 
 
@@ -308,11 +327,19 @@ def main(argv=None) -> int:
         help="comma-separated case groups to run (apose: A-pose virtual scans, procedural and MakeHuman outfits; "
         "lostarm: the A-pose align used to lose an arm on, in five outfits; colour: the virtual and makehuman "
         "scans again, coloured, segmented with and without the colour cue; tight: coloured scans in tops that fit "
-        "like a second skin, the same; heldout_colour: both again on new seeds, never tuned on)",
+        "like a second skin, the same; heldout_colour: both again on new seeds, never tuned on; layered: coloured "
+        "scans in layered and one-piece outfits (overalls, open jackets, knee socks); heldout_layered: the same on "
+        "a new seed, never tuned on; heldout2: heldout_colour's outfits on new seeds)",
     )
     ap.add_argument("--colour-count", type=int, default=10, help="coloured virtual scans in the full run")
     ap.add_argument("--tight-count", type=int, default=6, help="coloured virtual scans in tight tops in the full run")
     ap.add_argument("--apose-count", type=int, default=10, help="A-pose virtual scans in the full run")
+    ap.add_argument(
+        "--layered-count",
+        type=int,
+        default=8,
+        help="coloured virtual scans in layered outfits per group in the full run",
+    )
     ap.add_argument(
         "--max-unexplained",
         type=float,
@@ -354,7 +381,7 @@ def main(argv=None) -> int:
         cases += comp[:1] if args.quick else comp
     if "garmentcode" in groups and not args.quick:
         cases += body_cases()
-    from deepcloth.synth.virtual_scan import HARD_OUTFITS, OUTFITS
+    from deepcloth.synth.virtual_scan import HARD_OUTFITS, LAYERED_OUTFITS, OUTFITS
 
     every = (*OUTFITS, *MAKEHUMAN_OUTFITS)
     # group, folder under runs/frontend, outfits, seed, quick count, full count, arms, colour
@@ -365,6 +392,12 @@ def main(argv=None) -> int:
         ("heldout_colour", "heldout_colour", every, 8, 2, args.colour_count, None, True),
         ("heldout_colour", "heldout_tight", tuple(HARD_OUTFITS), 9, 1, args.tight_count, None, True),
         ("tight", "virtual_tight", tuple(HARD_OUTFITS), 6, 2, args.tight_count, None, True),
+        ("layered", "virtual_layered", tuple(LAYERED_OUTFITS), 10, 2, args.layered_count, None, True),
+        # never tuned on: the same outfits on a new seed
+        ("heldout_layered", "heldout_layered", tuple(LAYERED_OUTFITS), 11, 2, args.layered_count, None, True),
+        # heldout_colour was looked at while the layered work of 2026-12-25 was tuned: these are new
+        ("heldout2", "heldout2_colour", every, 12, 2, args.colour_count, None, True),
+        ("heldout2", "heldout2_tight", tuple(HARD_OUTFITS), 13, 1, args.tight_count, None, True),
     ]
     for group, folder, outfits, seed, quick, full, arms, colour in scan_groups:
         if group in groups:

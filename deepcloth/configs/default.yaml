@@ -183,6 +183,15 @@ segment:
   # Distance from the face's colour (robust standard deviations, :func:`skin_colour_distance`) at
   # which a point is half-way to 'not skin' by colour.
   skin_colour_sigmas: 5.0
+  # With colour, footwear is offered on the calves below the legwear's hem (knee socks under shorts)
+  # where the colour is unlike the skin's and the cloth lies closer to the body than this.
+  sock_max_mm: 8.0
+  # With colour, two sets of cloth points whose mean colours lie this many pooled standard
+  # deviations apart (:func:`colour_separation`) are two garments: a top and a skirt are never one
+  # dress, also where no hem was found between them (seen: 0.07-0.14 for dresses, 2.5-10.8 for tops
+  # and jackets over skirts); and where a top's sleeves differ so from its part on the trunk (a bib
+  # over a shirt) the top's colour is the sleeves' (the legwear's, the legs').
+  garment_colour_separation: 1.0
   # Refuse a scan whose median distance to the fitted body exceeds this (not a fitted person).
   max_body_distance_mm: 150.0
   # Garments with fewer faces are not written as meshes.

@@ -27,7 +27,10 @@ Per scan vertex: skin, upper garment, lower garment (pants, shorts), skirt or dr
   the first labelling left enclosed in it on the trunk);
 - a shoe covers the whole foot: a foot mostly labelled shoes is labelled shoes throughout;
 - vertex colours when the scan has them (edge weights, and one Gaussian per class re-estimated
-  from the first labelling).
+  from the first labelling: the top's from its sleeves and the legwear's from its legs where those
+  differ in colour from the class's part on the trunk — a bib in the trousers' colour is legwear; a
+  top and a skirt of two colours are never one dress; footwear is offered on the calves below
+  shorts, where cloth unlike the skin and the legwear lies close to the leg — knee socks).
 
 The unary costs of every class are smoothed over the mesh graph by a Potts Markov random field,
 solved with alpha-expansion moves (each one a minimum s-t cut with scipy's maximum flow); the
@@ -103,6 +106,15 @@ class SegmentConfig:
     skin_colour_sigmas: float = 5.0
     """Distance from the face's colour (robust standard deviations, :func:`skin_colour_distance`)
     at which a point is half-way to 'not skin' by colour."""
+    sock_max_mm: float = 8.0
+    """With colour, footwear is offered on the calves below the legwear's hem (knee socks under
+    shorts) where the colour is unlike the skin's and the cloth lies closer to the body than this."""
+    garment_colour_separation: float = 1.0
+    """With colour, two sets of cloth points whose mean colours lie this many pooled standard
+    deviations apart (:func:`colour_separation`) are two garments: a top and a skirt are never one
+    dress, also where no hem was found between them (seen: 0.07-0.14 for dresses, 2.5-10.8 for tops
+    and jackets over skirts); and where a top's sleeves differ so from its part on the trunk (a bib
+    over a shirt) the top's colour is the sleeves' (the legwear's, the legs')."""
     max_body_distance_mm: float = 150.0
     """Refuse a scan whose median distance to the fitted body exceeds this (not a fitted person)."""
 
@@ -547,6 +559,8 @@ def segment_scan(
         top = leg_chain & (rest[vid, 2] > np.percentile(rest[vid[leg_chain], 2], 85))
         low_torso = torso_r & (u < 0.7)
         chain_prior[low_torso] = 0.012 if np.mean(chain_prior[top] > 0) > 0.5 else 0.0
+    # cloth on the lower leg without the legwear's hem prior: footwear may reach up the shin
+    c_sock = -np.log(np.clip(_sigmoid((evidence - mid) / width), 0.02, 1))
     evidence = evidence + cfg.chain_weight * chain_prior
     p_cloth = _sigmoid((evidence - mid) / width)
     c_skin = -np.log(np.clip(1 - p_cloth, 0.02, 1))
@@ -577,6 +591,13 @@ def segment_scan(
     U[foot, SHOES] = c_cloth[foot]
     shin_low = shoe_zone
     U[shin_low, SHOES] = c_cloth[shin_low] + 0.5
+    # knee socks and boot shafts: footwear up to the knee below the legwear's hem (shorts), where
+    # the colour is not the skin's (below; 2-3 mm off the shin, socks are skin by geometry)
+    knee_z = max(joints[sj["l_knee"]][2], joints[sj["r_knee"]][2]) + 0.02
+    calf = (region == _R["shin"]) & (rest_closest[:, 2] < knee_z) & ~shin_low & (chain_prior < 0)
+    legwear_on = leg_chain & (chain_prior > 0)
+    if not legwear_on.any() or np.percentile(rest_closest[legwear_on, 2], 2) < knee_z + 0.05:
+        calf[:] = False  # only under legwear whose hem lies well above the knees (shorts)
     # hair is thick (a centimetre or more) and the head's fit error is larger than the limbs':
     # hair needs more distance than cloth
     p_hair = _sigmoid((evidence - mid - cfg.hair_extra_mm / 1000) / width)
@@ -591,12 +612,14 @@ def segment_scan(
     crease = 1.0 - np.einsum("ij,ij->i", sn[edges[:, 0]], sn[edges[:, 1]])
     w = cfg.smoothness / (1.0 + (dd / (cfg.hem_step_mm / 1000)) ** 2) * np.exp(-crease / 0.3)
     has_colour = colours is not None and cfg.use_colour and len(colours) == len(v)
+    sock = np.zeros(len(v), dtype=bool)  # calf points where footwear is offered (with colour)
     bare_face = face & (np.abs(d) < 0.015)  # where the skin's colour is read
     if has_colour:
         c = np.asarray(colours, np.float64)
         c = c / 255.0 if c.max() > 1.5 else c
         dc = np.linalg.norm(c[edges[:, 0]] - c[edges[:, 1]], axis=1)
         w = w * np.exp(-((dc / 0.1) ** 2))
+        unlike = None
         if cfg.skin_colour_weight > 0:
             # the person's skin colour, from the bare face (never covered): a point whose colour is
             # far from it is not skin, however close to the body it lies (a top that fits like a
@@ -604,11 +627,30 @@ def segment_scan(
             unlike = skin_colour_distance(c, bare_face)
             if unlike is not None:
                 U[:, SKIN] += cfg.skin_colour_weight * _sigmoid(unlike - cfg.skin_colour_sigmas)
+                # footwear on the calf where it lies on the leg as a sock does, judged without the
+                # legwear's hem prior and dearer than in the shoe zone
+                sock = calf & (unlike > cfg.skin_colour_sigmas) & (ring_med < cfg.sock_max_mm / 1000)
+                # and not in the colour of the legwear above (tight trousers whose knees read as skin)
+                above = legwear_on & (d > 0.005)
+                if above.sum() > 100:
+                    mu, var = c[above].mean(0), c[above].var(0) + 1e-3
+                    sock &= (((c - mu) ** 2) / var).sum(1) / 3 > 9.0
+                U[sock, SHOES] = c_sock[sock] + 1.5
     labels = mrf_labels(U, edges, w)
     if has_colour:
         # one Gaussian colour model per class, from the first labelling, then re-solve: skin's from
         # the bare face where there is one, a garment's from its points that stand off the body (a
         # garment's label spilt onto bare skin near its border does not take the skin's colour in)
+        #
+        # The top's model comes from its sleeves and the legwear's from its legs where the first
+        # labelling's class differs in colour there from its part on the trunk: what covers the
+        # arms is the top and what covers the legs is the legwear, whatever covers the trunk. So a bib in the trousers' colour over a
+        # shirt in another one is legwear (one-piece bib overalls), a jacket's panels over a shirt
+        # are the top; a garment in one colour from the sleeves to the legs (a jumpsuit) leaves
+        # the trunk to the position prior. A class the first labelling did not find gets no model
+        # and stays out (it was a cheap escape from the others' colour costs: knee socks in the
+        # shoes' zone came out as "skirt" with no skirt on the scan).
+        anchor = {UPPER: arm, LOWER: leg}
         Uc = U.copy()
         for k in range(K):
             sel = labels == k
@@ -616,9 +658,20 @@ def segment_scan(
                 sel = bare_face
             elif k != SKIN and (sel & (d > 0.005)).sum() > 100:
                 sel = sel & (d > 0.005)
-            if sel.sum() > 30:
-                mu, var = c[sel].mean(0), c[sel].var(0) + 1e-3
-                Uc[:, k] += cfg.colour_weight * (((c - mu) ** 2) / var).sum(1) / 3
+            if k in anchor and unlike is not None:
+                limb, rest_of = sel & anchor[k], sel & ~anchor[k]
+                if (
+                    min(limb.sum(), rest_of.sum()) > 100
+                    # cloth, not skin read as cloth (a tight tank top's first labelling spills onto
+                    # the shoulders: 1.2-2.1 there, sleeves 3.3 and more)
+                    and np.median(unlike[limb]) > 0.5 * cfg.skin_colour_sigmas
+                    and colour_separation(c, limb, rest_of) > cfg.garment_colour_separation
+                ):
+                    sel = limb
+            # footwear: the shoes and the socks above them are two colours (the cheaper counts)
+            parts = [sel & ~calf, (labels == k) & sock] if k == SHOES else [sel]
+            cost = [(((c - c[s].mean(0)) ** 2) / (c[s].var(0) + 1e-3)).sum(1) / 3 for s in parts if s.sum() > 30]
+            Uc[:, k] += cfg.colour_weight * np.min(cost, axis=0) if cost else big
         labels = mrf_labels(Uc, edges, w)
     labels = clean_components(labels, edges, cfg.min_component)
     # a shoe covers the whole foot: a foot mostly labelled shoes is a shoe
@@ -627,8 +680,28 @@ def segment_scan(
         ft = foot & (side == sd)
         if ft.sum() > 50 and np.mean(labels[ft] == SHOES) > 0.5:
             labels[ft & (labels == SKIN)] = SHOES
+    # footwear above the shoe zone that meets the legwear with no bare skin between is the
+    # legwear's lower leg (the legs' hem prior had put the trousers' hem at the knee)
+    up = (labels == SHOES) & calf
+    if up.any():
+        nc, comp = components(len(v), edge_index=edges, mask=up)
+        cross = up[edges[:, 0]] != up[edges[:, 1]]
+        ea, eb = edges[cross, 0], edges[cross, 1]
+        own, other = np.where(up[ea], ea, eb), np.where(up[ea], eb, ea)
+        for k in (LOWER, SKIRT):
+            legwear = np.bincount(comp[own], weights=(labels[other] == k).astype(float), minlength=nc)
+            bare = np.bincount(comp[own], weights=(labels[other] == SKIN).astype(float), minlength=nc)
+            labels[up & (legwear > bare)[comp]] = k
+    # with colour, a top and a skirt of clearly different colours are two garments whether or not
+    # a hem was found between them (a jacket's hem hanging low over the skirt, a coarse scan); a
+    # dress is one fabric
+    two_colours = False
+    if has_colour and skirt:
+        top, low = (labels == UPPER) & (d > 0.005), (labels == SKIRT) & (d > 0.005)
+        if top.sum() > 100 and low.sum() > 100:
+            two_colours = colour_separation(c, top, low) > cfg.garment_colour_separation
     dress = False
-    if skirt and hem_z is None and (labels == UPPER).any():
+    if skirt and hem_z is None and not two_colours and (labels == UPPER).any():
         # a top and a skirt without a hem round the trunk between them are one garment, a dress;
         # skin that the first labelling left between them on the trunk (where the dress is
         # fitted the body fit swells into it) is enclosed by the dress
@@ -641,6 +714,13 @@ def segment_scan(
     if hem_z is not None:  # rest-pose height of the top / legwear border above the pelvis joint
         metrics["hem_height"] = float(hem_z - z_pelvis)
     return Segmentation(labels, d, region, skirt, metrics, dress)
+
+
+def colour_separation(colours: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """How far apart the mean colours of the points ``a`` and ``b`` (masks) lie, in pooled standard
+    deviations (the norm over the channels): near 0 for one fabric, several for two."""
+    ca, cb = colours[a], colours[b]
+    return float(np.linalg.norm(np.abs(ca.mean(0) - cb.mean(0)) / np.sqrt(ca.var(0) + cb.var(0) + 1e-4)))
 
 
 def skin_colour_distance(colours: np.ndarray, skin: np.ndarray, min_points: int = 50) -> np.ndarray | None:

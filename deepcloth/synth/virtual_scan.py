@@ -65,7 +65,8 @@ class Outfit:
     upper: str | None = "tshirt"
     """'tshirt', 'longsleeve', 'tank' or None."""
     lower: str | None = "pants"
-    """'pants', 'shorts' or None."""
+    """'pants', 'shorts', 'overalls' (bib overalls: trousers with a bib over the chest and two straps
+    over the shoulders, one garment labelled ``lower``, worn over ``upper``) or None."""
     skirt: str | None = None
     """'skirt' (worn with ``upper``), 'dress' (one garment, a sleeveless bodice flowing into a
     skirt, labelled skirt) or None."""
@@ -81,6 +82,13 @@ class Outfit:
     tight: bool = False
     """The top fits like a second skin (a compression or sports top): 2-4 mm off the body, no
     looseness, instead of the usual 10 mm and more."""
+    jacket: bool = False
+    """An open jacket over ``upper``: long sleeves, hip length, open down the front so the top shows
+    between its two panels, standing 8-14 mm off the top; labelled ``upper`` like the top under it.
+    Worn with a skirt it hangs over the skirt's waistband (the top under it is then ``tucked``)."""
+    socks: bool = False
+    """Knee socks: tubes 2-3 mm off the shins from below the knee into the shoes, labelled ``shoes``
+    (footwear is not a garment the representation encodes)."""
 
 
 OUTFITS: dict[str, Outfit] = {
@@ -105,6 +113,18 @@ HARD_OUTFITS: dict[str, Outfit] = {
 """Outfits the front end finds hard (issue 16's harder set; not in the default set of
 :func:`make_scan_set`): tops that fit like a second skin."""
 
+LAYERED_OUTFITS: dict[str, Outfit] = {
+    o.name: o
+    for o in (
+        Outfit("overalls_tshirt", "tshirt", "overalls", looseness=0.012),
+        Outfit("jacket_tshirt_pants", "tshirt", "pants", jacket=True, looseness=0.01),
+        Outfit("jacket_tank_skirt", "tank", None, "skirt", tucked=True, jacket=True, looseness=0.01),
+        Outfit("tshirt_shorts_kneesocks", "tshirt", "shorts", socks=True, looseness=0.012),
+    )
+}
+"""Layered and one-piece outfits (issue 16's harder set, with :data:`HARD_OUTFITS`): bib overalls
+over a T-shirt, an open jacket over a shirt and over a tucked-in top with a skirt, knee socks."""
+
 MAKEHUMAN_OUTFITS: dict[str, Outfit] = {
     f"mh_{o}": Outfit(f"mh_{o}", upper=None, lower=None, makehuman=o) for o in _mh.OUTFITS
 }
@@ -114,14 +134,14 @@ procedural shoes and hair."""
 
 def outfit_named(name: str) -> Outfit:
     """The procedural or MakeHuman outfit called ``name``."""
-    found = OUTFITS.get(name) or HARD_OUTFITS.get(name) or MAKEHUMAN_OUTFITS.get(name)
+    found = OUTFITS.get(name) or HARD_OUTFITS.get(name) or LAYERED_OUTFITS.get(name) or MAKEHUMAN_OUTFITS.get(name)
     if found is None:
         raise InputError(f"Unknown outfit {name!r}; known: {', '.join(_known())}.")
     return found
 
 
 def _known() -> list[str]:
-    return [*OUTFITS, *HARD_OUTFITS, *MAKEHUMAN_OUTFITS]
+    return [*OUTFITS, *HARD_OUTFITS, *LAYERED_OUTFITS, *MAKEHUMAN_OUTFITS]
 
 
 @dataclass(frozen=True)
@@ -202,7 +222,7 @@ def paint_parts(parts: list[Part], rng: np.random.Generator) -> list[Part]:
             base, pattern = skin, 0.03
         elif label == "hair":
             base, pattern = hair, 0.03
-        elif label == "shoes":
+        elif label == "shoes" and p.name != "socks":
             base, pattern = shoes, 0.02
         else:
             key = "dress" if p.name.startswith("dress") else p.name
@@ -279,6 +299,18 @@ def _selections(rest: np.ndarray, regions: np.ndarray) -> dict[str, np.ndarray]:
     masks["pants"] = lower_torso | (thigh_down <= 1.0) | (shin_down < 0.88)
     masks["shorts"] = lower_torso | (thigh_down < 0.55)
     masks["shoes"] = (reg == _R["foot"]) | (shin_down > 0.93)
+    masks["socks"] = (shin_down > 0.12) & (shin_down <= 1.0)
+    # bib overalls: the trousers, a bib over the front of the chest and two straps over the
+    # shoulders (the body faces -Y); widths follow the torso's
+    half = 0.5 * np.ptp(rest[torso, 0])
+    front = rest[:, 1] < np.median(rest[torso, 1])
+    top = tz.max()
+    bib = upper_torso & front & (z <= waist + 0.6 * (top - waist)) & (lat < 0.55 * half)
+    straps = upper_torso & (np.abs(lat - 0.45 * half) < 0.1 * half)
+    masks["overalls"] = masks["pants"] | bib | straps
+    masks["_bib_or_straps"] = bib | straps
+    masks["_front"] = front
+    masks["_half_width"] = np.array([half])
     head = reg == _R["head_neck"]
     hz = z[head]
     head_top = hz.max()
@@ -417,10 +449,14 @@ def dress_body(
         length = rng.uniform(0.75, 1.05) * (top_z - knee_z)
         hull = _hull_grid(posed, regions, top_z, top_z - length, margin=base + 0.004, flare=rng.uniform(0.02, 0.08))
 
+    # the top's offset over the whole body (also where it does not reach: what lies over it needs it);
+    # a top tucked into bib overalls is not looser towards its hem
+    top_off = base + outfit.looseness * (0.6 * field_ + (0.0 if outfit.lower == "overalls" else 0.8) * hem) + 0.004
+    if outfit.tight:
+        top_off = 0.002 + 0.002 * field_
+    top_mask = np.zeros(len(posed), dtype=bool)
     if outfit.upper:
-        off = base + outfit.looseness * (0.6 * field_ + 0.8 * hem) + 0.004
-        if outfit.tight:
-            off = 0.002 + 0.002 * field_
+        off = top_off
         mask = masks[outfit.upper]
         if hull is not None:
             # worn with a skirt: the top reaches 4-10 cm below the waist
@@ -456,11 +492,37 @@ def dress_body(
                 w = np.clip(1 - (top.vertices[:, 2] - zs[0]) / 0.05, 0, 1)
                 top.vertices = _set_radius(top.vertices, centre, rad, rad + w * np.maximum(rr + gap - rad, 0))
         parts.append(top)
+        top_mask = mask
+    if outfit.jacket:
+        # long sleeves, hip length, open down the front; 8-14 mm outside whatever it covers
+        drop = rng.uniform(0.08, 0.15)
+        opening = rng.uniform(0.12, 0.30) * masks["_half_width"][0]
+        jmask = masks["longsleeve"] | (torso & (rest[:, 2] >= waist_rest - drop))
+        jmask &= ~(torso & masks["_front"] & (np.abs(rest[:, 0]) < opening))
+        under = np.maximum(np.where(top_mask, top_off, base), base + outfit.looseness * 0.6 * field_)
+        joff = under + rng.uniform(0.008, 0.014) + 0.004 * field_
+        jacket = _offset_part("jacket", SCAN_LABELS.index("upper"), jmask, posed, normals, faces, joff)
+        if hull is not None:  # over the skirt's waistband, like a top that is not tucked in
+            centre, zs, r = hull
+            rr, rad = _hull_radius(centre, zs, r, jacket.vertices)
+            gap = rng.uniform(0.008, 0.014)
+            w = np.clip(1 - (jacket.vertices[:, 2] - zs[0]) / 0.05, 0, 1)
+            jacket.vertices = _set_radius(jacket.vertices, centre, rad, rad + w * np.maximum(rr + gap - rad, 0))
+        parts.append(jacket)
     if outfit.lower:
         off = base + outfit.looseness * 0.6 * field_
+        if outfit.lower == "overalls":
+            # the bib, the straps and the waistband stand 5 mm outside the top tucked in under them
+            over = masks["_bib_or_straps"] | (torso & (rest[:, 2] >= waist_rest - 0.08))
+            off = np.where(over, np.maximum(off, top_off + 0.005), off)
         parts.append(
             _offset_part(outfit.lower, SCAN_LABELS.index("lower"), masks[outfit.lower], posed, normals, faces, off)
         )
+    if outfit.socks:
+        sock = _offset_part(
+            "socks", SCAN_LABELS.index("shoes"), masks["socks"], posed, normals, faces, 0.0025 + 0.001 * field_
+        )
+        parts.append(sock)
     if hull is not None:
         centre, zs, r = hull
         if outfit.skirt == "dress":

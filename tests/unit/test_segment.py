@@ -3,6 +3,8 @@ exactly, the MRF solver lowers the energy and removes speckle, non-persons are r
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -299,3 +301,87 @@ def test_skin_colour_distance_weighs_hue_above_brightness():
     assert np.median(dist[400:450]) < np.median(dist[450:]) / 3
     assert dist[450:].min() > 10
     assert skin_colour_distance(c, np.zeros(len(c), bool)) is None
+
+
+def _coloured_scan(body, outfit, seed):
+    from deepcloth.synth import virtual_scan as V
+
+    rng = np.random.default_rng(seed)
+    parts, truth = V.anny_scene(
+        body, V.random_shape(body, rng), V.random_pose(body, rng, "down"), outfit, seed=seed, yaw=0.5
+    )
+    cfg = V.ScanConfig(cameras_per_ring=6, resolution=(80, 130), poisson_depth=7, colour=True)
+    scan = V.virtual_scan(parts, cfg, seed=seed, truth=truth)
+    args = (scan.vertices, scan.faces, truth["body_vertices"], body, np.asarray(truth["shape"]))
+    return segment_scan(*args, scan.colours), scan
+
+
+def test_bib_overalls_are_one_lower_garment(body):
+    """Bib overalls over a T-shirt: the bib and the straps, in the trousers' colour over a shirt in
+    another one, are legwear — one lower garment from the chest to the ankles."""
+    from deepcloth.garment.types import LOWER
+    from deepcloth.geometry import components
+    from deepcloth.synth import virtual_scan as V
+
+    seg, scan = _coloured_scan(body, V.LAYERED_OUTFITS["overalls_tshirt"], 1)
+    truth = scan.labels
+    # the bib: truth legwear on the trunk at the height of the shirt's lower part (the straps over
+    # the shoulders, 3-4 cm wide, mostly go to the shirt at this scan's resolution)
+    z = scan.vertices[:, 2]
+    torso = seg.region == REGIONS.index("torso")
+    lo, hi = np.percentile(z[(truth == UPPER) & torso], [10, 40])
+    bib = (truth == LOWER) & torso & (z > lo) & (z < hi)
+    assert bib.sum() > 100
+    assert np.mean(seg.labels[bib] == LOWER) > 0.75
+    assert iou(seg.labels, truth, LOWER) > 0.85 and iou(seg.labels, truth, UPPER) > 0.8
+    lower = seg.labels == LOWER
+    _, comp = components(len(lower), edge_index=mesh_edges(scan.faces), mask=lower)
+    assert np.bincount(comp[lower]).max() > 0.95 * lower.sum()  # one piece
+
+
+def test_open_jacket_over_a_skirt_keeps_two_labels(body):
+    from deepcloth.garment.types import SKIRT
+    from deepcloth.synth import virtual_scan as V
+
+    seg, scan = _coloured_scan(body, V.LAYERED_OUTFITS["jacket_tank_skirt"], 1)
+    assert seg.skirt and not seg.dress
+    assert iou(seg.labels, scan.labels, UPPER) > 0.85 and iou(seg.labels, scan.labels, SKIRT) > 0.85
+
+
+def test_knee_socks_are_footwear_not_skin_or_legwear(body):
+    """Knee socks under shorts, 2-3 mm off the shins, on a coloured scan through cleanup and the body
+    fit as in the pipeline (the bench's ``layered`` scan 3): not skin (their colour is not the
+    face's; the fitted body swells into them, so by geometry they are), not legwear (bare knees lie
+    between them and the shorts): footwear, with the shoes."""
+    from deepcloth.body.fit import fit_body
+    from deepcloth.garment.types import LOWER, SHOES, SKIRT
+    from deepcloth.scan import io, repair
+    from deepcloth.synth import virtual_scan as V
+
+    seed, i = 10, 3
+    rng = np.random.default_rng([seed, i])
+    shape, pose = V.random_shape(body, rng), V.random_pose(body, rng)
+    outfit = V.LAYERED_OUTFITS["tshirt_shorts_kneesocks"]
+    parts, truth = V.anny_scene(body, shape, pose, outfit, seed=seed * 1000 + i, yaw=float(rng.uniform(0, 2 * np.pi)))
+    scan = V.virtual_scan(parts, V.ScanConfig(colour=True), seed=seed * 1000 + i, truth=truth)
+    raw = io.Scan(
+        vertices=scan.vertices,
+        faces=scan.faces,
+        kind="mesh",
+        source=Path("virtual.ply"),
+        format="ply",
+        colors=scan.colours,
+    )
+    c = repair.clean(raw)
+    from scipy.spatial import cKDTree
+
+    labels = scan.labels[cKDTree(c.frame.apply(scan.vertices)).query(c.vertices)[1]]
+    fit = fit_body(body, c.vertices, c.faces)
+    seg = segment_scan(c.vertices, c.faces, fit.vertices, body, fit.shape, c.colors)
+    socks = (labels == SHOES) & (seg.region == REGIONS.index("shin"))
+    assert socks.sum() > 500
+    assert np.mean(seg.labels[socks] == SHOES) > 0.9
+    assert not seg.skirt and not (seg.labels == SKIRT).any()
+    assert iou(seg.labels, labels, LOWER) > 0.9
+    plain = segment_scan(c.vertices, c.faces, fit.vertices, body, fit.shape)
+    assert np.mean(plain.labels[socks] == SHOES) < 0.5  # without colour they read as skin
