@@ -633,8 +633,7 @@ def segment_scan(
                 # and not in the colour of the legwear above (tight trousers whose knees read as skin)
                 above = legwear_on & (d > 0.005)
                 if above.sum() > 100:
-                    mu, var = c[above].mean(0), c[above].var(0) + 1e-3
-                    sock &= (((c - mu) ** 2) / var).sum(1) / 3 > 9.0
+                    sock &= _colour_cost(c, above) > 9.0
                 U[sock, SHOES] = c_sock[sock] + 1.5
     labels = mrf_labels(U, edges, w)
     if has_colour:
@@ -644,9 +643,9 @@ def segment_scan(
         #
         # The top's model comes from its sleeves and the legwear's from its legs where the first
         # labelling's class differs in colour there from its part on the trunk: what covers the
-        # arms is the top and what covers the legs is the legwear, whatever covers the trunk. So a bib in the trousers' colour over a
-        # shirt in another one is legwear (one-piece bib overalls), a jacket's panels over a shirt
-        # are the top; a garment in one colour from the sleeves to the legs (a jumpsuit) leaves
+        # arms is the top and what covers the legs is the legwear, whatever covers the trunk. So a
+        # bib in the trousers' colour over a shirt in another one is legwear (one-piece bib
+        # overalls), a jacket's panels over a shirt are the top; a garment in one colour from the sleeves to the legs (a jumpsuit) leaves
         # the trunk to the position prior. A class the first labelling did not find gets no model
         # and stays out (it was a cheap escape from the others' colour costs: knee socks in the
         # shoes' zone came out as "skirt" with no skirt on the scan).
@@ -670,7 +669,7 @@ def segment_scan(
                     sel = limb
             # footwear: the shoes and the socks above them are two colours (the cheaper counts)
             parts = [sel & ~calf, (labels == k) & sock] if k == SHOES else [sel]
-            cost = [(((c - c[s].mean(0)) ** 2) / (c[s].var(0) + 1e-3)).sum(1) / 3 for s in parts if s.sum() > 30]
+            cost = [_colour_cost(c, s) for s in parts if s.sum() > 30]
             Uc[:, k] += cfg.colour_weight * np.min(cost, axis=0) if cost else big
         labels = mrf_labels(Uc, edges, w)
     labels = clean_components(labels, edges, cfg.min_component)
@@ -714,6 +713,13 @@ def segment_scan(
     if hem_z is not None:  # rest-pose height of the top / legwear border above the pelvis joint
         metrics["hem_height"] = float(hem_z - z_pelvis)
     return Segmentation(labels, d, region, skirt, metrics, dress)
+
+
+def _colour_cost(colours: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """(N,) squared distance of every colour from the Gaussian of the ``sel`` points' colours
+    (per channel, in variances, mean over the channels)."""
+    mu, var = colours[sel].mean(0), colours[sel].var(0) + 1e-3
+    return (((colours - mu) ** 2) / var).sum(1) / 3
 
 
 def colour_separation(colours: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:

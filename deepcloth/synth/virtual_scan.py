@@ -386,6 +386,15 @@ def _set_radius(points: np.ndarray, centre: np.ndarray, rad: np.ndarray, new_rad
     return out
 
 
+def _over_waistband(points: np.ndarray, hull, gap: float) -> np.ndarray:
+    """Points of a garment worn over a skirt (``hull``: :func:`_hull_grid`) moved out to ``gap``
+    outside the skirt where they lie inside it, blending in over the 5 cm above its waistband."""
+    centre, zs, r = hull
+    rr, rad = _hull_radius(centre, zs, r, points)
+    w = np.clip(1 - (points[:, 2] - zs[0]) / 0.05, 0, 1)
+    return _set_radius(points, centre, rad, rad + w * np.maximum(rr + gap - rad, 0))
+
+
 def _hull_part(name: str, centre: np.ndarray, zs: np.ndarray, r: np.ndarray) -> Part:
     n_z, n_theta = r.shape
     theta = np.linspace(0, 2 * np.pi, n_theta, endpoint=False)
@@ -488,9 +497,7 @@ def dress_body(
                 r[band] = np.maximum(r[band], need[None])
                 hull = (centre, zs, np.maximum.accumulate(r, axis=0))
             else:  # over the waistband: 8-14 mm outside the skirt, blending in 5 cm above it
-                gap = rng.uniform(0.008, 0.014)
-                w = np.clip(1 - (top.vertices[:, 2] - zs[0]) / 0.05, 0, 1)
-                top.vertices = _set_radius(top.vertices, centre, rad, rad + w * np.maximum(rr + gap - rad, 0))
+                top.vertices = _over_waistband(top.vertices, hull, rng.uniform(0.008, 0.014))
         parts.append(top)
         top_mask = mask
     if outfit.jacket:
@@ -503,11 +510,7 @@ def dress_body(
         joff = under + rng.uniform(0.008, 0.014) + 0.004 * field_
         jacket = _offset_part("jacket", SCAN_LABELS.index("upper"), jmask, posed, normals, faces, joff)
         if hull is not None:  # over the skirt's waistband, like a top that is not tucked in
-            centre, zs, r = hull
-            rr, rad = _hull_radius(centre, zs, r, jacket.vertices)
-            gap = rng.uniform(0.008, 0.014)
-            w = np.clip(1 - (jacket.vertices[:, 2] - zs[0]) / 0.05, 0, 1)
-            jacket.vertices = _set_radius(jacket.vertices, centre, rad, rad + w * np.maximum(rr + gap - rad, 0))
+            jacket.vertices = _over_waistband(jacket.vertices, hull, rng.uniform(0.008, 0.014))
         parts.append(jacket)
     if outfit.lower:
         off = base + outfit.looseness * 0.6 * field_
