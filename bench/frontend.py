@@ -18,7 +18,8 @@ T-shirt, an open jacket over a shirt and over a tucked-in top with a skirt, knee
 seed 10; runs/frontend/virtual_layered), and the same on seed 11 (``heldout_layered``;
 runs/frontend/heldout_layered), never tuned on; ``heldout2`` holds one coloured scan per outfit and the
 tight tops again on new seeds (12 and 13), because ``heldout_colour`` was looked at while the layered work
-was tuned (2026-12-25).
+was tuned (2026-12-25); ``poses``: arms hanging close or folded across the chest, a step, sitting on
+nothing (``virtual_scan.SPECIAL_POSES``, seed 14; runs/frontend/virtual_poses), never tuned on.
 Refused scans are listed with align's sentence. Every scan goes through cleanup's library
 (``deepcloth.scan.repair.clean``) first, as in the pipeline.
 
@@ -65,13 +66,21 @@ def _transfer(src_points, src_labels, dst_points):
 
 
 def virtual_cases(
-    body, count: int, out: Path, outfits=None, group: str = "virtual", seed=0, arms=None, colour: bool = False
+    body,
+    count: int,
+    out: Path,
+    outfits=None,
+    group: str = "virtual",
+    seed=0,
+    arms=None,
+    colour: bool = False,
+    poses=None,
 ):
     from deepcloth.synth.virtual_scan import ScanConfig, make_scan_set, read_scan_colours, read_virtual_scan
 
     cases = []
     cfg = ScanConfig(colour=colour)
-    for folder in make_scan_set(body, out, count, seed=seed, outfits=outfits, arms=arms, cfg=cfg):
+    for folder in make_scan_set(body, out, count, seed=seed, outfits=outfits, arms=arms, cfg=cfg, poses=poses):
         v, f, lab, truth = read_virtual_scan(folder)
         c = _clean(v, f, folder.name, read_scan_colours(folder) if colour else None)
         # the virtual scans are already in the pipeline frame; cleanup re-anchors them
@@ -254,6 +263,7 @@ GROUPS = (
     "layered",
     "heldout_layered",
     "heldout2",
+    "poses",
 )
 """The case groups (``--groups``), in the order of the table's means."""
 
@@ -329,11 +339,13 @@ def main(argv=None) -> int:
         "scans again, coloured, segmented with and without the colour cue; tight: coloured scans in tops that fit "
         "like a second skin, the same; heldout_colour: both again on new seeds, never tuned on; layered: coloured "
         "scans in layered and one-piece outfits (overalls, open jackets, knee socks); heldout_layered: the same on "
-        "a new seed, never tuned on; heldout2: heldout_colour's outfits on new seeds)",
+        "a new seed, never tuned on; heldout2: heldout_colour's outfits on new seeds; poses: arms close or folded, "
+        "a step, sitting on nothing)",
     )
     ap.add_argument("--colour-count", type=int, default=10, help="coloured virtual scans in the full run")
     ap.add_argument("--tight-count", type=int, default=6, help="coloured virtual scans in tight tops in the full run")
     ap.add_argument("--apose-count", type=int, default=10, help="A-pose virtual scans in the full run")
+    ap.add_argument("--poses-count", type=int, default=8, help="virtual scans in the special poses in the full run")
     ap.add_argument(
         "--layered-count",
         type=int,
@@ -411,6 +423,18 @@ def main(argv=None) -> int:
                 arms=arms,
                 colour=colour,
             )
+    if "poses" in groups:  # arms close or folded, a step, sitting on nothing (never tuned on)
+        from deepcloth.synth.virtual_scan import SPECIAL_POSES
+
+        cases += virtual_cases(
+            body,
+            2 if args.quick else args.poses_count,
+            ROOT / "runs" / "frontend" / "virtual_poses",
+            outfits=("tshirt_pants", "tank_skirt", "mh_male_casualsuit02"),
+            group="poses",
+            seed=14,
+            poses=SPECIAL_POSES,
+        )
     if "lostarm" in groups:
         cases += lost_arm_cases(body, LOST_ARM[:1] if args.quick else LOST_ARM)
     overrides = {} if args.max_unexplained is None else {"max_unexplained": args.max_unexplained}

@@ -1084,7 +1084,8 @@ def _check_explained(res: np.ndarray, cfg: FitConfig) -> float:
     if near_res > cfg.max_residual_mm:
         raise InputError(
             f"The scan does not look like a person: even its 30 % of points closest to the best body "
-            f"fit stay {near_res:.0f} mm from it (limit {cfg.max_residual_mm:.0f} mm)."
+            f"fit stay {near_res:.0f} mm from it (limit {cfg.max_residual_mm:.0f} mm); a person sitting "
+            f"or crouching is refused the same way, since the fit starts from standing poses only."
         )
     return near_res
 

@@ -944,6 +944,53 @@ def random_pose(body, rng: np.random.Generator, arms: str | None = None) -> np.n
     return pose
 
 
+SPECIAL_POSES = ("close", "crossed", "step", "sit")
+"""Poses beyond :func:`random_pose`'s (issue 16's harder set): arms hanging close to the body, arms
+folded in front of the chest, a step, sitting on nothing."""
+
+
+def special_pose(body, rng: np.random.Generator, kind: str) -> np.ndarray:
+    """A pose of :data:`SPECIAL_POSES` with a little random variation (axis-angles in the T-pose world
+    axes, as :func:`random_pose`): ``close`` — arms down against the sides; ``crossed`` — forearms
+    folded across the front of the chest (upper arms down, turned in, elbows bent 90-105°);
+    ``step`` — one thigh forward, the other back; ``sit`` — hips and knees bent about 80-90°. The
+    elbows bend forwards (in these axes a positive turn about Z carries the left forearm backwards)."""
+    from scipy.spatial.transform import Rotation
+
+    if kind not in SPECIAL_POSES:
+        raise InputError(f"Unknown pose {kind!r}; known: {', '.join(SPECIAL_POSES)}.")
+    sj = body.semantic_joints()
+    pose = np.zeros((len(body.bone_names), 3))
+    for side, sgn in (("l", 1.0), ("r", -1.0)):
+        if kind == "close":
+            pose[sj[f"{side}_shoulder"]] = [rng.uniform(-0.1, 0.1), sgn * rng.uniform(1.35, 1.5), 0.0]
+            pose[sj[f"{side}_elbow"]] = [0.0, 0.0, -sgn * rng.uniform(0.05, 0.3)]
+        elif kind == "crossed":
+            turn = (
+                Rotation.from_rotvec([0.0, sgn * rng.uniform(1.15, 1.35), 0.0])
+                * Rotation.from_rotvec([rng.uniform(0.9, 1.1), 0.0, 0.0])
+                * Rotation.from_rotvec([0.0, 0.0, -sgn * rng.uniform(0.25, 0.45)])
+            )
+            pose[sj[f"{side}_shoulder"]] = turn.as_rotvec()
+            pose[sj[f"{side}_elbow"]] = [0.0, 0.0, -sgn * rng.uniform(1.6, 1.85)]
+        else:
+            pose[sj[f"{side}_shoulder"]] = [rng.uniform(-0.2, 0.2), sgn * rng.uniform(0.9, 1.2), 0.0]
+            pose[sj[f"{side}_elbow"]] = [0.0, 0.0, -sgn * rng.uniform(0.1, 0.5)]
+    if kind == "step":
+        front, back = ("l", "r") if rng.random() < 0.5 else ("r", "l")
+        pose[sj[f"{front}_hip"]] = [-rng.uniform(0.35, 0.55), 0.0, 0.0]
+        pose[sj[f"{back}_hip"]] = [rng.uniform(0.15, 0.3), 0.0, 0.0]
+        pose[sj[f"{front}_knee"]] = [rng.uniform(0.1, 0.35), 0.0, 0.0]
+        pose[sj[f"{back}_knee"]] = [rng.uniform(0.0, 0.15), 0.0, 0.0]
+    elif kind == "sit":
+        for side, sgn in (("l", 1.0), ("r", -1.0)):
+            pose[sj[f"{side}_hip"]] = [-rng.uniform(1.3, 1.5), sgn * rng.uniform(0.0, 0.15), 0.0]
+            pose[sj[f"{side}_knee"]] = [rng.uniform(1.35, 1.6), 0.0, 0.0]
+    pose[sj["spine"]] = rng.normal(0, [0.04, 0.04, 0.1])
+    pose[sj["head"]] = rng.normal(0, [0.08, 0.04, 0.2])
+    return pose
+
+
 def apose_scan(body, outfit: str, seed: int = 3) -> VirtualScan:
     """A virtual scan of Anny in an A-pose: shape, pose and facing drawn from ``[77, seed]`` (the arms
     :func:`random_pose`'s "down" draws, then lifted 29-46 degrees below horizontal), in ``outfit``
@@ -976,9 +1023,10 @@ def make_scan_set(
     cfg: ScanConfig = ScanConfig(),
     progress=None,
     arms: str | None = None,
+    poses: tuple[str, ...] | None = None,
 ) -> list[Path]:
     """Write ``count`` virtual scans of random Anny shapes and poses (``arms``: every scan's arm pose,
-    see :func:`random_pose`; default drawn per scan), cycling through ``outfits`` (names of
+    see :func:`random_pose`; default drawn per scan; ``poses``: :data:`SPECIAL_POSES` cycled instead), cycling through ``outfits`` (names of
     ``OUTFITS`` or ``MAKEHUMAN_OUTFITS``; default: all of ``OUTFITS``), into ``out/scan_XXX/``.
     Existing complete folders are kept."""
     out = Path(out)
@@ -999,7 +1047,7 @@ def make_scan_set(
         rng = np.random.default_rng([seed, i])
         outfit = outfit_named(names[i % len(names)])
         shape = random_shape(body, rng)
-        pose = random_pose(body, rng, arms)
+        pose = special_pose(body, rng, poses[i % len(poses)]) if poses else random_pose(body, rng, arms)
         parts, truth = anny_scene(body, shape, pose, outfit, seed=seed * 1000 + i, yaw=float(rng.uniform(0, 2 * np.pi)))
         scan = virtual_scan(parts, cfg, seed=seed * 1000 + i, truth={**truth, "colour": cfg.colour})
         write_virtual_scan(scan, folder)

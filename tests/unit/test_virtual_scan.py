@@ -8,6 +8,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from deepcloth.body import load_body
+from deepcloth.errors import InputError
 from deepcloth.garment.types import SCAN_LABELS
 from deepcloth.synth import virtual_scan as V
 
@@ -108,7 +109,6 @@ def test_composite_scene(shared_data):
 
 
 def test_make_scan_set_rejects_unknown_outfit(body, tmp_path):
-    from deepcloth.errors import InputError
 
     with pytest.raises(InputError, match="Unknown outfit"):
         V.make_scan_set(body, tmp_path, 1, outfits=("bikini",))
@@ -247,3 +247,34 @@ def test_coloured_scan_has_the_same_geometry_and_each_part_its_colour(scene, tmp
     assert np.abs(back - col.colours).max() <= 0.5 / 255 + 1e-9
     V.write_virtual_scan(plain, tmp_path / "p")
     assert V.read_scan_colours(tmp_path / "p") is None
+
+
+def test_special_poses_bend_the_way_people_do(body):
+    """Folded arms put the wrists in front of the chest and nearer the middle than the elbows; a sit
+    puts the knees in front of the hips at about their height; a step one foot ahead of the other;
+    and in every special pose the forearm bends forwards (the body faces -Y)."""
+    sj = body.semantic_joints()
+    rng = np.random.default_rng(0)
+    for kind in V.SPECIAL_POSES:
+        j = body.forward(pose=V.special_pose(body, rng, kind), shape=body.default_shape()).joints
+        for side in ("l", "r"):
+            sh, el, wr = (j[sj[f"{side}_{n}"]] for n in ("shoulder", "elbow", "wrist"))
+            # the forearm does not point behind the upper arm's line (no hyperextended elbow)
+            upper, fore = el - sh, wr - el
+            bend = np.cross(upper, fore)
+            lateral = np.cross(upper, [0.0, -1.0, 0.0])  # axis of a forward bend of this upper arm
+            assert bend @ lateral >= -1e-4, (kind, side)
+        if kind == "crossed":
+            for side in ("l", "r"):
+                el, wr = j[sj[f"{side}_elbow"]], j[sj[f"{side}_wrist"]]
+                assert wr[1] < j[sj["spine"]][1] - 0.08  # in front of the chest
+                assert abs(wr[0]) < abs(el[0])  # towards the middle
+        if kind == "sit":
+            for side in ("l", "r"):
+                hip, knee = j[sj[f"{side}_hip"]], j[sj[f"{side}_knee"]]
+                assert knee[1] < hip[1] - 0.25 and abs(knee[2] - hip[2]) < 0.15
+        if kind == "step":
+            ankles = j[sj["l_ankle"]][1], j[sj["r_ankle"]][1]
+            assert abs(ankles[0] - ankles[1]) > 0.2
+    with pytest.raises(InputError, match="Unknown pose"):
+        V.special_pose(body, rng, "handstand")
