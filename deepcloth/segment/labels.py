@@ -410,20 +410,25 @@ def _fill_enclosed(
 ) -> np.ndarray:
     """Pieces of label ``hole`` within ``inside`` (connected over edges inside it) whose border is
     mostly (``share``) label ``fill`` take label ``fill``: a garment has no hole in its middle."""
-    n = len(labels)
     h = (labels == hole) & inside
-    _, comp = components(n, edge_index=edges, mask=h)
+    comp, border = _piece_borders(labels, edges, h)
+    tot = border.sum(1)
+    good = (tot > 0) & (border[:, fill] >= share * np.maximum(tot, 1))
     out = labels.copy()
-    cross = h[edges[:, 0]] != h[edges[:, 1]]
-    ea, eb = edges[cross, 0], edges[cross, 1]
-    own = np.where(h[ea], ea, eb)
-    other = np.where(h[ea], eb, ea)
-    nc = comp.max() + 1
-    tot = np.bincount(comp[own], minlength=nc)
-    hit = np.bincount(comp[own], weights=(labels[other] == fill).astype(float), minlength=nc)
-    good = (tot > 0) & (hit >= share * np.maximum(tot, 1))
     out[h & good[comp]] = fill
     return out
+
+
+def _piece_borders(labels: np.ndarray, edges: np.ndarray, piece: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The connected pieces of the vertices ``piece`` (over edges inside it): (n,) piece id of every
+    vertex and, per piece, how many of its border edges lead to each label (pieces × labels)."""
+    nc, comp = components(len(labels), edge_index=edges, mask=piece)
+    cross = piece[edges[:, 0]] != piece[edges[:, 1]]
+    ea, eb = edges[cross, 0], edges[cross, 1]
+    own, other = np.where(piece[ea], ea, eb), np.where(piece[ea], eb, ea)
+    border = np.zeros((nc, len(SCAN_LABELS)))
+    np.add.at(border, (comp[own], labels[other]), 1.0)
+    return comp, border
 
 
 def head_shift(d: np.ndarray, normals: np.ndarray, damping: float = 0.05) -> np.ndarray:
@@ -683,14 +688,9 @@ def segment_scan(
     # legwear's lower leg (the legs' hem prior had put the trousers' hem at the knee)
     up = (labels == SHOES) & calf
     if up.any():
-        nc, comp = components(len(v), edge_index=edges, mask=up)
-        cross = up[edges[:, 0]] != up[edges[:, 1]]
-        ea, eb = edges[cross, 0], edges[cross, 1]
-        own, other = np.where(up[ea], ea, eb), np.where(up[ea], eb, ea)
+        comp, border = _piece_borders(labels, edges, up)
         for k in (LOWER, SKIRT):
-            legwear = np.bincount(comp[own], weights=(labels[other] == k).astype(float), minlength=nc)
-            bare = np.bincount(comp[own], weights=(labels[other] == SKIN).astype(float), minlength=nc)
-            labels[up & (legwear > bare)[comp]] = k
+            labels[up & (border[:, k] > border[:, SKIN])[comp]] = k
     # with colour, a top and a skirt of clearly different colours are two garments whether or not
     # a hem was found between them (a jacket's hem hanging low over the skirt, a coarse scan); a
     # dress is one fabric
