@@ -18,7 +18,8 @@ T-shirt, an open jacket over a shirt and over a tucked-in top with a skirt, knee
 seed 10; runs/frontend/virtual_layered), and the same on seed 11 (``heldout_layered``;
 runs/frontend/heldout_layered), never tuned on; ``heldout2`` holds one coloured scan per outfit and the
 tight tops again on new seeds (12 and 13), because ``heldout_colour`` was looked at while the layered work
-was tuned (2026-12-25); ``poses``: arms hanging close or folded across the chest, a step, sitting on
+was tuned (2026-12-25); ``heldout3`` the layered outfits and every outfit again on seeds 15 and 16, made
+after the scanner's elbows were fixed (they had bent backwards) and run once; ``poses``: arms hanging close or folded across the chest, a step, sitting on
 nothing (``virtual_scan.SPECIAL_POSES``, seed 14; runs/frontend/virtual_poses), never tuned on.
 Refused scans are listed with align's sentence. Every scan goes through cleanup's library
 (``deepcloth.scan.repair.clean``) first, as in the pipeline.
@@ -263,6 +264,7 @@ GROUPS = (
     "layered",
     "heldout_layered",
     "heldout2",
+    "heldout3",
     "poses",
 )
 """The case groups (``--groups``), in the order of the table's means."""
@@ -339,7 +341,8 @@ def main(argv=None) -> int:
         "scans again, coloured, segmented with and without the colour cue; tight: coloured scans in tops that fit "
         "like a second skin, the same; heldout_colour: both again on new seeds, never tuned on; layered: coloured "
         "scans in layered and one-piece outfits (overalls, open jackets, knee socks); heldout_layered: the same on "
-        "a new seed, never tuned on; heldout2: heldout_colour's outfits on new seeds; poses: arms close or folded, "
+        "a new seed, never tuned on; heldout2: heldout_colour's outfits on new seeds; heldout3: the layered and every "
+        "outfit on new seeds, made after the elbows' fix; poses: arms close or folded, "
         "a step, sitting on nothing)",
     )
     ap.add_argument("--colour-count", type=int, default=10, help="coloured virtual scans in the full run")
@@ -410,6 +413,10 @@ def main(argv=None) -> int:
         # heldout_colour was looked at while the layered work of 2026-12-25 was tuned: these are new
         ("heldout2", "heldout2_colour", every, 12, 2, args.colour_count, None, True),
         ("heldout2", "heldout2_tight", tuple(HARD_OUTFITS), 13, 1, args.tight_count, None, True),
+        # made with the elbows' fix (2026-12-25, second session) and run once, after that session's
+        # changes to align and segment: the layered outfits and every outfit on new seeds
+        ("heldout3", "heldout3_layered", tuple(LAYERED_OUTFITS), 15, 2, args.layered_count, None, True),
+        ("heldout3", "heldout3_colour", every, 16, 2, args.colour_count, None, True),
     ]
     for group, folder, outfits, seed, quick, full, arms, colour in scan_groups:
         if group in groups:

@@ -116,7 +116,10 @@ class FitConfig:
     """Largest share of the scan's area that may be unexplained. Above it the fit starts again from
     the other arm poses (each of the lost side's arms set to each initial arm pose, the stages that
     follow run again) and keeps the start that explains the scan; a fit still above it is refused
-    (exit 65) rather than passed on with a limb lost."""
+    (exit 65) rather than passed on with a limb lost. A restarted fit must leave at most a quarter of
+    it, the share at which the restarts stop as having explained the scan: its first fit had lost a
+    limb, and a restart that only gets under the threshold had not found it (seen: accepted at 1.0 %
+    and 0.38 %, 61.5 and 30.3 mm off the true body; restarts that found the arm leave 0.0 %)."""
     seed: int = 0
     """Seed of the random draws (scan and body points, their subsets, the skinning check's pose)."""
 
@@ -955,6 +958,7 @@ class _BodyFit:
             if tried[-1][0] <= cfg.max_unexplained / 4:
                 break
         best = min(tried, key=lambda c: c[:2])
+        log.debug("restarts (unexplained, data, arm pose): %s", [(c[0], round(float(c[1]), 5), c[2]) for c in tried])
         if best[0] >= first["share"]:
             return st
         return self._stage(best[3], 2, cfg.steps[2])
@@ -1005,15 +1009,17 @@ class _BodyFit:
         )
         metrics["unexplained_share"] = un["share"]
         metrics["restarted"] = int(st.restarted)
-        if un["share"] > cfg.max_unexplained:
-            sides = [name for key, name in (("l", "left"), ("r", "right")) if un[key] > cfg.max_unexplained / 2]
+        limit = cfg.max_unexplained / 4 if st.restarted else cfg.max_unexplained
+        if un["share"] > limit:
+            sides = [name for key, name in (("l", "left"), ("r", "right")) if un[key] > limit / 2]
             where = f"the body's {' and '.join(sides)} arm" if sides else "the arms and chest"
             raise InputError(
                 f"The body fit leaves {100 * un['share']:.1f} % of the scan more than "
                 f"{unexplained_mm(cfg, height):.0f} mm "
                 f"from the body around {where}, even when started again from other arm poses: a limb the "
                 f"fit cannot place (an unusual pose?), so it is refused rather than passed on "
-                f"(align.max_unexplained {cfg.max_unexplained:g})."
+                f"(align.max_unexplained {cfg.max_unexplained:g}"
+                + (", a quarter of it after a restart)." if st.restarted else ").")
             )
         return FitResult(pose, shape, translation, scale, verts, joints, metrics)
 

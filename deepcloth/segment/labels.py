@@ -601,8 +601,8 @@ def segment_scan(
     knee_z = max(joints[sj["l_knee"]][2], joints[sj["r_knee"]][2]) + 0.02
     calf = (region == _R["shin"]) & (rest_closest[:, 2] < knee_z) & ~shin_low & (chain_prior < 0)
     legwear_on = leg_chain & (chain_prior > 0)
-    if not legwear_on.any() or np.percentile(rest_closest[legwear_on, 2], 2) < knee_z + 0.05:
-        calf[:] = False  # only under legwear whose hem lies well above the knees (shorts)
+    if not legwear_on.any() or np.percentile(rest_closest[legwear_on, 2], 2) < knee_z + 0.03:
+        calf[:] = False  # only under legwear whose hem lies 5 cm or more above the knees (shorts)
     # hair is thick (a centimetre or more) and the head's fit error is larger than the limbs':
     # hair needs more distance than cloth
     p_hair = _sigmoid((evidence - mid - cfg.hair_extra_mm / 1000) / width)
@@ -699,6 +699,19 @@ def segment_scan(
         top, low = (labels == UPPER) & (d > 0.005), (labels == SKIRT) & (d > 0.005)
         if top.sum() > 100 and low.sum() > 100:
             two_colours = colour_separation(c, top, low) > cfg.garment_colour_separation
+            if two_colours:
+                # and the border between them on the trunk follows the colour: the skirt's label
+                # on the trunk where the colour is the top's (from its sleeves) and clearly not the
+                # skirt's (from its part round the legs) is the top's — a jacket's hem hanging over
+                # the skirt that the position prior gave the skirt (one way only: the top may hold
+                # a second colour, a shirt under an open jacket)
+                sleeves, legs = top & arm, low & leg
+                top_cost = _colour_cost(c, sleeves if sleeves.sum() > 100 else top)
+                skirt_cost = _colour_cost(c, legs if legs.sum() > 100 else low)
+                flip = (labels == SKIRT) & (region == _R["torso"]) & (top_cost < 9.0) & (skirt_cost - top_cost > 4.0)
+                if flip.any():
+                    labels[flip] = UPPER
+                    labels = clean_components(labels, edges, cfg.min_component)
     dress = False
     if skirt and hem_z is None and not two_colours and (labels == UPPER).any():
         # a top and a skirt without a hem round the trunk between them are one garment, a dress;

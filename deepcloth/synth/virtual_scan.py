@@ -923,8 +923,9 @@ def read_virtual_scan(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray,
 
 def random_pose(body, rng: np.random.Generator, arms: str | None = None) -> np.ndarray:
     """A plausible standing pose: arms down, out or up (or ``arms="A"``: an A-pose, the arms 29-46
-    degrees below horizontal, the usual scanning pose), bent elbows, legs a little apart, a turn
-    of the trunk and head; axis-angles in the protocol's T-pose world axes."""
+    degrees below horizontal, the usual scanning pose), elbows bent forwards by up to 46 degrees, legs
+    a little apart, a turn of the trunk and head; axis-angles in the protocol's T-pose world axes.
+    (Before 2026-12-25 the elbows bent backwards, hyperextended: the sign of the turn about Z.)"""
     sj = body.semantic_joints()
     pose = np.zeros((len(body.bone_names), 3))
     arms = arms or rng.choice(["down", "down", "out", "up"])
@@ -936,7 +937,7 @@ def random_pose(body, rng: np.random.Generator, arms: str | None = None) -> np.n
             sgn * (lift + rng.normal(0, 0.08)),
             rng.uniform(-0.2, 0.2),
         ]
-        pose[sj[f"{side}_elbow"]] = [0.0, 0.0, sgn * rng.uniform(0.0, 0.8)]
+        pose[sj[f"{side}_elbow"]] = [0.0, 0.0, -sgn * rng.uniform(0.0, 0.8)]  # forwards (see special_pose)
         pose[sj[f"{side}_hip"]] = [rng.uniform(-0.25, 0.15), sgn * rng.uniform(0.0, 0.12), 0.0]
         pose[sj[f"{side}_knee"]] = [rng.uniform(0.0, 0.3), 0.0, 0.0]
     pose[sj["spine"]] = rng.normal(0, [0.06, 0.06, 0.15])
@@ -1014,6 +1015,12 @@ def random_shape(body, rng: np.random.Generator) -> np.ndarray:
     return s + rng.normal(0, 0.8, size=len(s))
 
 
+SCANNER_VERSION = 2
+"""Version of the scenes :func:`make_scan_set` draws, written to each folder's ``truth.json``
+(``scanner``): a folder of another version is made again. 2: the elbows of :func:`random_pose` bend
+forwards (2026-12-25; 1, unversioned, bent them backwards)."""
+
+
 def make_scan_set(
     body,
     out: Path,
@@ -1028,7 +1035,8 @@ def make_scan_set(
     """Write ``count`` virtual scans of random Anny shapes and poses (``arms``: every scan's arm pose,
     see :func:`random_pose`; default drawn per scan; ``poses``: :data:`SPECIAL_POSES` cycled instead), cycling through ``outfits`` (names of
     ``OUTFITS`` or ``MAKEHUMAN_OUTFITS``; default: all of ``OUTFITS``), into ``out/scan_XXX/``.
-    Existing complete folders are kept."""
+    Existing complete folders made by this :data:`SCANNER_VERSION` with the same colour setting are
+    kept; others are made again."""
     out = Path(out)
     names = list(outfits or OUTFITS)
     unknown = [n for n in names if n not in _known()]
@@ -1040,7 +1048,7 @@ def make_scan_set(
         folders.append(folder)
         if (folder / "truth.json").is_file() and (folder / "scan.ply").is_file():
             meta = json.loads((folder / "truth.json").read_text())
-            if bool(meta.get("colour", False)) == cfg.colour:
+            if bool(meta.get("colour", False)) == cfg.colour and meta.get("scanner") == SCANNER_VERSION:
                 if progress is not None:
                     progress(1)
                 continue
@@ -1049,7 +1057,7 @@ def make_scan_set(
         shape = random_shape(body, rng)
         pose = special_pose(body, rng, poses[i % len(poses)]) if poses else random_pose(body, rng, arms)
         parts, truth = anny_scene(body, shape, pose, outfit, seed=seed * 1000 + i, yaw=float(rng.uniform(0, 2 * np.pi)))
-        scan = virtual_scan(parts, cfg, seed=seed * 1000 + i, truth={**truth, "colour": cfg.colour})
+        scan = virtual_scan(parts, cfg, seed=seed * 1000 + i, truth={**truth, "colour": cfg.colour, "scanner": SCANNER_VERSION})
         write_virtual_scan(scan, folder)
         if progress is not None:
             progress(1)

@@ -323,6 +323,8 @@ def test_an_arm_the_fit_would_lose_is_fitted_outside_the_trunk_or_refused(body):
         assert "refused rather than passed on" in str(e)
         return
     assert fit.metrics["restarted"] == int(lost_arm)
-    assert fit.metrics["unexplained_share"] <= FitConfig().max_unexplained
+    # a restarted fit must explain the scan clearly: at most a quarter of the threshold is left
+    limit = FitConfig().max_unexplained / (4 if fit.metrics["restarted"] else 1)
+    assert fit.metrics["unexplained_share"] <= limit
     assert max(_arm_errors_mm(body, fit, truth)) < 35.0
     assert vertex_error_mm(fit.vertices, truth) < 25.0

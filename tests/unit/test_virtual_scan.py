@@ -278,3 +278,23 @@ def test_special_poses_bend_the_way_people_do(body):
             assert abs(ankles[0] - ankles[1]) > 0.2
     with pytest.raises(InputError, match="Unknown pose"):
         V.special_pose(body, rng, "handstand")
+
+
+def test_random_poses_bend_the_elbows_forwards(body):
+    """The everyday poses too: over many draws of every arm pose, no forearm points behind its upper
+    arm's line (it did until 2026-12-25: the turn about Z had the wrong sign and hyperextended the
+    elbow by up to 46 degrees), and most draws bend it visibly."""
+    sj = body.semantic_joints()
+    rng = np.random.default_rng(7)
+    bends = []
+    for arms in ("down", "out", "up", "A") * 3:
+        j = body.forward(pose=V.random_pose(body, rng, arms), shape=body.default_shape()).joints
+        for side in ("l", "r"):
+            sh, el, wr = (j[sj[f"{side}_{n}"]] for n in ("shoulder", "elbow", "wrist"))
+            upper, fore = el - sh, wr - el
+            lateral = np.cross(upper, [0.0, -1.0, 0.0])
+            s = np.cross(upper, fore) @ lateral / (np.linalg.norm(upper) * np.linalg.norm(fore) * np.linalg.norm(lateral))
+            bends.append(s)
+    bends = np.array(bends)
+    assert bends.min() >= -1e-4
+    assert (bends > 0.1).mean() > 0.5
