@@ -19,7 +19,8 @@ seed 10; runs/frontend/virtual_layered), and the same on seed 11 (``heldout_laye
 runs/frontend/heldout_layered), never tuned on; ``heldout2`` holds one coloured scan per outfit and the
 tight tops again on new seeds (12 and 13), because ``heldout_colour`` was looked at while the layered work
 was tuned (2026-12-25); ``heldout3`` the layered outfits and every outfit again on seeds 15 and 16, made
-after the scanner's elbows were fixed (they had bent backwards) and run once; ``poses``: arms hanging close or folded across the chest, a step, sitting on
+after the scanner's elbows were fixed (they had bent backwards), whose first run was looked at (a head
+fitted backwards); ``heldout4`` the same on seeds 17 and 18, made after that and run once; ``poses``: arms hanging close or folded across the chest, a step, sitting on
 nothing (``virtual_scan.SPECIAL_POSES``, seed 14; runs/frontend/virtual_poses), never tuned on.
 Refused scans are listed with align's sentence. Every scan goes through cleanup's library
 (``deepcloth.scan.repair.clean``) first, as in the pipeline.
@@ -265,6 +266,7 @@ GROUPS = (
     "heldout_layered",
     "heldout2",
     "heldout3",
+    "heldout4",
     "poses",
 )
 """The case groups (``--groups``), in the order of the table's means."""
@@ -342,7 +344,7 @@ def main(argv=None) -> int:
         "like a second skin, the same; heldout_colour: both again on new seeds, never tuned on; layered: coloured "
         "scans in layered and one-piece outfits (overalls, open jackets, knee socks); heldout_layered: the same on "
         "a new seed, never tuned on; heldout2: heldout_colour's outfits on new seeds; heldout3: the layered and every "
-        "outfit on new seeds, made after the elbows' fix; poses: arms close or folded, "
+        "outfit on new seeds, made after the elbows' fix; heldout4: the same again, run once; poses: arms close or folded, "
         "a step, sitting on nothing)",
     )
     ap.add_argument("--colour-count", type=int, default=10, help="coloured virtual scans in the full run")
@@ -417,6 +419,10 @@ def main(argv=None) -> int:
         # changes to align and segment: the layered outfits and every outfit on new seeds
         ("heldout3", "heldout3_layered", tuple(LAYERED_OUTFITS), 15, 2, args.layered_count, None, True),
         ("heldout3", "heldout3_colour", every, 16, 2, args.colour_count, None, True),
+        # heldout3's first run showed a head fitted backwards (the head-turn limits came from it):
+        # these were made after that, for one run of the final code
+        ("heldout4", "heldout4_layered", tuple(LAYERED_OUTFITS), 17, 2, args.layered_count, None, True),
+        ("heldout4", "heldout4_colour", every, 18, 2, args.colour_count, None, True),
     ]
     for group, folder, outfits, seed, quick, full, arms, colour in scan_groups:
         if group in groups:

@@ -31,7 +31,8 @@ Method (torch on the CPU, float32 inside, float64 numpy outside):
    where the nearest scan point lies on the rim of a hole; scan-to-body — a robust Geman-McClure
    distance (clothing, hair, noise are outliers), scan points outside the body weighted by
    ``clothes_weight``; pose and
-   shape priors, and a box on Anny's [0, 1] phenotypes. Nearest neighbours come from KD-trees
+   shape priors, a box on Anny's [0, 1] phenotypes and limits on how far the head turns on the
+   chest and the pelvis (:data:`TURN_LIMITS`). Nearest neighbours come from KD-trees
    (scipy) on detached positions; the distances are differentiable.
 
 The skinning of the sampled points follows the protocol's convention (``G_c = G_parent @ R(pose_c)``
@@ -384,6 +385,31 @@ def _paths_to(parents: np.ndarray, bones: list[int]) -> set[int]:
     return out
 
 
+TURN_LIMITS = (("neck", 1.4), ("pelvis", 2.0))
+"""Largest turns (rad) of the head on the chest and on the pelvis: the norm of the summed axis-angles
+of the bones from the named semantic joint (the pelvis itself, the root, excluded) to the ``head``;
+80 and 115 degrees (a person turns the head 70-80 degrees each way and the trunk some 45 more).
+The fit pays steeply beyond them. A head is nearly round and hair stands off its back: with no limit
+a fit once turned the chest 59 degrees and the head 150 more on it, the face to the back, 157 mm off
+on the head, with no residual or unexplained scan to show it."""
+
+
+def _turn_chains(parents: np.ndarray, sj: dict[str, int]) -> list[tuple]:
+    """``(bone indices (torch LongTensor), limit)`` per entry of :data:`TURN_LIMITS` the body has:
+    the bones from the joint (included, unless it is the root) to the ``head``."""
+    import torch
+
+    out = []
+    for joint, limit in TURN_LIMITS:
+        if joint not in sj or "head" not in sj:
+            continue
+        chain = _paths_to(parents, [sj["head"]]) - _paths_to(parents, [sj[joint]])
+        if parents[sj[joint]] >= 0:
+            chain.add(sj[joint])
+        out.append((torch.tensor(sorted(chain), dtype=torch.long), limit))
+    return out
+
+
 # ------------------------------------------------------------------------------------------------
 # the fit
 
@@ -663,6 +689,7 @@ class _BodyFit:
         self.sj = _semantic(body)
         self.J = len(body.bone_names)
         self.parents = np.asarray(body.bone_parents, np.int64)
+        self.turn_chains = _turn_chains(self.parents, self.sj)
         self.shape0 = np.asarray(body.default_shape(), np.float64)
         self.zero = body.forward(shape=self.shape0)
         self.bi = area_sample(np.asarray(self.zero.vertices), body.faces, cfg.body_points, self.rng)
@@ -833,6 +860,8 @@ class _BodyFit:
             pts = torch.exp(log_scale) * pts + t
             e, parts = self.energy(pts, sigma, cfg.outside_weight * out_w, cfg.inside_weight)
             e = e + cfg.pose_prior * (P[non_root] ** 2).sum(-1).mean()
+            for chain, limit in self.turn_chains:  # the head turns so far on the chest and pelvis
+                e = e + 10.0 * torch.relu(torch.linalg.norm(P[chain].sum(0)) - limit) ** 2
             e = e + cfg.shape_prior * ((s_param - shape_ref) ** 2).sum()
             if boxed:
                 e = e + 10.0 * (torch.relu(s_param - 1) ** 2 + torch.relu(-s_param) ** 2).sum()

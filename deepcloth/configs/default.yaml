@@ -132,7 +132,10 @@ align:
   # Largest share of the scan's area that may be unexplained. Above it the fit starts again from the
   # other arm poses (each of the lost side's arms set to each initial arm pose, the stages that
   # follow run again) and keeps the start that explains the scan; a fit still above it is refused
-  # (exit 65) rather than passed on with a limb lost.
+  # (exit 65) rather than passed on with a limb lost. A restarted fit must leave at most a quarter
+  # of it, the share at which the restarts stop as having explained the scan: its first fit had lost
+  # a limb, and a restart that only gets under the threshold had not found it (seen: accepted at 1.0
+  # % and 0.38 %, 61.5 and 30.3 mm off the true body; restarts that found the arm leave 0.0 %).
   max_unexplained: 0.01
   # Seed of the random draws (scan and body points, their subsets, the skinning check's pose).
   seed: 0

@@ -1057,7 +1057,9 @@ def make_scan_set(
         shape = random_shape(body, rng)
         pose = special_pose(body, rng, poses[i % len(poses)]) if poses else random_pose(body, rng, arms)
         parts, truth = anny_scene(body, shape, pose, outfit, seed=seed * 1000 + i, yaw=float(rng.uniform(0, 2 * np.pi)))
-        scan = virtual_scan(parts, cfg, seed=seed * 1000 + i, truth={**truth, "colour": cfg.colour, "scanner": SCANNER_VERSION})
+        scan = virtual_scan(
+            parts, cfg, seed=seed * 1000 + i, truth={**truth, "colour": cfg.colour, "scanner": SCANNER_VERSION}
+        )
         write_virtual_scan(scan, folder)
         if progress is not None:
             progress(1)

@@ -328,3 +328,22 @@ def test_an_arm_the_fit_would_lose_is_fitted_outside_the_trunk_or_refused(body):
     assert fit.metrics["unexplained_share"] <= limit
     assert max(_arm_errors_mm(body, fit, truth)) < 35.0
     assert vertex_error_mm(fit.vertices, truth) < 25.0
+
+
+def test_head_turn_limits_cover_the_neck_and_the_trunk(body):
+    """The head-turn limits: from the neck joint to the head (80 degrees) and from above the pelvis
+    to the head (115 degrees); a fit of a known pose stays inside them."""
+    from deepcloth.body.fit import TURN_LIMITS, _turn_chains
+
+    sj = body.semantic_joints()
+    names = body.bone_names
+    chains = _turn_chains(np.asarray(body.bone_parents), sj)
+    assert [limit for _, limit in chains] == [limit for _, limit in TURN_LIMITS]
+    neck = {names[i] for i in chains[0][0].tolist()}
+    trunk = {names[i] for i in chains[1][0].tolist()}
+    assert names[sj["head"]] in neck and names[sj["neck"]] in neck and names[sj["spine"]] not in neck
+    assert neck < trunk and names[sj["spine"]] in trunk and names[sj["pelvis"]] not in trunk
+    v, _ = _known(body, yaw=0.4)
+    fit = fit_body(body, v, body.faces)
+    for chain, limit in chains:
+        assert np.linalg.norm(fit.pose[chain.numpy()].sum(0)) <= limit + 0.05

@@ -293,7 +293,11 @@ def test_random_poses_bend_the_elbows_forwards(body):
             sh, el, wr = (j[sj[f"{side}_{n}"]] for n in ("shoulder", "elbow", "wrist"))
             upper, fore = el - sh, wr - el
             lateral = np.cross(upper, [0.0, -1.0, 0.0])
-            s = np.cross(upper, fore) @ lateral / (np.linalg.norm(upper) * np.linalg.norm(fore) * np.linalg.norm(lateral))
+            s = (
+                np.cross(upper, fore)
+                @ lateral
+                / (np.linalg.norm(upper) * np.linalg.norm(fore) * np.linalg.norm(lateral))
+            )
             bends.append(s)
     bends = np.array(bends)
     assert bends.min() >= -1e-4
