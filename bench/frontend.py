@@ -415,8 +415,8 @@ def main(argv=None) -> int:
         # heldout_colour was looked at while the layered work of 2026-12-25 was tuned: these are new
         ("heldout2", "heldout2_colour", every, 12, 2, args.colour_count, None, True),
         ("heldout2", "heldout2_tight", tuple(HARD_OUTFITS), 13, 1, args.tight_count, None, True),
-        # made with the elbows' fix (2026-12-25, second session) and run once, after that session's
-        # changes to align and segment: the layered outfits and every outfit on new seeds
+        # made with the elbows' fix (2026-12-25, second session): the layered outfits and every outfit
+        # on new seeds; first run after that session's segment and restart changes, then looked at
         ("heldout3", "heldout3_layered", tuple(LAYERED_OUTFITS), 15, 2, args.layered_count, None, True),
         ("heldout3", "heldout3_colour", every, 16, 2, args.colour_count, None, True),
         # heldout3's first run showed a head fitted backwards (the head-turn limits came from it):

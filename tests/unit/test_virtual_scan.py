@@ -249,6 +249,21 @@ def test_coloured_scan_has_the_same_geometry_and_each_part_its_colour(scene, tmp
     assert V.read_scan_colours(tmp_path / "p") is None
 
 
+def _elbow_bends(joints, sj) -> list[float]:
+    """Per arm (left, right), the sine of the elbow's bend about the axis of a forward bend of its
+    upper arm (the body faces -Y): positive bends forwards, negative is hyperextended."""
+    out = []
+    for side in ("l", "r"):
+        sh, el, wr = (joints[sj[f"{side}_{n}"]] for n in ("shoulder", "elbow", "wrist"))
+        upper, fore = el - sh, wr - el
+        lateral = np.cross(upper, [0.0, -1.0, 0.0])
+        out.append(
+            float(np.cross(upper, fore) @ lateral)
+            / (np.linalg.norm(upper) * np.linalg.norm(fore) * np.linalg.norm(lateral))
+        )
+    return out
+
+
 def test_special_poses_bend_the_way_people_do(body):
     """Folded arms put the wrists in front of the chest and nearer the middle than the elbows; a sit
     puts the knees in front of the hips at about their height; a step one foot ahead of the other;
@@ -257,13 +272,8 @@ def test_special_poses_bend_the_way_people_do(body):
     rng = np.random.default_rng(0)
     for kind in V.SPECIAL_POSES:
         j = body.forward(pose=V.special_pose(body, rng, kind), shape=body.default_shape()).joints
-        for side in ("l", "r"):
-            sh, el, wr = (j[sj[f"{side}_{n}"]] for n in ("shoulder", "elbow", "wrist"))
-            # the forearm does not point behind the upper arm's line (no hyperextended elbow)
-            upper, fore = el - sh, wr - el
-            bend = np.cross(upper, fore)
-            lateral = np.cross(upper, [0.0, -1.0, 0.0])  # axis of a forward bend of this upper arm
-            assert bend @ lateral >= -1e-4, (kind, side)
+        # the forearm does not point behind the upper arm's line (no hyperextended elbow)
+        assert min(_elbow_bends(j, sj)) >= -1e-4, kind
         if kind == "crossed":
             for side in ("l", "r"):
                 el, wr = j[sj[f"{side}_elbow"]], j[sj[f"{side}_wrist"]]
@@ -289,16 +299,7 @@ def test_random_poses_bend_the_elbows_forwards(body):
     bends = []
     for arms in ("down", "out", "up", "A") * 3:
         j = body.forward(pose=V.random_pose(body, rng, arms), shape=body.default_shape()).joints
-        for side in ("l", "r"):
-            sh, el, wr = (j[sj[f"{side}_{n}"]] for n in ("shoulder", "elbow", "wrist"))
-            upper, fore = el - sh, wr - el
-            lateral = np.cross(upper, [0.0, -1.0, 0.0])
-            s = (
-                np.cross(upper, fore)
-                @ lateral
-                / (np.linalg.norm(upper) * np.linalg.norm(fore) * np.linalg.norm(lateral))
-            )
-            bends.append(s)
+        bends += _elbow_bends(j, sj)
     bends = np.array(bends)
     assert bends.min() >= -1e-4
     assert (bends > 0.1).mean() > 0.5
