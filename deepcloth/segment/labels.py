@@ -638,7 +638,7 @@ def segment_scan(
                 # and not in the colour of the legwear above (tight trousers whose knees read as skin)
                 above = legwear_on & (d > 0.005)
                 if above.sum() > 100:
-                    sock &= _colour_cost(c, above) > 9.0
+                    sock &= _colour_cost(c, above) > _IN_COLOUR
                 U[sock, SHOES] = c_sock[sock] + 1.5
     labels = mrf_labels(U, edges, w)
     if has_colour:
@@ -708,7 +708,12 @@ def segment_scan(
                 sleeves, legs = top & arm, low & leg
                 top_cost = _colour_cost(c, sleeves if sleeves.sum() > 100 else top)
                 skirt_cost = _colour_cost(c, legs if legs.sum() > 100 else low)
-                flip = (labels == SKIRT) & (region == _R["torso"]) & (top_cost < 9.0) & (skirt_cost - top_cost > 4.0)
+                flip = (
+                    (labels == SKIRT)
+                    & (region == _R["torso"])
+                    & (top_cost < _IN_COLOUR)
+                    & (skirt_cost - top_cost > 4.0)
+                )
                 if flip.any():
                     labels[flip] = UPPER
                     labels = clean_components(labels, edges, cfg.min_component)
@@ -726,6 +731,11 @@ def segment_scan(
     if hem_z is not None:  # rest-pose height of the top / legwear border above the pelvis joint
         metrics["hem_height"] = float(hem_z - z_pelvis)
     return Segmentation(labels, d, region, skirt, metrics, dress)
+
+
+_IN_COLOUR = 9.0
+"""A colour whose :func:`_colour_cost` under a class's model is below this is that class's colour
+(three standard deviations, squared)."""
 
 
 def _colour_cost(colours: np.ndarray, sel: np.ndarray) -> np.ndarray:
